@@ -1,0 +1,168 @@
+"""Command line: argument parsing only; builds objects from the configuration and runs them.
+
+A user mistake (bad config, unknown robot, bad flag value) prints one line naming what was
+wrong and exits with code 2, without a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable, Sequence
+
+from vote_ctrl import __version__
+from vote_ctrl.errors import VoteCtrlError
+
+Handler = Callable[[argparse.Namespace], int]
+
+
+def _add_config_args(p: argparse.ArgumentParser, *, robot: bool = True) -> None:
+    g = p.add_argument_group("configuration (lowest precedence first)")
+    g.add_argument("--preset", metavar="NAME|FILE", help="config/<NAME>.toml or a TOML file")
+    if robot:
+        g.add_argument("--robot", metavar="NAME", help="robots/<NAME>/robot.toml")
+    g.add_argument("--task", metavar="NAME", help="sim/tasks/<NAME>.toml")
+    g.add_argument("--config", metavar="FILE", dest="config_file", help="a TOML file of yours")
+    g.add_argument(
+        "--set", metavar="SECTION.KEY=VALUE", action="append", default=[], dest="overrides",
+        help="override one key (repeatable), e.g. --set ensemble.tau=0.3",
+    )
+
+
+def _resolve(args: argparse.Namespace):  # -> ResolvedConfig
+    from vote_ctrl.config import load_config
+
+    return load_config(
+        robot=getattr(args, "robot", None),
+        task=getattr(args, "task", None),
+        preset=args.preset,
+        config_file=args.config_file,
+        overrides=args.overrides,
+    )
+
+
+# -- config ------------------------------------------------------------------------------------
+
+
+def _cmd_config_show(args: argparse.Namespace) -> int:
+    resolved = _resolve(args)
+    if args.json:
+        print(json.dumps(resolved.config.to_dict(), indent=2))
+    else:
+        print("# resolved configuration; layers: " + " < ".join(resolved.layers))
+        print(resolved.to_toml())
+    return 0
+
+
+def _cmd_config_keys(args: argparse.Namespace) -> int:
+    from vote_ctrl.config import schema_doc
+
+    print(schema_doc())
+    return 0
+
+
+# -- bench -------------------------------------------------------------------------------------
+
+
+def _positive(kind: type) -> Callable[[str], float]:
+    def parse(text: str) -> float:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a {kind.__name__}, got {text!r}") from None
+        if not value > 0:
+            raise argparse.ArgumentTypeError(f"expected a value > 0, got {text!r}")
+        return value
+
+    return parse
+
+
+def _cmd_bench_clock(args: argparse.Namespace) -> int:
+    from vote_ctrl.bench.clock import format_table, run_clock_bench
+
+    resolved = _resolve(args)
+    res = run_clock_bench(args.hz, args.seconds, load=args.load, work_us=args.work_us,
+                          realtime=resolved.config.realtime)
+    if args.json:
+        print(format_table(res), file=sys.stderr)
+        print(json.dumps(res))
+    else:
+        print(format_table(res))
+    return 0
+
+
+# -- parser ------------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="vote-ctrl",
+        description=(
+            "Real-time execution stack for action-chunking VLA policies: asynchronous planner, "
+            "VOTE ensemble voting per control tick, IK, Ruckig smoothing and an OSQP safety "
+            "filter, on MuJoCo or a CAN-bus arm."
+        ),
+    )
+    parser.add_argument("--version", action="version", version=f"vote-ctrl {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log progress details")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    cfg = sub.add_parser("config", help="show the resolved configuration")
+    cfg_sub = cfg.add_subparsers(dest="config_command", metavar="ACTION")
+    show = cfg_sub.add_parser("show", help="print the configuration after merging every layer")
+    _add_config_args(show)
+    show.add_argument("--json", action="store_true", help="print JSON instead of TOML")
+    show.set_defaults(handler=_cmd_config_show)
+    keys = cfg_sub.add_parser("keys", help="list every configuration key with its meaning")
+    keys.set_defaults(handler=_cmd_config_keys)
+    cfg.set_defaults(handler=lambda a: _usage(cfg))
+
+    bench = sub.add_parser("bench", help="benchmarks printing JSON (ratios side by side)")
+    bench_sub = bench.add_subparsers(dest="bench_command", metavar="WHAT")
+    clock = bench_sub.add_parser(
+        "clock", help="WallClock deadline scheduler vs a naive time.sleep loop"
+    )
+    clock.add_argument("--hz", type=_positive(float), default=500.0, help="loop rate (500)")
+    clock.add_argument("--seconds", type=_positive(float), default=10.0,
+                       help="seconds per loop (10)")
+    clock.add_argument("--load", choices=("thread", "process", "none"), default="thread",
+                       help="busy torch-matmul load beside the loop (thread)")
+    clock.add_argument("--work-us", type=_positive(float), default=100.0,
+                       help="numpy work per tick, us (100)")
+    clock.add_argument("--json", action="store_true", help="one JSON object last on stdout")
+    _add_config_args(clock)
+    clock.set_defaults(handler=_cmd_bench_clock)
+    bench.set_defaults(handler=lambda a: _usage(bench))
+
+    parser.set_defaults(handler=lambda a: _usage(parser))
+    return parser
+
+
+def _usage(parser: argparse.ArgumentParser) -> int:
+    parser.print_help(sys.stderr)
+    return 2
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    import logging
+
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
+    handler: Handler = args.handler
+    try:
+        return handler(args)
+    except VoteCtrlError as exc:
+        print(f"vote-ctrl: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("vote-ctrl: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

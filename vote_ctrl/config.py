@@ -1,0 +1,534 @@
+"""Typed configuration: schema, TOML layers merged by precedence, ``--set`` overrides.
+
+Precedence (DESIGN.md section 6), lowest first::
+
+    config/default.toml < preset < robots/<name>/robot.toml < sim/tasks/<task>.toml
+        < --config FILE < --set section.key=value
+
+Every layer is validated as it is merged, so an error names the layer that introduced the bad
+value: the file (or the ``--set`` flag), the dotted key and what was expected.
+
+``robot.toml`` and task files also describe the robot or the task: their ``[robot]`` and
+``[task]`` tables belong to the robot and task loaders and are skipped here; every other table
+in them is a configuration override with the same schema as ``config/default.toml``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from vote_ctrl.errors import ConfigError
+from vote_ctrl.resources import data_dir, preset_file, robot_dir, task_file
+
+# ----------------------------------------------------------------------------------------------
+# Field helpers. Each constraint lives in the field's metadata; `_check_value` enforces it.
+
+
+def _num(
+    default: float,
+    doc: str,
+    *,
+    lo: float | None = None,
+    hi: float | None = None,
+    lo_open: bool = False,
+) -> Any:
+    return field(default=default, metadata={"doc": doc, "lo": lo, "hi": hi, "lo_open": lo_open})
+
+
+def _opt(default: Any, doc: str, **meta: Any) -> Any:
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default), metadata={"doc": doc, **meta})
+    return field(default=default, metadata={"doc": doc, **meta})
+
+
+# ----------------------------------------------------------------------------------------------
+# Schema. Sections are frozen dataclasses; names carry units where they matter.
+
+EnsembleKind = Literal["vote", "none", "temporal", "adaptive", "average", "blend"]
+LatenessModel = Literal["none", "constant", "normal", "exponential"]
+LatencyModel = Literal["constant", "normal", "lognormal", "trace"]
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """What a run is: robot, task, seed, clock and where its record goes."""
+
+    robot: str = _opt("", "robot name (robots/<name>/); set by --robot")
+    task: str = _opt("", "task name (sim/tasks/<name>.toml); set by --task")
+    seed: int = _opt(0, "seed of every random stream of the run", lo=0)
+    clock: Literal["sim", "wall"] = _opt("sim", "sim = virtual time, wall = real time")
+    runs_dir: str = _opt("runs", "folder that receives one directory per run")
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """Rates and the step grid of the control loop (DESIGN.md section 3)."""
+
+    action_hz: float = _num(5.0, "action ticks per second (one ensemble vote each)", lo=0.0,
+                            hi=10_000.0, lo_open=True)
+    servo_hz: float = _num(500.0, "servo ticks per second (smoothing, safety, driver)", lo=0.0,
+                           hi=20_000.0, lo_open=True)
+    max_committee: int = _opt(8, "K+1: predictions per step drawn from the newest chunks",
+                              lo=1, hi=256)
+    step_offset: int = _opt(0, "chunk action i is for step k_obs + i + step_offset", lo=0,
+                            hi=64)
+
+
+@dataclass(frozen=True)
+class EnsembleConfig:
+    """How the committee of predictions for one step becomes one action (vote-method.md 6-7)."""
+
+    kind: EnsembleKind = _opt("vote", "vote | none | temporal | adaptive | average | blend")
+    tau: float = _num(0.5, "vote: cosine threshold of the agreeing set", lo=-1.0, hi=1.0)
+    tie: Literal["upstream", "paper"] = _opt(
+        "upstream", "vote: upstream = M wins if |M| >= floor(n/2); paper = M wins if |M| > |N|"
+    )
+    dims: list[int] = _opt([0, 1, 2, 3, 4, 5, 6], "action dims used by cosine similarities",
+                           lo=0, hi=63, nonempty=True, unique=True)
+    temporal_m: float = _num(0.01, "temporal: w_i = exp(-m i), i = 0 the oldest", lo=-100.0,
+                             hi=100.0)
+    adaptive_alpha: float = _num(0.1, "adaptive: w_j = exp(alpha cos(a_j, newest))",
+                                 lo=-100.0, hi=100.0)
+    blend_w_new: float = _num(0.7, "blend: weight of the newer prediction, pairwise", lo=0.0,
+                              hi=1.0)
+
+
+@dataclass(frozen=True)
+class ChunksConfig:
+    """Admission of chunks into the history (safety layer 1: reject)."""
+
+    action_dim: int = _opt(7, "numbers per action", lo=1, hi=64)
+    capacity: int = _opt(64, "chunks kept in the history", lo=1, hi=4096)
+    max_abs: list[float] = _opt(
+        [1.0, 1.0, 1.0, 3.2, 3.2, 3.2, 1.0],
+        "per-dim |value| above which a chunk is rejected as far outside the action statistics",
+        lo=0.0, lo_open=True, nonempty=True,
+    )
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """When the planner thread asks the policy for a new chunk."""
+
+    trigger: Literal["idle", "every"] = _opt(
+        "idle", "idle = as soon as the previous chunk is done; every = every `every_steps` steps"
+    )
+    every_steps: int = _opt(4, "trigger = every: action steps between observations", lo=1,
+                            hi=10_000)
+    stop_timeout_s: float = _num(5.0, "how long stop() waits for a running predict()", lo=0.0,
+                                 hi=600.0, lo_open=True)
+
+
+@dataclass(frozen=True)
+class LatencyConfig:
+    """Policy latency model served by the SimClock (the planner releases chunks at
+    ``t_obs + latency``). Ignored under the wall clock, where latency is real."""
+
+    model: LatencyModel = _opt("constant", "constant | normal | lognormal | trace")
+    constant_s: float = _num(0.05, "constant: latency, s", lo=0.0, hi=3600.0)
+    mean_s: float = _num(0.05, "normal: mean latency, s", lo=0.0, hi=3600.0)
+    std_s: float = _num(0.01, "normal: standard deviation, s", lo=0.0, hi=3600.0)
+    median_s: float = _num(0.05, "lognormal: median latency, s", lo=0.0, hi=3600.0,
+                           lo_open=True)
+    sigma: float = _num(0.25, "lognormal: sigma of log(latency)", lo=0.0, hi=10.0)
+    trace_path: str = _opt("", "trace: text/CSV/JSON file of recorded latencies, s")
+    min_s: float = _num(0.0, "lower bound applied to every draw, s", lo=0.0, hi=3600.0)
+
+
+@dataclass(frozen=True)
+class LatenessConfig:
+    """Per-tick wake-up lateness injected by the SimClock (jitter tests)."""
+
+    model: LatenessModel = _opt("none", "none | constant | normal | exponential")
+    constant_s: float = _num(0.0, "constant: lateness, s", lo=0.0, hi=60.0)
+    mean_s: float = _num(0.0, "normal: mean, s (draws below 0 become 0)", lo=0.0, hi=60.0)
+    std_s: float = _num(0.002, "normal: standard deviation, s", lo=0.0, hi=60.0)
+    exp_mean_s: float = _num(0.001, "exponential: mean, s", lo=0.0, hi=60.0, lo_open=True)
+
+
+@dataclass(frozen=True)
+class WatchdogConfig:
+    """Stale-policy watchdog: hold while nothing covers the current step; fault after a while."""
+
+    stale_timeout_s: float = _num(1.0, "no prediction for this long -> stale-policy fault",
+                                  lo=0.0, hi=3600.0, lo_open=True)
+    first_chunk_timeout_s: float = _num(
+        30.0, "allowance for the first chunk (policy warm-up) before the fault", lo=0.0,
+        hi=3600.0, lo_open=True,
+    )
+    on_fault: Literal["hold", "stop"] = _opt("stop", "after a stale-policy fault: keep holding "
+                                             "or end the run")
+
+
+@dataclass(frozen=True)
+class RealtimeConfig:
+    """How the wall clock meets deadlines (WallClock scheduler)."""
+
+    spin_s: float = _num(0.0004, "spin this long before each deadline after a coarse sleep, s",
+                         lo=0.0, hi=0.1)
+    sched_fifo: bool = _opt(True, "try SCHED_FIFO on the control thread (falls back cleanly)")
+    fifo_priority: int = _opt(80, "SCHED_FIFO priority of the control thread", lo=1, hi=99)
+    timer_slack_ns: int = _opt(1, "timer slack of the control thread, ns", lo=1,
+                               hi=100_000_000)
+    switch_interval_s: float = _num(1e-4, "switch interval while the loop sleeps (quick GIL "
+                                    "hand-back on waking), s", lo=1e-6, hi=1.0)
+    hold_switch_interval_s: float = _num(5e-3, "switch interval while the loop spins and works "
+                                         "(the GIL stays with the control thread), s",
+                                         lo=1e-6, hi=1.0)
+
+
+@dataclass(frozen=True)
+class Config:
+    """The resolved configuration of one run."""
+
+    run: RunConfig = field(default_factory=RunConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
+    ensemble: EnsembleConfig = field(default_factory=EnsembleConfig)
+    chunks: ChunksConfig = field(default_factory=ChunksConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    latency: LatencyConfig = field(default_factory=LatencyConfig)
+    lateness: LatenessConfig = field(default_factory=LatenessConfig)
+    watchdog: WatchdogConfig = field(default_factory=WatchdogConfig)
+    realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        """Plain nested dict (section -> key -> value), e.g. for JSON."""
+        return {f.name: dataclasses.asdict(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+
+SECTIONS: dict[str, type] = {f.name: f.default_factory for f in dataclasses.fields(Config)}  # type: ignore[misc]
+"""Section name -> section dataclass."""
+
+DESCRIPTION_TABLES: dict[str, str] = {"robot": "robot.toml", "task": "task"}
+"""Tables that describe a robot or a task (not configuration); allowed only in their files."""
+
+
+# ----------------------------------------------------------------------------------------------
+# Validation
+
+
+def _describe(tp: Any, meta: Mapping[str, Any]) -> str:
+    """Human wording of what a field expects."""
+    origin = typing.get_origin(tp)
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in typing.get_args(tp))
+    if tp is bool:
+        return "true or false"
+    if tp is str:
+        return "a string"
+    if origin is list:
+        (inner,) = typing.get_args(tp)
+        return "a list of " + _describe(inner, meta).replace("a number", "numbers").replace(
+            "an integer", "integers"
+        )
+    kind = "an integer" if tp is int else "a number"
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if lo is not None and hi is not None:
+        left = "(" if meta.get("lo_open") else "["
+        return f"{kind} in {left}{lo:g}, {hi:g}]"
+    if lo is not None:
+        return f"{kind} {'>' if meta.get('lo_open') else '>='} {lo:g}"
+    return kind
+
+
+def _check_scalar(tp: Any, value: Any, meta: Mapping[str, Any]) -> Any | None:
+    """Return the value coerced to ``tp`` or None when it does not fit."""
+    origin = typing.get_origin(tp)
+    if origin is Literal:
+        return value if isinstance(value, str) and value in typing.get_args(tp) else None
+    if tp is bool:
+        return value if isinstance(value, bool) else None
+    if tp is str:
+        return value if isinstance(value, str) else None
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            return None
+        number: float = value
+    elif tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            return None
+        number = float(value)
+        if not math.isfinite(number):
+            return None
+    else:  # pragma: no cover - schema error, not user error
+        raise TypeError(f"unsupported schema type {tp!r}")
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if lo is not None and (number < lo or (meta.get("lo_open") and number == lo)):
+        return None
+    if hi is not None and number > hi:
+        return None
+    return number if tp is float else value
+
+
+def _check_value(tp: Any, value: Any, meta: Mapping[str, Any]) -> Any | None:
+    if typing.get_origin(tp) is list:
+        (inner,) = typing.get_args(tp)
+        if not isinstance(value, list):
+            return None
+        items = [_check_scalar(inner, v, meta) for v in value]
+        if any(i is None for i in items):
+            return None
+        if meta.get("nonempty") and not items:
+            return None
+        if meta.get("unique") and len(set(items)) != len(items):
+            return None
+        return items
+    return _check_scalar(tp, value, meta)
+
+
+def _section_hints(section_cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(section_cls)
+
+
+def _validate_section(
+    name: str, raw: Any, source: str, base: Any
+) -> Any:
+    """Merge ``raw`` (a table from one layer) over the section instance ``base``."""
+    section_cls = SECTIONS[name]
+    if not isinstance(raw, dict):
+        raise ConfigError(source, name, f"expected a table [{name}], got {type(raw).__name__}")
+    hints = _section_hints(section_cls)
+    fields = {f.name: f for f in dataclasses.fields(section_cls)}
+    updates: dict[str, Any] = {}
+    for key, value in raw.items():
+        if key not in fields:
+            known = ", ".join(sorted(fields))
+            raise ConfigError(source, f"{name}.{key}", f"unknown key; [{name}] has: {known}")
+        meta = fields[key].metadata
+        checked = _check_value(hints[key], value, meta)
+        if checked is None:
+            extra = ""
+            if meta.get("nonempty"):
+                extra += ", not empty"
+            if meta.get("unique"):
+                extra += ", without repeats"
+            raise ConfigError(
+                source,
+                f"{name}.{key}",
+                f"expected {_describe(hints[key], meta)}{extra}, got {value!r}",
+            )
+        updates[key] = checked
+    return dataclasses.replace(base, **updates)
+
+
+# ----------------------------------------------------------------------------------------------
+# Layers
+
+
+@dataclass(frozen=True)
+class Layer:
+    """One source of configuration values: a parsed TOML file or the ``--set`` flags."""
+
+    source: str
+    tables: dict[str, Any]
+
+
+def display_path(path: Path) -> str:
+    """A path as the user would type it: relative to the working directory when inside it."""
+    try:
+        return str(path.resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
+def read_toml(path: Path) -> dict[str, Any]:
+    """Parse a TOML file; a syntax error names the file and the line."""
+    try:
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(display_path(path), "", "file not found") from None
+    except IsADirectoryError:
+        raise ConfigError(display_path(path), "", "is a directory, expected a TOML file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(display_path(path), "", f"invalid TOML: {exc}") from None
+
+
+def file_layer(path: Path, *, description_table: str | None = None) -> Layer:
+    """A layer from a TOML file. ``description_table`` ('robot' or 'task') is skipped."""
+    tables = read_toml(path)
+    source = display_path(path)
+    result: dict[str, Any] = {}
+    for name, value in tables.items():
+        if name == description_table:
+            continue
+        if name in DESCRIPTION_TABLES:
+            raise ConfigError(
+                source, name,
+                f"a [{name}] table belongs in {DESCRIPTION_TABLES[name]} files, not here",
+            )
+        if name not in SECTIONS:
+            known = ", ".join(SECTIONS)
+            raise ConfigError(source, name, f"unknown section; sections are: {known}")
+        result[name] = value
+    return Layer(source, result)
+
+
+def _parse_override_value(text: str) -> Any:
+    """A ``--set`` value is read as a TOML value; anything that is not (``vote``) is a string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def override_layer(assignments: Sequence[str]) -> list[Layer]:
+    """Layers from ``--set section.key=value`` flags, one per flag so errors name the flag."""
+    layers = []
+    for item in assignments:
+        source = f"--set {item}"
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        section, dot, name = key.partition(".")
+        if not sep or not dot or not section or not name or "." in name:
+            raise ConfigError(source, key, "expected --set section.key=value")
+        if section not in SECTIONS:
+            known = ", ".join(SECTIONS)
+            raise ConfigError(source, section, f"unknown section; sections are: {known}")
+        layers.append(Layer(source, {section: {name: _parse_override_value(text.strip())}}))
+    return layers
+
+
+def merge_layers(layers: Sequence[Layer]) -> tuple[Config, dict[str, str]]:
+    """Merge layers in order (later wins). Returns the config and key -> source of its value."""
+    sections = {name: cls() for name, cls in SECTIONS.items()}
+    origin: dict[str, str] = {}
+    for layer in layers:
+        for name, raw in layer.tables.items():
+            sections[name] = _validate_section(name, raw, layer.source, sections[name])
+            for key in raw:
+                origin[f"{name}.{key}"] = layer.source
+    config = Config(**sections)
+    _cross_check(config, origin)
+    return config, origin
+
+
+def _cross_check(config: Config, origin: Mapping[str, str]) -> None:
+    """Constraints that span keys."""
+    dims = config.ensemble.dims
+    if max(dims) >= config.chunks.action_dim:
+        key = "ensemble.dims"
+        raise ConfigError(
+            origin.get(key, "config/default.toml"), key,
+            f"expected dims < chunks.action_dim = {config.chunks.action_dim}, got {dims}",
+        )
+    if len(config.chunks.max_abs) != config.chunks.action_dim:
+        key = "chunks.max_abs"
+        raise ConfigError(
+            origin.get(key, "config/default.toml"), key,
+            f"expected {config.chunks.action_dim} numbers (chunks.action_dim), "
+            f"got {len(config.chunks.max_abs)}",
+        )
+
+
+@dataclass(frozen=True)
+class ResolvedConfig:
+    """A merged configuration together with where each value came from."""
+
+    config: Config
+    origin: dict[str, str]
+    layers: tuple[str, ...]
+
+    def to_toml(self, *, with_origin: bool = True) -> str:
+        """The resolved configuration as TOML (comments name the layer of each non-default)."""
+        return dump_toml(self.config, self.origin if with_origin else None)
+
+
+def load_config(
+    *,
+    robot: str | None = None,
+    task: str | None = None,
+    preset: str | None = None,
+    config_file: str | Path | None = None,
+    overrides: Sequence[str] = (),
+    default_file: Path | None = None,
+) -> ResolvedConfig:
+    """Resolve the configuration from its layers (see the module docstring for precedence)."""
+    layers: list[Layer] = [file_layer(default_file or data_dir("config") / "default.toml")]
+    if preset:
+        layers.append(file_layer(preset_file(preset)))
+    if robot:
+        layers.append(file_layer(robot_dir(robot) / "robot.toml", description_table="robot"))
+        layers.append(Layer("--robot", {"run": {"robot": robot}}))
+    if task:
+        layers.append(file_layer(task_file(task), description_table="task"))
+        layers.append(Layer("--task", {"run": {"task": task}}))
+    if config_file:
+        layers.append(file_layer(Path(config_file)))
+    layers.extend(override_layer(overrides))
+    config, origin = merge_layers(layers)
+    return ResolvedConfig(config, origin, tuple(layer.source for layer in layers))
+
+
+# ----------------------------------------------------------------------------------------------
+# Output
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        escaped = value.replace("\\", "\\\\").replace('"', '\\"')
+        return f'"{escaped}"'
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return str(value)
+
+
+def dump_toml(config: Config, origin: Mapping[str, str] | None = None) -> str:
+    """Serialize a configuration as TOML that :func:`load_config` reads back unchanged."""
+    lines: list[str] = []
+    for section_field in dataclasses.fields(config):
+        name = section_field.name
+        section = getattr(config, name)
+        lines.append(f"[{name}]")
+        for f in dataclasses.fields(section):
+            text = f"{f.name} = {_toml_value(getattr(section, f.name))}"
+            src = origin.get(f"{name}.{f.name}") if origin else None
+            if src and not src.endswith("default.toml"):
+                text += f"  # from {src}"
+            lines.append(text)
+        lines.append("")
+    return "\n".join(lines)
+
+
+def schema_doc() -> str:
+    """Every key with its type, default and meaning (used to check default.toml is complete)."""
+    out = []
+    for name, cls in SECTIONS.items():
+        hints = _section_hints(cls)
+        for f in dataclasses.fields(cls):
+            out.append(f"{name}.{f.name}: {_describe(hints[f.name], f.metadata)} -- "
+                       f"{f.metadata.get('doc', '')}")
+    return "\n".join(out)
+
+
+__all__ = [
+    "SECTIONS",
+    "ChunksConfig",
+    "Config",
+    "ControlConfig",
+    "EnsembleConfig",
+    "LatencyConfig",
+    "LatenessConfig",
+    "Layer",
+    "PlannerConfig",
+    "RealtimeConfig",
+    "ResolvedConfig",
+    "RunConfig",
+    "WatchdogConfig",
+    "dump_toml",
+    "load_config",
+    "merge_layers",
+    "override_layer",
+    "schema_doc",
+]
