@@ -1,0 +1,116 @@
+"""Real-time measures for the control thread, each applied where the OS allows it.
+
+- SCHED_FIFO at a chosen priority (Linux; needs root or CAP_SYS_NICE / an rtprio limit);
+- 1 ns timer slack (``prctl(PR_SET_TIMERSLACK)``) so ``time.sleep`` wakes close to its target;
+- a short interpreter switch interval so a spinning control thread hands over the GIL quickly.
+
+What was refused is reported, never raised: the loop runs either way, and the report travels
+with the run (and with ``vote-ctrl bench clock``) so figures say what was in force.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import ctypes.util
+import os
+import sys
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass
+from typing import Any
+
+_PR_SET_TIMERSLACK = 29
+_PR_GET_TIMERSLACK = 30
+
+
+@dataclass
+class RealtimeReport:
+    """Which measures are in force on the calling thread."""
+
+    sched_fifo: bool = False
+    fifo_priority: int | None = None
+    fifo_error: str | None = None
+    timer_slack_ns: int | None = None
+    timer_slack_error: str | None = None
+    switch_interval_s: float | None = None
+    hold_switch_interval_s: float | None = None
+    spin_s: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _libc() -> ctypes.CDLL | None:
+    name = ctypes.util.find_library("c")
+    try:
+        return ctypes.CDLL(name or "libc.so.6", use_errno=True)
+    except OSError:
+        return None
+
+
+def set_timer_slack(ns: int) -> tuple[int | None, str | None]:
+    """Set the calling thread's timer slack; returns (value now in force, error or None)."""
+    libc = _libc()
+    if libc is None or not sys.platform.startswith("linux"):
+        return None, "prctl unavailable on this platform"
+    if libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(ns), 0, 0, 0) != 0:
+        err = ctypes.get_errno()
+        return None, f"prctl(PR_SET_TIMERSLACK) failed: {os.strerror(err)}"
+    return int(libc.prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0)), None
+
+
+def set_fifo(priority: int) -> tuple[bool, str | None]:
+    """Put the calling thread under SCHED_FIFO; returns (in force, error or None)."""
+    if not hasattr(os, "sched_setscheduler"):
+        return False, "SCHED_FIFO unavailable on this platform"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as exc:
+        return False, f"sched_setscheduler(SCHED_FIFO, {priority}) refused: {exc.strerror}"
+    return True, None
+
+
+def set_normal() -> None:
+    """Return the calling thread to SCHED_OTHER (no-op where unsupported)."""
+    if hasattr(os, "sched_setscheduler"):
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+def apply_realtime(
+    *,
+    sched_fifo: bool = True,
+    fifo_priority: int = 80,
+    timer_slack_ns: int = 1,
+    switch_interval_s: float | None = 1e-4,
+    spin_s: float | None = None,
+) -> RealtimeReport:
+    """Apply the measures to the calling thread (and the interpreter's switch interval)."""
+    report = RealtimeReport(spin_s=spin_s)
+    if sched_fifo:
+        report.sched_fifo, report.fifo_error = set_fifo(fifo_priority)
+        report.fifo_priority = fifo_priority if report.sched_fifo else None
+    report.timer_slack_ns, report.timer_slack_error = set_timer_slack(timer_slack_ns)
+    if switch_interval_s is not None:
+        sys.setswitchinterval(switch_interval_s)
+    report.switch_interval_s = sys.getswitchinterval()
+    return report
+
+
+@contextlib.contextmanager
+def realtime_thread(**kwargs: Any) -> Iterator[RealtimeReport]:
+    """Apply :func:`apply_realtime` for the duration of a block, then undo what it changed."""
+    old_interval = sys.getswitchinterval()
+    old_slack: int | None = None
+    libc = _libc()
+    if libc is not None and sys.platform.startswith("linux"):
+        old_slack = int(libc.prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0))
+    report = apply_realtime(**kwargs)
+    try:
+        yield report
+    finally:
+        if report.sched_fifo:
+            set_normal()
+        if old_slack is not None and report.timer_slack_ns is not None:
+            set_timer_slack(old_slack)
+        sys.setswitchinterval(old_interval)
