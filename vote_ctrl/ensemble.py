@@ -1,0 +1,253 @@
+"""Ensembles: turn the committee of predictions for one step into one action.
+
+The committee is an array ``[n, d]`` (``d`` = 7 for Bridge actions), OLDEST chunk first; the
+last row is the newest chunk's prediction, the reference ``r``. Every rule here is stateless
+and is a convex combination of committee rows: :meth:`Ensemble.weights` returns the weights
+and :meth:`Ensemble.combine` returns ``weights @ committee``. Definitions follow
+``vote-method.md`` sections 6 and 7 exactly:
+
+- ``vote`` (VOTE): cosine of every prediction with r (``a.r / (|a||r| + 1e-7)``, over chosen
+  dims), M = {s > tau}, N = the rest; output the uniform mean of M or N.
+  ``tie="upstream"`` (default, as the published code): M wins if ``|M| >= floor(n/2)``;
+  ``tie="paper"`` (strict rule of the paper): M wins if ``|M| > |N|``.
+- ``none``: r.
+- ``average``: uniform mean.
+- ``temporal`` (ACT): ``w_i = exp(-m i)``, i = 0 the oldest, normalized.
+- ``adaptive`` (CogACT): ``w_j = exp(alpha cos(a_j, r))``, normalized.
+- ``blend`` (LeRobot async): pairwise as chunks arrive, ``new = (1 - w_new) old + w_new new``,
+  i.e. a fold over the committee from oldest to newest.
+
+With one prediction every rule returns it. Zero vectors never produce NaN (guarded cosine).
+The gripper dimension is combined like the others; binarization happens downstream (EE stage).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, ClassVar, Literal, Protocol, runtime_checkable
+
+import numpy as np
+
+COSINE_EPS = 1e-7
+"""Guard of the cosine similarity's denominator (upstream value)."""
+
+TieRule = Literal["upstream", "paper"]
+
+
+@runtime_checkable
+class Ensemble(Protocol):
+    """Stateless combination rule (DESIGN.md section 4)."""
+
+    name: str
+
+    def weights(self, committee: np.ndarray) -> np.ndarray:
+        """Non-negative weights ``[n]`` summing to 1 over the committee rows."""
+        ...
+
+    def combine(self, committee: np.ndarray) -> np.ndarray:
+        """One action ``[d]`` from ``committee [n, d]`` (oldest first)."""
+        ...
+
+
+def _check(committee: np.ndarray) -> np.ndarray:
+    c = np.asarray(committee, dtype=np.float64)
+    if c.ndim != 2 or c.shape[0] < 1:
+        raise ValueError(f"committee must be [n >= 1, d], got shape {list(c.shape)}")
+    return c
+
+
+def cosine_to_reference(committee: np.ndarray, dims: np.ndarray | None = None) -> np.ndarray:
+    """``s_j = a_j . r / (|a_j| |r| + 1e-7)`` with r the last row, over ``dims`` (all if None)."""
+    c = committee if dims is None else committee[:, dims]
+    r = c[-1]
+    norms = np.sqrt(np.einsum("ij,ij->i", c, c))
+    return (c @ r) / (norms * norms[-1] + COSINE_EPS)
+
+
+class _Base:
+    name = "base"
+
+    def weights(self, committee: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def combine(self, committee: np.ndarray) -> np.ndarray:
+        c = _check(committee)
+        if c.shape[0] == 1:
+            return c[0].copy()
+        return self.weights(c) @ c
+
+    def __repr__(self) -> str:
+        params = ", ".join(f"{k}={v!r}" for k, v in vars(self).items() if not k.startswith("_"))
+        return f"{type(self).__name__}({params})"
+
+
+class NoEnsemble(_Base):
+    """The newest chunk's action (no ensembling)."""
+
+    name = "none"
+
+    def weights(self, committee: np.ndarray) -> np.ndarray:
+        n = _check(committee).shape[0]
+        w = np.zeros(n)
+        w[-1] = 1.0
+        return w
+
+
+class AverageEnsemble(_Base):
+    """Uniform mean of the committee."""
+
+    name = "average"
+
+    def weights(self, committee: np.ndarray) -> np.ndarray:
+        n = _check(committee).shape[0]
+        return np.full(n, 1.0 / n)
+
+
+class TemporalEnsemble(_Base):
+    """ACT temporal ensembling: ``w_i = exp(-m i)``, i = 0 the OLDEST prediction.
+
+    m = 0.01 (ACT) weighs older predictions slightly more; m < 0 (VOTE's baseline used -0.8)
+    weighs newer ones more.
+    """
+
+    name = "temporal"
+
+    def __init__(self, m: float = 0.01) -> None:
+        if not np.isfinite(m):
+            raise ValueError(f"temporal m must be finite, got {m}")
+        self.m = float(m)
+
+    def weights(self, committee: np.ndarray) -> np.ndarray:
+        n = _check(committee).shape[0]
+        i = np.arange(n, dtype=np.float64)
+        logits = -self.m * i
+        w = np.exp(logits - logits.max())  # shift: no overflow for large |m| n
+        return w / w.sum()
+
+
+class AdaptiveEnsemble(_Base):
+    """CogACT adaptive ensemble: ``w_j = exp(alpha cos(a_j, r))``, normalized."""
+
+    name = "adaptive"
+
+    def __init__(self, alpha: float = 0.1, dims: Sequence[int] | None = None) -> None:
+        if not np.isfinite(alpha):
+            raise ValueError(f"adaptive alpha must be finite, got {alpha}")
+        self.alpha = float(alpha)
+        self.dims = None if dims is None else np.asarray(dims, dtype=np.intp)
+
+    def weights(self, committee: np.ndarray) -> np.ndarray:
+        c = _check(committee)
+        logits = self.alpha * cosine_to_reference(c, self.dims)
+        w = np.exp(logits - logits.max())
+        return w / w.sum()
+
+
+class BlendEnsemble(_Base):
+    """LeRobot async aggregation: each newer prediction blends into the running value,
+    ``value = (1 - w_new) value + w_new new``. Variants: latest_only (w_new = 1), average
+    (0.5), weighted_average (0.7, LeRobot's default), conservative (0.3)."""
+
+    name = "blend"
+    VARIANTS: ClassVar[dict[str, float]] = {
+        "latest_only": 1.0, "weighted_average": 0.7, "average": 0.5, "conservative": 0.3,
+    }
+
+    def __init__(self, w_new: float = 0.7) -> None:
+        if not 0.0 <= w_new <= 1.0:
+            raise ValueError(f"blend w_new must be in [0, 1], got {w_new}")
+        self.w_new = float(w_new)
+
+    def weights(self, committee: np.ndarray) -> np.ndarray:
+        n = _check(committee).shape[0]
+        # Fold oldest -> newest: row 0 keeps (1-w)^(n-1), row i >= 1 keeps w (1-w)^(n-1-i).
+        keep = 1.0 - self.w_new
+        powers = keep ** np.arange(n - 1, -1, -1, dtype=np.float64)
+        w = powers.copy()
+        w[1:] *= self.w_new
+        return w / w.sum()  # sums to 1 already; normalize away rounding
+
+
+class VoteEnsemble(_Base):
+    """VOTE ensemble voting (vote-method.md section 6).
+
+    Args:
+        tau: cosine threshold in [-1, 1]; predictions with ``s > tau`` agree with the newest.
+        tie: ``"upstream"`` (default): the agreeing set M wins if ``|M| >= floor(n/2)``, as in
+            the published SimplerEnv-Vote code; ``"paper"``: M wins only if ``|M| > |N|``.
+        dims: action dims used in the cosine (default all); the mean is over all dims.
+    """
+
+    name = "vote"
+
+    def __init__(
+        self, tau: float = 0.5, tie: TieRule = "upstream", dims: Sequence[int] | None = None
+    ) -> None:
+        if not -1.0 <= tau <= 1.0:
+            raise ValueError(f"vote tau must be in [-1, 1], got {tau}")
+        if tie not in ("upstream", "paper"):
+            raise ValueError(f"vote tie rule must be 'upstream' or 'paper', got {tie!r}")
+        self.tau = float(tau)
+        self.tie: TieRule = tie
+        self.dims = None if dims is None else np.asarray(dims, dtype=np.intp)
+
+    def agreeing(self, committee: np.ndarray) -> np.ndarray:
+        """Boolean mask of M, the predictions whose cosine with the newest exceeds tau."""
+        return cosine_to_reference(_check(committee), self.dims) > self.tau
+
+    def weights(self, committee: np.ndarray) -> np.ndarray:
+        c = _check(committee)
+        n = c.shape[0]
+        if n == 1:
+            return np.ones(1)
+        in_m = cosine_to_reference(c, self.dims) > self.tau
+        m = int(in_m.sum())
+        m_wins = m >= n // 2 if self.tie == "upstream" else m > n - m
+        chosen = in_m if m_wins else ~in_m
+        if not chosen.any():  # cannot happen for n >= 2 under either rule; guard anyway
+            chosen = ~chosen
+        return chosen / chosen.sum()
+
+
+EnsembleName = Literal["vote", "none", "temporal", "adaptive", "average", "blend"]
+ENSEMBLES: dict[str, type[_Base]] = {
+    "vote": VoteEnsemble,
+    "none": NoEnsemble,
+    "temporal": TemporalEnsemble,
+    "adaptive": AdaptiveEnsemble,
+    "average": AverageEnsemble,
+    "blend": BlendEnsemble,
+}
+
+
+def make_ensemble(kind: str, **params: Any) -> Ensemble:
+    """Build an ensemble by name, e.g. ``make_ensemble("vote", tau=0.5, tie="upstream")``.
+
+    Parameters: vote(tau, tie, dims), temporal(m), adaptive(alpha, dims), blend(w_new);
+    none and average take none.
+    """
+    try:
+        cls = ENSEMBLES[kind]
+    except KeyError:
+        raise ValueError(
+            f"unknown ensemble {kind!r}; choose one of {', '.join(ENSEMBLES)}"
+        ) from None
+    try:
+        return cls(**params)  # type: ignore[return-value]
+    except TypeError as exc:
+        raise ValueError(f"ensemble {kind!r}: {exc}") from None
+
+
+def ensemble_from_config(cfg: Any) -> Ensemble:
+    """Build the ensemble described by a :class:`vote_ctrl.config.EnsembleConfig`."""
+    dims = None if list(cfg.dims) == list(range(7)) else list(cfg.dims)
+    kind = cfg.kind
+    if kind == "vote":
+        return make_ensemble("vote", tau=cfg.tau, tie=cfg.tie, dims=dims)
+    if kind == "temporal":
+        return make_ensemble("temporal", m=cfg.temporal_m)
+    if kind == "adaptive":
+        return make_ensemble("adaptive", alpha=cfg.adaptive_alpha, dims=dims)
+    if kind == "blend":
+        return make_ensemble("blend", w_new=cfg.blend_w_new)
+    return make_ensemble(kind)
