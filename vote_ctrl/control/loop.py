@@ -1,0 +1,354 @@
+"""The control loop: one action per action tick, one setpoint per servo tick.
+
+Two absolute deadline grids share one start time ``t0`` (DESIGN.md section 3)::
+
+    action tick k: t0 + k / action_hz      servo tick j: t0 + j / servo_hz
+
+The loop sleeps until the earlier of the two next deadlines. On waking, the step index is
+derived from the clock, ``k = floor((now - t0) * action_hz)``, never from a tick counter: a
+tick that wakes more than one period late executes the action that belongs to *now* and counts
+the steps it skipped as missed deadlines.
+
+At an action tick the loop (1) offers an observation to the planner when it asks for one,
+(2) releases chunks that became ready, (3) asks the chunk history for the committee of step k,
+(4) combines it with the ensemble and hands the action to the action stage, or holds when
+nothing covers k (stale-policy watchdog). At a servo tick it runs the servo stage (smoothing,
+safety filter, driver). Stages are injected; the loop never imports the planner.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Literal, Protocol, runtime_checkable
+
+import numpy as np
+
+from vote_ctrl.chunks import ChunkHistory
+from vote_ctrl.control.record import TickRecord
+from vote_ctrl.control.watchdog import PolicyState, StalePolicyWatchdog
+from vote_ctrl.ensemble import Ensemble
+from vote_ctrl.policy.base import Observation
+from vote_ctrl.timing.clock import Clock, step_at, step_time
+from vote_ctrl.timing.jitter import JitterStats, jitter_stats
+
+# -- stage protocols ---------------------------------------------------------------------------
+
+
+@runtime_checkable
+class ObservationSink(Protocol):
+    """Receives observations (the planner)."""
+
+    def wants_observation(self, k: int, now_s: float) -> bool: ...
+
+    def offer(self, obs: Observation) -> None: ...
+
+
+@runtime_checkable
+class ObservationSource(Protocol):
+    """Produces an observation snapshot at step k (cheap; rendering happens off-thread)."""
+
+    def observe(self, k: int, now_s: float) -> Observation: ...
+
+
+@runtime_checkable
+class ActionStage(Protocol):
+    """Consumes one action per action tick (EE -> IK), or holds when nothing covers k."""
+
+    def apply(self, k: int, action: np.ndarray, now_s: float) -> None: ...
+
+    def hold(self, k: int, now_s: float) -> None: ...
+
+
+@runtime_checkable
+class ServoStage(Protocol):
+    """Runs once per servo tick (Ruckig -> safety filter -> driver)."""
+
+    def servo(self, j: int, now_s: float) -> None: ...
+
+
+class ControlFault(Exception):
+    """Raised by a stage to end the run on a fault (e.g. stale feedback, limit breach).
+
+    ``estop`` tells the runner to e-stop the driver rather than hold it.
+    """
+
+    def __init__(self, kind: str, message: str, *, estop: bool = True) -> None:
+        self.kind = kind
+        self.estop = estop
+        super().__init__(f"{kind}: {message}")
+
+
+# -- configuration and results -----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Rates and watchdog settings of the loop (from ``[control]`` and ``[watchdog]``)."""
+
+    action_hz: float = 5.0
+    servo_hz: float = 500.0
+    max_committee: int = 8
+    stale_timeout_s: float = 1.0
+    first_chunk_timeout_s: float = 30.0
+    on_stale_fault: Literal["hold", "stop"] = "stop"
+    start_lead_s: float = 0.002
+    """Wall clock only: the first deadline is this far after start, so tick 0 is not late."""
+
+    def __post_init__(self) -> None:
+        if not (self.action_hz > 0 and self.servo_hz > 0):
+            raise ValueError("action_hz and servo_hz must be > 0")
+        if self.max_committee < 1:
+            raise ValueError("max_committee must be >= 1")
+
+
+@dataclass(frozen=True)
+class Fault:
+    """A fault the loop reported."""
+
+    t_s: float
+    step: int
+    kind: str
+    message: str
+    estop: bool
+
+
+@dataclass
+class LoopResult:
+    """Everything the loop recorded."""
+
+    t0_s: float
+    action: TickRecord
+    servo: TickRecord
+    faults: list[Fault] = field(default_factory=list)
+    action_misses: int = 0
+    servo_misses: int = 0
+    held_steps: int = 0
+    interrupted: bool = False
+    stopped_by: str = ""
+
+    def action_jitter(self, hz: float) -> JitterStats:
+        return jitter_stats(self.action["t_start_s"], hz, deadline_s=self.action["t_deadline_s"],
+                            misses=self.action_misses)
+
+    def servo_jitter(self, hz: float) -> JitterStats:
+        return jitter_stats(self.servo["t_start_s"], hz, deadline_s=self.servo["t_deadline_s"],
+                            misses=self.servo_misses)
+
+
+def action_columns(action_dim: int) -> dict[str, tuple[type, tuple[int, ...]]]:
+    """Columns of the per-action-tick record.
+
+    Deterministic under SimClock: everything but ``compute_s`` (real CPU time of the tick).
+    """
+    return {
+        "t_deadline_s": (np.float64, ()),
+        "t_start_s": (np.float64, ()),
+        "step": (np.int64, ()),
+        "missed": (np.int64, ()),  # steps skipped just before this tick
+        "committee": (np.int64, ()),  # predictions for this step (0 = held)
+        "newest_chunk": (np.int64, ()),  # id of the newest chunk in the committee (-1 = none)
+        "oldest_chunk": (np.int64, ()),
+        "observed": (np.bool_, ()),  # an observation was offered at this tick
+        "held": (np.bool_, ()),
+        "action": (np.float64, (action_dim,)),
+        "compute_s": (np.float64, ()),
+    }
+
+
+SERVO_COLUMNS: dict[str, tuple[type, tuple[int, ...]]] = {
+    "t_deadline_s": (np.float64, ()),
+    "t_start_s": (np.float64, ()),
+    "tick": (np.int64, ()),
+    "missed": (np.int64, ()),
+    "compute_s": (np.float64, ()),
+}
+
+
+# -- the loop ----------------------------------------------------------------------------------
+
+
+class ControlLoop:
+    """Composes the per-tick stages on one clock.
+
+    Args:
+        clock: shared clock.
+        history: chunk history (filled by the planner).
+        ensemble: committee -> action.
+        config: rates and watchdog settings.
+        action_stage: receives the action of each step (or a hold).
+        servo_stage: runs at servo rate (None: no servo ticks, e.g. timing tests).
+        observer: the planner's observation sink (None: chunks come from elsewhere).
+        source: makes observations for the observer.
+    """
+
+    def __init__(
+        self,
+        clock: Clock,
+        history: ChunkHistory,
+        ensemble: Ensemble,
+        config: LoopConfig,
+        *,
+        action_stage: ActionStage,
+        servo_stage: ServoStage | None = None,
+        observer: ObservationSink | None = None,
+        source: ObservationSource | None = None,
+    ) -> None:
+        if (observer is None) != (source is None):
+            raise ValueError("observer and source go together")
+        self.clock = clock
+        self.history = history
+        self.ensemble = ensemble
+        self.config = config
+        self.action_stage = action_stage
+        self.servo_stage = servo_stage
+        self.observer = observer
+        self.source = source
+        self.watchdog = StalePolicyWatchdog(config.stale_timeout_s, config.first_chunk_timeout_s)
+        self._action_dim = history.action_dim
+
+    def run(
+        self,
+        *,
+        duration_s: float | None = None,
+        max_steps: int | None = None,
+        until: Callable[[], bool] | None = None,
+        stop_flag: Callable[[], bool] | None = None,
+    ) -> LoopResult:
+        """Run until ``duration_s`` of clock time, ``max_steps`` action steps, ``until()`` true
+        (checked after each action tick, e.g. task success), a fault, or ``stop_flag()`` /
+        Ctrl-C. Returns the records; never raises for a stage fault (see ``result.faults``).
+        """
+        if duration_s is None and max_steps is None and until is None and stop_flag is None:
+            raise ValueError("give duration_s, max_steps, until or stop_flag: the loop must end")
+        cfg = self.config
+        clock = self.clock
+        a_hz, s_hz = cfg.action_hz, cfg.servo_hz
+        t0 = clock.now() + (0.0 if clock.is_virtual else cfg.start_lead_s)
+        t_end = t0 + duration_s if duration_s is not None else float("inf")
+        self.watchdog.reset(t0)
+        cap = 1024
+        if duration_s is not None and np.isfinite(duration_s):
+            cap = max(cap, int(duration_s * a_hz) + 2)
+        result = LoopResult(
+            t0_s=t0,
+            action=TickRecord(action_columns(self._action_dim), cap),
+            servo=TickRecord(
+                SERVO_COLUMNS,
+                max(1024, int(min(duration_s or 60.0, 3600.0) * s_hz) + 2)
+                if self.servo_stage is not None
+                else 1,
+            ),
+        )
+        rec = result.action
+        c_tdl, c_ts, c_step, c_miss = (rec.col(n) for n in
+                                       ("t_deadline_s", "t_start_s", "step", "missed"))
+        k_next, j_next = 0, 0
+        servo = self.servo_stage
+        perf = time.perf_counter
+        try:
+            while True:
+                t_a = step_time(k_next, t0, a_hz)
+                t_s = step_time(j_next, t0, s_hz) if servo is not None else float("inf")
+                t_next = min(t_a, t_s)
+                if t_next >= t_end:
+                    result.stopped_by = "duration"
+                    break
+                clock.sleep_until(t_next)
+                now = clock.now()
+                if now >= t_a:
+                    c0 = perf()
+                    k = step_at(now, t0, a_hz)
+                    if k < k_next:  # float edge: a wake-up a hair before the boundary
+                        k = k_next
+                    i = rec.next_row()
+                    c_tdl[i] = t_a
+                    c_ts[i] = now
+                    c_step[i] = k
+                    c_miss[i] = k - k_next
+                    result.action_misses += k - k_next
+                    k_next = k + 1
+                    stop = self._action_tick(k, now, i, result)
+                    rec.col("compute_s")[i] = perf() - c0
+                    if stop:
+                        break
+                    if max_steps is not None and len(rec) >= max_steps:
+                        result.stopped_by = "max_steps"
+                        break
+                    if until is not None and until():
+                        result.stopped_by = "until"
+                        break
+                    if stop_flag is not None and stop_flag():
+                        result.stopped_by = "stop_flag"
+                        break
+                    now = clock.now()
+                if servo is not None and now >= t_s:
+                    c0 = perf()
+                    j = max(step_at(now, t0, s_hz), j_next)
+                    srec = result.servo
+                    si = srec.next_row()
+                    srec.col("t_deadline_s")[si] = t_s
+                    srec.col("t_start_s")[si] = now
+                    srec.col("tick")[si] = j
+                    srec.col("missed")[si] = j - j_next
+                    result.servo_misses += j - j_next
+                    j_next = j + 1
+                    try:
+                        servo.servo(j, now)
+                    except ControlFault as exc:
+                        self._fault(result, now, k_next - 1, exc)
+                        break
+                    srec.col("compute_s")[si] = perf() - c0
+        except KeyboardInterrupt:
+            result.interrupted = True
+            result.stopped_by = "interrupt"
+        result.held_steps = self.watchdog.held_steps
+        return result
+
+    def _fault(self, result: LoopResult, now: float, k: int, exc: ControlFault) -> None:
+        result.faults.append(Fault(now, k, exc.kind, str(exc), exc.estop))
+        result.stopped_by = f"fault:{exc.kind}"
+
+    def _action_tick(self, k: int, now: float, i: int, result: LoopResult) -> bool:
+        """One action tick; returns True when the run must end."""
+        rec = result.action
+        observed = False
+        if self.observer is not None and self.observer.wants_observation(k, now):
+            assert self.source is not None
+            self.observer.offer(self.source.observe(k, now))
+            observed = True
+        self.history.advance(now)
+        committee, sources = self.history.predictions_with_sources(k, self.config.max_committee)
+        n = committee.shape[0]
+        rec.col("committee")[i] = n
+        rec.col("observed")[i] = observed
+        state = self.watchdog.update(n > 0, now)
+        try:
+            if n > 0:
+                action = self.ensemble.combine(committee)
+                rec.col("action")[i] = action
+                rec.col("newest_chunk")[i] = sources[-1, 0]
+                rec.col("oldest_chunk")[i] = sources[0, 0]
+                self.action_stage.apply(k, action, now)
+            else:
+                rec.col("held")[i] = True
+                rec.col("newest_chunk")[i] = -1
+                rec.col("oldest_chunk")[i] = -1
+                self.action_stage.hold(k, now)
+        except ControlFault as exc:
+            self._fault(result, now, k, exc)
+            return True
+        if state is PolicyState.FAULT:
+            limit = self.watchdog.last_limit_s
+            stop = self.config.on_stale_fault == "stop"
+            result.faults.append(Fault(
+                now, k, "stale_policy",
+                f"no prediction covers step {k}: none for "
+                f"{self.watchdog.uncovered_for(now):.3f} s (limit {limit:g} s); holding",
+                estop=False,
+            ))
+            if stop:
+                result.stopped_by = "fault:stale_policy"
+                return True
+        return False

@@ -1,0 +1,57 @@
+"""The Driver protocol: what the control loop needs from a simulated or real arm.
+
+Joint vectors are float64 arrays in the robot's joint order (robot.toml): positions in rad (or
+m for prismatic joints), velocities in rad/s, torques in N.m.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class JointState:
+    """Measured state of the arm at clock time ``t_s``.
+
+    Attributes:
+        t_s: clock time of the measurement, s.
+        q: joint positions [n].
+        qd: joint velocities [n].
+        tau: measured joint torques [n] (zeros where the hardware does not report them).
+        gripper: gripper opening (m between fingers or normalized, per driver), NaN if none.
+        faults: per-joint fault codes (0 = none).
+    """
+
+    t_s: float
+    q: np.ndarray
+    qd: np.ndarray
+    tau: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    gripper: float = float("nan")
+    faults: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+
+@runtime_checkable
+class Driver(Protocol):
+    """A joint-level arm interface (MuJoCo simulation or CAN bus).
+
+    ``connect`` only reads (it never moves the arm); ``enable`` energizes; ``command`` sends one
+    servo-rate setpoint; ``hold`` keeps the current position; ``estop`` goes to zero stiffness
+    with damping and disables; ``close`` releases the connection.
+    """
+
+    def connect(self) -> JointState: ...
+
+    def enable(self) -> None: ...
+
+    def read(self) -> JointState: ...
+
+    def command(self, q: np.ndarray, qd: np.ndarray, tau_ff: np.ndarray | None = None) -> None: ...
+
+    def hold(self) -> None: ...
+
+    def estop(self) -> None: ...
+
+    def close(self) -> None: ...
