@@ -1,0 +1,197 @@
+"""``vote-ctrl bench clock``: the WallClock scheduler against a naive sleep loop, side by side.
+
+Both loops run in the same process, one after the other, under the same background load, each
+doing about ``work_us`` of numpy work per tick:
+
+- ``wall``: absolute deadlines ``t0 + k / hz``, coarse sleep then spin (``WallClock``), on a
+  thread with the real-time measures of ``[realtime]`` (SCHED_FIFO where allowed, 1 ns timer
+  slack, short switch interval);
+- ``naive_sleep``: ``time.sleep(max(0, period - elapsed))`` after each tick's work, the way a
+  popular async stack paces its robot.
+
+Figures per loop: period error ``|t_i - t_{i-1} - period|`` p50/p99/p99.9/max (us), misses
+(wall: steps whose slot passed before the tick ran; naive: intervals of two periods or more,
+i.e. a whole tick lost), achieved rate. The wall loop also reports its lateness against the
+absolute deadlines.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from vote_ctrl.bench.load import BackgroundLoad, LoadKind
+from vote_ctrl.config import RealtimeConfig
+from vote_ctrl.timing.clock import WallClock, step_at, step_time
+from vote_ctrl.timing.jitter import jitter_stats
+from vote_ctrl.timing.realtime import realtime_thread
+
+
+class Work:
+    """About ``target_us`` of numpy work (small matmuls), calibrated on this machine."""
+
+    def __init__(self, target_us: float = 100.0) -> None:
+        rng = np.random.default_rng(0)
+        self.a = rng.standard_normal((48, 48))
+        self.b = rng.standard_normal((48, 48))
+        self.reps = 1
+        self.target_us = target_us
+        if target_us > 0:
+            for _ in range(3):
+                t = self._time(self.reps * 8 if self.reps == 1 else self.reps)
+                per_rep = t / (self.reps * 8 if self.reps == 1 else self.reps)
+                self.reps = max(1, round(target_us * 1e-6 / per_rep))
+        self.measured_us = self._time(self.reps) * 1e6 if target_us > 0 else 0.0
+
+    def _time(self, reps: int) -> float:
+        samples = []
+        for _ in range(30):
+            t = time.perf_counter()
+            self.run_reps(reps)
+            samples.append(time.perf_counter() - t)
+        return float(np.median(samples))
+
+    def run_reps(self, reps: int) -> None:
+        x = self.a
+        for _ in range(reps):
+            x = np.tanh(x @ self.b) * 0.5
+
+    def __call__(self) -> None:
+        if self.target_us > 0:
+            self.run_reps(self.reps)
+
+
+def _summary(t_start: np.ndarray, hz: float, misses: int,
+             deadlines: np.ndarray | None = None) -> dict[str, Any]:
+    st = jitter_stats(t_start, hz, deadline_s=deadlines, misses=misses)
+    out: dict[str, Any] = {
+        "p50_us": round(st.period_error.p50_us, 2),
+        "p99_us": round(st.period_error.p99_us, 2),
+        "p999_us": round(st.period_error.p999_us, 2),
+        "max_us": round(st.period_error.max_us, 2),
+        "misses": st.ticks and misses,
+        "achieved_hz": round(st.achieved_hz, 3),
+        "ticks": st.ticks,
+    }
+    if st.lateness is not None:
+        out["lateness_p99_us"] = round(st.lateness.p99_us, 2)
+        out["lateness_max_us"] = round(st.lateness.max_us, 2)
+    return out
+
+
+def _wall_loop(hz: float, seconds: float, work: Work, rt: RealtimeConfig,
+               out: dict[str, Any]) -> None:
+    with realtime_thread(
+        sched_fifo=rt.sched_fifo, fifo_priority=rt.fifo_priority,
+        timer_slack_ns=rt.timer_slack_ns, switch_interval_s=rt.hold_switch_interval_s,
+        spin_s=rt.spin_s,
+    ) as report:
+        clock = WallClock.from_config(rt)
+        report.switch_interval_s = rt.switch_interval_s
+        report.hold_switch_interval_s = rt.hold_switch_interval_s
+        n_max = int(seconds * hz) + 1
+        starts = np.zeros(n_max)
+        deadlines = np.zeros(n_max)
+        t0 = clock.now() + 0.01
+        k_next, i, misses = 0, 0, 0
+        while i < n_max:
+            t_k = step_time(k_next, t0, hz)
+            if t_k - t0 >= seconds:
+                break
+            clock.sleep_until(t_k)
+            now = clock.now()
+            k = max(step_at(now, t0, hz), k_next)
+            starts[i], deadlines[i] = now, t_k
+            misses += k - k_next
+            k_next = k + 1
+            i += 1
+            work()
+        out["starts"], out["deadlines"], out["misses"] = starts[:i], deadlines[:i], misses
+        out["rt"] = report.to_dict()
+
+
+def _naive_loop(hz: float, seconds: float, work: Work, out: dict[str, Any]) -> None:
+    period = 1.0 / hz
+    n_max = int(seconds * hz) + 1
+    starts = np.zeros(n_max)
+    t_first = time.perf_counter()
+    i = 0
+    while i < n_max:
+        t = time.perf_counter()
+        if t - t_first >= seconds:
+            break
+        starts[i] = t
+        i += 1
+        work()
+        elapsed = time.perf_counter() - t
+        time.sleep(max(0.0, period - elapsed))
+    starts = starts[:i]
+    intervals = np.diff(starts)
+    out["starts"] = starts
+    out["misses"] = int(np.sum(np.floor(intervals / period + 1e-9) >= 2))
+
+
+def _in_thread(target: Any, *args: Any) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    th = threading.Thread(target=target, args=(*args, out), name="bench-control")
+    th.start()
+    th.join()
+    return out
+
+
+def run_clock_bench(
+    hz: float,
+    seconds: float,
+    *,
+    load: LoadKind = "thread",
+    work_us: float = 100.0,
+    realtime: RealtimeConfig | None = None,
+) -> dict[str, Any]:
+    """Run both loops for ``seconds`` each at ``hz``; return the JSON-ready figures."""
+    if not (hz > 0 and seconds > 0):
+        raise ValueError("hz and seconds must be > 0")
+    rt = realtime or RealtimeConfig()
+    work = Work(work_us)
+    with BackgroundLoad(load):
+        wall = _in_thread(_wall_loop, hz, seconds, work, rt)
+        naive = _in_thread(_naive_loop, hz, seconds, work)
+    result: dict[str, Any] = {
+        "hz": hz,
+        "seconds": seconds,
+        "load": load,
+        "work_us": round(work.measured_us, 1),
+        "wall": _summary(wall["starts"], hz, wall["misses"], wall["deadlines"]),
+        "naive_sleep": _summary(naive["starts"], hz, naive["misses"]),
+    }
+    result["wall"]["rt"] = wall["rt"]
+    w, n = result["wall"]["p99_us"], result["naive_sleep"]["p99_us"]
+    result["p99_ratio_naive_over_wall"] = round(n / w, 1) if w > 0 else None
+    return result
+
+
+def format_table(res: dict[str, Any]) -> str:
+    """Human-readable summary of :func:`run_clock_bench`."""
+    lines = [
+        f"clock benchmark: {res['hz']:g} Hz for {res['seconds']:g} s each, load={res['load']}, "
+        f"work {res['work_us']:.0f} us/tick",
+        f"{'loop':<12} {'p50 us':>9} {'p99 us':>9} {'p99.9 us':>9} {'max us':>9} "
+        f"{'misses':>7} {'rate Hz':>9}",
+    ]
+    for name in ("wall", "naive_sleep"):
+        r = res[name]
+        lines.append(
+            f"{name:<12} {r['p50_us']:>9.1f} {r['p99_us']:>9.1f} {r['p999_us']:>9.1f} "
+            f"{r['max_us']:>9.1f} {r['misses']:>7d} {r['achieved_hz']:>9.2f}"
+        )
+    rt = res["wall"]["rt"]
+    fifo = "SCHED_FIFO " + str(rt["fifo_priority"]) if rt["sched_fifo"] else (
+        f"no SCHED_FIFO ({rt['fifo_error']})")
+    lines.append(f"wall rt: {fifo}, timer slack {rt['timer_slack_ns']} ns, switch interval "
+                 f"{rt['switch_interval_s']:.0e} s asleep / {rt['hold_switch_interval_s']:.0e} s "
+                 f"awake, spin {rt['spin_s'] * 1e6:.0f} us")
+    lines.append("period error = |interval - period|; p99 ratio naive/wall = "
+                 f"{res['p99_ratio_naive_over_wall']}")
+    return "\n".join(lines)
