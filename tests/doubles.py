@@ -108,6 +108,9 @@ class RecordingDriver:
         self.q = np.array(q, dtype=float)
         self.commands += 1
 
+    def set_gripper(self, open_fraction: float) -> None:
+        self.gripper = open_fraction
+
     def hold(self) -> None:
         self.calls.append("hold")
 

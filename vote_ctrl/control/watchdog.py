@@ -1,5 +1,9 @@
 """Watchdogs of the control loop.
 
+Servo rate (e-stop): stale feedback, tracking error, a limit breach after filtering, a motor
+fault. Each ``check`` returns None or a message; the servo stage turns a message into a
+``ControlFault`` so the runner e-stops the driver.
+
 Stale policy (DESIGN.md section 5, layer 6): when no prediction covers the current step the
 loop holds (the arm decelerates to rest at its last target) and counts the step; if that lasts
 longer than ``stale_timeout_s`` (``first_chunk_timeout_s`` before the first chunk, which
@@ -10,6 +14,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import Enum
+
+import numpy as np
 
 
 class PolicyState(Enum):
@@ -73,3 +79,95 @@ class StalePolicyWatchdog:
             self.fault_time_s = now_s
             return PolicyState.FAULT
         return PolicyState.HOLDING
+
+
+# -- servo-rate watchdogs (e-stop) -------------------------------------------------------------
+
+
+@dataclass
+class FeedbackWatchdog:
+    """Stale feedback: the newest joint measurement is older than ``timeout_s``.
+
+    A driver whose bus went quiet keeps returning its last frame; commanding on that state is
+    flying blind, so the run e-stops.
+    """
+
+    timeout_s: float = 0.05
+
+    def __post_init__(self) -> None:
+        if not self.timeout_s > 0:
+            raise ValueError("feedback timeout must be > 0 s")
+
+    def check(self, t_measured_s: float, now_s: float) -> str | None:
+        """None if fresh, else a message."""
+        age = now_s - t_measured_s
+        if age > self.timeout_s:
+            return f"joint feedback is {age * 1e3:.1f} ms old (limit {self.timeout_s * 1e3:.1f} ms)"
+        return None
+
+
+@dataclass
+class TrackingWatchdog:
+    """Tracking error: a joint is farther than ``threshold_rad`` from its last command for more
+    than ``ticks`` consecutive servo ticks (a collision, a stalled motor, a wrong model)."""
+
+    threshold_rad: np.ndarray
+    ticks: int = 25
+
+    def __post_init__(self) -> None:
+        self.threshold_rad = np.asarray(self.threshold_rad, dtype=np.float64)
+        if np.any(self.threshold_rad <= 0) or self.ticks < 1:
+            raise ValueError("tracking thresholds must be > 0 and ticks >= 1")
+        self._over = 0
+        self._err = np.zeros_like(self.threshold_rad)
+
+    def reset(self) -> None:
+        self._over = 0
+
+    def check(self, q_measured: np.ndarray, q_commanded: np.ndarray) -> str | None:
+        np.subtract(q_measured, q_commanded, out=self._err)
+        np.abs(self._err, out=self._err)
+        if np.any(self._err > self.threshold_rad):
+            self._over += 1
+            if self._over >= self.ticks:
+                j = int(np.argmax(self._err / self.threshold_rad))
+                return (f"joint {j} is {self._err[j]:.3f} rad from its command for "
+                        f"{self._over} servo ticks (limit {self.threshold_rad[j]:.3f} rad)")
+        else:
+            self._over = 0
+        return None
+
+
+@dataclass
+class LimitWatchdog:
+    """Limit breach after filtering: a command outside the joint position or velocity limits
+    (beyond ``tol``) means a safety layer failed; the run e-stops rather than send it."""
+
+    lower_rad: np.ndarray
+    upper_rad: np.ndarray
+    velocity_rad_s: np.ndarray
+    tol: float = 1e-6
+
+    def check(self, q_cmd: np.ndarray, qd_cmd: np.ndarray) -> str | None:
+        if not (np.all(np.isfinite(q_cmd)) and np.all(np.isfinite(qd_cmd))):
+            return "non-finite joint command"
+        below = self.lower_rad - q_cmd
+        above = q_cmd - self.upper_rad
+        if below.max() > self.tol or above.max() > self.tol:
+            j = int(np.argmax(np.maximum(below, above)))
+            return (f"joint {j} command {q_cmd[j]:.4f} rad outside "
+                    f"[{self.lower_rad[j]:.4f}, {self.upper_rad[j]:.4f}]")
+        over = np.abs(qd_cmd) - self.velocity_rad_s
+        if over.max() > self.tol:
+            j = int(np.argmax(over))
+            return (f"joint {j} velocity command {qd_cmd[j]:.4f} rad/s beyond "
+                    f"{self.velocity_rad_s[j]:.4f}")
+        return None
+
+
+def motor_fault_message(faults: np.ndarray) -> str | None:
+    """A message naming the first faulted joint (non-zero code), or None."""
+    if faults.size and np.any(faults):
+        j = int(np.flatnonzero(faults)[0])
+        return f"motor fault on joint {j} (code {int(faults[j])})"
+    return None

@@ -38,8 +38,9 @@ class Driver(Protocol):
     """A joint-level arm interface (MuJoCo simulation or CAN bus).
 
     ``connect`` only reads (it never moves the arm); ``enable`` energizes; ``command`` sends one
-    servo-rate setpoint; ``hold`` keeps the current position; ``estop`` goes to zero stiffness
-    with damping and disables; ``close`` releases the connection.
+    servo-rate setpoint; ``set_gripper`` sets the gripper target (open fraction in [0, 1],
+    1 = open); ``hold`` keeps the current position; ``estop`` goes to zero stiffness with
+    damping and disables; ``close`` releases the connection.
     """
 
     def connect(self) -> JointState: ...
@@ -49,6 +50,8 @@ class Driver(Protocol):
     def read(self) -> JointState: ...
 
     def command(self, q: np.ndarray, qd: np.ndarray, tau_ff: np.ndarray | None = None) -> None: ...
+
+    def set_gripper(self, open_fraction: float) -> None: ...
 
     def hold(self) -> None: ...
 
