@@ -246,3 +246,22 @@ def test_random_latency_and_lateness_never_execute_stale_predictions() -> None:
     assert history.stats.stale_predictions_dropped > 0
     assert (result.action["committee"] > 0).mean() > 0.3
     assert_never_stale(result, planner, stage)
+
+
+def test_records_grow_past_their_initial_capacity_without_losing_rows() -> None:
+    # An open-ended run (no duration: stops on max_steps) starts with a small record and grows.
+    clock = SimClock(latency=Constant(0.0))
+    history = ChunkHistory(7, 64)
+    planner = Planner(StepTaggedPolicy(16), history, clock)
+    stage = RecordingStage()
+    loop = ControlLoop(clock, history, make_ensemble("vote"), LoopConfig(action_hz=HZ),
+                       action_stage=stage, observer=planner, source=StepSource())
+    planner.start()
+    try:
+        result = loop.run(max_steps=5000)
+    finally:
+        planner.stop()
+    assert result.stopped_by == "max_steps" and len(result.action) == 5000
+    np.testing.assert_array_equal(result.action["step"], np.arange(5000))
+    np.testing.assert_allclose(result.action["t_start_s"], np.arange(5000) / HZ)
+    assert [decode_step(a) for a in result.action["action"][1:]] == list(range(1, 5000))

@@ -242,8 +242,7 @@ class ControlLoop:
             ),
         )
         rec = result.action
-        c_tdl, c_ts, c_step, c_miss = (rec.col(n) for n in
-                                       ("t_deadline_s", "t_start_s", "step", "missed"))
+        col = rec.col  # re-fetched per write: the record may grow (reallocate) at next_row()
         k_next, j_next = 0, 0
         servo = self.servo_stage
         perf = time.perf_counter
@@ -263,14 +262,14 @@ class ControlLoop:
                     if k < k_next:  # float edge: a wake-up a hair before the boundary
                         k = k_next
                     i = rec.next_row()
-                    c_tdl[i] = t_a
-                    c_ts[i] = now
-                    c_step[i] = k
-                    c_miss[i] = k - k_next
+                    col("t_deadline_s")[i] = t_a
+                    col("t_start_s")[i] = now
+                    col("step")[i] = k
+                    col("missed")[i] = k - k_next
                     result.action_misses += k - k_next
                     k_next = k + 1
                     stop = self._action_tick(k, now, i, result)
-                    rec.col("compute_s")[i] = perf() - c0
+                    col("compute_s")[i] = perf() - c0
                     if stop:
                         break
                     if max_steps is not None and len(rec) >= max_steps:
