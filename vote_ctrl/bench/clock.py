@@ -1,7 +1,8 @@
 """``vote-ctrl bench clock``: the WallClock scheduler against a naive sleep loop, side by side.
 
-Both loops run in the same process, one after the other, under the same background load, each
-doing about ``work_us`` of numpy work per tick:
+Both loops run in the same process under the same background load, alternating in blocks of a
+few seconds so that host noise falls on both alike, each doing about ``work_us`` of numpy work
+per tick:
 
 - ``wall``: absolute deadlines ``t0 + k / hz``, coarse sleep then spin (``WallClock``), on a
   thread with the real-time measures of ``[realtime]`` (SCHED_FIFO where allowed, 1 ns timer
@@ -26,7 +27,7 @@ import numpy as np
 from vote_ctrl.bench.load import BackgroundLoad, LoadKind
 from vote_ctrl.config import RealtimeConfig
 from vote_ctrl.timing.clock import WallClock, step_at, step_time
-from vote_ctrl.timing.jitter import jitter_stats
+from vote_ctrl.timing.jitter import Percentiles
 from vote_ctrl.timing.realtime import realtime_thread
 
 
@@ -64,21 +65,28 @@ class Work:
             self.run_reps(self.reps)
 
 
-def _summary(t_start: np.ndarray, hz: float, misses: int,
-             deadlines: np.ndarray | None = None) -> dict[str, Any]:
-    st = jitter_stats(t_start, hz, deadline_s=deadlines, misses=misses)
+def _summary(blocks: list[dict[str, Any]], hz: float) -> dict[str, Any]:
+    """Figures over several blocks of one loop (intervals never span two blocks)."""
+    period = 1.0 / hz
+    perr = np.concatenate([np.abs(np.diff(b["starts"]) - period) for b in blocks])
+    ticks = sum(b["starts"].size for b in blocks)
+    span = sum(float(b["starts"][-1] - b["starts"][0]) for b in blocks if b["starts"].size > 1)
+    intervals = sum(max(b["starts"].size - 1, 0) for b in blocks)
+    pe = Percentiles.of(perr)
     out: dict[str, Any] = {
-        "p50_us": round(st.period_error.p50_us, 2),
-        "p99_us": round(st.period_error.p99_us, 2),
-        "p999_us": round(st.period_error.p999_us, 2),
-        "max_us": round(st.period_error.max_us, 2),
-        "misses": st.ticks and misses,
-        "achieved_hz": round(st.achieved_hz, 3),
-        "ticks": st.ticks,
+        "p50_us": round(pe.p50_us, 2),
+        "p99_us": round(pe.p99_us, 2),
+        "p999_us": round(pe.p999_us, 2),
+        "max_us": round(pe.max_us, 2),
+        "misses": int(sum(b["misses"] for b in blocks)),
+        "achieved_hz": round(intervals / span, 3) if span > 0 else 0.0,
+        "ticks": int(ticks),
     }
-    if st.lateness is not None:
-        out["lateness_p99_us"] = round(st.lateness.p99_us, 2)
-        out["lateness_max_us"] = round(st.lateness.max_us, 2)
+    if "deadlines" in blocks[0]:
+        late = Percentiles.of(np.concatenate(
+            [np.maximum(b["starts"] - b["deadlines"], 0.0) for b in blocks]))
+        out["lateness_p99_us"] = round(late.p99_us, 2)
+        out["lateness_max_us"] = round(late.max_us, 2)
     return out
 
 
@@ -149,24 +157,35 @@ def run_clock_bench(
     load: LoadKind = "thread",
     work_us: float = 100.0,
     realtime: RealtimeConfig | None = None,
+    block_s: float = 2.0,
 ) -> dict[str, Any]:
-    """Run both loops for ``seconds`` each at ``hz``; return the JSON-ready figures."""
-    if not (hz > 0 and seconds > 0):
-        raise ValueError("hz and seconds must be > 0")
+    """Run both loops for ``seconds`` each at ``hz``; return the JSON-ready figures.
+
+    The two loops alternate in blocks of ``block_s`` seconds (wall, naive, wall, ...), so a
+    burst of host noise hits both alike and the ratio compares like with like.
+    """
+    if not (hz > 0 and seconds > 0 and block_s > 0):
+        raise ValueError("hz, seconds and block_s must be > 0")
     rt = realtime or RealtimeConfig()
     work = Work(work_us)
+    n_blocks = max(1, round(seconds / block_s))
+    per_block = seconds / n_blocks
+    wall_blocks: list[dict[str, Any]] = []
+    naive_blocks: list[dict[str, Any]] = []
     with BackgroundLoad(load):
-        wall = _in_thread(_wall_loop, hz, seconds, work, rt)
-        naive = _in_thread(_naive_loop, hz, seconds, work)
+        for _ in range(n_blocks):
+            wall_blocks.append(_in_thread(_wall_loop, hz, per_block, work, rt))
+            naive_blocks.append(_in_thread(_naive_loop, hz, per_block, work))
     result: dict[str, Any] = {
         "hz": hz,
         "seconds": seconds,
+        "blocks": n_blocks,
         "load": load,
         "work_us": round(work.measured_us, 1),
-        "wall": _summary(wall["starts"], hz, wall["misses"], wall["deadlines"]),
-        "naive_sleep": _summary(naive["starts"], hz, naive["misses"]),
+        "wall": _summary(wall_blocks, hz),
+        "naive_sleep": _summary(naive_blocks, hz),
     }
-    result["wall"]["rt"] = wall["rt"]
+    result["wall"]["rt"] = wall_blocks[0]["rt"]
     w, n = result["wall"]["p99_us"], result["naive_sleep"]["p99_us"]
     result["p99_ratio_naive_over_wall"] = round(n / w, 1) if w > 0 else None
     return result
@@ -175,8 +194,8 @@ def run_clock_bench(
 def format_table(res: dict[str, Any]) -> str:
     """Human-readable summary of :func:`run_clock_bench`."""
     lines = [
-        f"clock benchmark: {res['hz']:g} Hz for {res['seconds']:g} s each, load={res['load']}, "
-        f"work {res['work_us']:.0f} us/tick",
+        f"clock benchmark: {res['hz']:g} Hz for {res['seconds']:g} s each (alternating in "
+        f"{res['blocks']} blocks), load={res['load']}, work {res['work_us']:.0f} us/tick",
         f"{'loop':<12} {'p50 us':>9} {'p99 us':>9} {'p99.9 us':>9} {'max us':>9} "
         f"{'misses':>7} {'rate Hz':>9}",
     ]
