@@ -1,0 +1,127 @@
+"""Training: losses fall, runs are deterministic, resume continues bit for bit."""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+from vote_fixtures import TINY_ARCH, write_dataset
+
+from vote_ctrl.policy.vote.checkpoint import load_checkpoint
+from vote_ctrl.policy.vote.policy import VotePolicy
+from vote_ctrl.policy.vote.train import (
+    TextProgress,
+    TrainConfig,
+    TrainError,
+    TrainEvent,
+    batch_indices,
+    lr_at,
+    resume_config,
+    train,
+)
+from vote_ctrl.progress import TextProgressBar, format_duration
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_dataset(tmp_path_factory.mktemp("data") / "ds", episodes=6, length=12)
+
+
+def _cfg(dataset: Path, out: Path, **kw: Any) -> TrainConfig:
+    base: dict[str, Any] = {"chunk_size": 4, "steps": 6, "batch_size": 8, "lr": 2e-3,
+                            "warmup_steps": 2, "val_every": 3, "save_every": 3, **TINY_ARCH}
+    return TrainConfig(dataset=str(dataset), out_dir=str(out), **{**base, **kw})
+
+
+def _weights(path: Path) -> dict[str, torch.Tensor]:
+    return load_checkpoint(path).model.state_dict()
+
+
+@pytest.mark.parametrize("head", ["bottleneck", "ar"])
+def test_losses_decrease(dataset: Path, tmp_path: Path, head: str) -> None:
+    res = train(_cfg(dataset, tmp_path / "out", head=head, steps=30, val_every=30, log_every=1,
+                     save_every=30, warmup_steps=3))
+    steps = [h for h in res.history if h["kind"] == "step"]
+    first = np.mean([h["loss_action"] for h in steps[:3]])
+    last = np.mean([h["loss_action"] for h in steps[-3:]])
+    if head == "ar":
+        # cross-entropy over 256 bins starts at ~ln(vocab); L_token may rise as the shared
+        # output layer moves probability mass to the bin tokens (lambda_token = 0.01)
+        assert last < first - 0.3
+    else:
+        assert last < 0.8 * first
+        tok0 = np.mean([h["loss_token"] for h in steps[:3]])
+        assert np.mean([h["loss_token"] for h in steps[-3:]]) < tok0
+    assert res.val is not None and res.val.num_samples > 0
+    assert (res.best / "config.json").is_file() and (res.last / "optimizer.safetensors").is_file()
+    pol = VotePolicy(res.best, num_threads=None)
+    assert pol.chunk_size == (1 if head == "ar" else 4)
+
+
+def test_same_seed_same_weights_and_resume_is_exact(dataset: Path, tmp_path: Path) -> None:
+    a = train(_cfg(dataset, tmp_path / "a"))
+    b = train(_cfg(dataset, tmp_path / "b"))
+    wa, wb = _weights(a.last), _weights(b.last)
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    # interrupted after step 3 (the step-3 checkpoint), then resumed to step 6
+    train(_cfg(dataset, tmp_path / "c", steps=3))
+    state = json.loads((tmp_path / "c" / "last" / "train_state.json").read_text())
+    assert state["step"] == 3
+    events: list[TrainEvent] = []
+    c = train(_cfg(dataset, tmp_path / "c"), resume=True, progress=events.append)
+    assert [e.step for e in events if e.kind == "step"] == [4, 5, 6]
+    wc = _weights(c.last)
+    assert all(torch.equal(wa[k], wc[k]) for k in wa)
+    log = [json.loads(s) for s in (tmp_path / "c" / "train_log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log if r["kind"] == "val"] == [3, 6]
+    training = load_checkpoint(c.last).training
+    assert training["step"] == 6 and training["args"]["steps"] == 6
+    assert resume_config(tmp_path / "c") == _cfg(dataset, tmp_path / "c")
+
+
+def test_resume_with_other_architecture_is_refused(dataset: Path, tmp_path: Path) -> None:
+    train(_cfg(dataset, tmp_path / "o", steps=2))
+    with pytest.raises(TrainError, match="cannot resume"):
+        train(_cfg(dataset, tmp_path / "o", steps=4, hidden_size=16), resume=True)
+
+
+def test_different_seed_differs_and_events(dataset: Path, tmp_path: Path) -> None:
+    events: list[TrainEvent] = []
+    r = train(_cfg(dataset, tmp_path / "s1", seed=1, steps=3), progress=events.append)
+    kinds = [e.kind for e in events]
+    assert kinds.count("step") == 3 and kinds.count("val") == 1 and kinds[-1] == "done"
+    assert "save" in kinds
+    ev = next(e for e in events if e.kind == "step")
+    assert ev.total_steps == 3 and ev.loss_action > 0 and ev.samples_per_s >= 0
+    r0 = train(_cfg(dataset, tmp_path / "s0", seed=0, steps=3))
+    w1, w0 = _weights(r.last), _weights(r0.last)
+    assert not all(torch.equal(w1[k], w0[k]) for k in w1)
+
+
+def test_text_progress_bar_renders(dataset: Path, tmp_path: Path) -> None:
+    buf = io.StringIO()
+    train(_cfg(dataset, tmp_path / "p", steps=3), progress=TextProgress(stream=buf))
+    text = buf.getvalue()
+    assert "3/3" in text and "loss_token" in text and "loss_action" in text
+    assert "it/s" in text and "ETA" in text and "val loss_token" in text
+    bar = TextProgressBar(10, label="x", stream=io.StringIO())
+    line = bar.render(5, 2.0, 2.5, {"loss": 0.5})
+    assert line.startswith("x  [") and "5/10" in line and "ETA 2s" in line
+    assert format_duration(75) == "1m15s" and format_duration(None) == "?"
+
+
+def test_schedule_and_sampler() -> None:
+    cfg = TrainConfig(dataset="", out_dir="", steps=100, warmup_steps=10, lr=1.0)
+    assert lr_at(0, cfg) == pytest.approx(0.1) and lr_at(9, cfg) == pytest.approx(1.0)
+    assert lr_at(99, cfg) == pytest.approx(0.1, abs=0.01)
+    # batches are a pure function of the step; every sample once per epoch
+    epoch = np.concatenate([batch_indices(s, 12, 4, seed=0) for s in range(3)])
+    assert sorted(epoch.tolist()) == list(range(12))
+    assert np.array_equal(batch_indices(5, 12, 5, 0), batch_indices(5, 12, 5, 0))
+    with pytest.raises(TrainError, match="val_fraction"):
+        TrainConfig(dataset="", out_dir="", val_fraction=1.5)

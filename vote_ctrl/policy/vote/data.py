@@ -1,0 +1,506 @@
+"""Demonstration datasets on disk, action normalization, and the torch dataset of chunks.
+
+On-disk format (open, no pickle): one directory per dataset,
+
+```
+<dataset>/
+  meta.json               format, version, image size, dims, control rate, episode index
+  episode_00000.npz       one file per episode (np.savez_compressed; np.load(allow_pickle=False))
+  episode_00001.npz
+  ...
+```
+
+``meta.json``::
+
+    {"format": "vote-ctrl-demos", "version": 1,
+     "image_size": [H, W], "proprio_dim": P, "action_dim": 7,
+     "action_convention": "bridge", "control_hz": 5.0,
+     "num_episodes": E, "num_steps": sum of lengths,
+     "info": {...free-form provenance from the collector (simulator, camera, expert)...},
+     "episodes": [{"file": "episode_00000.npz", "length": T, "task": "...",
+                   "instruction": "...", "seed": 0, "success": true}, ...]}
+
+Each ``episode_XXXXX.npz`` holds (T = steps of the episode):
+
+- ``images``   uint8   ``[T, H, W, 3]``  RGB camera image at step t, at the policy input size;
+- ``proprio``  float64 ``[T, P]``        proprioception at step t (WidowX: 6 joint angles, rad,
+  then the gripper opening);
+- ``actions``  float64 ``[T, 7]``        action taken at step t, Bridge convention
+  ``[dx, dy, dz, droll, dpitch, dyaw, gripper]`` (m, rad, base frame; gripper 1 = open);
+- ``instruction``, ``task``: 0-d unicode arrays; ``seed``: 0-d int64; ``success``: 0-d bool;
+- ``extra_<name>``: optional fixed-dtype arrays from the collector (never object arrays).
+
+``meta.json`` is rewritten (atomically) after every episode, so a collection that is
+interrupted leaves a readable dataset of the episodes finished so far.
+
+Normalization (vote-method.md section 4, OpenVLA "bounds_q99"): per-dim q01/q99 over every step
+of the dataset (``np.quantile``, linear interpolation); dims 0..5 normalized to [-1, 1] and
+clipped, the gripper left as it is. Proprio is standardized with its mean/std (our addition:
+the paper's models take no proprio).
+
+Chunks at episode ends: the chunk of step t holds actions t .. t+N-1; steps past the end are
+filled with the episode's last action and, by default (``pad="mask"``), flagged False in
+``action_mask`` so the L1 ignores them. ``pad="repeat"`` keeps them in the loss instead (the
+repeated last action becomes a target).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+
+from vote_ctrl.errors import VoteCtrlError
+from vote_ctrl.policy.vote.tokenizer import PAD_ID, Tokenizer
+
+FORMAT = "vote-ctrl-demos"
+VERSION = 1
+ACTION_DIM = 7
+# dims normalized by bounds_q99: translation and rotation yes, gripper no
+NORMALIZE_MASK = np.array([True] * 6 + [False])
+PadMode = Literal["mask", "repeat"]
+
+
+class DatasetError(VoteCtrlError):
+    """A dataset directory or episode file is missing, malformed or inconsistent."""
+
+    def __init__(self, path: str | os.PathLike[str], problem: str) -> None:
+        self.path = str(path)
+        super().__init__(f"{path}: {problem}")
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+# -- episodes and metadata ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EpisodeInfo:
+    """Index entry of one episode in ``meta.json``."""
+
+    file: str
+    length: int
+    task: str
+    instruction: str
+    seed: int
+    success: bool = True
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One demonstration: arrays of length T (see the module docstring for units)."""
+
+    images: np.ndarray  # uint8 [T, H, W, 3]
+    proprio: np.ndarray  # float64 [T, P]
+    actions: np.ndarray  # float64 [T, 7]
+    instruction: str
+    task: str
+    seed: int
+    success: bool = True
+    extras: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def length(self) -> int:
+        return int(self.actions.shape[0])
+
+
+@dataclass(frozen=True)
+class DatasetMeta:
+    """Parsed ``meta.json``."""
+
+    image_size: tuple[int, int]
+    proprio_dim: int
+    control_hz: float | None
+    episodes: tuple[EpisodeInfo, ...]
+    info: dict[str, Any] = field(default_factory=dict)
+    action_dim: int = ACTION_DIM
+
+    @property
+    def num_steps(self) -> int:
+        return sum(e.length for e in self.episodes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "format": FORMAT, "version": VERSION,
+            "image_size": list(self.image_size), "proprio_dim": self.proprio_dim,
+            "action_dim": self.action_dim, "action_convention": "bridge",
+            "control_hz": self.control_hz,
+            "num_episodes": len(self.episodes), "num_steps": self.num_steps,
+            "info": self.info,
+            "episodes": [asdict(e) for e in self.episodes],
+        }
+
+
+class DatasetWriter:
+    """Writes a dataset directory episode by episode (what ``vote-ctrl collect`` calls).
+
+    ```
+    with DatasetWriter("data/pick_cube", image_size=(64, 64), proprio_dim=7,
+                       control_hz=5.0, info={"sim": "widowx"}) as w:
+        w.add_episode(images, proprio, actions, instruction="pick up the red cube",
+                      task="pick_cube", seed=3)
+    ```
+
+    Args:
+        root: dataset directory (created; must be empty or absent unless ``overwrite``, or
+            ``append=True`` to add episodes to an existing dataset of the same shape).
+        image_size: (H, W) of every image, px.  proprio_dim: P.
+        control_hz: the action rate the actions were recorded at (metadata).
+        info: free-form JSON-serializable provenance stored in ``meta.json``.
+    """
+
+    def __init__(self, root: str | os.PathLike[str], *, image_size: tuple[int, int] = (64, 64),
+                 proprio_dim: int = 7, control_hz: float | None = None,
+                 info: dict[str, Any] | None = None, overwrite: bool = False,
+                 append: bool = False) -> None:
+        self.root = Path(root)
+        self.image_size = (int(image_size[0]), int(image_size[1]))
+        self.proprio_dim = int(proprio_dim)
+        self.control_hz = control_hz
+        self.info = dict(info or {})
+        self.episodes: list[EpisodeInfo] = []
+        if self.root.exists() and any(self.root.iterdir()):
+            if append:
+                meta = read_meta(self.root)
+                if meta.image_size != self.image_size or meta.proprio_dim != self.proprio_dim:
+                    raise DatasetError(self.root, f"cannot append: dataset has images "
+                                       f"{meta.image_size} and proprio {meta.proprio_dim}, "
+                                       f"writer has {self.image_size} and {self.proprio_dim}")
+                self.episodes = list(meta.episodes)
+                self.info = {**meta.info, **self.info}
+            elif overwrite:
+                for p in self.root.glob("episode_*.npz"):
+                    p.unlink()
+                (self.root / "meta.json").unlink(missing_ok=True)
+            else:
+                raise DatasetError(self.root, "directory exists and is not empty "
+                                   "(pass overwrite=True or append=True)")
+        self.root.mkdir(parents=True, exist_ok=True)
+        json.dumps(self.info)  # fail now, not after the first episode, if info is not JSON
+        self._write_meta()
+
+    def __enter__(self) -> DatasetWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def add_episode(self, images: np.ndarray, proprio: np.ndarray, actions: np.ndarray, *,
+                    instruction: str, task: str, seed: int, success: bool = True,
+                    extras: dict[str, np.ndarray] | None = None) -> int:
+        """Validate and write one episode; returns its index.
+
+        ``images`` uint8 ``[T, H, W, 3]``, ``proprio`` ``[T, P]``, ``actions`` ``[T, 7]``.
+        """
+        images = np.asarray(images)
+        proprio = np.asarray(proprio, dtype=np.float64)
+        actions = np.asarray(actions, dtype=np.float64)
+        t = actions.shape[0] if actions.ndim == 2 else -1
+        h, w = self.image_size
+        problems = []
+        if actions.ndim != 2 or actions.shape[1] != ACTION_DIM or t < 1:
+            problems.append(f"actions must be [T>=1, 7], got {actions.shape}")
+        if images.dtype != np.uint8 or images.shape != (t, h, w, 3):
+            problems.append(f"images must be uint8 [{t}, {h}, {w}, 3], got {images.dtype} "
+                            f"{images.shape}")
+        if proprio.shape != (t, self.proprio_dim):
+            problems.append(f"proprio must be [{t}, {self.proprio_dim}], got {proprio.shape}")
+        if not (np.isfinite(actions).all() and np.isfinite(proprio).all()):
+            problems.append("actions/proprio contain NaN or inf")
+        arrays: dict[str, np.ndarray] = {}
+        for name, arr in (extras or {}).items():
+            a = np.asarray(arr)
+            if a.dtype == object:
+                problems.append(f"extra {name!r} is an object array (not allowed)")
+            arrays[f"extra_{name}"] = a
+        index = len(self.episodes)
+        if problems:
+            raise DatasetError(self.root / f"episode_{index:05d}.npz", "; ".join(problems))
+        name = f"episode_{index:05d}.npz"
+        tmp = self.root / f".{name}.tmp.npz"
+        np.savez_compressed(tmp, images=images, proprio=proprio, actions=actions,
+                            instruction=np.array(instruction), task=np.array(task),
+                            seed=np.array(int(seed), dtype=np.int64),
+                            success=np.array(bool(success)), **arrays)
+        os.replace(tmp, self.root / name)
+        self.episodes.append(EpisodeInfo(file=name, length=t, task=task, instruction=instruction,
+                                         seed=int(seed), success=bool(success)))
+        self._write_meta()
+        return index
+
+    def _write_meta(self) -> None:
+        meta = DatasetMeta(image_size=self.image_size, proprio_dim=self.proprio_dim,
+                           control_hz=self.control_hz, episodes=tuple(self.episodes),
+                           info=self.info)
+        _atomic_write_text(self.root / "meta.json", json.dumps(meta.to_dict(), indent=1))
+
+    def close(self) -> None:
+        """Write ``meta.json`` a last time (episodes are already on disk)."""
+        self._write_meta()
+
+
+def read_meta(root: str | os.PathLike[str]) -> DatasetMeta:
+    """Parse and validate ``<root>/meta.json`` (raises :class:`DatasetError`)."""
+    path = Path(root) / "meta.json"
+    if not path.is_file():
+        raise DatasetError(path, "missing (not a vote-ctrl dataset directory?)")
+    try:
+        d = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise DatasetError(path, f"unreadable JSON: {e}") from None
+    if not isinstance(d, dict) or d.get("format") != FORMAT:
+        raise DatasetError(path, f"not a {FORMAT} file (format={d.get('format')!r})"
+                           if isinstance(d, dict) else "not a JSON object")
+    if d.get("version") != VERSION:
+        raise DatasetError(path, f"unsupported version {d.get('version')!r} "
+                           f"(this build reads {VERSION})")
+    try:
+        episodes = tuple(EpisodeInfo(**e) for e in d["episodes"])
+        return DatasetMeta(image_size=(int(d["image_size"][0]), int(d["image_size"][1])),
+                           proprio_dim=int(d["proprio_dim"]), control_hz=d.get("control_hz"),
+                           episodes=episodes, info=dict(d.get("info") or {}),
+                           action_dim=int(d.get("action_dim", ACTION_DIM)))
+    except (KeyError, TypeError, ValueError, IndexError) as e:
+        raise DatasetError(path, f"malformed entry: {e!r}") from None
+
+
+class DemoDataset:
+    """Read access to a dataset directory (episodes loaded on demand and validated)."""
+
+    def __init__(self, root: str | os.PathLike[str]) -> None:
+        self.root = Path(root)
+        self.meta = read_meta(self.root)
+
+    def __len__(self) -> int:
+        return len(self.meta.episodes)
+
+    @property
+    def instructions(self) -> list[str]:
+        return [e.instruction for e in self.meta.episodes]
+
+    def episode(self, i: int) -> Episode:
+        """Load episode ``i`` (``np.load(allow_pickle=False)``), checked against meta.json."""
+        info = self.meta.episodes[i]
+        path = self.root / info.file
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+        except (OSError, ValueError, EOFError) as e:
+            raise DatasetError(path, f"cannot read episode: {e}") from None
+        missing = {"images", "proprio", "actions"} - set(arrays)
+        if missing:
+            raise DatasetError(path, f"missing arrays {sorted(missing)}")
+        ep = Episode(images=arrays["images"], proprio=arrays["proprio"],
+                     actions=arrays["actions"], instruction=info.instruction, task=info.task,
+                     seed=info.seed, success=info.success,
+                     extras={k[6:]: v for k, v in arrays.items() if k.startswith("extra_")})
+        t = info.length
+        h, w = self.meta.image_size
+        if (ep.actions.shape != (t, ACTION_DIM) or ep.images.shape != (t, h, w, 3)
+                or ep.images.dtype != np.uint8 or ep.proprio.shape != (t, self.meta.proprio_dim)):
+            raise DatasetError(path, f"arrays do not match meta.json (T={t}, image {h}x{w}, "
+                               f"P={self.meta.proprio_dim}): images {ep.images.shape}, "
+                               f"proprio {ep.proprio.shape}, actions {ep.actions.shape}")
+        return ep
+
+    def episodes(self, indices: Sequence[int] | None = None) -> list[Episode]:
+        return [self.episode(i) for i in (range(len(self)) if indices is None else indices)]
+
+
+# -- normalization -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class NormStats:
+    """Normalization statistics (travel with the checkpoint).
+
+    Attributes (float64 ``[7]`` for actions, ``[P]`` for proprio):
+        q01, q99: 1st/99th percentiles of each action dim (bounds_q99).
+        mean, std, min, max: of each action dim (informative; the safety layer may use them).
+        mask: True for dims normalized by bounds_q99 (0..5), False for the gripper.
+        proprio_mean, proprio_std: standardization of the proprio vector.
+    """
+
+    q01: np.ndarray
+    q99: np.ndarray
+    mean: np.ndarray
+    std: np.ndarray
+    min: np.ndarray
+    max: np.ndarray
+    mask: np.ndarray
+    proprio_mean: np.ndarray
+    proprio_std: np.ndarray
+
+    def to_dict(self) -> dict[str, list[float] | list[bool]]:
+        return {k: getattr(self, k).tolist() for k in self.__dataclass_fields__}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> NormStats:
+        """Inverse of :meth:`to_dict` (``KeyError``/``ValueError`` on a bad entry)."""
+        vals = {k: np.asarray(d[k], dtype=bool if k == "mask" else np.float64)
+                for k in cls.__dataclass_fields__}
+        for k in ("q01", "q99", "mean", "std", "min", "max", "mask"):
+            if vals[k].shape != (ACTION_DIM,):
+                raise ValueError(f"normalization {k} must have {ACTION_DIM} entries, "
+                                 f"got shape {vals[k].shape}")
+        if vals["proprio_mean"].shape != vals["proprio_std"].shape:
+            raise ValueError("proprio_mean and proprio_std differ in shape")
+        return cls(**vals)
+
+
+def compute_stats(actions: np.ndarray, proprio: np.ndarray) -> NormStats:
+    """Statistics of stacked ``actions [M, 7]`` and ``proprio [M, P]`` (all steps)."""
+    a = np.asarray(actions, dtype=np.float64)
+    p = np.asarray(proprio, dtype=np.float64)
+    return NormStats(
+        q01=np.quantile(a, 0.01, axis=0), q99=np.quantile(a, 0.99, axis=0),
+        mean=a.mean(0), std=a.std(0), min=a.min(0), max=a.max(0), mask=NORMALIZE_MASK.copy(),
+        proprio_mean=p.mean(0) if p.shape[1] else np.zeros(0),
+        proprio_std=p.std(0) if p.shape[1] else np.zeros(0),
+    )
+
+
+def dataset_stats(episodes: Sequence[Episode]) -> NormStats:
+    """:func:`compute_stats` over every step of ``episodes``."""
+    return compute_stats(np.concatenate([e.actions for e in episodes]),
+                         np.concatenate([e.proprio for e in episodes]))
+
+
+def normalize_actions(a: np.ndarray, stats: NormStats) -> np.ndarray:
+    """bounds_q99: ``clip(2 (a - q01) / (q99 - q01 + 1e-8) - 1, -1, 1)`` on masked dims.
+
+    ``a [..., 7]``; the gripper passes through; a dim with q01 == q99 normalizes to 0.
+    """
+    a = np.asarray(a, dtype=np.float64)
+    lo, hi = stats.q01, stats.q99
+    n = np.clip(2.0 * (a - lo) / (hi - lo + 1e-8) - 1.0, -1.0, 1.0)
+    n = np.where(lo == hi, 0.0, n)
+    return np.where(stats.mask, n, a)
+
+
+def unnormalize_actions(n: np.ndarray, stats: NormStats) -> np.ndarray:
+    """Inverse on masked dims: ``0.5 (n + 1) (q99 - q01 + 1e-8) + q01``; gripper passes."""
+    n = np.asarray(n, dtype=np.float64)
+    lo, hi = stats.q01, stats.q99
+    return np.where(stats.mask, 0.5 * (n + 1.0) * (hi - lo + 1e-8) + lo, n)
+
+
+def normalize_proprio(p: np.ndarray, stats: NormStats) -> np.ndarray:
+    """``(p - mean) / (std + 1e-6)``, ``p [..., P]``."""
+    return (np.asarray(p, dtype=np.float64) - stats.proprio_mean) / (stats.proprio_std + 1e-6)
+
+
+# -- the torch dataset of chunks ---------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Batch:
+    """A collated batch (every tensor on the CPU).
+
+    images uint8 ``[B, H, W, 3]``; prompt_ids int64 ``[B, L]`` (right-padded with ``<pad>``);
+    act_index int64 ``[B]`` column of ``<ACT>``; proprio float32 ``[B, P]`` (normalized);
+    actions float32 ``[B, N, 7]`` normalized; action_mask bool ``[B, N]``.
+    """
+
+    images: torch.Tensor
+    prompt_ids: torch.Tensor
+    act_index: torch.Tensor
+    proprio: torch.Tensor
+    actions: torch.Tensor
+    action_mask: torch.Tensor
+
+    def __len__(self) -> int:
+        return int(self.images.shape[0])
+
+
+class ChunkDataset(torch.utils.data.Dataset):
+    """Every step of the given episodes as a training sample.
+
+    Item ``i`` is a tuple ``(image uint8 [H, W, 3], prompt ids int64 [L_i], proprio float32 [P],
+    actions float32 [N, 7] normalized, action_mask bool [N])`` (see the module docstring for
+    the padding at episode ends). Everything is normalized once at construction.
+    """
+
+    def __init__(self, episodes: Sequence[Episode], tokenizer: Tokenizer, stats: NormStats,
+                 chunk_size: int, *, pad: PadMode = "mask") -> None:
+        if pad not in ("mask", "repeat"):
+            raise ValueError(f"pad must be 'mask' or 'repeat', got {pad!r}")
+        if not episodes:
+            raise ValueError("ChunkDataset needs at least one episode")
+        self.chunk_size = chunk_size
+        images, proprio, actions, masks, prompts, prompt_of = [], [], [], [], [], []
+        cache: dict[str, int] = {}
+        for ep in episodes:
+            t = ep.length
+            idx = np.arange(t)[:, None] + np.arange(chunk_size)[None, :]  # [T, N]
+            valid = idx < t
+            norm = normalize_actions(ep.actions, stats)
+            actions.append(norm[np.minimum(idx, t - 1)])
+            masks.append(valid if pad == "mask" else np.ones_like(valid))
+            images.append(ep.images)
+            proprio.append(normalize_proprio(ep.proprio, stats))
+            if ep.instruction not in cache:
+                cache[ep.instruction] = len(prompts)
+                prompts.append(torch.tensor(tokenizer.encode_prompt(ep.instruction)))
+            prompt_of.append(np.full(t, cache[ep.instruction]))
+        self.images = torch.from_numpy(np.concatenate(images))
+        self.proprio = torch.from_numpy(np.concatenate(proprio)).float()
+        self.actions = torch.from_numpy(np.concatenate(actions)).float()
+        self.action_mask = torch.from_numpy(np.concatenate(masks))
+        self.prompts = prompts
+        self.prompt_of = np.concatenate(prompt_of)
+
+    def __len__(self) -> int:
+        return int(self.actions.shape[0])
+
+    def __getitem__(self, i: int) -> tuple[torch.Tensor, ...]:
+        return (self.images[i], self.prompts[self.prompt_of[i]], self.proprio[i],
+                self.actions[i], self.action_mask[i])
+
+    def batch(self, indices: Sequence[int] | np.ndarray) -> Batch:
+        """Collate the samples ``indices`` (faster than collating ``__getitem__`` items)."""
+        idx = torch.as_tensor(np.asarray(indices, dtype=np.int64))
+        prompts = [self.prompts[j] for j in self.prompt_of[idx.numpy()]]
+        return Batch(images=self.images[idx], proprio=self.proprio[idx],
+                     actions=self.actions[idx], action_mask=self.action_mask[idx],
+                     **pad_prompts(prompts))
+
+
+def pad_prompts(prompts: Sequence[torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Right-pad prompts to ``prompt_ids [B, L]``; ``act_index [B]`` = last real column."""
+    lengths = torch.tensor([len(p) for p in prompts])
+    out = torch.full((len(prompts), int(lengths.max())), PAD_ID, dtype=torch.long)
+    for r, p in enumerate(prompts):
+        out[r, : len(p)] = p
+    return {"prompt_ids": out, "act_index": lengths - 1}
+
+
+def collate(items: Sequence[tuple[torch.Tensor, ...]]) -> Batch:
+    """``collate_fn`` for a ``torch.utils.data.DataLoader`` over :class:`ChunkDataset`."""
+    images, prompts, proprio, actions, masks = zip(*items, strict=True)
+    return Batch(images=torch.stack(images), proprio=torch.stack(proprio),
+                 actions=torch.stack(actions), action_mask=torch.stack(masks),
+                 **pad_prompts(prompts))
+
+
+def split_episodes(num_episodes: int, val_fraction: float, seed: int) -> tuple[list[int],
+                                                                                list[int]]:
+    """Seeded split by episode: ``(train, val)`` index lists (val has >= 1 episode when
+    ``val_fraction > 0`` and there are at least 2 episodes)."""
+    perm = np.random.default_rng(seed).permutation(num_episodes)
+    n_val = 0
+    if val_fraction > 0 and num_episodes >= 2:
+        n_val = min(max(round(num_episodes * val_fraction), 1), num_episodes - 1)
+    return sorted(perm[n_val:].tolist()), sorted(perm[:n_val].tolist())

@@ -1,0 +1,385 @@
+"""The VOTE model: patch tokens + instruction + ``<ACT>`` through our decoder, then a head.
+
+Sequence layout (one row of the batch; P visual tokens, an optional proprio token, then the
+tokenizer's prompt):
+
+```
+[ v_0 .. v_{P-1} | s (proprio, if proprio_dim > 0) | <bos> w_1 .. w_k <ACT> | pad ... ]
+```
+
+VOTE heads (``head = "bottleneck" | "isotropic"``): one forward pass; the last-layer hidden
+state (after the final RMSNorm) **at the ``<ACT>`` position itself** goes to the action head,
+which outputs the whole chunk ``[B, N, 7]`` (normalized). We take the ``<ACT>`` position rather
+than upstream's "position that predicts ``<ACT>``" (one before it) so that ``<ACT>`` acts as a
+learned query token whose own embedding matters, and the position that precedes it stays a
+plain language-model position trained by L_token to predict ``<ACT>``. Batches are right-padded
+after ``<ACT>``; causal attention means no real token ever sees a pad, so no padding mask is
+needed. At inference the language-model output layer is never evaluated.
+
+Autoregressive baseline (``head = "ar"``, OpenVLA style) on the same backbone: the LM output
+layer over the full vocabulary predicts 7 action-bin tokens, one forward step each: a prefill
+over the prompt (its last position, ``<ACT>``, predicts bin token 1), then 6 KV-cached decode
+steps (each feeding the token just chosen). At decode time the full ``[V]`` logits are computed
+and the argmax is restricted to the 256 action-bin ids (the last 256 of the vocabulary). One
+action per call (``chunk_size = 1``).
+
+The proprio token is our addition (the paper's VLAs see image + instruction only): in a
+low-resolution simulator the joint angles tell the policy what a 64x64 image barely shows. Set
+``proprio_dim = 0`` for the paper's inputs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import Any, Literal
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from vote_ctrl.policy.vote.decoder import Decoder, KVCache
+from vote_ctrl.policy.vote.encoder import PatchEncoder
+from vote_ctrl.policy.vote.heads import (
+    ACTION_DIM,
+    NUM_BINS,
+    actions_to_bins,
+    bins_to_actions,
+    bottleneck_head,
+    isotropic_head,
+)
+from vote_ctrl.policy.vote.tokenizer import ACT_ID, PAD_ID
+
+HeadType = Literal["bottleneck", "isotropic", "ar"]
+HEAD_TYPES: tuple[str, ...] = ("bottleneck", "isotropic", "ar")
+AR_STEPS = ACTION_DIM  # forward passes per action of the autoregressive baseline
+IGNORE = -100  # cross-entropy ignore index
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Architecture of a :class:`VoteModel` (stored in the checkpoint's ``config.json``).
+
+    Attributes:
+        vocab_size: total embedding/output rows: text ids, optional unused padding ids, and the
+            ``num_action_bins`` action tokens at the very end.
+        head: ``bottleneck`` (paper), ``isotropic`` (ablation) or ``ar`` (OpenVLA baseline).
+        chunk_size: N actions per prediction (must be 1 for ``ar``).
+        hidden_size: H.  num_layers / num_heads: decoder depth and heads.
+        mlp_inner: SwiGLU width; 0 = LLaMA's rule ``8H/3`` rounded up to a multiple of 32.
+        image_size: side of the square RGB input, px.  patch_size: px per patch side.
+        stem_channels: channels of the encoder's 3x3 stem.
+        proprio_dim: length of the proprio vector (one extra token); 0 = not used.
+        max_text_len: longest prompt in tokens (``<bos>``, words, ``<ACT>``).
+        num_action_bins: action-bin tokens at the end of the vocabulary (256, OpenVLA).
+        head_blocks: residual blocks of a VOTE head.  head_dropout: their dropout.
+        rope_theta: rotary base.  norm_eps: RMSNorm epsilon.
+    """
+
+    vocab_size: int
+    head: HeadType = "bottleneck"
+    chunk_size: int = 8
+    hidden_size: int = 256
+    num_layers: int = 4
+    num_heads: int = 4
+    mlp_inner: int = 0
+    image_size: int = 64
+    patch_size: int = 8
+    stem_channels: int = 32
+    proprio_dim: int = 7
+    max_text_len: int = 32
+    num_action_bins: int = NUM_BINS
+    head_blocks: int = 4
+    head_dropout: float = 0.1
+    rope_theta: float = 10000.0
+    norm_eps: float = 1e-5
+
+    def __post_init__(self) -> None:
+        if self.head not in HEAD_TYPES:
+            raise ValueError(f"head must be one of {HEAD_TYPES}, got {self.head!r}")
+        if self.head == "ar" and self.chunk_size != 1:
+            raise ValueError("the autoregressive baseline predicts one action: chunk_size = 1")
+        if self.chunk_size < 1:
+            raise ValueError(f"chunk_size must be >= 1, got {self.chunk_size}")
+        if self.hidden_size % self.num_heads or (self.hidden_size // self.num_heads) % 2:
+            raise ValueError(f"hidden_size {self.hidden_size} must split into "
+                             f"{self.num_heads} heads of even width")
+        if self.hidden_size % 4:
+            raise ValueError(f"hidden_size must be divisible by 4, got {self.hidden_size}")
+        if self.image_size % self.patch_size:
+            raise ValueError(f"image_size {self.image_size} is not a multiple of patch_size "
+                             f"{self.patch_size}")
+        if self.head == "ar" and self.num_action_bins != NUM_BINS:
+            raise ValueError(f"the autoregressive head needs {NUM_BINS} action bins")
+        if self.vocab_size < 4 + self.num_action_bins:
+            raise ValueError(f"vocab_size {self.vocab_size} leaves no room for the 4 special "
+                             f"tokens and {self.num_action_bins} action bins")
+        if self.max_text_len < 3:
+            raise ValueError("max_text_len must be >= 3")
+
+    @property
+    def mlp_width(self) -> int:
+        """SwiGLU inner width actually used."""
+        if self.mlp_inner > 0:
+            return self.mlp_inner
+        return 32 * math.ceil(8 * self.hidden_size / 3 / 32)
+
+    @property
+    def num_visual_tokens(self) -> int:
+        """Patch tokens per image."""
+        return (self.image_size // self.patch_size) ** 2
+
+    @property
+    def prefix_len(self) -> int:
+        """Tokens before the prompt: visual tokens and the proprio token."""
+        return self.num_visual_tokens + (1 if self.proprio_dim > 0 else 0)
+
+    @property
+    def max_seq_len(self) -> int:
+        """Longest sequence: prefix, prompt and (AR) 6 fed-back action tokens."""
+        return self.prefix_len + self.max_text_len + AR_STEPS - 1
+
+    @property
+    def text_vocab_limit(self) -> int:
+        """Ids below this are text ids (the tokenizer's vocabulary must fit)."""
+        return self.vocab_size - self.num_action_bins
+
+    @property
+    def action_token_start(self) -> int:
+        """Id of action bin 0 (bins occupy the last ``num_action_bins`` ids)."""
+        return self.vocab_size - self.num_action_bins
+
+    @property
+    def is_ar(self) -> bool:
+        return self.head == "ar"
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
+        """Inverse of :meth:`to_dict`; unknown keys are an error (``ValueError``)."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown model config keys {unknown}")
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class LossTerms:
+    """Scalar losses of one batch: ``total = lambda_token * token + lambda_action * action``.
+
+    ``action`` is the L1 in normalized space (VOTE heads) or the cross-entropy over the 7
+    action tokens (AR).
+    """
+
+    total: torch.Tensor
+    token: torch.Tensor
+    action: torch.Tensor
+
+
+class VoteModel(nn.Module):
+    """Vision encoder + token embeddings + decoder + LM output layer + (VOTE) action head.
+
+    Inputs everywhere: ``images`` uint8 ``[B, S, S, 3]``; ``proprio`` float32 ``[B, P]``
+    (normalized, ignored if ``proprio_dim == 0``); ``prompt_ids`` int64 ``[B, L]`` right-padded
+    ``<bos> words <ACT> <pad>...``; ``act_index`` int64 ``[B]``, the column of ``<ACT>`` in
+    ``prompt_ids`` (None = the last column for every row).
+    """
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        h = cfg.hidden_size
+        self.encoder = PatchEncoder(cfg.image_size, cfg.patch_size, h, cfg.stem_channels)
+        self.proprio_proj = nn.Linear(cfg.proprio_dim, h) if cfg.proprio_dim > 0 else None
+        self.tok_emb = nn.Embedding(cfg.vocab_size, h)
+        self.decoder = Decoder(h, cfg.num_layers, cfg.num_heads, cfg.mlp_width,
+                               cfg.max_seq_len, cfg.rope_theta, cfg.norm_eps)
+        self.lm_head = nn.Linear(h, cfg.vocab_size, bias=False)
+        self.head: nn.Module | None = None
+        if cfg.head == "bottleneck":
+            self.head = bottleneck_head(h, cfg.chunk_size, cfg.head_blocks, cfg.head_dropout)
+        elif cfg.head == "isotropic":
+            self.head = isotropic_head(h, cfg.chunk_size, cfg.head_blocks, cfg.head_dropout)
+        self._init_backbone()
+
+    def _init_backbone(self) -> None:
+        """LLaMA/GPT-style init: N(0, 0.02), residual output projections scaled by 1/sqrt(2L)."""
+        for mod in (self.tok_emb, self.lm_head, self.decoder):
+            for p_name, p in mod.named_parameters():
+                if p.dim() == 2:
+                    std = 0.02
+                    if p_name.endswith(("wo.weight", "w2.weight")):
+                        std /= math.sqrt(2 * self.cfg.num_layers)
+                    nn.init.normal_(p, std=std)
+
+    # -- the shared forward --------------------------------------------------------------------
+
+    def embed(self, images: torch.Tensor, proprio: torch.Tensor | None,
+              prompt_ids: torch.Tensor) -> torch.Tensor:
+        """Input embeddings ``[B, prefix_len + L, H]``."""
+        parts = [self.encoder(images)]
+        if self.proprio_proj is not None:
+            if proprio is None or proprio.shape[-1] != self.cfg.proprio_dim:
+                got = None if proprio is None else tuple(proprio.shape)
+                raise ValueError(f"expected proprio [B, {self.cfg.proprio_dim}], got {got}")
+            parts.append(self.proprio_proj(proprio.to(parts[0].dtype))[:, None])
+        parts.append(self.tok_emb(prompt_ids))
+        return torch.cat(parts, dim=1)
+
+    def _act_positions(self, prompt_ids: torch.Tensor,
+                       act_index: torch.Tensor | None) -> torch.Tensor:
+        if act_index is None:
+            act_index = torch.full((prompt_ids.shape[0],), prompt_ids.shape[1] - 1)
+        return act_index.long() + self.cfg.prefix_len
+
+    def act_hidden(self, images: torch.Tensor, proprio: torch.Tensor | None,
+                   prompt_ids: torch.Tensor,
+                   act_index: torch.Tensor | None = None) -> torch.Tensor:
+        """Last-layer hidden state at the ``<ACT>`` position, ``[B, H]`` (see module doc)."""
+        hs = self.decoder(self.embed(images, proprio, prompt_ids))
+        pos = self._act_positions(prompt_ids, act_index)
+        return hs[torch.arange(hs.shape[0]), pos]
+
+    # -- VOTE heads ----------------------------------------------------------------------------
+
+    def predict_chunk(self, images: torch.Tensor, proprio: torch.Tensor | None,
+                      prompt_ids: torch.Tensor,
+                      act_index: torch.Tensor | None = None) -> torch.Tensor:
+        """One forward pass -> normalized chunk ``[B, N, 7]`` (VOTE heads only)."""
+        if self.head is None:
+            raise TypeError("predict_chunk needs a VOTE head; use generate_actions for 'ar'")
+        return self.head(self.act_hidden(images, proprio, prompt_ids, act_index))
+
+    # -- autoregressive baseline ---------------------------------------------------------------
+
+    def _bin_argmax(self, logits: torch.Tensor) -> torch.Tensor:
+        """``[B, V]`` full-vocabulary logits -> bin index ``[B]`` (argmax over the bin ids)."""
+        return logits[:, self.cfg.action_token_start:].argmax(dim=-1)
+
+    def generate_bins(self, images: torch.Tensor, proprio: torch.Tensor | None,
+                      prompt_ids: torch.Tensor) -> tuple[torch.Tensor, KVCache]:
+        """Greedy decode of 7 action-bin tokens: prefill + 6 cached steps = 7 forward passes.
+
+        ``prompt_ids [B, L]`` must end with ``<ACT>`` in every row (no padding; see
+        :meth:`generate_actions` for mixed lengths). Returns bins ``[B, 7]`` and the cache
+        (its ``length`` is ``prefix_len + L + 6``: the 7th token is never fed back).
+        """
+        x = self.embed(images, proprio, prompt_ids)
+        cache = self.decoder.new_cache(x.shape[0], x.shape[1] + AR_STEPS - 1)
+        h = self.decoder(x, cache)
+        bins: list[torch.Tensor] = []
+        for step in range(AR_STEPS):
+            logits = self.lm_head(h[:, -1])  # the full output layer, [B, V]
+            b = self._bin_argmax(logits)
+            bins.append(b)
+            if step < AR_STEPS - 1:
+                tok = (b + self.cfg.action_token_start)[:, None]
+                h = self.decoder(self.tok_emb(tok), cache)
+        return torch.stack(bins, dim=1), cache
+
+    def generate_actions(self, images: torch.Tensor, proprio: torch.Tensor | None,
+                         prompt_ids: torch.Tensor,
+                         act_index: torch.Tensor | None = None) -> torch.Tensor:
+        """Greedy AR decode -> normalized action ``[B, 1, 7]`` at the bin centres.
+
+        Rows with different prompt lengths are decoded in groups of equal length.
+        """
+        if not self.cfg.is_ar:
+            raise TypeError("generate_actions is for the autoregressive head")
+        b = prompt_ids.shape[0]
+        if act_index is None:
+            act_index = torch.full((b,), prompt_ids.shape[1] - 1)
+        out = torch.empty(b, ACTION_DIM, dtype=torch.long)
+        for n in torch.unique(act_index).tolist():
+            rows = (act_index == n).nonzero().flatten()
+            pro = None if proprio is None else proprio[rows]
+            out[rows], _ = self.generate_bins(images[rows], pro, prompt_ids[rows, : n + 1])
+        return bins_to_actions(out)[:, None]
+
+    # -- training ------------------------------------------------------------------------------
+
+    def losses(self, images: torch.Tensor, proprio: torch.Tensor | None,
+               prompt_ids: torch.Tensor, act_index: torch.Tensor, actions: torch.Tensor,
+               action_mask: torch.Tensor | None = None, *, lambda_token: float = 0.01,
+               lambda_action: float = 0.99) -> LossTerms:
+        """Training losses of one batch (vote-method.md section 3).
+
+        ``actions [B, N', 7]`` normalized targets (N' >= chunk_size; the first chunk_size are
+        used), ``action_mask [B, N']`` True where the target is a real step (False = padded past
+        the episode end, excluded from L1). L_token: cross-entropy of the LM output layer on the
+        instruction words and ``<ACT>`` (each predicted from the position before it).
+        """
+        cfg = self.cfg
+        b, length = prompt_ids.shape
+        p0 = cfg.prefix_len
+        act_index = act_index.long()
+        # next-token targets over the prompt: position j predicts prompt_ids[j + 1]
+        tgt_text = torch.full((b, length), IGNORE, dtype=torch.long)
+        nxt = prompt_ids[:, 1:]
+        tgt_text[:, :-1] = torch.where(nxt == PAD_ID, IGNORE, nxt)
+        if cfg.is_ar:
+            bins = actions_to_bins(actions[:, 0]) + cfg.action_token_start  # [B, 7]
+            ids = torch.full((b, length + AR_STEPS - 1), PAD_ID, dtype=torch.long)
+            ids[:, :length] = prompt_ids
+            cols = act_index[:, None] + torch.arange(1, AR_STEPS)[None]  # a_1..a_6 fed back
+            ids.scatter_(1, cols, bins[:, :-1])
+            hs = self.decoder(self.embed(images, proprio, ids))[:, p0:]
+            logits = self.lm_head(hs)  # [B, L + 6, V]
+            tgt_tok = torch.full(ids.shape, IGNORE, dtype=torch.long)
+            tgt_tok[:, :length] = tgt_text
+            tgt_tok[torch.arange(b), act_index] = IGNORE  # <ACT> predicts a_1, not text
+            tgt_act = torch.full(ids.shape, IGNORE, dtype=torch.long)
+            tgt_act.scatter_(1, act_index[:, None] + torch.arange(AR_STEPS)[None], bins)
+            flat = logits.reshape(-1, cfg.vocab_size)
+            token = F.cross_entropy(flat, tgt_tok.flatten(), ignore_index=IGNORE)
+            action = F.cross_entropy(flat, tgt_act.flatten(), ignore_index=IGNORE)
+        else:
+            assert self.head is not None
+            hs = self.decoder(self.embed(images, proprio, prompt_ids))[:, p0:]
+            logits = self.lm_head(hs[:, :-1])
+            token = F.cross_entropy(logits.reshape(-1, cfg.vocab_size),
+                                    tgt_text[:, :-1].flatten(), ignore_index=IGNORE)
+            pred = self.head(hs[torch.arange(b), act_index])  # [B, N, 7]
+            target = actions[:, : cfg.chunk_size].to(pred.dtype)
+            err = (pred - target).abs()
+            if action_mask is None:
+                action = err.mean()
+            else:
+                m = action_mask[:, : cfg.chunk_size, None].to(err.dtype).expand_as(err)
+                action = (err * m).sum() / m.sum().clamp_min(1.0)
+        if not torch.isfinite(token):  # a batch without text targets (prompt "<bos> <ACT>")
+            token = torch.zeros((), dtype=logits.dtype)
+        total = lambda_token * token + lambda_action * action
+        return LossTerms(total=total, token=token, action=action)
+
+
+def build_model(cfg: ModelConfig, *, seed: int | None = 0) -> VoteModel:
+    """A freshly initialized model; with ``seed`` the weights are reproducible."""
+    if seed is None:
+        return VoteModel(cfg)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return VoteModel(cfg)
+
+
+def parameter_counts(model: VoteModel) -> dict[str, int]:
+    """Parameters per part: encoder (+ proprio), embedding, decoder, lm_head, head, total."""
+    def n(m: nn.Module | None) -> int:
+        return 0 if m is None else sum(p.numel() for p in m.parameters())
+
+    counts = {
+        "encoder": n(model.encoder) + n(model.proprio_proj),
+        "embedding": n(model.tok_emb),
+        "decoder": n(model.decoder),
+        "lm_head": n(model.lm_head),
+        "head": n(model.head),
+    }
+    counts["total"] = sum(counts.values())
+    return counts
+
+
+__all__ = ["ACT_ID", "AR_STEPS", "HEAD_TYPES", "HeadType", "LossTerms", "ModelConfig",
+           "VoteModel", "build_model", "parameter_counts"]

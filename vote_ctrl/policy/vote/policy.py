@@ -1,0 +1,125 @@
+"""``VotePolicy``: a trained checkpoint behind the ``Policy`` protocol (DESIGN.md section 4).
+
+``predict(obs)`` takes the observation's camera image (uint8 ``[S, S, 3]`` exactly at
+``image_size``: the simulator renders at that size; nothing is resized here, a wrong size is an
+error), its instruction and (if the model uses it) its proprio vector, and returns the chunk
+``[chunk_size, 7]`` float64, unnormalized, Bridge convention ``[dx, dy, dz, droll, dpitch,
+dyaw, gripper]``: dims 0..5 clipped to [-1, 1] in normalized space, then unnormalized with the
+checkpoint's bounds_q99 statistics; the gripper clipped to [0, 1] (1 = open).
+
+VOTE checkpoints: one forward pass per call, ``chunk_size`` = N (8 or 16). Autoregressive
+checkpoints: ``chunk_size`` = 1, each call decodes 7 tokens with 7 forward passes.
+
+Threads: ``torch.set_num_threads`` is process-wide. The default ``num_threads=1`` keeps torch's
+intra-op pool at one thread, so inference (on the planner thread) occupies at most one core
+and never leaves OpenMP workers spin-waiting on the others: on a 2-core machine the control
+loop and the physics keep the second core. Pass ``num_threads=None`` to leave torch's setting
+alone (e.g. in a process that does nothing else).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vote_ctrl.errors import VoteCtrlError
+from vote_ctrl.policy.base import Observation
+from vote_ctrl.policy.vote.checkpoint import load_checkpoint
+from vote_ctrl.policy.vote.data import NormStats, normalize_proprio, unnormalize_actions
+from vote_ctrl.policy.vote.model import VoteModel
+from vote_ctrl.policy.vote.tokenizer import Tokenizer
+
+
+class PolicyInputError(VoteCtrlError):
+    """An observation does not fit the policy (missing image, wrong size or dtype, proprio)."""
+
+
+class VotePolicy:
+    """A VOTE (or autoregressive-baseline) checkpoint as a :class:`Policy`.
+
+    Attributes:
+        chunk_size: N actions per call.  image_size: ``(S, S)`` the image must have, px.
+        proprio_dim: length of ``obs.proprio`` required (0 = ignored).
+        head: ``bottleneck`` | ``isotropic`` | ``ar``.  stats: normalization statistics.
+        path: the checkpoint directory (None when built from a model in memory).
+    """
+
+    def __init__(self, ckpt_dir: str | os.PathLike[str], *, num_threads: int | None = 1
+                 ) -> None:
+        if num_threads is not None:
+            torch.set_num_threads(num_threads)
+        ckpt = load_checkpoint(ckpt_dir)
+        self._setup(ckpt.model, ckpt.tokenizer, ckpt.stats)
+        self.path: Path | None = ckpt.path
+        self.training = ckpt.training
+
+    @classmethod
+    def from_model(cls, model: VoteModel, tokenizer: Tokenizer, stats: NormStats, *,
+                   num_threads: int | None = None) -> VotePolicy:
+        """Wrap a model in memory (benchmarks, tests); the model is put in eval mode."""
+        if num_threads is not None:
+            torch.set_num_threads(num_threads)
+        self = cls.__new__(cls)
+        self._setup(model, tokenizer, stats)
+        self.path = None
+        self.training = {}
+        return self
+
+    def _setup(self, model: VoteModel, tokenizer: Tokenizer, stats: NormStats) -> None:
+        self.model = model.eval()
+        self.tokenizer = tokenizer
+        self.stats = stats
+        cfg = model.cfg
+        self.chunk_size = cfg.chunk_size
+        self.image_size = (cfg.image_size, cfg.image_size)
+        self.proprio_dim = cfg.proprio_dim
+        self.head = cfg.head
+        self._prompt_text: str | None = None
+        self._prompt_ids = torch.zeros(1, 0, dtype=torch.long)
+
+    def _prompt(self, text: str) -> torch.Tensor:
+        if text != self._prompt_text:  # the instruction rarely changes: tokenize once
+            self._prompt_ids = torch.tensor([self.tokenizer.encode_prompt(text)])
+            self._prompt_text = text
+        return self._prompt_ids
+
+    def _inputs(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor | None]:
+        img = obs.image
+        s = self.image_size[0]
+        if img is None:
+            raise PolicyInputError("observation has no camera image (the VOTE policy needs an "
+                                   f"RGB image of {s}x{s})")
+        if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.shape != (s, s, 3):
+            got = (f"{img.dtype} {img.shape}" if isinstance(img, np.ndarray)
+                   else type(img).__name__)
+            raise PolicyInputError(f"camera image must be uint8 [{s}, {s}, 3] (render at the "
+                                   f"policy's image_size {s}x{s}), got {got}")
+        image = torch.from_numpy(np.ascontiguousarray(img))[None]
+        if self.proprio_dim == 0:
+            return image, None
+        p = np.asarray(obs.proprio, dtype=np.float64)
+        if p.shape != (self.proprio_dim,) or not np.isfinite(p).all():
+            raise PolicyInputError(f"proprio must be {self.proprio_dim} finite values (joint "
+                                   f"angles, rad, and gripper opening), got shape {p.shape}")
+        return image, torch.from_numpy(normalize_proprio(p, self.stats)).float()[None]
+
+    def predict_normalized(self, obs: Observation) -> torch.Tensor:
+        """The model's raw output for ``obs``: ``[chunk_size, 7]`` float32, normalized."""
+        image, proprio = self._inputs(obs)
+        ids = self._prompt(obs.instruction)
+        with torch.inference_mode():
+            if self.model.cfg.is_ar:
+                return self.model.generate_actions(image, proprio, ids)[0]
+            return self.model.predict_chunk(image, proprio, ids)[0]
+
+    def predict(self, obs: Observation) -> np.ndarray:
+        """Chunk ``[chunk_size, 7]`` float64, unnormalized; ``actions[i]`` is for step
+        ``obs.step + i``."""
+        out = self.predict_normalized(obs).numpy().astype(np.float64)
+        out[:, :6] = np.clip(out[:, :6], -1.0, 1.0)
+        actions = unnormalize_actions(out, self.stats)
+        actions[:, 6] = np.clip(actions[:, 6], 0.0, 1.0)
+        return actions
