@@ -92,6 +92,57 @@ def _cmd_bench_clock(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_policy(args: argparse.Namespace) -> int:
+    from vote_ctrl.bench.policy import format_table, run_policy_bench
+
+    res = run_policy_bench(
+        configs=[c.strip() for c in args.configs.split(",") if c.strip()],
+        timed_calls=args.calls, warmup=args.warmup, num_threads=args.threads,
+        memory=not args.no_memory, train_steps=args.train_steps,
+        progress=lambda msg: print(msg, file=sys.stderr),
+    )
+    if args.json:
+        print(format_table(res), file=sys.stderr)
+        print(json.dumps(res))
+    else:
+        print(format_table(res))
+    return 0
+
+
+# -- train -------------------------------------------------------------------------------------
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    import shlex
+
+    from vote_ctrl.policy.vote.train import TextProgress, TrainConfig, resume_config, train
+
+    command = "vote-ctrl " + shlex.join(sys.argv[1:])
+    if args.resume:
+        cfg = resume_config(args.out)
+        if args.steps is not None:
+            import dataclasses
+
+            cfg = dataclasses.replace(cfg, steps=args.steps)
+        result = train(cfg, progress=TextProgress(), resume=True, command=command)
+    else:
+        if args.data is None:
+            raise VoteCtrlError("train: --data DIR is required (or --resume)")
+        fields = {
+            "dataset": args.data, "out_dir": args.out, "head": args.head,
+            "chunk_size": args.chunk, "seed": args.seed,
+        }
+        for name in ("steps", "batch_size", "lr", "hidden_size", "num_layers", "num_heads",
+                     "head_blocks", "val_every", "save_every", "num_threads"):
+            value = getattr(args, name)
+            if value is not None:
+                fields[name] = value
+        result = train(TrainConfig(**fields), progress=TextProgress(), command=command)
+    best = f", best val L1 {result.best_val_l1:.4f}" if result.best_val_l1 is not None else ""
+    print(f"trained {result.step} steps{best}; checkpoint: {result.best} (resume: {result.last})")
+    return 0
+
+
 # -- parser ------------------------------------------------------------------------------------
 
 
@@ -133,7 +184,41 @@ def build_parser() -> argparse.ArgumentParser:
     clock.add_argument("--json", action="store_true", help="one JSON object last on stdout")
     _add_config_args(clock)
     clock.set_defaults(handler=_cmd_bench_clock)
+    pol = bench_sub.add_parser(
+        "policy", help="VOTE <ACT> chunk decoding vs the autoregressive baseline, same backbone"
+    )
+    pol.add_argument("--configs", default="default,openvla_shaped",
+                     help="comma-separated: default, openvla_shaped")
+    pol.add_argument("--calls", type=int, default=100, help="timed calls per variant (100)")
+    pol.add_argument("--warmup", type=int, default=5, help="warm-up calls (5)")
+    pol.add_argument("--threads", type=int, default=1, help="torch threads (1)")
+    pol.add_argument("--train-steps", type=int, default=10,
+                     help="training steps timed per head (0 = skip)")
+    pol.add_argument("--no-memory", action="store_true", help="skip the peak-memory subprocesses")
+    pol.add_argument("--json", action="store_true", help="one JSON object last on stdout")
+    pol.set_defaults(handler=_cmd_bench_policy)
     bench.set_defaults(handler=lambda a: _usage(bench))
+
+    tr = sub.add_parser("train", help="train a VOTE policy on recorded demonstrations")
+    tr.add_argument("--data", metavar="DIR", help="dataset written by `vote-ctrl collect`")
+    tr.add_argument("--out", metavar="DIR", required=True,
+                    help="training directory (checkpoints in DIR/best and DIR/last)")
+    tr.add_argument("--head", choices=("bottleneck", "isotropic", "ar"), default="bottleneck")
+    tr.add_argument("--chunk", type=int, default=8, help="actions per chunk (8)")
+    tr.add_argument("--steps", type=int, help="optimizer steps (3000)")
+    tr.add_argument("--batch-size", type=int, dest="batch_size", help="batch size (32)")
+    tr.add_argument("--lr", type=float, help="AdamW learning rate (3e-4)")
+    tr.add_argument("--hidden-size", type=int, dest="hidden_size", help="decoder width H (256)")
+    tr.add_argument("--layers", type=int, dest="num_layers", help="decoder layers (4)")
+    tr.add_argument("--heads", type=int, dest="num_heads", help="attention heads (4)")
+    tr.add_argument("--head-blocks", type=int, dest="head_blocks",
+                    help="residual blocks of the action head (4)")
+    tr.add_argument("--val-every", type=int, dest="val_every", help="steps between validations")
+    tr.add_argument("--save-every", type=int, dest="save_every", help="steps between saves")
+    tr.add_argument("--threads", type=int, dest="num_threads", help="torch threads (all)")
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--resume", action="store_true", help="continue DIR/last where it stopped")
+    tr.set_defaults(handler=_cmd_train)
 
     parser.set_defaults(handler=lambda a: _usage(parser))
     return parser
