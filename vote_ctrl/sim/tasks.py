@@ -1,0 +1,762 @@
+"""Simulated tasks as data: parse ``sim/tasks/<name>.toml``, draw episodes, check success.
+
+Only the ``[task]`` table (and its sub-tables) of a task file is read here; every other
+top-level table is a configuration override that :mod:`vote_ctrl.config` merges.
+
+Units: metres, radians, kilograms, seconds. Frame: the robot base frame (x forward, z up); the
+table top is the plane ``z = 0`` (the arm's base stands on it). Quaternions are MuJoCo's
+``(w, x, y, z)``.
+
+Three parts:
+
+- :func:`load_task` parses and strictly validates a task file into frozen dataclasses
+  (:class:`TaskSpec`); an unknown key, a wrong type or a bad range raises :class:`TaskError`
+  naming the file and the dotted key.
+- :func:`sample_episode` draws one episode for a seed (initial object poses, target colour,
+  instruction), deterministically and without overlaps.
+- :class:`SuccessChecker` evaluates the task's success criterion on the current object state
+  once per action tick and latches success once it has held for ``hold_s``.
+"""
+
+from __future__ import annotations
+
+import math
+import string
+import tomllib
+import zlib
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal, Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from vote_ctrl.errors import VoteCtrlError
+from vote_ctrl.resources import task_file
+
+FloatArray = npt.NDArray[np.float64]
+TaskKind = Literal["pick", "put_in_bowl"]
+TASK_KINDS: tuple[TaskKind, ...] = ("pick", "put_in_bowl")
+BOWL_NAME = "bowl"
+COLOR_FIELD = "color"
+# Sampling stream id mixed into the seed, so a run seed drives the layout stream independently
+# of the other streams (latency, lateness, policy noise) it also seeds.
+_LAYOUT_STREAM = zlib.crc32(b"vote_ctrl.sim.tasks.layout")
+
+
+class TaskError(VoteCtrlError):
+    """A task file is invalid or cannot be sampled.
+
+    The message names the file, the dotted key and the problem, e.g.
+    ``sim/tasks/pick_cube.toml: task.cubes.mass_kg: expected a number > 0, got -1.0``.
+    """
+
+    def __init__(self, source: str, key: str, problem: str) -> None:
+        self.source = source
+        self.key = key
+        self.problem = problem
+        where = f"{source}: {key}" if key else source
+        super().__init__(f"{where}: {problem}")
+
+
+# ----------------------------------------------------------------------------------------------
+# The typed description
+
+
+@dataclass(frozen=True)
+class CubeSpec:
+    """One cube: its colour word (also its name stem: body ``<color>_cube``) and rgba."""
+
+    color: str
+    rgba: tuple[float, float, float, float]
+
+    @property
+    def name(self) -> str:
+        """Body name of the cube in the scene (``red_cube``)."""
+        return f"{self.color}_cube"
+
+
+@dataclass(frozen=True)
+class CubeSetSpec:
+    """The cubes on the table: one of each colour, all the same size and material.
+
+    ``half_size_m``: half the edge length (m). ``friction``: MuJoCo geom friction (sliding,
+    torsional, rolling).
+    """
+
+    cubes: tuple[CubeSpec, ...]
+    half_size_m: float
+    mass_kg: float
+    friction: tuple[float, float, float]
+
+    @property
+    def footprint_radius_m(self) -> float:
+        """Radius of the circle circumscribing a cube's footprint (m)."""
+        return self.half_size_m * math.sqrt(2.0)
+
+    def index(self, color: str) -> int:
+        """Index of the cube of ``color``; ValueError naming the known colours."""
+        for i, cube in enumerate(self.cubes):
+            if cube.color == color:
+                return i
+        known = ", ".join(c.color for c in self.cubes)
+        raise ValueError(f"no {color!r} cube; colours: {known}")
+
+
+@dataclass(frozen=True)
+class BowlSpec:
+    """A bowl standing on the table: a floor disc and a ring of ``segments`` wall boxes.
+
+    ``inner_radius_m``: radius of the free space inside the wall; ``height_m``: rim height
+    above the bowl's base (the table); ``floor_m``: floor thickness (m).
+    """
+
+    inner_radius_m: float
+    wall_m: float
+    height_m: float
+    floor_m: float
+    segments: int
+    rgba: tuple[float, float, float, float]
+    friction: tuple[float, float, float]
+
+    @property
+    def outer_radius_m(self) -> float:
+        """Footprint radius (m)."""
+        return self.inner_radius_m + self.wall_m
+
+
+@dataclass(frozen=True)
+class PlacementSpec:
+    """Where initial object centres are drawn (uniformly, base frame).
+
+    ``x_m``, ``y_m``, ``yaw_rad``: closed ranges (lo, hi). ``min_gap_m``: clearance between the
+    circles circumscribing two footprints. ``max_attempts``: draws per episode before giving up.
+    """
+
+    x_m: tuple[float, float]
+    y_m: tuple[float, float]
+    yaw_rad: tuple[float, float]
+    min_gap_m: float
+    max_attempts: int
+
+
+@dataclass(frozen=True)
+class SuccessSpec:
+    """Success criterion parameters.
+
+    pick: the target cube's centre is at least ``lift_m`` above its start. put_in_bowl: the
+    target cube's centre lies within the bowl's inner radius of its axis, below its rim, moves
+    slower than ``rest_speed_m_s`` and touches no part of the robot (released). Either must
+    hold for ``hold_s`` without a break. Unused parameters are NaN.
+    """
+
+    hold_s: float
+    lift_m: float = math.nan
+    rest_speed_m_s: float = math.nan
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """A validated task (the ``[task]`` table of a task file).
+
+    ``instructions`` are templates with one ``{color}`` field; ``step_limit`` is the episode
+    length in action steps. ``bowl`` is set exactly when ``kind == "put_in_bowl"``.
+    """
+
+    name: str
+    source: Path
+    kind: TaskKind
+    instructions: tuple[str, ...]
+    step_limit: int
+    cubes: CubeSetSpec
+    bowl: BowlSpec | None
+    placement: PlacementSpec
+    success: SuccessSpec
+
+    @property
+    def object_names(self) -> tuple[str, ...]:
+        """Names of the task's bodies in scene order: the cubes, then the bowl if any."""
+        names = tuple(c.name for c in self.cubes.cubes)
+        return (*names, BOWL_NAME) if self.bowl is not None else names
+
+    def error(self, key: str, problem: str) -> TaskError:
+        """A TaskError naming this task's file and ``key``."""
+        return TaskError(str(self.source), key, problem)
+
+
+# ----------------------------------------------------------------------------------------------
+# Strict TOML reading
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _describe(value: Any) -> str:
+    text = repr(value)
+    if len(text) > 60:
+        text = text[:57] + "..."
+    return f"{type(value).__name__} {text}"
+
+
+class _Table:
+    """A TOML table read strictly: typed getters; ``finish()`` rejects unknown keys."""
+
+    def __init__(self, data: Mapping[str, Any], source: str, prefix: str) -> None:
+        self._data = data
+        self._source = source
+        self._prefix = prefix
+        self._used: set[str] = set()
+
+    def key(self, name: str) -> str:
+        return f"{self._prefix}.{name}"
+
+    def error(self, name: str, problem: str) -> TaskError:
+        return TaskError(self._source, self.key(name), problem)
+
+    def has(self, name: str) -> bool:
+        return name in self._data
+
+    def _get(self, name: str) -> Any:
+        self._used.add(name)
+        if name not in self._data:
+            raise self.error(name, "missing required key")
+        return self._data[name]
+
+    def table(self, name: str) -> _Table:
+        value = self._get(name)
+        if not isinstance(value, dict):
+            raise self.error(name, f"expected a table, got {_describe(value)}")
+        return _Table(value, self._source, self.key(name))
+
+    def string(self, name: str) -> str:
+        value = self._get(name)
+        if not isinstance(value, str) or not value.strip():
+            raise self.error(name, f"expected a non-empty string, got {_describe(value)}")
+        return value
+
+    def strings(self, name: str) -> tuple[str, ...]:
+        value = self._get(name)
+        if (
+            not isinstance(value, list)
+            or not value
+            or not all(isinstance(v, str) and v.strip() for v in value)
+        ):
+            raise self.error(
+                name, f"expected a non-empty list of non-empty strings, got {_describe(value)}"
+            )
+        return tuple(value)
+
+    def number(
+        self,
+        name: str,
+        *,
+        lo: float | None = None,
+        hi: float | None = None,
+        positive: bool = False,
+    ) -> float:
+        value = self._get(name)
+        if not _is_number(value) or not math.isfinite(value):
+            raise self.error(name, f"expected a finite number, got {_describe(value)}")
+        number = float(value)
+        if positive and number <= 0.0:
+            raise self.error(name, f"expected a number > 0, got {number}")
+        if (lo is not None and number < lo) or (hi is not None and number > hi):
+            raise self.error(name, f"expected a number in [{lo}, {hi}], got {number}")
+        return number
+
+    def integer(self, name: str, *, lo: int, hi: int) -> int:
+        value = self._get(name)
+        if not isinstance(value, int) or isinstance(value, bool):
+            raise self.error(name, f"expected an integer, got {_describe(value)}")
+        if not lo <= value <= hi:
+            raise self.error(name, f"expected an integer in [{lo}, {hi}], got {value}")
+        return value
+
+    def numbers(
+        self, name: str, count: int, *, lo: float | None = None, hi: float | None = None
+    ) -> tuple[float, ...]:
+        value = self._get(name)
+        if not isinstance(value, list) or not all(
+            _is_number(v) and math.isfinite(v) for v in value
+        ):
+            raise self.error(
+                name, f"expected a list of {count} finite numbers, got {_describe(value)}"
+            )
+        if len(value) != count:
+            raise self.error(name, f"expected {count} numbers, got {len(value)}")
+        out = tuple(float(v) for v in value)
+        if any((lo is not None and v < lo) or (hi is not None and v > hi) for v in out):
+            raise self.error(name, f"expected every value in [{lo}, {hi}], got {list(out)}")
+        return out
+
+    def interval(self, name: str) -> tuple[float, float]:
+        lo, hi = self.numbers(name, 2)
+        if lo > hi:
+            raise self.error(name, f"expected [lo, hi] with lo <= hi, got [{lo}, {hi}]")
+        return lo, hi
+
+    def items(self) -> list[tuple[str, Any]]:
+        """All entries, marking them used (free-form tables such as the colour palette)."""
+        self._used.update(self._data)
+        return list(self._data.items())
+
+    def finish(self) -> None:
+        unknown = sorted(set(self._data) - self._used)
+        if unknown:
+            known = ", ".join(sorted(self._used))
+            raise self.error(unknown[0], f"unknown key (known keys: {known})")
+
+
+# ----------------------------------------------------------------------------------------------
+# Parsing
+
+
+def _parse_instructions(table: _Table) -> tuple[str, ...]:
+    templates = table.strings("instructions")
+    for template in templates:
+        try:
+            fields = [f for _, f, _, _ in string.Formatter().parse(template) if f is not None]
+        except ValueError as exc:
+            raise table.error("instructions", f"bad template {template!r}: {exc}") from None
+        if fields != [COLOR_FIELD]:
+            raise table.error(
+                "instructions",
+                f"template {template!r} must contain the field {{{COLOR_FIELD}}} exactly once "
+                f"and no other field, found {fields}",
+            )
+    return templates
+
+
+def _rgba(table: _Table, name: str) -> tuple[float, float, float, float]:
+    r, g, b, a = table.numbers(name, 4, lo=0.0, hi=1.0)
+    return (r, g, b, a)
+
+
+def _friction(table: _Table) -> tuple[float, float, float]:
+    slide, torsion, roll = table.numbers("friction", 3, lo=0.0)
+    if slide <= 0.0:
+        raise table.error("friction", f"sliding friction must be > 0, got {slide}")
+    return (slide, torsion, roll)
+
+
+def _parse_cubes(table: _Table) -> CubeSetSpec:
+    half = table.number("half_size_m", positive=True)
+    mass = table.number("mass_kg", positive=True)
+    friction = _friction(table)
+    colors = table.table("colors")
+    cubes: list[CubeSpec] = []
+    for word, _ in colors.items():
+        if not word.isidentifier() or not word.islower():
+            raise colors.error(
+                word, "a colour word must be a lower-case identifier (it names the cube body)"
+            )
+        cubes.append(CubeSpec(color=word, rgba=_rgba(colors, word)))
+    if not cubes:
+        raise table.error("colors", "expected at least one colour")
+    table.finish()
+    return CubeSetSpec(cubes=tuple(cubes), half_size_m=half, mass_kg=mass, friction=friction)
+
+
+def _parse_bowl(table: _Table, cubes: CubeSetSpec) -> BowlSpec:
+    spec = BowlSpec(
+        inner_radius_m=table.number("inner_radius_m", positive=True),
+        wall_m=table.number("wall_m", positive=True),
+        height_m=table.number("height_m", positive=True),
+        floor_m=table.number("floor_m", positive=True),
+        segments=table.integer("segments", lo=6, hi=64),
+        rgba=_rgba(table, "rgba"),
+        friction=_friction(table),
+    )
+    if spec.floor_m >= spec.height_m:
+        raise table.error(
+            "floor_m", f"floor {spec.floor_m} m must be thinner than the rim height {spec.height_m}"
+        )
+    if spec.inner_radius_m <= cubes.footprint_radius_m:
+        raise table.error(
+            "inner_radius_m",
+            f"inner radius {spec.inner_radius_m} m leaves no room for a cube (footprint radius "
+            f"{cubes.footprint_radius_m:.4f} m)",
+        )
+    if spec.floor_m + cubes.half_size_m >= spec.height_m:
+        raise table.error(
+            "height_m",
+            f"rim height {spec.height_m} m: a cube resting on the floor has its centre at "
+            f"{spec.floor_m + cubes.half_size_m:.4f} m, not below the rim",
+        )
+    table.finish()
+    return spec
+
+
+def _parse_placement(table: _Table) -> PlacementSpec:
+    spec = PlacementSpec(
+        x_m=table.interval("x_m"),
+        y_m=table.interval("y_m"),
+        yaw_rad=table.interval("yaw_rad"),
+        min_gap_m=table.number("min_gap_m", lo=0.0),
+        max_attempts=table.integer("max_attempts", lo=1, hi=1_000_000),
+    )
+    if abs(spec.yaw_rad[0]) > math.pi or abs(spec.yaw_rad[1]) > math.pi:
+        raise table.error("yaw_rad", f"expected values in [-pi, pi], got {list(spec.yaw_rad)}")
+    table.finish()
+    return spec
+
+
+def _parse_success(table: _Table, kind: TaskKind) -> SuccessSpec:
+    hold = table.number("hold_s", lo=0.0)
+    if kind == "pick":
+        spec = SuccessSpec(hold_s=hold, lift_m=table.number("lift_m", positive=True))
+    else:
+        rest = table.number("rest_speed_m_s", positive=True)
+        spec = SuccessSpec(hold_s=hold, rest_speed_m_s=rest)
+    table.finish()
+    return spec
+
+
+def parse_task(data: Mapping[str, Any], source: str | Path) -> TaskSpec:
+    """Validate the ``[task]`` table of an already parsed task file.
+
+    Args:
+        data: the whole parsed TOML document (other top-level tables are ignored here).
+        source: the file it came from, for error messages and :attr:`TaskSpec.source`.
+
+    Raises:
+        TaskError: naming the file, the dotted key and the problem.
+    """
+    src = str(source)
+    if "task" not in data:
+        raise TaskError(src, "task", "missing required table [task]")
+    if not isinstance(data["task"], dict):
+        raise TaskError(src, "task", f"expected a table, got {_describe(data['task'])}")
+    root = _Table(data["task"], src, "task")
+    name = root.string("name")
+    kind_text = root.string("kind")
+    if kind_text not in TASK_KINDS:
+        raise root.error("kind", f"expected one of {', '.join(TASK_KINDS)}, got {kind_text!r}")
+    kind: TaskKind = "pick" if kind_text == "pick" else "put_in_bowl"
+    instructions = _parse_instructions(root)
+    step_limit = root.integer("step_limit", lo=1, hi=1_000_000)
+    cubes = _parse_cubes(root.table("cubes"))
+    bowl: BowlSpec | None = None
+    if kind == "put_in_bowl":
+        bowl = _parse_bowl(root.table("bowl"), cubes)
+    elif root.has("bowl"):
+        raise root.error("bowl", f"a bowl belongs to put_in_bowl tasks, not to kind {kind!r}")
+    placement = _parse_placement(root.table("placement"))
+    success = _parse_success(root.table("success"), kind)
+    root.finish()
+    return TaskSpec(
+        name=name,
+        source=Path(source),
+        kind=kind,
+        instructions=instructions,
+        step_limit=step_limit,
+        cubes=cubes,
+        bowl=bowl,
+        placement=placement,
+        success=success,
+    )
+
+
+def load_task(name_or_path: str | Path) -> TaskSpec:
+    """Load a task by name (``sim/tasks/<name>.toml``) or from a TOML file path.
+
+    A ``Path``, or a string naming an existing file, is read as given; any other string is a
+    task name looked up with :func:`vote_ctrl.resources.task_file`.
+
+    Raises:
+        TaskError: the file is unreadable, not TOML, or its ``[task]`` table is invalid.
+        ResourceError: no task of that name.
+    """
+    if isinstance(name_or_path, Path) or Path(name_or_path).is_file():
+        path = Path(name_or_path)
+    else:
+        path = task_file(name_or_path)
+    try:
+        with path.open("rb") as fh:
+            data = tomllib.load(fh)
+    except FileNotFoundError:
+        raise TaskError(str(path), "", "file not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise TaskError(str(path), "", f"invalid TOML: {exc}") from None
+    return parse_task(data, path)
+
+
+def check_reachable(task: TaskSpec, lo_m: npt.ArrayLike, hi_m: npt.ArrayLike) -> None:
+    """Check that every object footprint drawn by ``task`` lies inside a TCP box.
+
+    Args:
+        lo_m, hi_m: (3,) corners of the robot's TCP workspace box (base frame, m); only x and
+            y are used (the table is below the box floor by design).
+
+    Raises:
+        TaskError: naming ``task.placement.x_m`` or ``task.placement.y_m``.
+    """
+    lo = np.asarray(lo_m, dtype=np.float64)
+    hi = np.asarray(hi_m, dtype=np.float64)
+    margin = task.cubes.half_size_m
+    for axis, key, (a, b) in ((0, "x_m", task.placement.x_m), (1, "y_m", task.placement.y_m)):
+        if a - margin < lo[axis] or b + margin > hi[axis]:
+            raise task.error(
+                f"task.placement.{key}",
+                f"range [{a}, {b}] plus the cube half size {margin} m leaves the robot's TCP "
+                f"workspace [{lo[axis]}, {hi[axis]}] m",
+            )
+
+
+# ----------------------------------------------------------------------------------------------
+# Episodes
+
+
+@dataclass(frozen=True, eq=False)
+class ObjectPose:
+    """Initial pose of one task body: ``pos_m`` (3,) base frame, ``quat`` (4,) (w, x, y, z)."""
+
+    name: str
+    pos_m: FloatArray
+    quat: FloatArray
+    yaw_rad: float
+
+
+@dataclass(frozen=True, eq=False)
+class Episode:
+    """One draw of a task: where everything starts and what to do.
+
+    ``objects`` follow :attr:`TaskSpec.object_names` (cubes, then the bowl). The target is the
+    cube ``objects[target_index]``.
+    """
+
+    task: TaskSpec
+    seed: int
+    target_index: int
+    instruction: str
+    objects: tuple[ObjectPose, ...]
+
+    @property
+    def target(self) -> CubeSpec:
+        return self.task.cubes.cubes[self.target_index]
+
+    @property
+    def target_color(self) -> str:
+        return self.target.color
+
+    @property
+    def target_name(self) -> str:
+        return self.target.name
+
+    def pose(self, name: str) -> ObjectPose:
+        """Initial pose of the named body; ValueError naming the known bodies."""
+        for obj in self.objects:
+            if obj.name == name:
+                return obj
+        known = ", ".join(o.name for o in self.objects)
+        raise ValueError(f"no object {name!r} in this episode; objects: {known}")
+
+
+def yaw_quat(yaw_rad: float) -> FloatArray:
+    """Quaternion (w, x, y, z) of a rotation by ``yaw_rad`` about the base z axis."""
+    return np.array([math.cos(0.5 * yaw_rad), 0.0, 0.0, math.sin(0.5 * yaw_rad)])
+
+
+def _frozen(values: FloatArray) -> FloatArray:
+    values.setflags(write=False)
+    return values
+
+
+def sample_episode(task: TaskSpec, seed: int) -> Episode:
+    """Draw the episode of ``task`` for ``seed`` (the same seed gives the same episode).
+
+    Every object centre is drawn uniformly in the placement rectangle with a uniform yaw;
+    draws that bring two footprints (circumscribed circles) closer than ``min_gap_m`` are
+    rejected. Cubes rest on the table (centre at ``half_size_m``), the bowl stands on it.
+    The target colour and the instruction template are drawn uniformly.
+
+    Raises:
+        TaskError: naming ``task.placement`` when ``max_attempts`` draws found no layout.
+    """
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+    rng = np.random.default_rng([seed, _LAYOUT_STREAM])
+    p = task.placement
+    radii = [task.cubes.footprint_radius_m] * len(task.cubes.cubes)
+    if task.bowl is not None:
+        radii.append(task.bowl.outer_radius_m)
+    # Place the largest footprint first: rejection sampling then succeeds sooner.
+    order = sorted(range(len(radii)), key=lambda i: -radii[i])
+    xy = np.zeros((len(radii), 2))
+    placed: list[int] = []
+    attempts = 0
+    while len(placed) < len(radii):
+        if attempts >= p.max_attempts:
+            raise task.error(
+                "task.placement",
+                f"no non-overlapping layout of {len(radii)} objects found in {p.max_attempts} "
+                f"draws (seed {seed}): widen x_m/y_m or lower min_gap_m",
+            )
+        attempts += 1
+        i = order[len(placed)]
+        candidate = np.array([rng.uniform(*p.x_m), rng.uniform(*p.y_m)])
+        if all(
+            np.linalg.norm(candidate - xy[j]) >= radii[i] + radii[j] + p.min_gap_m for j in placed
+        ):
+            xy[i] = candidate
+            placed.append(i)
+    yaws = rng.uniform(p.yaw_rad[0], p.yaw_rad[1], size=len(radii))
+    target_index = int(rng.integers(len(task.cubes.cubes)))
+    template = task.instructions[int(rng.integers(len(task.instructions)))]
+
+    objects: list[ObjectPose] = []
+    for i, name in enumerate(task.object_names):
+        z = task.cubes.half_size_m if i < len(task.cubes.cubes) else 0.0
+        objects.append(
+            ObjectPose(
+                name=name,
+                pos_m=_frozen(np.array([xy[i, 0], xy[i, 1], z])),
+                quat=_frozen(yaw_quat(float(yaws[i]))),
+                yaw_rad=float(yaws[i]),
+            )
+        )
+    cube = task.cubes.cubes[target_index]
+    return Episode(
+        task=task,
+        seed=seed,
+        target_index=target_index,
+        instruction=template.format(**{COLOR_FIELD: cube.color}),
+        objects=tuple(objects),
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Success
+
+
+def lifted(cube_pos_m: npt.ArrayLike, start_pos_m: npt.ArrayLike, lift_m: float) -> bool:
+    """pick criterion: the cube centre is at least ``lift_m`` above its start (m)."""
+    return float(np.asarray(cube_pos_m)[2]) - float(np.asarray(start_pos_m)[2]) >= lift_m
+
+
+def in_bowl(
+    cube_pos_m: npt.ArrayLike,
+    cube_speed_m_s: float,
+    bowl_pos_m: npt.ArrayLike,
+    bowl: BowlSpec,
+    rest_speed_m_s: float,
+    touching_robot: bool = False,
+) -> bool:
+    """put_in_bowl criterion: the cube centre lies within the inner radius of the bowl axis,
+    between the bowl's base and its rim, moves slower than ``rest_speed_m_s`` and has been
+    released (``touching_robot`` False: held still inside the bowl does not count).
+
+    ``bowl_pos_m`` is the bowl's base centre (on the table), base frame (m).
+    """
+    c = np.asarray(cube_pos_m, dtype=np.float64)
+    b = np.asarray(bowl_pos_m, dtype=np.float64)
+    radial = math.hypot(float(c[0] - b[0]), float(c[1] - b[1]))
+    height = float(c[2] - b[2])
+    return (
+        radial <= bowl.inner_radius_m
+        and 0.0 < height < bowl.height_m
+        and cube_speed_m_s < rest_speed_m_s
+        and not touching_robot
+    )
+
+
+class ObjectStateReader(Protocol):
+    """Reads task bodies from simulator data (implemented by the scene)."""
+
+    def object_position(self, data: Any, name: str) -> FloatArray:
+        """Centre of the named body (3,), base frame (m)."""
+        ...
+
+    def object_speed(self, data: Any, name: str) -> float:
+        """Linear speed of the named body's centre (m/s)."""
+        ...
+
+    def object_touches_robot(self, data: Any, name: str) -> bool:
+        """The named body is in contact with any body of the robot."""
+        ...
+
+
+class SuccessChecker:
+    """The task's success criterion, evaluated once per action tick, with the hold timer.
+
+    :meth:`update` takes the current state; the criterion must hold at every update for
+    ``hold_s`` of clock time (from the first update where it held) for success, which then
+    stays latched. Evaluated at action ticks only (0.2 s apart at 5 Hz), so a break shorter
+    than a tick can go unseen; success is declared at the first tick at least ``hold_s``
+    after the criterion started to hold.
+    """
+
+    def __init__(self, episode: Episode) -> None:
+        self.episode = episode
+        self.task = episode.task
+        self._start = episode.objects[episode.target_index].pos_m
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the hold timer and the latched success."""
+        self.holding_since_s: float | None = None
+        self.succeeded = False
+        self.success_time_s: float | None = None
+        self.last_condition = False
+
+    def condition(
+        self,
+        target_pos_m: npt.ArrayLike,
+        target_speed_m_s: float = 0.0,
+        bowl_pos_m: npt.ArrayLike | None = None,
+        touching_robot: bool = False,
+    ) -> bool:
+        """The instantaneous criterion for the target cube's centre (base frame, m), speed
+        (m/s), the bowl's base centre and whether the cube touches the robot."""
+        if self.task.kind == "pick":
+            return lifted(target_pos_m, self._start, self.task.success.lift_m)
+        assert self.task.bowl is not None
+        if bowl_pos_m is None:
+            raise ValueError("put_in_bowl success needs the bowl position")
+        return in_bowl(
+            target_pos_m,
+            target_speed_m_s,
+            bowl_pos_m,
+            self.task.bowl,
+            self.task.success.rest_speed_m_s,
+            touching_robot,
+        )
+
+    def update(
+        self,
+        t_s: float,
+        target_pos_m: npt.ArrayLike,
+        target_speed_m_s: float = 0.0,
+        bowl_pos_m: npt.ArrayLike | None = None,
+        touching_robot: bool = False,
+    ) -> bool:
+        """Evaluate the criterion at time ``t_s`` (s); True once success is latched."""
+        self.last_condition = self.condition(
+            target_pos_m, target_speed_m_s, bowl_pos_m, touching_robot
+        )
+        if self.succeeded:
+            return True
+        if not self.last_condition:
+            self.holding_since_s = None
+            return False
+        if self.holding_since_s is None:
+            self.holding_since_s = t_s
+        if t_s - self.holding_since_s >= self.task.success.hold_s - 1e-9:
+            self.succeeded = True
+            self.success_time_s = t_s
+        return self.succeeded
+
+    def update_from(self, t_s: float, reader: ObjectStateReader, data: Any) -> bool:
+        """:meth:`update` from simulator data read through the scene (``reader``)."""
+        name = self.episode.target_name
+        if self.task.bowl is None:
+            return self.update(t_s, reader.object_position(data, name))
+        return self.update(
+            t_s,
+            reader.object_position(data, name),
+            reader.object_speed(data, name),
+            reader.object_position(data, BOWL_NAME),
+            reader.object_touches_robot(data, name),
+        )
