@@ -8,11 +8,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Callable, Sequence
 
 from vote_ctrl import __version__
 from vote_ctrl.errors import VoteCtrlError
+
+# Headless rendering: MuJoCo picks its GL back end at import time (GLFW needs a display).
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -109,6 +113,56 @@ def _cmd_bench_policy(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- simulation --------------------------------------------------------------------------------
+
+
+def _sim_overrides(args: argparse.Namespace) -> list[str]:
+    """--set flags for the sim/eval/collect shortcuts (they beat the files, like --set)."""
+    extra: list[str] = []
+    if getattr(args, "seed", None) is not None:
+        extra.append(f"run.seed={args.seed}")
+    if getattr(args, "clock", None):
+        extra.append(f"run.clock={args.clock}")
+    if getattr(args, "ensemble", None):
+        extra.append(f"ensemble.kind={args.ensemble}")
+    if getattr(args, "episodes", None) is not None:
+        extra.append(f"sim.episodes={args.episodes}")
+    if getattr(args, "latency_ms", None) is not None:
+        extra += ["latency.model=constant", f"latency.constant_s={args.latency_ms / 1000.0}"]
+    if getattr(args, "chunk", None) is not None:
+        extra.append(f"sim.chunk={args.chunk}")
+    if getattr(args, "policy", None):
+        extra.append(f'sim.policy="{args.policy}"')
+    return extra
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    from vote_ctrl.sim.app import sim_command
+
+    args.overrides = [*_sim_overrides(args), *args.overrides]
+    return sim_command(_resolve(args), args)
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from vote_ctrl.sim.evaluate import eval_command
+
+    args.overrides = [*_sim_overrides(args), *args.overrides]
+    return eval_command(_resolve(args), args)
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from vote_ctrl.report import report_command
+
+    return report_command(args)
+
+
+def _cmd_collect(args: argparse.Namespace) -> int:
+    from vote_ctrl.sim.app import collect_command
+
+    args.overrides = [*_sim_overrides(args), *args.overrides]
+    return collect_command(_resolve(args), args)
+
+
 # -- train -------------------------------------------------------------------------------------
 
 
@@ -198,6 +252,58 @@ def build_parser() -> argparse.ArgumentParser:
     pol.add_argument("--json", action="store_true", help="one JSON object last on stdout")
     pol.set_defaults(handler=_cmd_bench_policy)
     bench.set_defaults(handler=lambda a: _usage(bench))
+
+    ens = ("vote", "none", "temporal", "adaptive", "average", "blend")
+    sim = sub.add_parser("sim", help="run the whole stack on a MuJoCo tabletop task")
+    _add_config_args(sim)
+    sim.add_argument("--policy", metavar="scripted|PATH",
+                     help="scripted expert or a checkpoint directory (default: the shipped "
+                          "checkpoint of the robot and task when present, else scripted)")
+    sim.add_argument("--ensemble", choices=ens, help="ensemble (vote)")
+    sim.add_argument("--episodes", type=int, help="episodes (1)")
+    sim.add_argument("--seed", type=int, help="seed of the first episode (0)")
+    sim.add_argument("--clock", choices=("sim", "wall"), help="virtual or real time (sim)")
+    sim.add_argument("--latency-ms", type=float, dest="latency_ms",
+                     help="constant policy latency on the sim clock, ms (50)")
+    sim.add_argument("--chunk", type=int, help="scripted expert chunk size (8)")
+    sim.add_argument("--video", metavar="FILE.mp4", help="write an MP4 of the first episode")
+    sim.add_argument("--json", action="store_true", help="one JSON summary last on stdout")
+    sim.add_argument("--quiet", action="store_true", help="no progress bar")
+    sim.set_defaults(handler=_cmd_sim)
+
+    ev = sub.add_parser("eval", help="compare ensembles on the same seeds (success table)")
+    _add_config_args(ev)
+    ev.add_argument("--policy", metavar="scripted|PATH", help="as for sim")
+    ev.add_argument("--ensembles", default="none,temporal,adaptive,average,vote",
+                    help="comma-separated ensembles (none,temporal,adaptive,average,vote)")
+    ev.add_argument("--episodes", type=int, default=20, help="episodes per ensemble (20)")
+    ev.add_argument("--seed", type=int, help="first seed (0)")
+    ev.add_argument("--latency-ms", type=float, dest="latency_ms", help="policy latency, ms")
+    ev.add_argument("--chunk", type=int, help="scripted expert chunk size (8)")
+    ev.add_argument("--noise", metavar="MODEL",
+                    help="expert noise: none | gaussian[:SIGMA_M] | wrong_mode[:P] | "
+                         "mixed[:SIGMA_M:P]")
+    ev.add_argument("--out", metavar="DIR", help="where to save table.md/table.json "
+                                                 "(default: the run directory)")
+    ev.add_argument("--json", action="store_true", help="one JSON object last on stdout")
+    ev.add_argument("--quiet", action="store_true", help="no progress bars")
+    ev.set_defaults(handler=_cmd_eval)
+
+    rep = sub.add_parser("report", help="write PNG plots of a run directory")
+    rep.add_argument("run_dir", metavar="RUN_DIR", help="a directory under runs/")
+    rep.add_argument("--episode", type=int, default=0, help="episode to plot (0)")
+    rep.set_defaults(handler=_cmd_report)
+
+    col = sub.add_parser("collect", help="record scripted-expert demonstrations in simulation")
+    _add_config_args(col)
+    col.add_argument("--episodes", type=int, default=100, help="successful episodes to keep")
+    col.add_argument("--out", metavar="DIR", required=True, help="dataset directory")
+    col.add_argument("--seed", type=int, default=None, help="first episode seed (run.seed)")
+    col.add_argument("--chunk", type=int, default=None, help="expert chunk size (sim.chunk)")
+    col.add_argument("--image-size", type=int, nargs=2, metavar=("W", "H"), default=(64, 64),
+                     help="camera image size of the dataset (64 64)")
+    col.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+    col.set_defaults(handler=_cmd_collect, robot="widowx", task="pick_cube")
 
     tr = sub.add_parser("train", help="train a VOTE policy on recorded demonstrations")
     tr.add_argument("--data", metavar="DIR", help="dataset written by `vote-ctrl collect`")

@@ -165,6 +165,12 @@ class WatchdogConfig:
     )
     on_fault: Literal["hold", "stop"] = _opt("stop", "after a stale-policy fault: keep holding "
                                              "or end the run")
+    feedback_timeout_s: float = _num(0.05, "joint feedback older than this -> e-stop, s",
+                                     lo=0.0, hi=10.0, lo_open=True)
+    tracking_error_rad: float = _num(0.5, "a joint this far from its command ...", lo=0.0,
+                                     hi=10.0, lo_open=True)
+    tracking_ticks: int = _opt(50, "... for this many servo ticks -> e-stop", lo=1,
+                               hi=1_000_000)
 
 
 @dataclass(frozen=True)
@@ -185,6 +191,65 @@ class RealtimeConfig:
 
 
 @dataclass(frozen=True)
+class IKSection:
+    """Inverse kinematics at action ticks."""
+
+    backend: Literal["mink", "pinocchio"] = _opt("mink", "mink (QP on the MuJoCo model) or "
+                                                 "pinocchio (damped least squares)")
+    solver: Literal["daqp", "osqp"] = _opt("daqp", "mink's QP solver")
+    max_iterations: int = _opt(6, "iterations per solve (bounds the action-tick cost)", lo=1,
+                               hi=100)
+
+
+@dataclass(frozen=True)
+class SmoothingSection:
+    """Ruckig smoothing at servo ticks."""
+
+    pass_through: bool = _opt(True, "pass consecutive targets through with a target velocity "
+                              "(false: stop at every target)")
+    resync_error_rad: float = _num(0.05, "re-plan from the command when the filter held the "
+                                   "reference back by more than this, rad", lo=0.0, hi=10.0,
+                                   lo_open=True)
+
+
+@dataclass(frozen=True)
+class SafetySection:
+    """The QP safety filter at servo ticks."""
+
+    backend: Literal["osqp", "daqp"] = _opt("osqp", "QP solver of the filter")
+    base: Literal["measured", "commanded"] = _opt(
+        "measured", "integrate commands from the measured joints or from the previous command "
+        "(position-servoed arms)")
+    kp_1_s: float = _num(20.0, "position feedback gain of the reference velocity, 1/s", lo=0.0,
+                         hi=10_000.0)
+    breach_tolerance_rad: float = _num(0.02, "measured joints this far past a limit -> e-stop, "
+                                       "rad", lo=0.0, hi=1.0, lo_open=True)
+
+
+@dataclass(frozen=True)
+class SimSection:
+    """`vote-ctrl sim` / `eval` / `collect`: policy, episodes, rendering, expert noise."""
+
+    policy: str = _opt("default", "default (the shipped checkpoint of the robot and task, else "
+                       "scripted) | scripted | a checkpoint directory")
+    episodes: int = _opt(1, "episodes per run", lo=1, hi=100_000)
+    chunk: int = _opt(8, "scripted expert: actions per chunk", lo=1, hi=256)
+    image_width: int = _opt(64, "policy camera image width when the policy does not say, px",
+                            lo=8, hi=640)
+    image_height: int = _opt(64, "policy camera image height, px", lo=8, hi=480)
+    video_width: int = _opt(320, "--video frame width, px", lo=16, hi=640)
+    video_height: int = _opt(240, "--video frame height, px", lo=16, hi=480)
+    video_fps: float = _num(20.0, "--video frames per second of simulated time", lo=0.0,
+                            hi=100.0, lo_open=True)
+    noise_translation_m: float = _num(0.0, "expert noise: gaussian sigma on translation "
+                                      "deltas, m", lo=0.0, hi=0.05)
+    noise_rotation_rad: float = _num(0.0, "expert noise: gaussian sigma on rotation deltas, rad",
+                                     lo=0.0, hi=0.25)
+    wrong_mode_prob: float = _num(0.0, "expert noise: probability of a wrong-mode chunk (wrong "
+                                  "cube or gripper)", lo=0.0, hi=1.0)
+
+
+@dataclass(frozen=True)
 class Config:
     """The resolved configuration of one run."""
 
@@ -197,6 +262,10 @@ class Config:
     lateness: LatenessConfig = field(default_factory=LatenessConfig)
     watchdog: WatchdogConfig = field(default_factory=WatchdogConfig)
     realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
+    ik: IKSection = field(default_factory=IKSection)
+    smoothing: SmoothingSection = field(default_factory=SmoothingSection)
+    safety: SafetySection = field(default_factory=SafetySection)
+    sim: SimSection = field(default_factory=SimSection)
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         """Plain nested dict (section -> key -> value), e.g. for JSON."""

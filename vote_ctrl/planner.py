@@ -213,6 +213,18 @@ class Planner:
 
     # -- worker --------------------------------------------------------------------------------
     def _worker(self) -> None:
+        try:
+            self._serve()
+        finally:
+            # Resources that prepare() bound to this thread (e.g. a GL context) are freed here.
+            close = getattr(self.prepare, "close", None)
+            if callable(close):
+                try:
+                    close()
+                except Exception as exc:  # never let cleanup mask the run's outcome
+                    log.warning("planner: prepare.close() failed: %s", exc)
+
+    def _serve(self) -> None:
         virtual = self.clock.is_virtual
         while True:
             with self._cv:

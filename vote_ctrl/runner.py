@@ -21,7 +21,9 @@ from vote_ctrl.chunks import ChunkHistory, HistoryStats
 from vote_ctrl.config import Config, LatencyConfig, LatenessConfig
 from vote_ctrl.control.loop import (
     ActionStage,
+    ControlFault,
     ControlLoop,
+    Fault,
     LoopConfig,
     LoopResult,
     ObservationSource,
@@ -144,6 +146,10 @@ class Runner:
         driver: the arm (None for pure timing runs).
         clock: defaults to :func:`build_clock` of the configuration.
         prepare: run on the planner thread before predict (e.g. rendering).
+        on_start: called with the measured state after ``connect``/``enable``, before the
+            loop (stages start from the measured joints, warm up).
+        wind_down: called after the loop ends without an e-stop fault (Ctrl-C, stale policy,
+            end of the episode) to bring the arm to rest before the driver holds.
     """
 
     def __init__(
@@ -157,8 +163,12 @@ class Runner:
         driver: Driver | None = None,
         clock: Clock | None = None,
         prepare: Callable[[Observation], Observation] | None = None,
+        on_start: Callable[[JointState], None] | None = None,
+        wind_down: Callable[[], None] | None = None,
     ) -> None:
         self.config = config
+        self.on_start = on_start
+        self.wind_down = wind_down
         self.clock = clock if clock is not None else build_clock(config)
         self.history = build_history(config, policy.chunk_size)
         self.planner = Planner(
@@ -199,6 +209,14 @@ class Runner:
             driver.enable()
         rt_report: RealtimeReport | None = None
         estop = False
+        try:
+            if self.on_start is not None and initial is not None:
+                self.on_start(initial)
+        except BaseException:
+            if driver is not None:
+                driver.hold()
+                driver.close()
+            raise
         self.planner.start()
         try:
             rt = self.config.realtime
@@ -218,6 +236,12 @@ class Runner:
                     duration_s=duration_s, max_steps=max_steps, until=until, stop_flag=stop_flag
                 )
             estop = any(f.estop for f in result.faults)
+            if not estop and self.wind_down is not None:
+                try:
+                    self.wind_down()
+                except ControlFault as exc:  # a fault while coming to rest still e-stops
+                    estop = True
+                    result.faults.append(Fault(self.clock.now(), -1, exc.kind, str(exc), True))
         except BaseException:
             estop = True
             raise

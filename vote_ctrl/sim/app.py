@@ -1,0 +1,274 @@
+"""The simulation commands behind the CLI: ``sim``, ``eval`` and ``collect``.
+
+The CLI parses arguments; these functions build the objects from the resolved configuration,
+run them, print progress and tables, and leave a run directory (DESIGN.md section 7).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vote_ctrl.config import Config, ResolvedConfig
+from vote_ctrl.errors import VoteCtrlError
+from vote_ctrl.policy.base import Policy
+from vote_ctrl.progress import TextProgressBar
+from vote_ctrl.resources import robot_dir
+from vote_ctrl.robot import Robot, load_robot
+from vote_ctrl.runlog import RunLog
+from vote_ctrl.sim.expert import ExpertNoise, ScriptedExpert
+from vote_ctrl.sim.scene import SimScene, build_scene
+from vote_ctrl.sim.session import EpisodeResult, run_episode, write_episode
+from vote_ctrl.sim.tasks import TaskSpec, load_task
+
+DEFAULT_TASK = "pick_cube"
+
+
+class PolicyChoiceError(VoteCtrlError):
+    """``--policy`` names nothing usable."""
+
+
+@dataclass
+class SimSetup:
+    """What every episode of a run shares."""
+
+    config: Config
+    robot: Robot
+    task: TaskSpec
+    scene: SimScene
+    policy_name: str
+    """``scripted`` or the checkpoint directory."""
+    image_size: tuple[int, int] | None
+    """(width, height) the policy sees; None for the scripted expert."""
+
+
+def default_checkpoint(robot: str, task: str) -> Path | None:
+    """The checkpoint shipped for ``robot`` and ``task`` (robots/<robot>/policies/<task>/)."""
+    path = robot_dir(robot) / "policies" / task
+    return path if (path / "config.json").is_file() else None
+
+
+def resolve_policy(config: Config) -> str:
+    """``scripted`` or a checkpoint directory, from ``sim.policy``."""
+    choice = config.sim.policy
+    if choice == "default":
+        ckpt = default_checkpoint(config.run.robot, config.run.task or DEFAULT_TASK)
+        return str(ckpt) if ckpt is not None else "scripted"
+    if choice == "scripted":
+        return "scripted"
+    path = Path(choice)
+    if not path.is_dir():
+        raise PolicyChoiceError(
+            f"--policy {choice!r}: expected 'scripted', 'default' or a checkpoint directory"
+        )
+    return str(path)
+
+
+def expert_noise(config: Config) -> ExpertNoise | None:
+    s = config.sim
+    if s.noise_translation_m == 0 and s.noise_rotation_rad == 0 and s.wrong_mode_prob == 0:
+        return None
+    return ExpertNoise(translation_sigma_m=s.noise_translation_m,
+                       rotation_sigma_rad=s.noise_rotation_rad, wrong_mode_prob=s.wrong_mode_prob)
+
+
+def setup(resolved: ResolvedConfig) -> SimSetup:
+    config = resolved.config
+    if not config.run.robot:
+        raise VoteCtrlError("sim needs --robot (e.g. --robot widowx)")
+    task_name = config.run.task or DEFAULT_TASK
+    robot = load_robot(config.run.robot)
+    task = load_task(task_name)
+    scene = build_scene(robot, task)
+    policy_name = resolve_policy(config)
+    image_size: tuple[int, int] | None = None
+    if policy_name != "scripted":
+        from vote_ctrl.policy.vote.checkpoint import load_checkpoint
+
+        ck = load_checkpoint(policy_name)
+        side = ck.model_config.image_size
+        image_size = (side, side)
+    return SimSetup(config, robot, task, scene, policy_name, image_size)
+
+
+class PolicyFactory:
+    """One policy per episode: the scripted expert is seeded per episode; a checkpoint is
+    loaded once and shared (it is stateless between calls)."""
+
+    def __init__(self, s: SimSetup) -> None:
+        self.s = s
+        self._vote: Policy | None = None
+
+    def __call__(self, seed: int) -> Policy:
+        s = self.s
+        if s.policy_name == "scripted":
+            return ScriptedExpert.from_robot(s.task, s.robot, chunk_size=s.config.sim.chunk,
+                                             noise=expert_noise(s.config), seed=seed)
+        if self._vote is None:
+            from vote_ctrl.policy.vote.policy import VotePolicy
+
+            self._vote = VotePolicy(s.policy_name)
+        return self._vote
+
+
+# -- tables ------------------------------------------------------------------------------------
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.1f}"
+    return str(v)
+
+
+EPISODE_COLUMNS = (
+    ("seed", "seed"), ("success", "success"), ("steps_to_success", "steps"),
+    ("action_ticks", "ticks"), ("deadline_misses", "misses"),
+    ("safety_interventions", "filter"), ("stale_dropped", "stale"),
+    ("committee_mean", "committee"), ("latency_p50_ms", "lat p50 ms"),
+    ("latency_p99_ms", "lat p99 ms"),
+)
+
+
+def episode_table(rows: list[dict[str, Any]]) -> str:
+    head = "  ".join(f"{title:>10}" for _, title in EPISODE_COLUMNS)
+    lines = [head]
+    for r in rows:
+        lines.append("  ".join(f"{_fmt(r[key]):>10}" for key, _ in EPISODE_COLUMNS))
+    return "\n".join(lines)
+
+
+def summarize(rows: list[dict[str, Any]], results: list[EpisodeResult]) -> dict[str, Any]:
+    lat = np.array([r.t_ready_s - r.t_obs_s for ep in results for r in ep.run.chunks
+                    if r.status == "ok"])
+    succ = [r for r in rows if r["success"]]
+    return {
+        "episodes": len(rows),
+        "success_rate": len(succ) / len(rows) if rows else 0.0,
+        "steps_to_success_mean": (float(np.mean([r["steps_to_success"] for r in succ]))
+                                  if succ else None),
+        "action_ticks": int(sum(r["action_ticks"] for r in rows)),
+        "deadline_misses": int(sum(r["deadline_misses"] for r in rows)),
+        "safety_interventions": int(sum(r["safety_interventions"] for r in rows)),
+        "stale_dropped": int(sum(r["stale_dropped"] for r in rows)),
+        "policy_errors": int(sum(r["policy_errors"] for r in rows)),
+        "faults": int(sum(len(r["faults"]) for r in rows)),
+        "latency_p50_ms": round(float(np.quantile(lat, 0.5)) * 1e3, 3) if lat.size else None,
+        "latency_p99_ms": round(float(np.quantile(lat, 0.99)) * 1e3, 3) if lat.size else None,
+    }
+
+
+# -- sim ---------------------------------------------------------------------------------------
+
+
+def run_episodes(
+    s: SimSetup,
+    seeds: list[int],
+    *,
+    run_dir: Path | None,
+    video_fps: float | None = None,
+    label: str = "episodes",
+    quiet: bool = False,
+) -> tuple[list[EpisodeResult], list[dict[str, Any]]]:
+    factory = PolicyFactory(s)
+    bar = TextProgressBar(len(seeds), label=label, stream=sys.stderr, line_interval_s=0.0)
+    results, rows = [], []
+    for i, seed in enumerate(seeds):
+        ep = run_episode(s.config, s.robot, s.scene, s.task, factory(seed), seed,
+                         image_size=s.image_size, video_fps=video_fps)
+        results.append(ep)
+        row = ep.summary()
+        rows.append(row)
+        if run_dir is not None:
+            write_episode(run_dir, i, ep, s.config)
+        if not quiet:
+            bar.update(i + 1, success=sum(r["success"] for r in rows))
+    if not quiet:
+        bar.close()
+    return results, rows
+
+
+def sim_command(resolved: ResolvedConfig, args: argparse.Namespace) -> int:
+    s = setup(resolved)
+    cfg = s.config
+    log = RunLog.create(cfg.run.runs_dir, "sim")
+    log.write_config(resolved)
+    seeds = [cfg.run.seed + i for i in range(cfg.sim.episodes)]
+    out = sys.stderr if args.json else sys.stdout
+    print(f"vote-ctrl sim: robot {cfg.run.robot}, task {s.task.name}, policy "
+          f"{s.policy_name}, ensemble {cfg.ensemble.kind}, clock {cfg.run.clock}, "
+          f"{cfg.control.action_hz:g} Hz actions / {cfg.control.servo_hz:g} Hz servo, "
+          f"{len(seeds)} episode(s)", file=out)
+    t0 = time.perf_counter()
+    video_fps = cfg.sim.video_fps if args.video else None
+    results, rows = run_episodes(s, seeds, run_dir=log.path, video_fps=video_fps,
+                                 quiet=args.quiet)
+    summary = summarize(rows, results) | {
+        "robot": cfg.run.robot, "task": s.task.name, "policy": s.policy_name,
+        "ensemble": cfg.ensemble.kind, "clock": cfg.run.clock,
+        "wall_s": round(time.perf_counter() - t0, 2), "run_dir": str(log.path),
+    }
+    if args.video:
+        from vote_ctrl.sim.video import write_video
+
+        video = write_video(Path(args.video), s, results[0], cfg)
+        summary["video"] = str(video)
+    log.write_json("summary", summary | {"per_episode": rows})
+    print(episode_table(rows), file=out)
+    print(_summary_text(summary), file=out)
+    if args.json:
+        print(json.dumps(summary))
+    return 0
+
+
+def _summary_text(sm: dict[str, Any]) -> str:
+    lat = (f"chunk latency p50 {sm['latency_p50_ms']} ms, p99 {sm['latency_p99_ms']} ms"
+           if sm["latency_p50_ms"] is not None else "no chunks")
+    steps = (f"{sm['steps_to_success_mean']:.1f}" if sm["steps_to_success_mean"] is not None
+             else "-")
+    return (
+        f"success {sm['success_rate'] * 100:.1f}% of {sm['episodes']}; steps to success "
+        f"{steps}; {sm['action_ticks']} action ticks; {sm['deadline_misses']} deadline misses; "
+        f"{sm['safety_interventions']} safety-filter interventions; {sm['stale_dropped']} "
+        f"stale predictions dropped; {lat}\nrun: {sm['run_dir']}"
+    )
+
+
+# -- collect -----------------------------------------------------------------------------------
+
+
+def collect_command(resolved: ResolvedConfig, args: argparse.Namespace) -> int:
+    from vote_ctrl.sim.collect import collect
+
+    cfg = resolved.config
+    robot = load_robot(cfg.run.robot or "widowx")
+    task = load_task(cfg.run.task or DEFAULT_TASK)
+    scene = build_scene(robot, task)
+    bar = TextProgressBar(args.episodes, label=f"collect {task.name}", stream=sys.stderr)
+
+    def progress(tried: int, st: Any) -> None:
+        bar.update(st.kept, failed=st.failed, steps=st.steps)
+
+    t0 = time.perf_counter()
+    st = collect(cfg, robot, scene, task, Path(args.out), episodes=args.episodes,
+                 seed0=cfg.run.seed, image_size=tuple(args.image_size), chunk=cfg.sim.chunk,
+                 noise=expert_noise(cfg), overwrite=args.overwrite, progress=progress)
+    bar.close()
+    print(f"collected {st.kept} episodes ({st.steps} steps, {st.failed} failed and dropped) "
+          f"in {time.perf_counter() - t0:.0f} s -> {args.out}")
+    if st.kept < args.episodes:
+        raise VoteCtrlError(f"collect: only {st.kept} of {args.episodes} episodes succeeded")
+    return 0
+
+
+__all__ = ["collect_command", "sim_command"]

@@ -1,0 +1,124 @@
+"""``vote-ctrl collect``: expert demonstrations through the whole stack, in the open demo format
+of :mod:`vote_ctrl.policy.vote.data`.
+
+Each episode runs like ``vote-ctrl sim`` (planner -> ensemble -> EE -> IK -> Ruckig -> safety
+filter -> MuJoCo) with settings that make every recorded pair a clean supervised sample: zero
+policy latency and the idle trigger (one fresh observation every step) and ensemble ``none``
+(the action executed at step k is the expert's first action for the observation of step k).
+The camera image is rendered on the planner thread at the policy input size, exactly as a
+learned policy will see it at run time. Only successful episodes are kept (a failure is
+counted and reported, never written).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from vote_ctrl.config import Config
+from vote_ctrl.policy.base import Observation
+from vote_ctrl.policy.vote.data import DatasetWriter
+from vote_ctrl.robot.model import Robot
+from vote_ctrl.sim.expert import ExpertNoise, ScriptedExpert
+from vote_ctrl.sim.observe import ImagePreparer
+from vote_ctrl.sim.scene import SimScene
+from vote_ctrl.sim.session import run_episode
+from vote_ctrl.sim.tasks import TaskSpec
+
+
+class _Recorder:
+    """Wraps the planner's prepare: keeps the image and proprio of every observation."""
+
+    def __init__(self, inner: ImagePreparer) -> None:
+        self.inner = inner
+        self.by_step: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def __call__(self, obs: Observation) -> Observation:
+        out = self.inner(obs)
+        assert out.image is not None
+        self.by_step[obs.step] = (out.image.copy(), np.array(obs.proprio, dtype=np.float64))
+        return out
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+def collection_config(config: Config) -> Config:
+    """``config`` with the settings that make recorded pairs clean (see the module docstring)."""
+    return dataclasses.replace(
+        config,
+        ensemble=dataclasses.replace(config.ensemble, kind="none"),
+        latency=dataclasses.replace(config.latency, model="constant", constant_s=0.0),
+        lateness=dataclasses.replace(config.lateness, model="none"),
+        planner=dataclasses.replace(config.planner, trigger="idle"),
+        run=dataclasses.replace(config.run, clock="sim"),
+    )
+
+
+@dataclass
+class CollectStats:
+    kept: int = 0
+    failed: int = 0
+    steps: int = 0
+
+
+def collect(
+    config: Config,
+    robot: Robot,
+    scene: SimScene,
+    task: TaskSpec,
+    out: Path,
+    *,
+    episodes: int,
+    seed0: int,
+    image_size: tuple[int, int],
+    chunk: int,
+    noise: ExpertNoise | None = None,
+    overwrite: bool = False,
+    progress: Callable[[int, CollectStats], None] | None = None,
+) -> CollectStats:
+    """Record ``episodes`` successful expert episodes (seeds from ``seed0`` upward, skipping
+    failures) into the dataset directory ``out``. ``image_size`` is (width, height)."""
+    cfg = collection_config(config)
+    width, height = image_size
+    stats = CollectStats()
+    info = {
+        "simulator": "mujoco", "robot": robot.name, "task": task.name,
+        "camera": "third_person", "expert": "ScriptedExpert", "chunk": chunk,
+        "noise": dataclasses.asdict(noise) if noise else None,
+        "settings": "latency 0, idle trigger, ensemble none (see vote_ctrl/sim/collect.py)",
+    }
+    seed = seed0
+    with DatasetWriter(out, image_size=(height, width), proprio_dim=robot.n_joints + 1,
+                       control_hz=cfg.control.action_hz, info=info,
+                       overwrite=overwrite) as writer:
+        while stats.kept < episodes:
+            expert = ScriptedExpert.from_robot(task, robot, chunk_size=chunk, noise=noise,
+                                               seed=seed)
+            recorder = _Recorder(ImagePreparer(scene, width, height))
+            ep = run_episode(cfg, robot, scene, task, expert, seed, image_size=None,
+                             prepare=recorder)
+            actions = ep.run.loop.action
+            steps = actions["step"]
+            rows = [i for i in range(len(steps))
+                    if actions["committee"][i] > 0 and int(steps[i]) in recorder.by_step]
+            if ep.success and rows:
+                images = np.stack([recorder.by_step[int(steps[i])][0] for i in rows])
+                proprio = np.stack([recorder.by_step[int(steps[i])][1] for i in rows])
+                writer.add_episode(images, proprio, actions["action"][rows],
+                                   instruction=ep.episode.instruction, task=task.name,
+                                   seed=seed, success=True)
+                stats.kept += 1
+                stats.steps += len(rows)
+            else:
+                stats.failed += 1
+            seed += 1
+            if progress is not None:
+                progress(seed - seed0, stats)
+            if stats.failed > 10 + episodes:
+                break
+    return stats

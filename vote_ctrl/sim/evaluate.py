@@ -1,0 +1,143 @@
+"""``vote-ctrl eval``: the ensemble comparison harness (the shape of the paper's ablation table).
+
+Every ensemble (and every policy, when several are given) runs the SAME seeds, so the
+differences in success come from the ensembles alone. The table is printed and saved as
+Markdown and JSON: rows are policies, columns ensembles, cells success % over the episodes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from vote_ctrl.config import Config, ResolvedConfig
+from vote_ctrl.errors import VoteCtrlError
+from vote_ctrl.runlog import RunLog
+from vote_ctrl.sim.app import run_episodes, setup, summarize
+from vote_ctrl.sim.session import write_episode
+
+ENSEMBLES = ("vote", "none", "temporal", "adaptive", "average", "blend")
+
+
+def parse_noise(text: str | None) -> dict[str, float]:
+    """``--noise`` -> ``[sim]`` noise keys.
+
+    ``none``; ``gaussian[:SIGMA_M]`` (translation sigma, rotation sigma 5x that in rad/m);
+    ``wrong_mode[:P]``; ``mixed[:SIGMA_M:P]``.
+    """
+    if text is None or text == "none":
+        return {}
+    name, *params = text.split(":")
+    try:
+        values = [float(p) for p in params]
+    except ValueError:
+        raise VoteCtrlError(f"--noise {text!r}: parameters must be numbers") from None
+    if name == "gaussian" and len(values) <= 1:
+        sigma = values[0] if values else 0.004
+        return {"noise_translation_m": sigma, "noise_rotation_rad": 5.0 * sigma}
+    if name == "wrong_mode" and len(values) <= 1:
+        return {"wrong_mode_prob": values[0] if values else 0.15}
+    if name == "mixed" and len(values) in (0, 2):
+        sigma, p = values if values else (0.004, 0.15)
+        return {"noise_translation_m": sigma, "noise_rotation_rad": 5.0 * sigma,
+                "wrong_mode_prob": p}
+    raise VoteCtrlError(
+        f"--noise {text!r}: expected none, gaussian[:SIGMA_M], wrong_mode[:P] or "
+        "mixed[:SIGMA_M:P]"
+    )
+
+
+def _with(config: Config, **sections: dict[str, Any]) -> Config:
+    return dataclasses.replace(config, **{
+        name: dataclasses.replace(getattr(config, name), **values)
+        for name, values in sections.items()
+    })
+
+
+def markdown_table(table: dict[str, Any]) -> str:
+    ens = table["ensembles"]
+    lines = [
+        "| policy | " + " | ".join(ens) + " |",
+        "|---|" + "---|" * len(ens),
+    ]
+    for row in table["rows"]:
+        cells = [f"{row['success'][e] * 100:.1f}" for e in ens]
+        lines.append(f"| {row['policy']} | " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append(f"Success % over {table['episodes']} episodes per cell (seeds "
+                 f"{table['seeds'][0]}..{table['seeds'][-1]}, the same for every cell); task "
+                 f"{table['task']}, noise {table['noise']}, latency {table['latency']}.")
+    return "\n".join(lines)
+
+
+def eval_command(resolved: ResolvedConfig, args: argparse.Namespace) -> int:
+    ensembles = [e.strip() for e in args.ensembles.split(",") if e.strip()]
+    bad = [e for e in ensembles if e not in ENSEMBLES]
+    if bad or not ensembles:
+        raise VoteCtrlError(f"--ensembles: unknown {bad}; choose from {', '.join(ENSEMBLES)}")
+    noise = parse_noise(args.noise)
+    policies = [p.strip() for p in (resolved.config.sim.policy).split(",") if p.strip()]
+    base = _with(resolved.config, sim=noise) if noise else resolved.config
+    log = RunLog.create(base.run.runs_dir, "eval")
+    log.write_config(dataclasses.replace(resolved, config=base))
+    seeds = [base.run.seed + i for i in range(args.episodes)]
+    out = sys.stderr if args.json else sys.stdout
+    rows: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+    task_name = ""
+    for policy in policies:
+        cfg = _with(base, sim={"policy": policy})
+        s = setup(dataclasses.replace(resolved, config=cfg))
+        task_name = s.task.name
+        label = Path(s.policy_name).name if s.policy_name != "scripted" else "scripted expert"
+        row: dict[str, Any] = {"policy": label, "path": s.policy_name, "success": {},
+                               "steps_to_success": {}, "stale_dropped": {},
+                               "safety_interventions": {}}
+        for ens in ensembles:
+            s.config = _with(cfg, ensemble={"kind": ens})
+            sub = log.path / f"{label.replace(' ', '_')}-{ens}"
+            results, ep_rows = run_episodes(s, seeds, run_dir=None, label=f"{label} {ens}",
+                                            quiet=args.quiet)
+            sm = summarize(ep_rows, results)
+            sub.mkdir(parents=True, exist_ok=True)
+            for i, ep in enumerate(results):
+                if not ep.success:  # keep the failures for inspection
+                    write_episode(sub, i, ep, s.config)
+            RunLog(sub).write_json("summary", sm | {"per_episode": ep_rows})
+            row["success"][ens] = sm["success_rate"]
+            row["steps_to_success"][ens] = sm["steps_to_success_mean"]
+            row["stale_dropped"][ens] = sm["stale_dropped"]
+            row["safety_interventions"][ens] = sm["safety_interventions"]
+            print(f"{label:>24} {ens:>9}: success {sm['success_rate'] * 100:5.1f}%", file=out)
+        rows.append(row)
+    lat = base.latency
+    table = {
+        "task": task_name,
+        "ensembles": ensembles,
+        "episodes": len(seeds),
+        "seeds": seeds,
+        "noise": args.noise or "none",
+        "latency": (f"{lat.constant_s * 1e3:g} ms" if lat.model == "constant"
+                    else lat.model),
+        "rows": rows,
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "run_dir": str(log.path),
+    }
+    md = markdown_table(table)
+    dest = Path(args.out) if args.out else log.path
+    dest.mkdir(parents=True, exist_ok=True)
+    (dest / "table.md").write_text(md + "\n")
+    (dest / "table.json").write_text(json.dumps(table, indent=2) + "\n")
+    if dest != log.path:
+        (log.path / "table.md").write_text(md + "\n")
+        (log.path / "table.json").write_text(json.dumps(table, indent=2) + "\n")
+    print(md, file=out)
+    print(f"saved {dest / 'table.md'} and table.json; run: {log.path}", file=out)
+    if args.json:
+        print(json.dumps(table))
+    return 0
