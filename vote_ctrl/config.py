@@ -224,6 +224,11 @@ class SafetySection:
                          hi=10_000.0)
     breach_tolerance_rad: float = _num(0.02, "measured joints this far past a limit -> e-stop, "
                                        "rad", lo=0.0, hi=1.0, lo_open=True)
+    workspace_margin_m: float = _num(0.001, "the workspace boxes shrink by this for the filter "
+                                     "(linearization; plus the arm's tracking lag), m",
+                                     lo=0.0, hi=0.05)
+    workspace_decel_m_s2: float = _num(2.0, "deceleration the workspace barrier assumes toward "
+                                       "a wall, m/s^2", lo=0.0, hi=100.0, lo_open=True)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,255 @@
+"""The whole stack on MuJoCo: planner -> voting -> EE -> IK -> Ruckig -> safety filter -> MuJoCo.
+
+Real libraries throughout (MuJoCo physics and rendering, Pinocchio, mink, Ruckig, OSQP).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vote_ctrl.config import Config, load_config
+from vote_ctrl.policy.base import Observation
+from vote_ctrl.robot import Robot, load_robot
+from vote_ctrl.runlog import read_arrays
+from vote_ctrl.sim.expert import ScriptedExpert
+from vote_ctrl.sim.scene import SimScene, build_scene
+from vote_ctrl.sim.session import EpisodeResult, run_episode, write_episode
+from vote_ctrl.sim.tasks import TaskSpec, load_task
+
+
+@pytest.fixture(scope="module")
+def robot() -> Robot:
+    return load_robot("widowx")
+
+
+@pytest.fixture(scope="module")
+def worlds(robot: Robot) -> dict[str, tuple[TaskSpec, SimScene]]:
+    out = {}
+    for name in ("pick_cube", "put_in_bowl"):
+        task = load_task(name)
+        out[name] = (task, build_scene(robot, task))
+    return out
+
+
+def config(task: str, *overrides: str) -> Config:
+    return load_config(robot="widowx", task=task, overrides=list(overrides)).config
+
+
+def episode(robot: Robot, worlds, task_name: str, seed: int, *overrides: str,  # type: ignore[no-untyped-def]
+            policy=None, chunk: int = 8, **kw) -> EpisodeResult:  # type: ignore[no-untyped-def]
+    task, scene = worlds[task_name]
+    pol = policy or ScriptedExpert.from_robot(task, robot, chunk_size=chunk, seed=seed)
+    return run_episode(config(task_name, *overrides), robot, scene, task, pol, seed, **kw)
+
+
+def assert_never_stale(ep: EpisodeResult) -> None:
+    """Every executed step used only chunks that were ready at that tick."""
+    rec = ep.run.loop.action
+    ready = {r.request_id: r.t_ready_s for r in ep.run.chunks}
+    for i in np.flatnonzero(rec["committee"] > 0):
+        t = rec["t_start_s"][i]
+        assert ready[int(rec["newest_chunk"][i])] <= t
+        assert ready[int(rec["oldest_chunk"][i])] <= t
+
+
+@pytest.mark.parametrize(("task_name", "seed"), [("pick_cube", 0), ("pick_cube", 1),
+                                                 ("pick_cube", 2), ("put_in_bowl", 0),
+                                                 ("put_in_bowl", 1)])
+def test_expert_succeeds_through_the_whole_stack(robot: Robot, worlds, task_name: str,  # type: ignore[no-untyped-def]
+                                                 seed: int) -> None:
+    ep = episode(robot, worlds, task_name, seed)
+    s = ep.summary()
+    assert ep.success, s
+    assert s["deadline_misses"] == 0 and s["faults"] == [] and s["policy_errors"] == 0
+    assert ep.rested  # the episode ends with the arm brought to rest
+    assert_never_stale(ep)
+    # The servo path really ran: one command per servo tick, all within the joint limits.
+    q = ep.servo_stage["q_cmd_rad"]
+    assert len(q) >= len(ep.run.loop.servo)
+    assert np.all(q >= robot.lower_rad - 1e-9) and np.all(q <= robot.upper_rad + 1e-9)
+
+
+def test_a_sim_clock_run_is_bit_for_bit_repeatable(robot: Robot, worlds) -> None:  # type: ignore[no-untyped-def]
+    a = episode(robot, worlds, "pick_cube", 5, "latency.model=lognormal", "latency.median_s=0.2",
+                "lateness.model=normal", "lateness.std_s=0.001")
+    b = episode(robot, worlds, "pick_cube", 5, "latency.model=lognormal", "latency.median_s=0.2",
+                "lateness.model=normal", "lateness.std_s=0.001")
+    for name in ("t_start_s", "step", "committee", "action", "newest_chunk"):
+        np.testing.assert_array_equal(a.run.loop.action[name], b.run.loop.action[name], name)
+    for name in ("q_cmd_rad", "q_measured_rad", "qd_cmd_rad_s", "filter_delta_rad_s"):
+        np.testing.assert_array_equal(a.servo_stage[name], b.servo_stage[name], name)
+    assert a.success == b.success and a.steps == b.steps
+
+
+def test_300_ms_latency_chunk_16_succeeds_and_executes_nothing_stale(robot: Robot, worlds) -> None:  # type: ignore[no-untyped-def]
+    for seed in (0, 3):
+        ep = episode(robot, worlds, "pick_cube", seed, "latency.model=constant",
+                     "latency.constant_s=0.3", chunk=16)
+        s = ep.summary()
+        assert ep.success, s
+        assert s["latency_p50_ms"] == pytest.approx(300.0)
+        # 300 ms at 5 Hz = 1.5 steps: the first two actions of every chunk are past on arrival.
+        assert s["stale_dropped"] >= 2 * (s["chunks"] - 1)
+        assert_never_stale(ep)
+
+
+class HostilePolicy:
+    """Drives down into the table, out of the box, and jumps around (within the action range)."""
+
+    def __init__(self, seed: int, chunk_size: int = 8) -> None:
+        self.chunk_size = chunk_size
+        self.rng = np.random.default_rng(seed)
+        self.calls = 0
+
+    def predict(self, obs: Observation) -> np.ndarray:
+        self.calls += 1
+        mode = self.calls % 4
+        a = np.zeros((self.chunk_size, 7))
+        if mode == 0:  # straight down into the table
+            a[:, 2] = -0.05
+        elif mode == 1:  # out of the box, forward and sideways, rolling the wrist
+            a[:, 0], a[:, 1], a[:, 3] = 0.05, -0.05, 0.25
+        elif mode == 2:  # random jumps over the whole action range
+            a[:, :3] = self.rng.uniform(-0.9, 0.9, (self.chunk_size, 3))
+            a[:, 3:6] = self.rng.uniform(-3.0, 3.0, (self.chunk_size, 3))
+        else:  # down and back toward the base
+            a[:, 0], a[:, 2], a[:, 4] = -0.05, -0.05, -0.25
+        a[:, 6] = self.rng.integers(0, 2, self.chunk_size)
+        return a
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_hostile_policy_cannot_leave_the_box_or_go_below_the_table(robot: Robot, worlds,  # type: ignore[no-untyped-def]
+                                                                     seed: int) -> None:
+    ep = episode(robot, worlds, "pick_cube", seed, "ensemble.kind=none",
+                 policy=HostilePolicy(seed), max_steps=60)
+    assert ep.run.planner.chunks > 20
+    box = robot.workspace.tcp
+    table_z = robot.workspace.table_z_m
+    kin = robot.new_kinematics()
+    worst_out, lowest = 0.0, np.inf
+    for key in ("q_cmd_rad", "q_measured_rad"):
+        for q in ep.servo_stage[key][::5]:
+            p = kin.tcp_pose(q)[:3, 3]
+            worst_out = max(worst_out, float(np.max(box.lo_m - p)), float(np.max(p - box.hi_m)))
+            lowest = min(lowest, float(p[2]))
+    # Commanded and measured TCP stay inside the box and above the table (the filter's 6 mm
+    # margin in robot.toml absorbs the arm's tracking lag behind the command).
+    assert worst_out <= 0.0, worst_out
+    assert lowest > table_z
+    assert ep.servo_counters.interventions > 0  # the filter was doing the work
+
+
+def test_wall_clock_episode_runs_in_real_time(robot: Robot, worlds) -> None:  # type: ignore[no-untyped-def]
+    t = time.monotonic()
+    ep = episode(robot, worlds, "pick_cube", 0, "run.clock=wall", max_steps=10)
+    elapsed = time.monotonic() - t
+    loop = ep.run.loop
+    span = loop.action["t_start_s"][-1] - loop.t0_s
+    assert span == pytest.approx(9 / 5.0, abs=0.05)  # ten ticks at 5 Hz: 1.8 s of real time
+    assert 1.8 < elapsed < 6.0
+    assert len(loop.servo) > 0.9 * 500 * 1.8  # the servo grid ran at about 500 Hz
+    assert ep.run.realtime is not None
+
+
+class DyingPolicy:
+    """The scripted expert until call ``die_at``, then an exception on every call."""
+
+    def __init__(self, inner: ScriptedExpert, die_at: int) -> None:
+        self.inner = inner
+        self.chunk_size = inner.chunk_size
+        self.die_at = die_at
+        self.calls = 0
+
+    def predict(self, obs: Observation) -> np.ndarray:
+        self.calls += 1
+        if self.calls >= self.die_at:
+            raise RuntimeError("CUDA error: device lost (simulated)")
+        return self.inner.predict(obs)
+
+
+def test_a_policy_that_raises_leaves_the_arm_held_and_the_run_recorded(  # type: ignore[no-untyped-def]
+    robot: Robot, worlds, tmp_path: Path
+) -> None:
+    task, _ = worlds["pick_cube"]
+    pol = DyingPolicy(ScriptedExpert.from_robot(task, robot, seed=0), die_at=6)
+    ep = episode(robot, worlds, "pick_cube", 0, "watchdog.stale_timeout_s=1.0", policy=pol)
+    s = ep.summary()
+    assert not ep.success and s["policy_errors"] > 0
+    assert ep.run.loop.stopped_by == "fault:stale_policy"
+    assert ep.rested
+    # Held still: after the last covered step the commanded velocity decays to zero and the
+    # joints stay put.
+    qd = ep.servo_stage["qd_cmd_rad_s"]
+    assert np.abs(qd[-50:]).max() < 1e-3
+    q = ep.servo_stage["q_measured_rad"]
+    assert np.abs(q[-1] - q[-50]).max() < 2e-3
+    path = write_episode(tmp_path, 0, ep, config("pick_cube"))
+    ticks = read_arrays(path / "ticks.npz")
+    assert ticks["loop_held"].sum() == s["held_steps"] > 0
+    summary = json.loads((path / "summary.json").read_text())
+    assert summary["policy_errors"] == s["policy_errors"]
+    assert "stale_policy" in summary["faults"][0]
+    assert (path / "chunks.csv").read_text().count("RuntimeError") >= 1
+
+
+def run_cli(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "vote_ctrl.cli", *args], capture_output=True,
+                          text=True, timeout=300, cwd=cwd)
+
+
+def test_sim_command_json_video_and_report(tmp_path: Path) -> None:
+    p = run_cli("sim", "--robot", "widowx", "--policy", "scripted", "--episodes", "1", "--json",
+                "--video", "ep.mp4", cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    res = json.loads(p.stdout.strip().splitlines()[-1])
+    for key in ("episodes", "success_rate", "deadline_misses", "safety_interventions",
+                "stale_dropped", "latency_p99_ms", "run_dir"):
+        assert key in res
+    assert res["episodes"] == 1 and res["success_rate"] == 1.0
+    assert (tmp_path / "ep.mp4").stat().st_size > 10_000
+    run_dir = tmp_path / res["run_dir"]
+    assert (run_dir / "config.toml").is_file() and (run_dir / "summary.json").is_file()
+    r = run_cli("report", str(run_dir), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    for name in ("period_hist", "joints", "chunks", "committee", "safety"):
+        assert (run_dir / "episode_000" / f"{name}.png").stat().st_size > 5_000
+
+
+def test_eval_saves_a_table_for_the_same_seeds(tmp_path: Path) -> None:
+    p = run_cli("eval", "--robot", "widowx", "--task", "pick_cube", "--policy", "scripted",
+                "--ensembles", "none,vote", "--episodes", "2", "--noise", "wrong_mode:0.2",
+                "--json", "--quiet", "--out", "tab", cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    table = json.loads(p.stdout.strip().splitlines()[-1])
+    assert table["ensembles"] == ["none", "vote"] and table["seeds"] == [0, 1]
+    assert set(table["rows"][0]["success"]) == {"none", "vote"}
+    md = (tmp_path / "tab" / "table.md").read_text()
+    assert "| policy | none | vote |" in md
+
+
+def test_sim_rejects_a_bad_policy_path(tmp_path: Path) -> None:
+    p = run_cli("sim", "--robot", "widowx", "--policy", "no/such/ckpt", cwd=tmp_path)
+    assert p.returncode == 2 and "no/such/ckpt" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_collect_writes_a_dataset(tmp_path: Path) -> None:
+    from vote_ctrl.policy.vote.data import DemoDataset
+
+    p = run_cli("collect", "--robot", "widowx", "--episodes", "2", "--out", "demos",
+                "--image-size", "32", "32", cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    ds = DemoDataset(tmp_path / "demos")
+    assert len(ds.meta.episodes) == 2
+    ep = ds.episode(0)
+    assert ep.images.shape[1:] == (32, 32, 3) and ep.images.dtype == np.uint8
+    assert ep.actions.shape == (ep.images.shape[0], 7) and ep.proprio.shape[1] == 7
+    assert dataclasses.is_dataclass(ds.meta)
