@@ -96,6 +96,20 @@ def _cmd_bench_clock(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_pipeline(args: argparse.Namespace) -> int:
+    from vote_ctrl.bench.pipeline import format_table, run_pipeline_bench
+
+    res = run_pipeline_bench(robot_name=args.robot or "widowx", episodes=args.episodes,
+                             repeats=args.repeats, disable_gc=args.no_gc,
+                             progress=lambda msg: print(msg, file=sys.stderr))
+    if args.json:
+        print(format_table(res), file=sys.stderr)
+        print(json.dumps(res))
+    else:
+        print(format_table(res))
+    return 0
+
+
 def _cmd_bench_policy(args: argparse.Namespace) -> int:
     from vote_ctrl.bench.policy import format_table, run_policy_bench
 
@@ -238,6 +252,16 @@ def build_parser() -> argparse.ArgumentParser:
     clock.add_argument("--json", action="store_true", help="one JSON object last on stdout")
     _add_config_args(clock)
     clock.set_defaults(handler=_cmd_bench_clock)
+    pipe = bench_sub.add_parser(
+        "pipeline", help="per-stage cost: EE, IK (mink, Pinocchio), Ruckig, filter (OSQP, daqp)"
+    )
+    pipe.add_argument("--robot", default="widowx", help="robot (widowx)")
+    pipe.add_argument("--episodes", type=int, default=6,
+                      help="expert episodes recorded as the trajectory (6)")
+    pipe.add_argument("--repeats", type=int, default=3, help="replays of the trajectory (3)")
+    pipe.add_argument("--no-gc", action="store_true", help="disable the garbage collector")
+    pipe.add_argument("--json", action="store_true", help="one JSON object last on stdout")
+    pipe.set_defaults(handler=_cmd_bench_pipeline)
     pol = bench_sub.add_parser(
         "policy", help="VOTE <ACT> chunk decoding vs the autoregressive baseline, same backbone"
     )
