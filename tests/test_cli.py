@@ -90,3 +90,14 @@ def test_runs_from_outside_the_checkout(tmp_path: Path) -> None:
     p = run_cli("config", "show", "--robot", "widowx", cwd=tmp_path)
     assert p.returncode == 0, p.stderr
     assert 'robot = "widowx"' in p.stdout
+
+
+def test_bench_pipeline_smoke() -> None:
+    # Plumbing only (no timing asserted): every stage is measured and reported.
+    p = run_cli("bench", "pipeline", "--episodes", "1", "--repeats", "1", "--json")
+    assert p.returncode == 0, p.stderr
+    res = json.loads(p.stdout.strip().splitlines()[-1])
+    assert set(res["stages"]) == {"ee", "ik-mink", "ik-pinocchio", "ruckig", "safety-osqp",
+                                  "safety-daqp"}
+    for key in ("action_tick", "servo_tick"):
+        assert {"p50_us", "p99_us", "max_us"} <= set(res[key]) and res[key]["n"] > 10
