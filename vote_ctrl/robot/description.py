@@ -9,18 +9,18 @@ compiled (names exist, limits inside the MJCF ranges, home inside the workspace)
 
 from __future__ import annotations
 
-import math
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
 
 from vote_ctrl.robot.errors import RobotDescriptionError
+from vote_ctrl.strict_toml import StrictTable
 
 FloatArray = npt.NDArray[np.float64]
 StepClip = Literal["per_axis", "norm"]
@@ -28,7 +28,7 @@ REQUIRED_POSES = ("home", "sleep")
 _POSE_TOLERANCE_RAD = 1e-9
 
 
-def _frozen(values: list[float]) -> FloatArray:
+def _frozen(values: Sequence[float]) -> FloatArray:
     array = np.asarray(values, dtype=np.float64)
     array.setflags(write=False)
     return array
@@ -160,122 +160,12 @@ class RobotDescription:
             raise ValueError(f"unknown pose {name!r}; known poses: {known}") from None
 
 
-class _Table:
-    """A TOML table read strictly: typed getters, and ``finish()`` rejects unknown keys."""
-
-    def __init__(self, data: Mapping[str, Any], source: str, prefix: str) -> None:
-        self._data = data
-        self._source = source
-        self._prefix = prefix
-        self._used: set[str] = set()
-
-    def key(self, name: str) -> str:
-        return f"{self._prefix}.{name}"
-
-    def error(self, name: str, problem: str) -> RobotDescriptionError:
-        return RobotDescriptionError(self._source, self.key(name), problem)
-
-    def _get(self, name: str, required: bool) -> Any:
-        self._used.add(name)
-        if name not in self._data:
-            if required:
-                raise self.error(name, "missing required key")
-            return None
-        return self._data[name]
-
-    def table(self, name: str) -> _Table:
-        value = self._get(name, required=True)
-        if not isinstance(value, dict):
-            raise self.error(name, f"expected a table, got {_describe(value)}")
-        return _Table(value, self._source, self.key(name))
-
-    def string(self, name: str, required: bool = True) -> str | None:
-        value = self._get(name, required)
-        if value is None:
-            return None
-        if not isinstance(value, str) or not value:
-            raise self.error(name, f"expected a non-empty string, got {_describe(value)}")
-        return value
-
-    def req_string(self, name: str) -> str:
-        value = self.string(name, required=True)
-        assert value is not None
-        return value
-
-    def boolean(self, name: str) -> bool:
-        value = self._get(name, required=True)
-        if not isinstance(value, bool):
-            raise self.error(name, f"expected true or false, got {_describe(value)}")
-        return value
-
-    def number(
-        self, name: str, *, lo: float | None = None, hi: float | None = None, positive: bool = False
-    ) -> float:
-        value = self._get(name, required=True)
-        if not _is_number(value) or not math.isfinite(value):
-            raise self.error(name, f"expected a finite number, got {_describe(value)}")
-        number = float(value)
-        if positive and number <= 0.0:
-            raise self.error(name, f"expected a number > 0, got {number}")
-        if (lo is not None and number < lo) or (hi is not None and number > hi):
-            raise self.error(name, f"expected a number in [{lo}, {hi}], got {number}")
-        return number
-
-    def numbers(self, name: str, count: int, *, positive: bool = False) -> FloatArray:
-        value = self._get(name, required=True)
-        if not isinstance(value, list) or not all(
-            _is_number(v) and math.isfinite(v) for v in value
-        ):
-            raise self.error(
-                name, f"expected a list of {count} finite numbers, got {_describe(value)}"
-            )
-        if len(value) != count:
-            raise self.error(name, f"expected {count} numbers, got {len(value)}")
-        if positive and any(v <= 0 for v in value):
-            raise self.error(name, f"expected every value > 0, got {value}")
-        return _frozen([float(v) for v in value])
-
-    def strings(self, name: str, count: int | None = None) -> tuple[str, ...]:
-        value = self._get(name, required=True)
-        if not isinstance(value, list) or not all(isinstance(v, str) and v for v in value):
-            raise self.error(name, f"expected a list of non-empty strings, got {_describe(value)}")
-        if not value:
-            raise self.error(name, "expected at least one name")
-        if count is not None and len(value) != count:
-            raise self.error(name, f"expected {count} names, got {len(value)}")
-        if len(set(value)) != len(value):
-            raise self.error(name, f"names must be unique, got {value}")
-        return tuple(value)
-
-    def items(self) -> list[tuple[str, Any]]:
-        """All entries, marking them used (for free-form tables such as poses)."""
-        self._used.update(self._data)
-        return list(self._data.items())
-
-    def finish(self) -> None:
-        unknown = sorted(set(self._data) - self._used)
-        if unknown:
-            known = ", ".join(sorted(self._used))
-            raise self.error(unknown[0], f"unknown key (known keys: {known})")
-
-
-def _is_number(value: Any) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool)
-
-
-def _describe(value: Any) -> str:
-    text = repr(value)
-    if len(text) > 60:
-        text = text[:57] + "..."
-    return f"{type(value).__name__} {text}"
-
-
-def _parse_joints(table: _Table) -> JointSpec:
-    names = table.strings("names")
+def _parse_joints(table: StrictTable) -> JointSpec:
+    names = table.names("names")
     n = len(names)
-    actuators = table.strings("actuators", n)
-    lower = table.numbers("lower_rad", n)
-    upper = table.numbers("upper_rad", n)
+    actuators = table.names("actuators", n)
+    lower = _frozen(table.numbers("lower_rad", n))
+    upper = _frozen(table.numbers("upper_rad", n))
     for i, joint in enumerate(names):
         if lower[i] >= upper[i]:
             raise table.error(
@@ -297,10 +187,10 @@ def _parse_joints(table: _Table) -> JointSpec:
         lower_rad=lower,
         upper_rad=upper,
         margin_rad=margin,
-        velocity_rad_s=table.numbers("velocity_rad_s", n, positive=True),
-        acceleration_rad_s2=table.numbers("acceleration_rad_s2", n, positive=True),
-        jerk_rad_s3=table.numbers("jerk_rad_s3", n, positive=True),
-        effort_nm=table.numbers("effort_nm", n, positive=True),
+        velocity_rad_s=_frozen(table.numbers("velocity_rad_s", n, positive=True)),
+        acceleration_rad_s2=_frozen(table.numbers("acceleration_rad_s2", n, positive=True)),
+        jerk_rad_s3=_frozen(table.numbers("jerk_rad_s3", n, positive=True)),
+        effort_nm=_frozen(table.numbers("effort_nm", n, positive=True)),
         lower_safe_rad=_frozen(list(lower + margin)),
         upper_safe_rad=_frozen(list(upper - margin)),
     )
@@ -308,9 +198,9 @@ def _parse_joints(table: _Table) -> JointSpec:
     return spec
 
 
-def _parse_gripper(table: _Table) -> GripperSpec:
-    joints = table.strings("joints", 2)
-    actuator = table.req_string("actuator")
+def _parse_gripper(table: StrictTable) -> GripperSpec:
+    joints = table.names("joints", 2)
+    actuator = table.string("actuator")
     closed = table.number("closed_m")
     opened = table.number("open_m")
     if closed >= opened:
@@ -326,10 +216,10 @@ def _parse_gripper(table: _Table) -> GripperSpec:
     return spec
 
 
-def _parse_poses(table: _Table, joints: JointSpec) -> Mapping[str, FloatArray]:
+def _parse_poses(table: StrictTable, joints: JointSpec) -> Mapping[str, FloatArray]:
     poses: dict[str, FloatArray] = {}
     for name, _ in table.items():
-        q = table.numbers(name, joints.count)
+        q = _frozen(table.numbers(name, joints.count))
         below = q < joints.lower_safe_rad - _POSE_TOLERANCE_RAD
         above = q > joints.upper_safe_rad + _POSE_TOLERANCE_RAD
         if below.any() or above.any():
@@ -346,9 +236,9 @@ def _parse_poses(table: _Table, joints: JointSpec) -> Mapping[str, FloatArray]:
     return MappingProxyType(poses)
 
 
-def _parse_box(table: _Table) -> Box:
-    lo = table.numbers("lo_m", 3)
-    hi = table.numbers("hi_m", 3)
+def _parse_box(table: StrictTable) -> Box:
+    lo = _frozen(table.numbers("lo_m", 3))
+    hi = _frozen(table.numbers("hi_m", 3))
     for i, axis in enumerate("xyz"):
         if lo[i] >= hi[i]:
             raise table.error("lo_m", f"{axis}: lo {lo[i]} must be < hi {hi[i]}")
@@ -356,7 +246,7 @@ def _parse_box(table: _Table) -> Box:
     return Box(lo_m=lo, hi_m=hi)
 
 
-def _parse_workspace(table: _Table) -> Workspace:
+def _parse_workspace(table: StrictTable) -> Workspace:
     tcp = _parse_box(table.table("tcp"))
     wrist = _parse_box(table.table("wrist"))
     table_z = table.number("table_z_m")
@@ -368,13 +258,13 @@ def _parse_workspace(table: _Table) -> Workspace:
     return Workspace(tcp=tcp, wrist=wrist, table_z_m=table_z)
 
 
-def _parse_action(table: _Table) -> ActionSpec:
-    convention = table.req_string("convention")
+def _parse_action(table: StrictTable) -> ActionSpec:
+    convention = table.string("convention")
     if convention != "bridge":
         raise table.error(
             "convention", f"expected 'bridge' (the only one implemented), got {convention!r}"
         )
-    step_clip = table.req_string("step_clip")
+    step_clip = table.string("step_clip")
     if step_clip not in ("per_axis", "norm"):
         raise table.error("step_clip", f"expected 'per_axis' or 'norm', got {step_clip!r}")
     open_value = table.number("gripper_open_value")
@@ -420,18 +310,18 @@ def load_description(path: str | Path) -> RobotDescription:
         raise RobotDescriptionError(source, "robot", "missing required table [robot]")
     if not isinstance(data["robot"], dict):
         raise RobotDescriptionError(source, "robot", "expected a table")
-    root = _Table(data["robot"], source, "robot")
+    root = StrictTable(data["robot"], source, "robot", RobotDescriptionError)
 
-    name = root.req_string("name")
-    mjcf_rel = root.req_string("mjcf")
+    name = root.string("name")
+    mjcf_rel = root.string("mjcf")
     mjcf_path = (toml_path.parent / mjcf_rel).resolve()
     if not mjcf_path.is_file():
         raise root.error("mjcf", f"MJCF file not found: {mjcf_path}")
-    base_body = root.req_string("base_body")
-    tcp_site = root.req_string("tcp_site")
-    wrist_site = root.req_string("wrist_site")
-    camera_site = root.string("camera_site", required=False)
-    wrist_camera = root.string("wrist_camera", required=False)
+    base_body = root.string("base_body")
+    tcp_site = root.string("tcp_site")
+    wrist_site = root.string("wrist_site")
+    camera_site = root.optional_string("camera_site")
+    wrist_camera = root.optional_string("wrist_camera")
     joints = _parse_joints(root.table("joints"))
     gripper = _parse_gripper(root.table("gripper"))
     poses = _parse_poses(root.table("poses"), joints)

@@ -34,6 +34,7 @@ import numpy.typing as npt
 
 from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.resources import task_file
+from vote_ctrl.strict_toml import StrictTable, describe
 
 FloatArray = npt.NDArray[np.float64]
 TaskKind = Literal["pick", "put_in_bowl"]
@@ -186,134 +187,10 @@ class TaskSpec:
 
 
 # ----------------------------------------------------------------------------------------------
-# Strict TOML reading
-
-
-def _is_number(value: Any) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool)
-
-
-def _describe(value: Any) -> str:
-    text = repr(value)
-    if len(text) > 60:
-        text = text[:57] + "..."
-    return f"{type(value).__name__} {text}"
-
-
-class _Table:
-    """A TOML table read strictly: typed getters; ``finish()`` rejects unknown keys."""
-
-    def __init__(self, data: Mapping[str, Any], source: str, prefix: str) -> None:
-        self._data = data
-        self._source = source
-        self._prefix = prefix
-        self._used: set[str] = set()
-
-    def key(self, name: str) -> str:
-        return f"{self._prefix}.{name}"
-
-    def error(self, name: str, problem: str) -> TaskError:
-        return TaskError(self._source, self.key(name), problem)
-
-    def has(self, name: str) -> bool:
-        return name in self._data
-
-    def _get(self, name: str) -> Any:
-        self._used.add(name)
-        if name not in self._data:
-            raise self.error(name, "missing required key")
-        return self._data[name]
-
-    def table(self, name: str) -> _Table:
-        value = self._get(name)
-        if not isinstance(value, dict):
-            raise self.error(name, f"expected a table, got {_describe(value)}")
-        return _Table(value, self._source, self.key(name))
-
-    def string(self, name: str) -> str:
-        value = self._get(name)
-        if not isinstance(value, str) or not value.strip():
-            raise self.error(name, f"expected a non-empty string, got {_describe(value)}")
-        return value
-
-    def strings(self, name: str) -> tuple[str, ...]:
-        value = self._get(name)
-        if (
-            not isinstance(value, list)
-            or not value
-            or not all(isinstance(v, str) and v.strip() for v in value)
-        ):
-            raise self.error(
-                name, f"expected a non-empty list of non-empty strings, got {_describe(value)}"
-            )
-        return tuple(value)
-
-    def number(
-        self,
-        name: str,
-        *,
-        lo: float | None = None,
-        hi: float | None = None,
-        positive: bool = False,
-    ) -> float:
-        value = self._get(name)
-        if not _is_number(value) or not math.isfinite(value):
-            raise self.error(name, f"expected a finite number, got {_describe(value)}")
-        number = float(value)
-        if positive and number <= 0.0:
-            raise self.error(name, f"expected a number > 0, got {number}")
-        if (lo is not None and number < lo) or (hi is not None and number > hi):
-            raise self.error(name, f"expected a number in [{lo}, {hi}], got {number}")
-        return number
-
-    def integer(self, name: str, *, lo: int, hi: int) -> int:
-        value = self._get(name)
-        if not isinstance(value, int) or isinstance(value, bool):
-            raise self.error(name, f"expected an integer, got {_describe(value)}")
-        if not lo <= value <= hi:
-            raise self.error(name, f"expected an integer in [{lo}, {hi}], got {value}")
-        return value
-
-    def numbers(
-        self, name: str, count: int, *, lo: float | None = None, hi: float | None = None
-    ) -> tuple[float, ...]:
-        value = self._get(name)
-        if not isinstance(value, list) or not all(
-            _is_number(v) and math.isfinite(v) for v in value
-        ):
-            raise self.error(
-                name, f"expected a list of {count} finite numbers, got {_describe(value)}"
-            )
-        if len(value) != count:
-            raise self.error(name, f"expected {count} numbers, got {len(value)}")
-        out = tuple(float(v) for v in value)
-        if any((lo is not None and v < lo) or (hi is not None and v > hi) for v in out):
-            raise self.error(name, f"expected every value in [{lo}, {hi}], got {list(out)}")
-        return out
-
-    def interval(self, name: str) -> tuple[float, float]:
-        lo, hi = self.numbers(name, 2)
-        if lo > hi:
-            raise self.error(name, f"expected [lo, hi] with lo <= hi, got [{lo}, {hi}]")
-        return lo, hi
-
-    def items(self) -> list[tuple[str, Any]]:
-        """All entries, marking them used (free-form tables such as the colour palette)."""
-        self._used.update(self._data)
-        return list(self._data.items())
-
-    def finish(self) -> None:
-        unknown = sorted(set(self._data) - self._used)
-        if unknown:
-            known = ", ".join(sorted(self._used))
-            raise self.error(unknown[0], f"unknown key (known keys: {known})")
-
-
-# ----------------------------------------------------------------------------------------------
 # Parsing
 
 
-def _parse_instructions(table: _Table) -> tuple[str, ...]:
+def _parse_instructions(table: StrictTable) -> tuple[str, ...]:
     templates = table.strings("instructions")
     for template in templates:
         try:
@@ -329,19 +206,19 @@ def _parse_instructions(table: _Table) -> tuple[str, ...]:
     return templates
 
 
-def _rgba(table: _Table, name: str) -> tuple[float, float, float, float]:
+def _rgba(table: StrictTable, name: str) -> tuple[float, float, float, float]:
     r, g, b, a = table.numbers(name, 4, lo=0.0, hi=1.0)
     return (r, g, b, a)
 
 
-def _friction(table: _Table) -> tuple[float, float, float]:
+def _friction(table: StrictTable) -> tuple[float, float, float]:
     slide, torsion, roll = table.numbers("friction", 3, lo=0.0)
     if slide <= 0.0:
         raise table.error("friction", f"sliding friction must be > 0, got {slide}")
     return (slide, torsion, roll)
 
 
-def _parse_cubes(table: _Table) -> CubeSetSpec:
+def _parse_cubes(table: StrictTable) -> CubeSetSpec:
     half = table.number("half_size_m", positive=True)
     mass = table.number("mass_kg", positive=True)
     friction = _friction(table)
@@ -359,7 +236,7 @@ def _parse_cubes(table: _Table) -> CubeSetSpec:
     return CubeSetSpec(cubes=tuple(cubes), half_size_m=half, mass_kg=mass, friction=friction)
 
 
-def _parse_bowl(table: _Table, cubes: CubeSetSpec) -> BowlSpec:
+def _parse_bowl(table: StrictTable, cubes: CubeSetSpec) -> BowlSpec:
     spec = BowlSpec(
         inner_radius_m=table.number("inner_radius_m", positive=True),
         wall_m=table.number("wall_m", positive=True),
@@ -389,7 +266,7 @@ def _parse_bowl(table: _Table, cubes: CubeSetSpec) -> BowlSpec:
     return spec
 
 
-def _parse_placement(table: _Table) -> PlacementSpec:
+def _parse_placement(table: StrictTable) -> PlacementSpec:
     spec = PlacementSpec(
         x_m=table.interval("x_m"),
         y_m=table.interval("y_m"),
@@ -403,7 +280,7 @@ def _parse_placement(table: _Table) -> PlacementSpec:
     return spec
 
 
-def _parse_success(table: _Table, kind: TaskKind) -> SuccessSpec:
+def _parse_success(table: StrictTable, kind: TaskKind) -> SuccessSpec:
     hold = table.number("hold_s", lo=0.0)
     if kind == "pick":
         spec = SuccessSpec(hold_s=hold, lift_m=table.number("lift_m", positive=True))
@@ -428,8 +305,8 @@ def parse_task(data: Mapping[str, Any], source: str | Path) -> TaskSpec:
     if "task" not in data:
         raise TaskError(src, "task", "missing required table [task]")
     if not isinstance(data["task"], dict):
-        raise TaskError(src, "task", f"expected a table, got {_describe(data['task'])}")
-    root = _Table(data["task"], src, "task")
+        raise TaskError(src, "task", f"expected a table, got {describe(data['task'])}")
+    root = StrictTable(data["task"], src, "task", TaskError)
     name = root.string("name")
     kind_text = root.string("kind")
     if kind_text not in TASK_KINDS:
