@@ -183,8 +183,9 @@ class RealtimeConfig:
     fifo_priority: int = _opt(80, "SCHED_FIFO priority of the control thread", lo=1, hi=99)
     timer_slack_ns: int = _opt(1, "timer slack of the control thread, ns", lo=1,
                                hi=100_000_000)
-    switch_interval_s: float = _num(1e-4, "switch interval while the loop sleeps (quick GIL "
-                                    "hand-back on waking), s", lo=1e-6, hi=1.0)
+    switch_interval_s: float = _num(5e-3, "switch interval while the loop sleeps (shorter: the "
+                                    "GIL comes back sooner from a Python-heavy thread), s",
+                                    lo=1e-6, hi=1.0)
     hold_switch_interval_s: float = _num(5e-3, "switch interval while the loop spins and works "
                                          "(the GIL stays with the control thread), s",
                                          lo=1e-6, hi=1.0)
@@ -194,8 +195,8 @@ class RealtimeConfig:
 class IKSection:
     """Inverse kinematics at action ticks."""
 
-    backend: Literal["mink", "pinocchio"] = _opt("mink", "mink (QP on the MuJoCo model) or "
-                                                 "pinocchio (damped least squares)")
+    backend: Literal["mink", "pinocchio"] = _opt("pinocchio", "pinocchio (damped least "
+                                                 "squares) or mink (QP on the MuJoCo model)")
     solver: Literal["daqp", "osqp"] = _opt("daqp", "mink's QP solver")
     max_iterations: int = _opt(6, "iterations per solve (bounds the action-tick cost)", lo=1,
                                hi=100)

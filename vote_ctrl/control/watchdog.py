@@ -148,7 +148,20 @@ class LimitWatchdog:
     velocity_rad_s: np.ndarray
     tol: float = 1e-6
 
+    def __post_init__(self) -> None:
+        self._lo = np.asarray(self.lower_rad, dtype=np.float64) - self.tol
+        self._hi = np.asarray(self.upper_rad, dtype=np.float64) + self.tol
+        self._v = np.asarray(self.velocity_rad_s, dtype=np.float64) + self.tol
+        self._abs = np.zeros_like(self._v)
+
     def check(self, q_cmd: np.ndarray, qd_cmd: np.ndarray) -> str | None:
+        """None when the command is inside the limits (fast path: three comparisons; NaN
+        fails them), else a message naming the joint."""
+        np.abs(qd_cmd, out=self._abs)
+        if (q_cmd >= self._lo).all() and (q_cmd <= self._hi).all() and (
+            self._abs <= self._v
+        ).all():
+            return None
         if not (np.all(np.isfinite(q_cmd)) and np.all(np.isfinite(qd_cmd))):
             return "non-finite joint command"
         below = self.lower_rad - q_cmd
@@ -157,12 +170,9 @@ class LimitWatchdog:
             j = int(np.argmax(np.maximum(below, above)))
             return (f"joint {j} command {q_cmd[j]:.4f} rad outside "
                     f"[{self.lower_rad[j]:.4f}, {self.upper_rad[j]:.4f}]")
-        over = np.abs(qd_cmd) - self.velocity_rad_s
-        if over.max() > self.tol:
-            j = int(np.argmax(over))
-            return (f"joint {j} velocity command {qd_cmd[j]:.4f} rad/s beyond "
-                    f"{self.velocity_rad_s[j]:.4f}")
-        return None
+        j = int(np.argmax(np.abs(qd_cmd) - self.velocity_rad_s))
+        return (f"joint {j} velocity command {qd_cmd[j]:.4f} rad/s beyond "
+                f"{self.velocity_rad_s[j]:.4f}")
 
 
 def motor_fault_message(faults: np.ndarray) -> str | None:

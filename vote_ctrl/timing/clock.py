@@ -58,9 +58,9 @@ class WallClock:
     sleeps, the interpreter's switch interval is short so that on waking the control thread
     gets the GIL back quickly from a Python-heavy thread; once awake it is long, so a busy
     inference thread cannot force the control thread off the GIL during the spin and the
-    tick's work. Measured on this machine beside a torch thread at 500 Hz: a static 100 us
-    interval gave period-error p99 of 100-780 us, the hand-off 0.2-21 us (see README).
-    ``None`` leaves the interval alone.
+    tick's work. Equal values (the default, 5 ms each) leave the interval alone while
+    sleeping; beside a torch thread that measured best (README, bench clock). ``None`` never
+    touches the interval.
     """
 
     is_virtual = False
@@ -89,7 +89,8 @@ class WallClock:
         if remaining <= 0.0:
             return
         if remaining > self.spin_s:
-            if self.wake_switch_interval_s is not None:
+            if (self.wake_switch_interval_s is not None
+                    and self.wake_switch_interval_s != self.hold_switch_interval_s):
                 sys.setswitchinterval(self.wake_switch_interval_s)
                 time.sleep(remaining - self.spin_s)
                 sys.setswitchinterval(self.hold_switch_interval_s)  # type: ignore[arg-type]
