@@ -47,6 +47,8 @@ class SimSetup:
     """``scripted`` or the checkpoint directory."""
     image_size: tuple[int, int] | None
     """(width, height) the policy sees; None for the scripted expert."""
+    learned: Policy | None = None
+    """The loaded checkpoint (stateless between calls, shared by every episode)."""
 
 
 def default_checkpoint(robot: str, task: str) -> Path | None:
@@ -89,33 +91,30 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
     scene = build_scene(robot, task)
     policy_name = resolve_policy(config)
     image_size: tuple[int, int] | None = None
+    learned: Policy | None = None
     if policy_name != "scripted":
-        from vote_ctrl.policy.vote.checkpoint import load_checkpoint
+        from vote_ctrl.policy.vote.policy import VotePolicy
 
-        ck = load_checkpoint(policy_name)
-        side = ck.model_config.image_size
-        image_size = (side, side)
-    return SimSetup(config, robot, task, scene, policy_name, image_size)
+        vote = VotePolicy(policy_name)
+        h, w = vote.image_size
+        image_size = (w, h)
+        learned = vote
+    return SimSetup(config, robot, task, scene, policy_name, image_size, learned)
 
 
 class PolicyFactory:
     """One policy per episode: the scripted expert is seeded per episode; a checkpoint is
-    loaded once and shared (it is stateless between calls)."""
+    loaded once (in :func:`setup`) and shared."""
 
     def __init__(self, s: SimSetup) -> None:
         self.s = s
-        self._vote: Policy | None = None
 
     def __call__(self, seed: int) -> Policy:
         s = self.s
-        if s.policy_name == "scripted":
-            return ScriptedExpert.from_robot(s.task, s.robot, chunk_size=s.config.sim.chunk,
-                                             noise=expert_noise(s.config), seed=seed)
-        if self._vote is None:
-            from vote_ctrl.policy.vote.policy import VotePolicy
-
-            self._vote = VotePolicy(s.policy_name)
-        return self._vote
+        if s.learned is not None:
+            return s.learned
+        return ScriptedExpert.from_robot(s.task, s.robot, chunk_size=s.config.sim.chunk,
+                                         noise=expert_noise(s.config), seed=seed)
 
 
 # -- tables ------------------------------------------------------------------------------------
@@ -193,6 +192,10 @@ def run_episodes(
             write_episode(run_dir, i, ep, s.config)
         if not quiet:
             bar.update(i + 1, success=sum(r["success"] for r in rows))
+        if ep.run.loop.interrupted:  # Ctrl-C: the arm was brought to rest and recorded
+            print("\ninterrupted: the arm was brought to rest; episodes so far are recorded",
+                  file=sys.stderr)
+            break
     if not quiet:
         bar.close()
     return results, rows

@@ -1,0 +1,56 @@
+"""A learned VOTE checkpoint through the whole stack: collect -> train -> sim --policy CKPT.
+
+Tiny sizes (16 px images, a 2-layer model, a few training steps): this checks the plumbing
+(image size, proprio, normalization, chunk timing), not success.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from vote_fixtures import TINY_ARCH
+
+from vote_ctrl.policy.vote.train import TrainConfig, train
+
+
+def run_cli(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "vote_ctrl.cli", *args], capture_output=True,
+                          text=True, timeout=300, cwd=cwd)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("learned")
+    p = run_cli("collect", "--robot", "widowx", "--episodes", "2", "--out", "demos",
+                "--image-size", "16", "16", cwd=root)
+    assert p.returncode == 0, p.stderr
+    cfg = TrainConfig(dataset=str(root / "demos"), out_dir=str(root / "train"), steps=4,
+                      batch_size=4, val_every=2, save_every=2, log_every=1, num_threads=1,
+                      **{k: v for k, v in TINY_ARCH.items() if k != "max_text_len"})
+    result = train(cfg)
+    return result.best
+
+
+def test_sim_runs_a_checkpoint_through_the_whole_stack(checkpoint: Path, tmp_path: Path) -> None:
+    p = run_cli("sim", "--robot", "widowx", "--policy", str(checkpoint), "--episodes", "1",
+                "--json", "--quiet", "--set", "watchdog.on_fault=hold", cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    res = json.loads(p.stdout.strip().splitlines()[-1])
+    assert res["policy"] == str(checkpoint)
+    assert res["episodes"] == 1 and res["policy_errors"] == 0
+    summary = json.loads((tmp_path / res["run_dir"] / "summary.json").read_text())
+    ep = summary["per_episode"][0]
+    assert ep["chunks"] > 10 and ep["invalid_chunks"] == 0
+    assert ep["action_ticks"] == ep["steps"]  # ran to the task's step limit without faults
+
+
+def test_eval_compares_two_policies_on_the_same_seeds(checkpoint: Path, tmp_path: Path) -> None:
+    p = run_cli("eval", "--robot", "widowx", "--policy", f"scripted,{checkpoint}",
+                "--ensembles", "vote", "--episodes", "1", "--json", "--quiet", cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    table = json.loads(p.stdout.strip().splitlines()[-1])
+    assert [r["policy"] for r in table["rows"]] == ["scripted expert", checkpoint.name]
