@@ -205,6 +205,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
             value = getattr(args, name)
             if value is not None:
                 fields[name] = value
+        if args.no_proprio:
+            fields["use_proprio"] = False
         result = train(TrainConfig(**fields), progress=TextProgress(), command=command)
     best = f", best val L1 {result.best_val_l1:.4f}" if result.best_val_l1 is not None else ""
     print(f"trained {result.step} steps{best}; checkpoint: {result.best} (resume: {result.last})")
@@ -346,6 +348,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--val-every", type=int, dest="val_every", help="steps between validations")
     tr.add_argument("--save-every", type=int, dest="save_every", help="steps between saves")
     tr.add_argument("--threads", type=int, dest="num_threads", help="torch threads (all)")
+    tr.add_argument("--no-proprio", action="store_true",
+                    help="image and instruction only, as in the paper (no proprio token)")
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--resume", action="store_true", help="continue DIR/last where it stopped")
     tr.set_defaults(handler=_cmd_train)

@@ -240,6 +240,8 @@ class SimSection:
                        "scripted) | scripted | a checkpoint directory")
     episodes: int = _opt(1, "episodes per run", lo=1, hi=100_000)
     chunk: int = _opt(8, "scripted expert: actions per chunk", lo=1, hi=256)
+    camera: str = _opt("policy", "camera the policy sees (a camera of the scene: policy, "
+                       "third_person, wrist); a checkpoint trained on another camera wins")
     image_width: int = _opt(64, "policy camera image width when the policy does not say, px",
                             lo=8, hi=640)
     image_height: int = _opt(64, "policy camera image height, px", lo=8, hi=480)

@@ -71,5 +71,12 @@
          image (tests/sim/test_mujoco_driver.py checks its corners). -->
     <camera name="third_person" pos="-0.12 -0.32 0.48" fovy="48"
             xyaxes="0.68826 -0.72546 0 0.48318 0.4584 0.74593"/>
+
+    <!-- The policy's camera: the same over-the-shoulder side, closer and narrower, framing the
+         cube placement area (x 0.20..0.38, y -0.12..0.20 from 0 to 0.15 m up stays within
+         92 % of the half-width of a square image) so a 64 px image shows each cube over
+         ~5 px, where third_person gives ~3 px. Optical axis through (0.29, 0.04, 0.04). -->
+    <camera name="policy" pos="-0.05 -0.26 0.40" fovy="44"
+            xyaxes="0.66162 -0.74984 0 0.46625 0.41140 0.78318"/>
   </worldbody>
 </mujoco>

@@ -49,6 +49,8 @@ class SimSetup:
     """(width, height) the policy sees; None for the scripted expert."""
     learned: Policy | None = None
     """The loaded checkpoint (stateless between calls, shared by every episode)."""
+    camera: str = "policy"
+    """The scene camera the policy sees."""
 
 
 def default_checkpoint(robot: str, task: str) -> Path | None:
@@ -92,6 +94,7 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
     policy_name = resolve_policy(config)
     image_size: tuple[int, int] | None = None
     learned: Policy | None = None
+    camera = config.sim.camera
     if policy_name != "scripted":
         from vote_ctrl.policy.vote.policy import VotePolicy
 
@@ -99,7 +102,14 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
         h, w = vote.image_size
         image_size = (w, h)
         learned = vote
-    return SimSetup(config, robot, task, scene, policy_name, image_size, learned)
+        # The camera the checkpoint was trained on wins over the configuration.
+        info = vote.training.get("dataset_info") or {}
+        camera = str(info.get("camera", camera))
+    try:
+        scene.camera_id(camera)
+    except ValueError as exc:
+        raise VoteCtrlError(f"sim.camera: {exc}") from None
+    return SimSetup(config, robot, task, scene, policy_name, image_size, learned, camera)
 
 
 class PolicyFactory:
@@ -184,7 +194,7 @@ def run_episodes(
     results, rows = [], []
     for i, seed in enumerate(seeds):
         ep = run_episode(s.config, s.robot, s.scene, s.task, factory(seed), seed,
-                         image_size=s.image_size, video_fps=video_fps)
+                         image_size=s.image_size, video_fps=video_fps, camera=s.camera)
         results.append(ep)
         row = ep.summary()
         rows.append(row)
@@ -263,9 +273,14 @@ def collect_command(resolved: ResolvedConfig, args: argparse.Namespace) -> int:
         bar.update(st.kept, failed=st.failed, steps=st.steps)
 
     t0 = time.perf_counter()
+    try:
+        scene.camera_id(cfg.sim.camera)
+    except ValueError as exc:
+        raise VoteCtrlError(f"sim.camera: {exc}") from None
     st = collect(cfg, robot, scene, task, Path(args.out), episodes=args.episodes,
                  seed0=cfg.run.seed, image_size=tuple(args.image_size), chunk=cfg.sim.chunk,
-                 noise=expert_noise(cfg), overwrite=args.overwrite, progress=progress)
+                 noise=expert_noise(cfg), overwrite=args.overwrite, progress=progress,
+                 camera=cfg.sim.camera)
     bar.close()
     print(f"collected {st.kept} episodes ({st.steps} steps, {st.failed} failed and dropped) "
           f"in {time.perf_counter() - t0:.0f} s -> {args.out}")

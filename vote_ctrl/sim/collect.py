@@ -8,6 +8,11 @@ policy latency and the idle trigger (one fresh observation every step) and ensem
 The camera image is rendered on the planner thread at the policy input size, exactly as a
 learned policy will see it at run time. Only successful episodes are kept (a failure is
 counted and reported, never written).
+
+With expert noise configured (``[sim]`` noise keys), collection is DART-style: the noisy
+expert drives the arm, so the data visits states off the clean path, but each step is labelled
+with what the CLEAN expert does from the observed state (the same expert without noise, asked
+on the same observation). A learned policy thus sees how to recover, never the noise itself.
 """
 
 from __future__ import annotations
@@ -31,16 +36,21 @@ from vote_ctrl.sim.tasks import TaskSpec
 
 
 class _Recorder:
-    """Wraps the planner's prepare: keeps the image and proprio of every observation."""
+    """Wraps the planner's prepare: keeps the image and proprio of every observation, and the
+    clean expert's first action for it when a labeller is given (DART-style collection)."""
 
-    def __init__(self, inner: ImagePreparer) -> None:
+    def __init__(self, inner: ImagePreparer, labeller: ScriptedExpert | None = None) -> None:
         self.inner = inner
+        self.labeller = labeller
         self.by_step: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.labels: dict[int, np.ndarray] = {}
 
     def __call__(self, obs: Observation) -> Observation:
         out = self.inner(obs)
         assert out.image is not None
         self.by_step[obs.step] = (out.image.copy(), np.array(obs.proprio, dtype=np.float64))
+        if self.labeller is not None:
+            self.labels[obs.step] = self.labeller.predict(obs)[0].copy()
         return out
 
     def close(self) -> None:
@@ -80,6 +90,7 @@ def collect(
     noise: ExpertNoise | None = None,
     overwrite: bool = False,
     progress: Callable[[int, CollectStats], None] | None = None,
+    camera: str = "policy",
 ) -> CollectStats:
     """Record ``episodes`` successful expert episodes (seeds from ``seed0`` upward, skipping
     failures) into the dataset directory ``out``. ``image_size`` is (width, height)."""
@@ -88,8 +99,9 @@ def collect(
     stats = CollectStats()
     info = {
         "simulator": "mujoco", "robot": robot.name, "task": task.name,
-        "camera": "third_person", "expert": "ScriptedExpert", "chunk": chunk,
+        "camera": camera, "expert": "ScriptedExpert", "chunk": chunk,
         "noise": dataclasses.asdict(noise) if noise else None,
+        "labels": "clean expert on the observed state (DART)" if noise else "executed actions",
         "settings": "latency 0, idle trigger, ensemble none (see vote_ctrl/sim/collect.py)",
     }
     seed = seed0
@@ -99,7 +111,9 @@ def collect(
         while stats.kept < episodes:
             expert = ScriptedExpert.from_robot(task, robot, chunk_size=chunk, noise=noise,
                                                seed=seed)
-            recorder = _Recorder(ImagePreparer(scene, width, height))
+            labeller = (ScriptedExpert.from_robot(task, robot, chunk_size=chunk, seed=seed)
+                        if noise is not None else None)
+            recorder = _Recorder(ImagePreparer(scene, width, height, camera=camera), labeller)
             ep = run_episode(cfg, robot, scene, task, expert, seed, image_size=None,
                              prepare=recorder)
             actions = ep.run.loop.action
@@ -109,7 +123,9 @@ def collect(
             if ep.success and rows:
                 images = np.stack([recorder.by_step[int(steps[i])][0] for i in rows])
                 proprio = np.stack([recorder.by_step[int(steps[i])][1] for i in rows])
-                writer.add_episode(images, proprio, actions["action"][rows],
+                labels = (np.stack([recorder.labels[int(steps[i])] for i in rows])
+                          if labeller is not None else actions["action"][rows])
+                writer.add_episode(images, proprio, labels,
                                    instruction=ep.episode.instruction, task=task.name,
                                    seed=seed, success=True)
                 stats.kept += 1

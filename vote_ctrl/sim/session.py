@@ -133,6 +133,7 @@ def run_episode(
     video_fps: float | None = None,
     max_steps: int | None = None,
     prepare: Prepare | None = None,
+    camera: str = "policy",
 ) -> EpisodeResult:
     """Run one episode of ``task`` with ``policy`` (seeded), the whole stack under ``config``.
 
@@ -142,6 +143,7 @@ def run_episode(
         video_fps: collect snapshots for a video at this rate (simulated time).
         max_steps: action-step limit (default: the task's).
         prepare: replaces the image renderer on the planner thread (e.g. a recording one).
+        camera: the scene camera ``obs.image`` is rendered from.
     """
     config = dataclasses.replace(config, run=dataclasses.replace(config.run, seed=seed))
     episode = sample_episode(task, seed)
@@ -181,7 +183,7 @@ def run_episode(
         action_stage.start(state.q)
 
     if prepare is None and image_size is not None:
-        prepare = ImagePreparer(scene, *image_size)
+        prepare = ImagePreparer(scene, *image_size, camera=camera)
     rested: list[bool] = []
 
     def _wind_down() -> None:

@@ -345,6 +345,7 @@ def train(cfg: TrainConfig, *, progress: TrainCallback | None = None, resume: bo
         "command": argv, "args": asdict(cfg), "dataset": str(Path(cfg.dataset).resolve()),
         "dataset_episodes": len(demos), "train_episodes": train_eps, "val_episodes": val_eps,
         "train_samples": len(train_ds),
+        "dataset_info": demos.meta.info,
     }
     history: list[dict[str, Any]] = []
 
