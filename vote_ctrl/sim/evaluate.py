@@ -52,6 +52,18 @@ def parse_noise(text: str | None) -> dict[str, float]:
     )
 
 
+def _ensemble_settings(spec: str) -> dict[str, Any] | None:
+    """``vote`` / ``vote:paper`` / ``temporal`` ... -> ``[ensemble]`` keys (None if unknown)."""
+    kind, _, tie = spec.partition(":")
+    if kind not in ENSEMBLES:
+        return None
+    if tie:
+        if kind != "vote" or tie not in ("paper", "upstream"):
+            return None
+        return {"kind": kind, "tie": tie}
+    return {"kind": kind}
+
+
 def _with(config: Config, **sections: dict[str, Any]) -> Config:
     return dataclasses.replace(config, **{
         name: dataclasses.replace(getattr(config, name), **values)
@@ -77,9 +89,10 @@ def markdown_table(table: dict[str, Any]) -> str:
 
 def eval_command(resolved: ResolvedConfig, args: argparse.Namespace) -> int:
     ensembles = [e.strip() for e in args.ensembles.split(",") if e.strip()]
-    bad = [e for e in ensembles if e not in ENSEMBLES]
+    bad = [e for e in ensembles if _ensemble_settings(e) is None]
     if bad or not ensembles:
-        raise VoteCtrlError(f"--ensembles: unknown {bad}; choose from {', '.join(ENSEMBLES)}")
+        raise VoteCtrlError(f"--ensembles: unknown {bad}; choose from {', '.join(ENSEMBLES)} "
+                            "(vote:paper / vote:upstream pick the tie rule)")
     noise = parse_noise(args.noise)
     policies = [p.strip() for p in (resolved.config.sim.policy).split(",") if p.strip()]
     base = _with(resolved.config, sim=noise) if noise else resolved.config
@@ -99,8 +112,8 @@ def eval_command(resolved: ResolvedConfig, args: argparse.Namespace) -> int:
                                "steps_to_success": {}, "stale_dropped": {},
                                "safety_interventions": {}}
         for ens in ensembles:
-            s.config = _with(cfg, ensemble={"kind": ens})
-            sub = log.path / f"{label.replace(' ', '_')}-{ens}"
+            s.config = _with(cfg, ensemble=_ensemble_settings(ens))
+            sub = log.path / f"{label.replace(' ', '_')}-{ens.replace(':', '_')}"
             results, ep_rows = run_episodes(s, seeds, run_dir=None, label=f"{label} {ens}",
                                             quiet=args.quiet)
             sm = summarize(ep_rows, results)
