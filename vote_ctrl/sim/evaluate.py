@@ -53,15 +53,24 @@ def parse_noise(text: str | None) -> dict[str, float]:
 
 
 def _ensemble_settings(spec: str) -> dict[str, Any] | None:
-    """``vote`` / ``vote:paper`` / ``temporal`` ... -> ``[ensemble]`` keys (None if unknown)."""
-    kind, _, tie = spec.partition(":")
+    """An ``--ensembles`` entry -> ``[ensemble]`` keys (None if unknown).
+
+    ``vote``, ``temporal``, ... use the configured settings; modifiers after ``:`` pin one:
+    ``paper`` / ``upstream`` (vote's tie rule), ``7d`` (cosine over all 7 dims) or ``6d``
+    (translation and rotation only), e.g. ``vote:6d``, ``vote:paper:7d``, ``adaptive:6d``.
+    """
+    kind, *mods = spec.split(":")
     if kind not in ENSEMBLES:
         return None
-    if tie:
-        if kind != "vote" or tie not in ("paper", "upstream"):
+    out: dict[str, Any] = {"kind": kind}
+    for mod in mods:
+        if mod in ("paper", "upstream") and kind == "vote":
+            out["tie"] = mod
+        elif mod in ("6d", "7d") and kind in ("vote", "adaptive"):
+            out["dims"] = list(range(6 if mod == "6d" else 7))
+        else:
             return None
-        return {"kind": kind, "tie": tie}
-    return {"kind": kind}
+    return out
 
 
 def _with(config: Config, **sections: dict[str, Any]) -> Config:
