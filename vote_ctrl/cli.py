@@ -201,7 +201,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             "chunk_size": args.chunk, "seed": args.seed,
         }
         for name in ("steps", "batch_size", "lr", "hidden_size", "num_layers", "num_heads",
-                     "head_blocks", "val_every", "save_every", "num_threads"):
+                     "head_blocks", "stem_layers", "val_every", "save_every", "num_threads"):
             value = getattr(args, name)
             if value is not None:
                 fields[name] = value
@@ -345,6 +345,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--heads", type=int, dest="num_heads", help="attention heads (4)")
     tr.add_argument("--head-blocks", type=int, dest="head_blocks",
                     help="residual blocks of the action head (4)")
+    tr.add_argument("--stem-layers", type=int, dest="stem_layers",
+                    help="stride-2 conv layers (CoordConv) before the patchify (0)")
     tr.add_argument("--val-every", type=int, dest="val_every", help="steps between validations")
     tr.add_argument("--save-every", type=int, dest="save_every", help="steps between saves")
     tr.add_argument("--threads", type=int, dest="num_threads", help="torch threads (all)")

@@ -1,7 +1,13 @@
 """Vision encoder: a camera image -> a grid of patch tokens of width H.
 
 A small convolutional stem (3x3 conv, SiLU) followed by a ViT-style patchify convolution
-(kernel = stride = ``patch_size``) and a learned per-patch position embedding. A 64x64 image
+(kernel = stride = ``patch_size``) and a learned per-patch position embedding.
+
+``stem_layers > 0`` deepens the stem for small objects: two coordinate channels (x, y in
+[-1, 1], "CoordConv") join the RGB input, then ``stem_layers`` stride-2 3x3 convolutions
+(doubling the channels) shrink the image before a patchify of ``patch_size / 2**stem_layers``,
+so the token grid is the same. A one-layer stem with an 8 px linear patchify localized 3 cm
+cubes in a 64 px view to only ~2-3 cm in closed loop (README). A 64x64 image
 with 8x8 patches gives 8 x 8 = 64 visual tokens, row-major (top-left first). This stands in
 for OpenVLA's DINOv2+SigLIP ViT at a size a CPU can train; the decoder treats the tokens
 exactly like the (projected) ViT features of a VLA.
@@ -24,15 +30,30 @@ class PatchEncoder(nn.Module):
     """
 
     def __init__(self, image_size: int, patch_size: int, hidden_size: int,
-                 stem_channels: int = 32) -> None:
+                 stem_channels: int = 32, stem_layers: int = 0) -> None:
         super().__init__()
         if image_size % patch_size:
             raise ValueError(f"image_size {image_size} is not a multiple of patch {patch_size}")
+        shrink = 2**stem_layers
+        if stem_layers < 0 or patch_size % shrink:
+            raise ValueError(f"patch_size {patch_size} is not a multiple of 2**stem_layers "
+                             f"({shrink})")
         self.image_size = image_size
         self.grid = image_size // patch_size
-        self.stem = nn.Conv2d(3, stem_channels, kernel_size=3, padding=1)
-        self.patchify = nn.Conv2d(stem_channels, hidden_size, kernel_size=patch_size,
-                                  stride=patch_size)
+        self.stem_layers = stem_layers
+        layers: list[nn.Module] = [nn.Conv2d(3 + (2 if stem_layers else 0), stem_channels,
+                                             kernel_size=3, padding=1), nn.SiLU()]
+        ch = stem_channels
+        for _ in range(stem_layers):
+            layers += [nn.Conv2d(ch, 2 * ch, kernel_size=3, stride=2, padding=1), nn.SiLU()]
+            ch *= 2
+        self.stem = nn.Sequential(*layers)
+        p = patch_size // shrink
+        self.patchify = nn.Conv2d(ch, hidden_size, kernel_size=p, stride=p)
+        if stem_layers:
+            lin = torch.linspace(-1.0, 1.0, image_size)
+            yy, xx = torch.meshgrid(lin, lin, indexing="ij")
+            self.register_buffer("coords", torch.stack([xx, yy])[None], persistent=False)
         self.pos = nn.Parameter(torch.zeros(1, self.grid * self.grid, hidden_size))
         nn.init.normal_(self.pos, std=0.02)
 
@@ -48,5 +69,7 @@ class PatchEncoder(nn.Module):
                 f"expected image [B, {self.image_size}, {self.image_size}, 3], "
                 f"got {tuple(image.shape)}")
         x = image.permute(0, 3, 1, 2).to(self.pos.dtype) * (2.0 / 255.0) - 1.0  # [-1, 1]
-        x = self.patchify(nn.functional.silu(self.stem(x)))  # [B, H, g, g]
+        if self.stem_layers:
+            x = torch.cat([x, self.coords.expand(x.shape[0], -1, -1, -1)], dim=1)
+        x = self.patchify(self.stem(x))  # [B, H, g, g]
         return x.flatten(2).transpose(1, 2) + self.pos  # [B, g*g, H]

@@ -69,6 +69,7 @@ class ModelConfig:
         mlp_inner: SwiGLU width; 0 = LLaMA's rule ``8H/3`` rounded up to a multiple of 32.
         image_size: side of the square RGB input, px.  patch_size: px per patch side.
         stem_channels: channels of the encoder's 3x3 stem.
+        stem_layers: stride-2 conv layers (with coordinate channels) before the patchify.
         proprio_dim: length of the proprio vector (one extra token); 0 = not used.
         max_text_len: longest prompt in tokens (``<bos>``, words, ``<ACT>``).
         num_action_bins: action-bin tokens at the end of the vocabulary (256, OpenVLA).
@@ -86,6 +87,7 @@ class ModelConfig:
     image_size: int = 64
     patch_size: int = 8
     stem_channels: int = 32
+    stem_layers: int = 0
     proprio_dim: int = 7
     max_text_len: int = 32
     num_action_bins: int = NUM_BINS
@@ -192,7 +194,8 @@ class VoteModel(nn.Module):
         super().__init__()
         self.cfg = cfg
         h = cfg.hidden_size
-        self.encoder = PatchEncoder(cfg.image_size, cfg.patch_size, h, cfg.stem_channels)
+        self.encoder = PatchEncoder(cfg.image_size, cfg.patch_size, h, cfg.stem_channels,
+                                    cfg.stem_layers)
         self.proprio_proj = nn.Linear(cfg.proprio_dim, h) if cfg.proprio_dim > 0 else None
         self.tok_emb = nn.Embedding(cfg.vocab_size, h)
         self.decoder = Decoder(h, cfg.num_layers, cfg.num_heads, cfg.mlp_width,

@@ -99,6 +99,7 @@ class TrainConfig:
     mlp_inner: int = 0
     patch_size: int = 8
     stem_channels: int = 32
+    stem_layers: int = 0
     head_blocks: int = 4
     head_dropout: float = 0.1
     max_text_len: int = 32
@@ -133,6 +134,7 @@ class TrainConfig:
                 hidden_size=self.hidden_size, num_layers=self.num_layers,
                 num_heads=self.num_heads, mlp_inner=self.mlp_inner, image_size=image_size,
                 patch_size=self.patch_size, stem_channels=self.stem_channels,
+                stem_layers=self.stem_layers,
                 proprio_dim=proprio_dim if self.use_proprio else 0,
                 max_text_len=self.max_text_len, head_blocks=self.head_blocks,
                 head_dropout=self.head_dropout)
