@@ -41,13 +41,14 @@ class PatchEncoder(nn.Module):
         self.image_size = image_size
         self.grid = image_size // patch_size
         self.stem_layers = stem_layers
-        layers: list[nn.Module] = [nn.Conv2d(3 + (2 if stem_layers else 0), stem_channels,
-                                             kernel_size=3, padding=1), nn.SiLU()]
+        self.stem = nn.Conv2d(3 + (2 if stem_layers else 0), stem_channels, kernel_size=3,
+                              padding=1)
+        layers: list[nn.Module] = []
         ch = stem_channels
         for _ in range(stem_layers):
             layers += [nn.Conv2d(ch, 2 * ch, kernel_size=3, stride=2, padding=1), nn.SiLU()]
             ch *= 2
-        self.stem = nn.Sequential(*layers)
+        self.down = nn.Sequential(*layers)  # empty (no parameters) for stem_layers = 0
         p = patch_size // shrink
         self.patchify = nn.Conv2d(ch, hidden_size, kernel_size=p, stride=p)
         if stem_layers:
@@ -71,5 +72,5 @@ class PatchEncoder(nn.Module):
         x = image.permute(0, 3, 1, 2).to(self.pos.dtype) * (2.0 / 255.0) - 1.0  # [-1, 1]
         if self.stem_layers:
             x = torch.cat([x, self.coords.expand(x.shape[0], -1, -1, -1)], dim=1)
-        x = self.patchify(self.stem(x))  # [B, H, g, g]
+        x = self.patchify(self.down(nn.functional.silu(self.stem(x))))  # [B, H, g, g]
         return x.flatten(2).transpose(1, 2) + self.pos  # [B, g*g, H]
