@@ -201,7 +201,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
             "chunk_size": args.chunk, "seed": args.seed,
         }
         for name in ("steps", "batch_size", "lr", "hidden_size", "num_layers", "num_heads",
-                     "head_blocks", "stem_layers", "val_every", "save_every", "num_threads"):
+                     "head_blocks", "stem_layers", "val_every", "save_every", "num_threads",
+                     "aux_weight"):
             value = getattr(args, name)
             if value is not None:
                 fields[name] = value
@@ -347,6 +348,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="residual blocks of the action head (4)")
     tr.add_argument("--stem-layers", type=int, dest="stem_layers",
                     help="stride-2 conv layers (CoordConv) before the patchify (0)")
+    tr.add_argument("--aux-weight", type=float, dest="aux_weight",
+                    help="weight of the auxiliary cube-localization probe on the dataset's "
+                         "extra_target (0 = off; see vote_ctrl/policy/vote/train.py)")
     tr.add_argument("--val-every", type=int, dest="val_every", help="steps between validations")
     tr.add_argument("--save-every", type=int, dest="save_every", help="steps between saves")
     tr.add_argument("--threads", type=int, dest="num_threads", help="torch threads (all)")

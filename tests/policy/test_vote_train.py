@@ -10,9 +10,11 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from vote_fixtures import TINY_ARCH, write_dataset
+from vote_fixtures import IMAGE, INSTRUCTIONS, PROPRIO, TINY_ARCH, synthetic_episode, write_dataset
 
 from vote_ctrl.policy.vote.checkpoint import load_checkpoint
+from vote_ctrl.policy.vote.data import ChunkDataset, DatasetWriter, DemoDataset
+from vote_ctrl.policy.vote.model import build_model
 from vote_ctrl.policy.vote.policy import VotePolicy
 from vote_ctrl.policy.vote.train import (
     TextProgress,
@@ -23,6 +25,7 @@ from vote_ctrl.policy.vote.train import (
     lr_at,
     resume_config,
     train,
+    validate,
 )
 from vote_ctrl.progress import TextProgressBar, format_duration
 
@@ -125,3 +128,53 @@ def test_schedule_and_sampler() -> None:
     assert np.array_equal(batch_indices(5, 12, 5, 0), batch_indices(5, 12, 5, 0))
     with pytest.raises(TrainError, match="val_fraction"):
         TrainConfig(dataset="", out_dir="", val_fraction=1.5)
+
+
+def _aux_dataset(root: Path, episodes: int = 8, length: int = 12) -> Path:
+    """Synthetic episodes with a bright 4x4 square at a random place; ``extra_target`` is its
+    centre in pixels (what an auxiliary localization probe should learn)."""
+    rng = np.random.default_rng(3)
+    with DatasetWriter(root, image_size=(IMAGE, IMAGE), proprio_dim=PROPRIO,
+                       control_hz=5.0) as w:
+        for e in range(episodes):
+            images, proprio, actions = synthetic_episode(rng, length, e % 2)
+            xy = rng.integers(0, IMAGE - 4, (length, 2))
+            for t, (x, y) in enumerate(xy):
+                images[t, y:y + 4, x:x + 4] = 255
+            w.add_episode(images, proprio, actions, instruction=INSTRUCTIONS[e % 2],
+                          task=f"task{e % 2}", seed=e, extras={"target": xy + 2.0})
+    return root
+
+
+def test_aux_probe_learns_and_stays_out_of_inference(tmp_path: Path) -> None:
+    data = _aux_dataset(tmp_path / "aux")
+    res = train(_cfg(data, tmp_path / "out", steps=250, val_every=250, save_every=250,
+                     log_every=1, warmup_steps=3, aux_weight=1.0))
+    assert res.model_config.aux_dim == 2
+    assert res.val is not None and res.val.loss_aux is not None
+    ckpt = load_checkpoint(res.best)
+    assert ckpt.training["aux"]["key"] == "target" and len(ckpt.training["aux"]["std"]) == 2
+    model = ckpt.model
+    assert model.aux_head is not None
+    # the trained probe beats the freshly initialized one on the same samples
+    mean, std = (np.array(ckpt.training["aux"][k]) for k in ("mean", "std"))
+    ds = ChunkDataset(DemoDataset(data).episodes(), ckpt.tokenizer, ckpt.stats, 4,
+                      aux_key="target", aux_norm=(mean, std))
+    cfg = _cfg(data, tmp_path, aux_weight=1.0)
+    every = np.arange(len(ds))
+    fresh = validate(build_model(res.model_config, seed=0), ds, cfg, every)
+    trained = validate(model, ds, cfg, every)
+    assert trained.loss_aux is not None and fresh.loss_aux is not None
+    assert trained.loss_aux < 0.7 * fresh.loss_aux
+    # inference never needs the targets: the policy predicts chunks from image/proprio/text
+    pol = VotePolicy(res.best, num_threads=None)
+    assert pol.chunk_size == 4
+
+
+def test_aux_weight_needs_the_targets(dataset: Path, tmp_path: Path) -> None:
+    with pytest.raises(TrainError, match="extra_target"):
+        train(_cfg(dataset, tmp_path / "out", aux_weight=0.5))
+    with pytest.raises(TrainError, match="aux_weight"):
+        train(_cfg(_aux_dataset(tmp_path / "aux"), tmp_path / "out2", head="ar", aux_weight=0.5))
+    with pytest.raises(TrainError, match="aux_weight"):
+        _cfg(dataset, tmp_path, aux_weight=-1.0)

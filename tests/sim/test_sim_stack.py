@@ -253,3 +253,9 @@ def test_collect_writes_a_dataset(tmp_path: Path) -> None:
     assert ep.images.shape[1:] == (32, 32, 3) and ep.images.dtype == np.uint8
     assert ep.actions.shape == (ep.images.shape[0], 7) and ep.proprio.shape[1] == 7
     assert dataclasses.is_dataclass(ds.meta)
+    # the privileged auxiliary target: far from the cube at the start, holding it at the end
+    tgt = ep.extras["target"]
+    assert tgt.shape == (ep.length, 4) and np.isfinite(tgt).all()
+    assert np.abs(tgt[:, 3]).max() <= np.pi / 4 + 1e-9
+    assert np.linalg.norm(tgt[0, :3]) > 0.05
+    assert np.linalg.norm(tgt[-1, :2]) < 0.015 and abs(tgt[-1, 2]) < 0.03

@@ -13,6 +13,12 @@ With expert noise configured (``[sim]`` noise keys), collection is DART-style: t
 expert drives the arm, so the data visits states off the clean path, but each step is labelled
 with what the CLEAN expert does from the observed state (the same expert without noise, asked
 on the same observation). A learned policy thus sees how to recover, never the noise itself.
+
+Every episode also records ``extra_target`` float64 ``[T, 4]``: where the instructed cube is
+relative to the gripper at step t, ``[dx, dy, dz]`` (m, base frame, cube centre minus TCP) and
+the yaw the gripper must turn to square up with the cube's faces (rad, in [-pi/4, pi/4]).
+This is privileged simulator state, never a policy input: training may use it as an auxiliary
+target (``vote-ctrl train --aux-weight``) so the vision encoder learns to localize the cube.
 """
 
 from __future__ import annotations
@@ -28,11 +34,26 @@ from vote_ctrl.config import Config
 from vote_ctrl.policy.base import Observation
 from vote_ctrl.policy.vote.data import DatasetWriter
 from vote_ctrl.robot.model import Robot
-from vote_ctrl.sim.expert import ExpertNoise, ScriptedExpert
+from vote_ctrl.sim import observe as keys
+from vote_ctrl.sim.expert import ExpertNoise, ScriptedExpert, cube_yaw, gripper_yaw
 from vote_ctrl.sim.observe import ImagePreparer
 from vote_ctrl.sim.scene import SimScene
 from vote_ctrl.sim.session import run_episode
 from vote_ctrl.sim.tasks import TaskSpec
+
+
+def target_features(extras: dict[str, np.ndarray]) -> np.ndarray:
+    """``[dx, dy, dz, dyaw]`` of the instructed cube relative to the TCP (m, base frame; rad,
+    wrapped to [-pi/4, pi/4] since a cube repeats every quarter turn) from an observation's
+    privileged extras (see :mod:`vote_ctrl.sim.observe`)."""
+    pose = np.asarray(extras[keys.TCP_POSE], dtype=np.float64)
+    i = int(extras[keys.TARGET_INDEX])
+    cube = np.asarray(extras[keys.OBJECT_POS], dtype=np.float64)[i]
+    yaw = cube_yaw(np.asarray(extras[keys.OBJECT_QUAT], dtype=np.float64)[i])
+    quarter = 0.5 * np.pi
+    off = (yaw - gripper_yaw(pose[:3, :3]) + np.pi) % (2 * np.pi) - np.pi
+    off -= quarter * round(off / quarter)
+    return np.array([*(cube - pose[:3, 3]), off])
 
 
 class _Recorder:
@@ -44,11 +65,13 @@ class _Recorder:
         self.labeller = labeller
         self.by_step: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.labels: dict[int, np.ndarray] = {}
+        self.targets: dict[int, np.ndarray] = {}
 
     def __call__(self, obs: Observation) -> Observation:
         out = self.inner(obs)
         assert out.image is not None
         self.by_step[obs.step] = (out.image.copy(), np.array(obs.proprio, dtype=np.float64))
+        self.targets[obs.step] = target_features(obs.extras)
         if self.labeller is not None:
             self.labels[obs.step] = self.labeller.predict(obs)[0].copy()
         return out
@@ -125,9 +148,10 @@ def collect(
                 proprio = np.stack([recorder.by_step[int(steps[i])][1] for i in rows])
                 labels = (np.stack([recorder.labels[int(steps[i])] for i in rows])
                           if labeller is not None else actions["action"][rows])
+                targets = np.stack([recorder.targets[int(steps[i])] for i in rows])
                 writer.add_episode(images, proprio, labels,
                                    instruction=ep.episode.instruction, task=task.name,
-                                   seed=seed, success=True)
+                                   seed=seed, success=True, extras={"target": targets})
                 stats.kept += 1
                 stats.steps += len(rows)
             else:

@@ -29,6 +29,9 @@ Each ``episode_XXXXX.npz`` holds (T = steps of the episode):
   ``[dx, dy, dz, droll, dpitch, dyaw, gripper]`` (m, rad, base frame; gripper 1 = open);
 - ``instruction``, ``task``: 0-d unicode arrays; ``seed``: 0-d int64; ``success``: 0-d bool;
 - ``extra_<name>``: optional fixed-dtype arrays from the collector (never object arrays).
+  ``vote-ctrl collect`` writes ``extra_target`` float64 ``[T, 4]``: the instructed cube
+  relative to the TCP (m, base frame) and the yaw to square up with it (rad); privileged
+  simulator state that training may use as an auxiliary target, never as an input.
 
 ``meta.json`` is rewritten (atomically) after every episode, so a collection that is
 interrupted leaves a readable dataset of the episodes finished so far.
@@ -411,7 +414,8 @@ class Batch:
 
     images uint8 ``[B, H, W, 3]``; prompt_ids int64 ``[B, L]`` (right-padded with ``<pad>``);
     act_index int64 ``[B]`` column of ``<ACT>``; proprio float32 ``[B, P]`` (normalized);
-    actions float32 ``[B, N, 7]`` normalized; action_mask bool ``[B, N]``.
+    actions float32 ``[B, N, 7]`` normalized; action_mask bool ``[B, N]``; aux float32
+    ``[B, D]`` standardized auxiliary targets (None unless the dataset was built with them).
     """
 
     images: torch.Tensor
@@ -420,6 +424,7 @@ class Batch:
     proprio: torch.Tensor
     actions: torch.Tensor
     action_mask: torch.Tensor
+    aux: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return int(self.images.shape[0])
@@ -431,10 +436,14 @@ class ChunkDataset(torch.utils.data.Dataset):
     Item ``i`` is a tuple ``(image uint8 [H, W, 3], prompt ids int64 [L_i], proprio float32 [P],
     actions float32 [N, 7] normalized, action_mask bool [N])`` (see the module docstring for
     the padding at episode ends). Everything is normalized once at construction.
+
+    ``aux_key`` names an episode extra (e.g. ``"target"``) to serve as standardized auxiliary
+    targets ``(x - mean) / std`` with ``aux_norm = (mean, std)`` (in :meth:`batch` only).
     """
 
     def __init__(self, episodes: Sequence[Episode], tokenizer: Tokenizer, stats: NormStats,
-                 chunk_size: int, *, pad: PadMode = "mask") -> None:
+                 chunk_size: int, *, pad: PadMode = "mask", aux_key: str | None = None,
+                 aux_norm: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         if pad not in ("mask", "repeat"):
             raise ValueError(f"pad must be 'mask' or 'repeat', got {pad!r}")
         if not episodes:
@@ -461,6 +470,13 @@ class ChunkDataset(torch.utils.data.Dataset):
         self.action_mask = torch.from_numpy(np.concatenate(masks))
         self.prompts = prompts
         self.prompt_of = np.concatenate(prompt_of)
+        self.aux: torch.Tensor | None = None
+        if aux_key is not None:
+            if aux_norm is None:
+                raise ValueError("aux_key needs aux_norm = (mean, std)")
+            raw = aux_targets(episodes, aux_key)
+            mean, std = (np.asarray(v, dtype=np.float64) for v in aux_norm)
+            self.aux = torch.from_numpy((raw - mean) / (std + 1e-6)).float()
 
     def __len__(self) -> int:
         return int(self.actions.shape[0])
@@ -475,7 +491,29 @@ class ChunkDataset(torch.utils.data.Dataset):
         prompts = [self.prompts[j] for j in self.prompt_of[idx.numpy()]]
         return Batch(images=self.images[idx], proprio=self.proprio[idx],
                      actions=self.actions[idx], action_mask=self.action_mask[idx],
-                     **pad_prompts(prompts))
+                     aux=None if self.aux is None else self.aux[idx], **pad_prompts(prompts))
+
+
+def aux_targets(episodes: Sequence[Episode], key: str) -> np.ndarray:
+    """The episodes' ``extra_<key>`` arrays stacked to float64 ``[M, D]`` (M = all steps).
+
+    Raises :class:`DatasetError` naming the first episode that lacks the array, has a length
+    other than its T, a different width, or non-finite values.
+    """
+    rows = []
+    for ep in episodes:
+        where = f"episode seed {ep.seed}"
+        a = ep.extras.get(key)
+        if a is None:
+            raise DatasetError(where, f"no extra_{key} array (recollect with this version of "
+                                      "`vote-ctrl collect`, or train without --aux-weight)")
+        a = np.asarray(a, dtype=np.float64)
+        if a.ndim != 2 or a.shape[0] != ep.length or (rows and a.shape[1] != rows[0].shape[1]):
+            raise DatasetError(where, f"extra_{key} must be [{ep.length}, D], got {a.shape}")
+        if not np.isfinite(a).all():
+            raise DatasetError(where, f"extra_{key} contains NaN or inf")
+        rows.append(a)
+    return np.concatenate(rows)
 
 
 def pad_prompts(prompts: Sequence[torch.Tensor]) -> dict[str, torch.Tensor]:

@@ -75,6 +75,9 @@ class ModelConfig:
         num_action_bins: action-bin tokens at the end of the vocabulary (256, OpenVLA).
         head_blocks: residual blocks of a VOTE head.  head_dropout: their dropout.
         rope_theta: rotary base.  norm_eps: RMSNorm epsilon.
+        aux_dim: outputs of the auxiliary probe, a linear layer on the ``<ACT>`` hidden state
+            trained to predict privileged simulator targets (e.g. where the instructed cube
+            is); 0 = no probe. Training only: inference never runs it.
     """
 
     vocab_size: int
@@ -95,6 +98,7 @@ class ModelConfig:
     head_dropout: float = 0.1
     rope_theta: float = 10000.0
     norm_eps: float = 1e-5
+    aux_dim: int = 0
 
     def __post_init__(self) -> None:
         if self.head not in HEAD_TYPES:
@@ -118,6 +122,8 @@ class ModelConfig:
                              f"tokens and {self.num_action_bins} action bins")
         if self.max_text_len < 3:
             raise ValueError("max_text_len must be >= 3")
+        if self.aux_dim < 0:
+            raise ValueError(f"aux_dim must be >= 0, got {self.aux_dim}")
 
     @property
     def mlp_width(self) -> int:
@@ -170,15 +176,18 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class LossTerms:
-    """Scalar losses of one batch: ``total = lambda_token * token + lambda_action * action``.
+    """Scalar losses of one batch:
+    ``total = lambda_token * token + lambda_action * action + lambda_aux * aux``.
 
     ``action`` is the L1 in normalized space (VOTE heads) or the cross-entropy over the 7
-    action tokens (AR).
+    action tokens (AR). ``aux`` is the L1 of the auxiliary probe on standardized targets (0
+    without a probe or targets).
     """
 
     total: torch.Tensor
     token: torch.Tensor
     action: torch.Tensor
+    aux: torch.Tensor
 
 
 class VoteModel(nn.Module):
@@ -206,6 +215,7 @@ class VoteModel(nn.Module):
             self.head = bottleneck_head(h, cfg.chunk_size, cfg.head_blocks, cfg.head_dropout)
         elif cfg.head == "isotropic":
             self.head = isotropic_head(h, cfg.chunk_size, cfg.head_blocks, cfg.head_dropout)
+        self.aux_head = nn.Linear(h, cfg.aux_dim) if cfg.aux_dim > 0 else None
         self._init_backbone()
 
     def _init_backbone(self) -> None:
@@ -307,13 +317,16 @@ class VoteModel(nn.Module):
     def losses(self, images: torch.Tensor, proprio: torch.Tensor | None,
                prompt_ids: torch.Tensor, act_index: torch.Tensor, actions: torch.Tensor,
                action_mask: torch.Tensor | None = None, *, lambda_token: float = 0.01,
-               lambda_action: float = 0.99) -> LossTerms:
+               lambda_action: float = 0.99, aux_target: torch.Tensor | None = None,
+               lambda_aux: float = 0.0) -> LossTerms:
         """Training losses of one batch (vote-method.md section 3).
 
         ``actions [B, N', 7]`` normalized targets (N' >= chunk_size; the first chunk_size are
         used), ``action_mask [B, N']`` True where the target is a real step (False = padded past
         the episode end, excluded from L1). L_token: cross-entropy of the LM output layer on the
         instruction words and ``<ACT>`` (each predicted from the position before it).
+        ``aux_target [B, aux_dim]`` (standardized) trains the auxiliary probe on the ``<ACT>``
+        hidden state; it needs a model built with ``aux_dim``.
         """
         cfg = self.cfg
         b, length = prompt_ids.shape
@@ -339,13 +352,15 @@ class VoteModel(nn.Module):
             flat = logits.reshape(-1, cfg.vocab_size)
             token = F.cross_entropy(flat, tgt_tok.flatten(), ignore_index=IGNORE)
             action = F.cross_entropy(flat, tgt_act.flatten(), ignore_index=IGNORE)
+            act_h = hs[torch.arange(b), act_index]
         else:
             assert self.head is not None
             hs = self.decoder(self.embed(images, proprio, prompt_ids))[:, p0:]
             logits = self.lm_head(hs[:, :-1])
             token = F.cross_entropy(logits.reshape(-1, cfg.vocab_size),
                                     tgt_text[:, :-1].flatten(), ignore_index=IGNORE)
-            pred = self.head(hs[torch.arange(b), act_index])  # [B, N, 7]
+            act_h = hs[torch.arange(b), act_index]
+            pred = self.head(act_h)  # [B, N, 7]
             target = actions[:, : cfg.chunk_size].to(pred.dtype)
             err = (pred - target).abs()
             if action_mask is None:
@@ -355,8 +370,14 @@ class VoteModel(nn.Module):
                 action = (err * m).sum() / m.sum().clamp_min(1.0)
         if not torch.isfinite(token):  # a batch without text targets (prompt "<bos> <ACT>")
             token = torch.zeros((), dtype=logits.dtype)
-        total = lambda_token * token + lambda_action * action
-        return LossTerms(total=total, token=token, action=action)
+        aux = torch.zeros((), dtype=act_h.dtype)
+        if aux_target is not None:
+            if self.aux_head is None or aux_target.shape != (b, cfg.aux_dim):
+                raise ValueError(f"aux_target {tuple(aux_target.shape)} needs a model with "
+                                 f"aux_dim = {aux_target.shape[-1]} (this one: {cfg.aux_dim})")
+            aux = (self.aux_head(act_h) - aux_target.to(act_h.dtype)).abs().mean()
+        total = lambda_token * token + lambda_action * action + lambda_aux * aux
+        return LossTerms(total=total, token=token, action=action, aux=aux)
 
 
 def build_model(cfg: ModelConfig, *, seed: int | None = 0) -> VoteModel:
@@ -379,6 +400,7 @@ def parameter_counts(model: VoteModel) -> dict[str, int]:
         "decoder": n(model.decoder),
         "lm_head": n(model.lm_head),
         "head": n(model.head),
+        "aux_probe": n(model.aux_head),
     }
     counts["total"] = sum(counts.values())
     return counts

@@ -8,6 +8,14 @@ is the language-model cross-entropy over the instruction words and ``<ACT>``. Ad
 clipping at 10. The paper fine-tunes a pretrained OpenVLA with LoRA at lr 1e-4; we train a
 small model from scratch, full-rank, hence the higher default lr 3e-4.
 
+Auxiliary probe (our addition, off by default): with ``aux_weight > 0`` the loss gains
+``aux_weight * L_aux``, the L1 of a linear probe on the ``<ACT>`` hidden state against the
+dataset's standardized ``extra_<aux_key>`` (by default ``target``: where the instructed cube
+is relative to the gripper, privileged simulator state). It gives the vision encoder a direct
+signal to localize the cube, which the action L1 alone supplies only weakly on a CPU budget.
+The probe is never an input and never runs at inference; its mean/std are in the checkpoint's
+``training.aux``.
+
 Validation runs on held-out episodes (seeded split by episode) every ``val_every`` steps and at
 the end: mean L_token, L_action and the L1 of the predicted chunk (AR: of the greedily decoded
 action at the bin centres) in normalized space, over at most ``val_max_samples`` fixed samples.
@@ -48,8 +56,10 @@ from vote_ctrl.policy.vote.checkpoint import (
 from vote_ctrl.policy.vote.data import (
     Batch,
     ChunkDataset,
+    DatasetError,
     DemoDataset,
     PadMode,
+    aux_targets,
     dataset_stats,
     split_episodes,
 )
@@ -104,6 +114,8 @@ class TrainConfig:
     head_dropout: float = 0.1
     max_text_len: int = 32
     text_vocab_size: int = 0
+    aux_weight: float = 0.0
+    aux_key: str = "target"
 
     def __post_init__(self) -> None:
         checks = [
@@ -115,6 +127,7 @@ class TrainConfig:
              "val_every, save_every and log_every must be >= 1"),
             (self.grad_clip > 0, "grad_clip must be > 0"),
             (self.pad in ("mask", "repeat"), "pad must be 'mask' or 'repeat'"),
+            (self.aux_weight >= 0, "aux_weight must be >= 0"),
         ]
         for ok, msg in checks:
             if not ok:
@@ -125,8 +138,8 @@ class TrainConfig:
         """The model's chunk size (1 for the autoregressive baseline)."""
         return 1 if self.head == "ar" else self.chunk_size
 
-    def model_config(self, tokenizer: Tokenizer, image_size: int, proprio_dim: int
-                     ) -> ModelConfig:
+    def model_config(self, tokenizer: Tokenizer, image_size: int, proprio_dim: int,
+                     aux_dim: int = 0) -> ModelConfig:
         text = max(tokenizer.size, self.text_vocab_size)
         try:
             return ModelConfig(
@@ -137,19 +150,22 @@ class TrainConfig:
                 stem_layers=self.stem_layers,
                 proprio_dim=proprio_dim if self.use_proprio else 0,
                 max_text_len=self.max_text_len, head_blocks=self.head_blocks,
-                head_dropout=self.head_dropout)
+                head_dropout=self.head_dropout,
+                aux_dim=aux_dim if self.aux_weight > 0 else 0)
         except ValueError as e:
             raise TrainError(f"train config: {e}") from None
 
 
 @dataclass(frozen=True)
 class ValMetrics:
-    """Validation figures (normalized action space)."""
+    """Validation figures (normalized action space). ``loss_aux``: L1 of the auxiliary probe
+    on standardized targets (None without one)."""
 
     loss_token: float
     loss_action: float
     l1: float
     num_samples: int
+    loss_aux: float | None = None
 
 
 @dataclass(frozen=True)
@@ -211,8 +227,9 @@ class TextProgress:
                             loss_token=ev.loss_token_avg, loss_action=ev.loss_action_avg)
         elif ev.kind == "val" and ev.val is not None:
             v = ev.val
+            aux = "" if v.loss_aux is None else f"  aux {v.loss_aux:.4f}"
             self.bar.note(f"step {ev.step}: val loss_token {v.loss_token:.4f}  loss_action "
-                          f"{v.loss_action:.4f}  l1 {v.l1:.4f}  ({v.num_samples} samples)")
+                          f"{v.loss_action:.4f}  l1 {v.l1:.4f}{aux}  ({v.num_samples} samples)")
         elif ev.kind == "done":
             self.bar.close()
 
@@ -243,9 +260,12 @@ def batch_indices(step: int, n: int, batch_size: int, seed: int) -> np.ndarray:
 
 def compute_losses(model: VoteModel, batch: Batch, cfg: TrainConfig) -> Any:
     """:meth:`VoteModel.losses` on a collated batch."""
+    use_aux = batch.aux is not None and cfg.aux_weight > 0
     return model.losses(batch.images, batch.proprio, batch.prompt_ids, batch.act_index,
                         batch.actions, batch.action_mask, lambda_token=cfg.lambda_token,
-                        lambda_action=cfg.lambda_action)
+                        lambda_action=cfg.lambda_action,
+                        aux_target=batch.aux if use_aux else None,
+                        lambda_aux=cfg.aux_weight if use_aux else 0.0)
 
 
 @torch.no_grad()
@@ -254,7 +274,7 @@ def validate(model: VoteModel, ds: ChunkDataset, cfg: TrainConfig,
     """Mean losses and prediction L1 (normalized) over the samples ``indices`` of ``ds``."""
     was_training = model.training
     model.eval()
-    tok = act = l1 = 0.0
+    tok = act = l1 = aux = 0.0
     n = 0
     for i in range(0, len(indices), cfg.batch_size):
         b = ds.batch(indices[i:i + cfg.batch_size])
@@ -262,6 +282,7 @@ def validate(model: VoteModel, ds: ChunkDataset, cfg: TrainConfig,
         terms = compute_losses(model, b, cfg)
         tok += float(terms.token) * k
         act += float(terms.action) * k
+        aux += float(terms.aux) * k
         if model.cfg.is_ar:
             pred = model.generate_actions(b.images, b.proprio, b.prompt_ids, b.act_index)
             l1 += float((pred[:, 0] - b.actions[:, 0]).abs().mean()) * k
@@ -272,8 +293,10 @@ def validate(model: VoteModel, ds: ChunkDataset, cfg: TrainConfig,
             l1 += float(err.sum() / m.sum().clamp_min(1)) * k
         n += k
     model.train(was_training)
+    has_aux = ds.aux is not None and cfg.aux_weight > 0
     return ValMetrics(loss_token=tok / max(n, 1), loss_action=act / max(n, 1),
-                      l1=l1 / max(n, 1), num_samples=n)
+                      l1=l1 / max(n, 1), num_samples=n,
+                      loss_aux=aux / max(n, 1) if has_aux else None)
 
 
 def _check_resume(ckpt_cfg: ModelConfig, want: ModelConfig, path: Path) -> None:
@@ -305,19 +328,34 @@ def train(cfg: TrainConfig, *, progress: TrainCallback | None = None, resume: bo
         raise TrainError(f"{cfg.dataset}: images are {h}x{w}; the model needs square images")
     train_eps, val_eps = split_episodes(len(demos), cfg.val_fraction, cfg.seed)
     episodes = demos.episodes()
+    aux_key: str | None = None
+    aux_norm: tuple[np.ndarray, np.ndarray] | None = None
+    aux_dim = 0
+    if cfg.aux_weight > 0:
+        if cfg.head == "ar":
+            raise TrainError("train config: the auxiliary probe is for the VOTE heads "
+                             "(aux_weight must be 0 with head 'ar')")
+        aux_key = cfg.aux_key
+        try:
+            raw = aux_targets([episodes[i] for i in train_eps], aux_key)
+        except DatasetError as e:
+            raise TrainError(f"{cfg.dataset}: --aux-weight needs extra_{aux_key} in every "
+                             f"episode: {e}") from None
+        aux_norm = (raw.mean(0), raw.std(0))
+        aux_dim = raw.shape[1]
 
     start_step, best_l1 = 0, None
     resumed = resume and (last_dir / "config.json").is_file()
     if resumed:
         ckpt = load_checkpoint(last_dir)
         tokenizer, stats = ckpt.tokenizer, ckpt.stats
-        mcfg = cfg.model_config(tokenizer, h, demos.meta.proprio_dim)
+        mcfg = cfg.model_config(tokenizer, h, demos.meta.proprio_dim, aux_dim)
         _check_resume(ckpt.config, mcfg, last_dir)
         model = ckpt.model
     else:
         tokenizer = Tokenizer.from_texts(demos.instructions, max_len=cfg.max_text_len)
         stats = dataset_stats(episodes)
-        mcfg = cfg.model_config(tokenizer, h, demos.meta.proprio_dim)
+        mcfg = cfg.model_config(tokenizer, h, demos.meta.proprio_dim, aux_dim)
         model = build_model(mcfg, seed=cfg.seed)
     model.train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -330,8 +368,9 @@ def train(cfg: TrainConfig, *, progress: TrainCallback | None = None, resume: bo
 
     chunk = mcfg.chunk_size
     train_ds = ChunkDataset([episodes[i] for i in train_eps], tokenizer, stats, chunk,
-                            pad=cfg.pad)
-    val_ds = (ChunkDataset([episodes[i] for i in val_eps], tokenizer, stats, chunk, pad=cfg.pad)
+                            pad=cfg.pad, aux_key=aux_key, aux_norm=aux_norm)
+    val_ds = (ChunkDataset([episodes[i] for i in val_eps], tokenizer, stats, chunk, pad=cfg.pad,
+                           aux_key=aux_key, aux_norm=aux_norm)
               if val_eps else None)
     val_idx = np.array([], dtype=np.int64)
     if val_ds is not None:
@@ -348,6 +387,9 @@ def train(cfg: TrainConfig, *, progress: TrainCallback | None = None, resume: bo
         "dataset_episodes": len(demos), "train_episodes": train_eps, "val_episodes": val_eps,
         "train_samples": len(train_ds),
         "dataset_info": demos.meta.info,
+        "aux": None if aux_norm is None else {
+            "key": aux_key, "weight": cfg.aux_weight, "mean": aux_norm[0].tolist(),
+            "std": aux_norm[1].tolist()},
     }
     history: list[dict[str, Any]] = []
 
@@ -411,12 +453,14 @@ def train(cfg: TrainConfig, *, progress: TrainCallback | None = None, resume: bo
         gnorm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip))
         optimizer.step()
         last_terms = (terms.token.item(), terms.action.item(), terms.total.item())
+        last_aux = terms.aux.item()
         tok_avg = last_terms[0] if tok_avg is None else 0.9 * tok_avg + 0.1 * last_terms[0]
         act_avg = last_terms[1] if act_avg is None else 0.9 * act_avg + 0.1 * last_terms[1]
         meter.update(step)
         if step % cfg.log_every == 0 or step == cfg.steps:
             log({"kind": "step", "step": step, "loss_token": last_terms[0],
-                 "loss_action": last_terms[1], "loss_total": last_terms[2], "lr": lr,
+                 "loss_action": last_terms[1], "loss_total": last_terms[2],
+                 **({"loss_aux": last_aux} if aux_key is not None else {}), "lr": lr,
                  "grad_norm": gnorm, "it_per_s": meter.rate})
         if progress:
             progress(event("step", step))
