@@ -202,7 +202,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         }
         for name in ("steps", "batch_size", "lr", "hidden_size", "num_layers", "num_heads",
                      "head_blocks", "stem_layers", "val_every", "save_every", "num_threads",
-                     "aux_weight"):
+                     "aux_weight", "keypoints"):
             value = getattr(args, name)
             if value is not None:
                 fields[name] = value
@@ -348,6 +348,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="residual blocks of the action head (4)")
     tr.add_argument("--stem-layers", type=int, dest="stem_layers",
                     help="stride-2 conv layers (CoordConv) before the patchify (0)")
+    tr.add_argument("--keypoints", type=int,
+                    help="spatial soft-argmax keypoints as one extra visual token (0)")
     tr.add_argument("--aux-weight", type=float, dest="aux_weight",
                     help="weight of the auxiliary cube-localization probe on the dataset's "
                          "extra_target (0 = off; see vote_ctrl/policy/vote/train.py)")

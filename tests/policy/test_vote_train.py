@@ -141,8 +141,10 @@ def _aux_dataset(root: Path, episodes: int = 8, length: int = 12) -> Path:
             xy = rng.integers(0, IMAGE - 4, (length, 2))
             for t, (x, y) in enumerate(xy):
                 images[t, y:y + 4, x:x + 4] = 255
+            centre = xy + 2.0
             w.add_episode(images, proprio, actions, instruction=INSTRUCTIONS[e % 2],
-                          task=f"task{e % 2}", seed=e, extras={"target": xy + 2.0})
+                          task=f"task{e % 2}", seed=e,
+                          extras={"target": centre, "cubes": centre[:, ::-1]})
     return root
 
 
@@ -150,16 +152,16 @@ def test_aux_probe_learns_and_stays_out_of_inference(tmp_path: Path) -> None:
     data = _aux_dataset(tmp_path / "aux")
     res = train(_cfg(data, tmp_path / "out", steps=250, val_every=250, save_every=250,
                      log_every=1, warmup_steps=3, aux_weight=1.0))
-    assert res.model_config.aux_dim == 2
+    assert res.model_config.aux_dim == 4  # default keys "target,cubes", side by side
     assert res.val is not None and res.val.loss_aux is not None
     ckpt = load_checkpoint(res.best)
-    assert ckpt.training["aux"]["key"] == "target" and len(ckpt.training["aux"]["std"]) == 2
+    assert ckpt.training["aux"]["key"] == "target,cubes" and len(ckpt.training["aux"]["std"]) == 4
     model = ckpt.model
     assert model.aux_head is not None
     # the trained probe beats the freshly initialized one on the same samples
     mean, std = (np.array(ckpt.training["aux"][k]) for k in ("mean", "std"))
     ds = ChunkDataset(DemoDataset(data).episodes(), ckpt.tokenizer, ckpt.stats, 4,
-                      aux_key="target", aux_norm=(mean, std))
+                      aux_key="target,cubes", aux_norm=(mean, std))
     cfg = _cfg(data, tmp_path, aux_weight=1.0)
     every = np.arange(len(ds))
     fresh = validate(build_model(res.model_config, seed=0), ds, cfg, every)
@@ -176,5 +178,8 @@ def test_aux_weight_needs_the_targets(dataset: Path, tmp_path: Path) -> None:
         train(_cfg(dataset, tmp_path / "out", aux_weight=0.5))
     with pytest.raises(TrainError, match="aux_weight"):
         train(_cfg(_aux_dataset(tmp_path / "aux"), tmp_path / "out2", head="ar", aux_weight=0.5))
+    with pytest.raises(TrainError, match="extra_wrist"):
+        train(_cfg(_aux_dataset(tmp_path / "aux2"), tmp_path / "out3", aux_weight=0.5,
+                   aux_key="target,wrist"))
     with pytest.raises(TrainError, match="aux_weight"):
         _cfg(dataset, tmp_path, aux_weight=-1.0)

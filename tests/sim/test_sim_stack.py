@@ -259,3 +259,11 @@ def test_collect_writes_a_dataset(tmp_path: Path) -> None:
     assert np.abs(tgt[:, 3]).max() <= np.pi / 4 + 1e-9
     assert np.linalg.norm(tgt[0, :3]) > 0.05
     assert np.linalg.norm(tgt[-1, :2]) < 0.015 and abs(tgt[-1, 2]) < 0.03
+    cubes = ep.extras["cubes"].reshape(ep.length, 3, 3)  # red, green, blue centres
+    colour = ["red", "green", "blue"].index(ep.instruction.split()[-2])
+    from vote_ctrl.robot.model import load_robot
+
+    robot = load_robot("widowx")
+    tcp = np.array([robot.tcp_pose(q[:6])[:3, 3] for q in ep.proprio])
+    np.testing.assert_allclose(cubes[:, colour] - tcp, tgt[:, :3], atol=1e-6)
+    assert np.all(np.abs(cubes[0, :, 2] - 0.015) < 1e-3)  # resting on the table at the start

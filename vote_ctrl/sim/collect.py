@@ -17,8 +17,11 @@ on the same observation). A learned policy thus sees how to recover, never the n
 Every episode also records ``extra_target`` float64 ``[T, 4]``: where the instructed cube is
 relative to the gripper at step t, ``[dx, dy, dz]`` (m, base frame, cube centre minus TCP) and
 the yaw the gripper must turn to square up with the cube's faces (rad, in [-pi/4, pi/4]).
-This is privileged simulator state, never a policy input: training may use it as an auxiliary
-target (``vote-ctrl train --aux-weight``) so the vision encoder learns to localize the cube.
+It also records ``extra_cubes`` float64 ``[T, 3 * n_cubes]``: every cube's centre (m, base
+frame), cubes in the task's order (pick_cube: red, green, blue); from the fixed policy camera
+that is a plain function of where the cube is in the image. Both are
+privileged simulator state, never a policy input: training may use them as auxiliary targets
+(``vote-ctrl train --aux-weight``) so the vision encoder learns to localize the cubes.
 """
 
 from __future__ import annotations
@@ -56,22 +59,31 @@ def target_features(extras: dict[str, np.ndarray]) -> np.ndarray:
     return np.array([*(cube - pose[:3, 3]), off])
 
 
+def cube_positions(extras: dict[str, np.ndarray], n_cubes: int) -> np.ndarray:
+    """Every cube centre, flattened ``[3 * n_cubes]`` (m, base frame)."""
+    return np.asarray(extras[keys.OBJECT_POS], dtype=np.float64)[:n_cubes].ravel().copy()
+
+
 class _Recorder:
     """Wraps the planner's prepare: keeps the image and proprio of every observation, and the
     clean expert's first action for it when a labeller is given (DART-style collection)."""
 
-    def __init__(self, inner: ImagePreparer, labeller: ScriptedExpert | None = None) -> None:
+    def __init__(self, inner: ImagePreparer, n_cubes: int,
+                 labeller: ScriptedExpert | None = None) -> None:
         self.inner = inner
+        self.n_cubes = n_cubes
         self.labeller = labeller
         self.by_step: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.labels: dict[int, np.ndarray] = {}
         self.targets: dict[int, np.ndarray] = {}
+        self.cubes: dict[int, np.ndarray] = {}
 
     def __call__(self, obs: Observation) -> Observation:
         out = self.inner(obs)
         assert out.image is not None
         self.by_step[obs.step] = (out.image.copy(), np.array(obs.proprio, dtype=np.float64))
         self.targets[obs.step] = target_features(obs.extras)
+        self.cubes[obs.step] = cube_positions(obs.extras, self.n_cubes)
         if self.labeller is not None:
             self.labels[obs.step] = self.labeller.predict(obs)[0].copy()
         return out
@@ -136,7 +148,8 @@ def collect(
                                                seed=seed)
             labeller = (ScriptedExpert.from_robot(task, robot, chunk_size=chunk, seed=seed)
                         if noise is not None else None)
-            recorder = _Recorder(ImagePreparer(scene, width, height, camera=camera), labeller)
+            recorder = _Recorder(ImagePreparer(scene, width, height, camera=camera),
+                                 len(task.cubes.cubes), labeller)
             ep = run_episode(cfg, robot, scene, task, expert, seed, image_size=None,
                              prepare=recorder)
             actions = ep.run.loop.action
@@ -148,10 +161,12 @@ def collect(
                 proprio = np.stack([recorder.by_step[int(steps[i])][1] for i in rows])
                 labels = (np.stack([recorder.labels[int(steps[i])] for i in rows])
                           if labeller is not None else actions["action"][rows])
-                targets = np.stack([recorder.targets[int(steps[i])] for i in rows])
+                extras = {name: np.stack([rec[int(steps[i])] for i in rows])
+                          for name, rec in (("target", recorder.targets),
+                                            ("cubes", recorder.cubes))}
                 writer.add_episode(images, proprio, labels,
                                    instruction=ep.episode.instruction, task=task.name,
-                                   seed=seed, success=True, extras={"target": targets})
+                                   seed=seed, success=True, extras=extras)
                 stats.kept += 1
                 stats.steps += len(rows)
             else:

@@ -29,9 +29,10 @@ Each ``episode_XXXXX.npz`` holds (T = steps of the episode):
   ``[dx, dy, dz, droll, dpitch, dyaw, gripper]`` (m, rad, base frame; gripper 1 = open);
 - ``instruction``, ``task``: 0-d unicode arrays; ``seed``: 0-d int64; ``success``: 0-d bool;
 - ``extra_<name>``: optional fixed-dtype arrays from the collector (never object arrays).
-  ``vote-ctrl collect`` writes ``extra_target`` float64 ``[T, 4]``: the instructed cube
-  relative to the TCP (m, base frame) and the yaw to square up with it (rad); privileged
-  simulator state that training may use as an auxiliary target, never as an input.
+  ``vote-ctrl collect`` writes ``extra_target`` float64 ``[T, 4]``, the instructed cube
+  relative to the TCP (m, base frame) and the yaw to square up with it (rad), and
+  ``extra_cubes`` float64 ``[T, 3 * n_cubes]``, every cube centre (m, base frame); privileged
+  simulator state that training may use as auxiliary targets, never as an input.
 
 ``meta.json`` is rewritten (atomically) after every episode, so a collection that is
 interrupted leaves a readable dataset of the episodes finished so far.
@@ -494,25 +495,39 @@ class ChunkDataset(torch.utils.data.Dataset):
                      aux=None if self.aux is None else self.aux[idx], **pad_prompts(prompts))
 
 
-def aux_targets(episodes: Sequence[Episode], key: str) -> np.ndarray:
-    """The episodes' ``extra_<key>`` arrays stacked to float64 ``[M, D]`` (M = all steps).
+def aux_targets(episodes: Sequence[Episode], keys: str) -> np.ndarray:
+    """The episodes' ``extra_<key>`` arrays for the comma-separated ``keys``, side by side,
+    stacked to float64 ``[M, D]`` (M = all steps, D = the sum of their widths).
 
-    Raises :class:`DatasetError` naming the first episode that lacks the array, has a length
+    Raises :class:`DatasetError` naming the first episode that lacks an array, has a length
     other than its T, a different width, or non-finite values.
     """
-    rows = []
+    names = [k.strip() for k in keys.split(",") if k.strip()]
+    if not names:
+        raise ValueError(f"no auxiliary keys in {keys!r}")
+    rows: list[np.ndarray] = []
     for ep in episodes:
         where = f"episode seed {ep.seed}"
-        a = ep.extras.get(key)
-        if a is None:
-            raise DatasetError(where, f"no extra_{key} array (recollect with this version of "
-                                      "`vote-ctrl collect`, or train without --aux-weight)")
-        a = np.asarray(a, dtype=np.float64)
-        if a.ndim != 2 or a.shape[0] != ep.length or (rows and a.shape[1] != rows[0].shape[1]):
-            raise DatasetError(where, f"extra_{key} must be [{ep.length}, D], got {a.shape}")
-        if not np.isfinite(a).all():
-            raise DatasetError(where, f"extra_{key} contains NaN or inf")
-        rows.append(a)
+        parts = []
+        for key in names:
+            a = ep.extras.get(key)
+            if a is None:
+                raise DatasetError(where, f"no extra_{key} array (recollect with this version "
+                                          "of `vote-ctrl collect`, or train without "
+                                          "--aux-weight)")
+            a = np.asarray(a, dtype=np.float64)
+            if a.ndim == 1:
+                a = a[:, None]
+            if a.ndim != 2 or a.shape[0] != ep.length:
+                raise DatasetError(where, f"extra_{key} must be [{ep.length}, D], got {a.shape}")
+            if not np.isfinite(a).all():
+                raise DatasetError(where, f"extra_{key} contains NaN or inf")
+            parts.append(a)
+        row = np.concatenate(parts, axis=1)
+        if rows and row.shape[1] != rows[0].shape[1]:
+            raise DatasetError(where, f"extra_{keys} have width {row.shape[1]}, earlier "
+                                      f"episodes {rows[0].shape[1]}")
+        rows.append(row)
     return np.concatenate(rows)
 
 

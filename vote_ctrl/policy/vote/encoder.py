@@ -8,7 +8,12 @@ A small convolutional stem (3x3 conv, SiLU) followed by a ViT-style patchify con
 (doubling the channels) shrink the image before a patchify of ``patch_size / 2**stem_layers``,
 so the token grid is the same. A one-layer stem with an 8 px linear patchify localized 3 cm
 cubes in a 64 px view to only ~2-3 cm in closed loop (README). A 64x64 image
-with 8x8 patches gives 8 x 8 = 64 visual tokens, row-major (top-left first). This stands in
+with 8x8 patches gives 8 x 8 = 64 visual tokens, row-major (top-left first).
+
+``keypoints = K > 0`` adds one token after the patch tokens: a spatial soft-argmax (Levine et
+al. 2016, as in robomimic and Diffusion Policy) over K feature maps of the stem gives K expected
+image positions (x, y in [-1, 1]), projected to width H. Coordinates of small objects then reach
+the decoder as numbers instead of having to be read off which patch lights up. This stands in
 for OpenVLA's DINOv2+SigLIP ViT at a size a CPU can train; the decoder treats the tokens
 exactly like the (projected) ViT features of a VLA.
 """
@@ -30,7 +35,7 @@ class PatchEncoder(nn.Module):
     """
 
     def __init__(self, image_size: int, patch_size: int, hidden_size: int,
-                 stem_channels: int = 32, stem_layers: int = 0) -> None:
+                 stem_channels: int = 32, stem_layers: int = 0, keypoints: int = 0) -> None:
         super().__init__()
         if image_size % patch_size:
             raise ValueError(f"image_size {image_size} is not a multiple of patch {patch_size}")
@@ -57,11 +62,23 @@ class PatchEncoder(nn.Module):
             self.register_buffer("coords", torch.stack([xx, yy])[None], persistent=False)
         self.pos = nn.Parameter(torch.zeros(1, self.grid * self.grid, hidden_size))
         nn.init.normal_(self.pos, std=0.02)
+        if keypoints < 0:
+            raise ValueError(f"keypoints must be >= 0, got {keypoints}")
+        self.keypoints = keypoints
+        if keypoints:
+            side = image_size // shrink
+            lin = torch.linspace(-1.0, 1.0, side)
+            yy, xx = torch.meshgrid(lin, lin, indexing="ij")
+            self.register_buffer("kp_grid", torch.stack([xx.flatten(), yy.flatten()], 1),
+                                 persistent=False)  # [side*side, 2]
+            self.kp_maps = nn.Conv2d(ch, keypoints, kernel_size=1)
+            self.kp_log_temp = nn.Parameter(torch.zeros(()))
+            self.kp_proj = nn.Linear(2 * keypoints, hidden_size)
 
     @property
     def num_tokens(self) -> int:
-        """Visual tokens per image, ``(S / p)^2``."""
-        return self.grid * self.grid
+        """Visual tokens per image, ``(S / p)^2`` (+1 with keypoints)."""
+        return self.grid * self.grid + (1 if self.keypoints else 0)
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         """``image`` uint8 ``[B, S, S, 3]`` (channels last, as a camera delivers it)."""
@@ -72,5 +89,11 @@ class PatchEncoder(nn.Module):
         x = image.permute(0, 3, 1, 2).to(self.pos.dtype) * (2.0 / 255.0) - 1.0  # [-1, 1]
         if self.stem_layers:
             x = torch.cat([x, self.coords.expand(x.shape[0], -1, -1, -1)], dim=1)
-        x = self.patchify(self.down(nn.functional.silu(self.stem(x))))  # [B, H, g, g]
-        return x.flatten(2).transpose(1, 2) + self.pos  # [B, g*g, H]
+        f = self.down(nn.functional.silu(self.stem(x)))  # [B, C, S', S']
+        tokens = self.patchify(f).flatten(2).transpose(1, 2) + self.pos  # [B, g*g, H]
+        if not self.keypoints:
+            return tokens
+        logits = self.kp_maps(f).flatten(2) * torch.exp(-self.kp_log_temp)  # [B, K, S'*S']
+        xy = torch.softmax(logits, dim=-1) @ self.kp_grid  # [B, K, 2] expected positions
+        kp = self.kp_proj(xy.flatten(1))[:, None]  # [B, 1, H]
+        return torch.cat([tokens, kp], dim=1)

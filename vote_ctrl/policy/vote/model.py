@@ -70,6 +70,7 @@ class ModelConfig:
         image_size: side of the square RGB input, px.  patch_size: px per patch side.
         stem_channels: channels of the encoder's 3x3 stem.
         stem_layers: stride-2 conv layers (with coordinate channels) before the patchify.
+        keypoints: spatial soft-argmax keypoints summarized in one extra visual token (0 = none).
         proprio_dim: length of the proprio vector (one extra token); 0 = not used.
         max_text_len: longest prompt in tokens (``<bos>``, words, ``<ACT>``).
         num_action_bins: action-bin tokens at the end of the vocabulary (256, OpenVLA).
@@ -77,7 +78,8 @@ class ModelConfig:
         rope_theta: rotary base.  norm_eps: RMSNorm epsilon.
         aux_dim: outputs of the auxiliary probe, a linear layer on the ``<ACT>`` hidden state
             trained to predict privileged simulator targets (e.g. where the instructed cube
-            is); 0 = no probe. Training only: inference never runs it.
+            is); 0 = no probe. With keypoints a second probe reads the keypoint token (a
+            short path into the encoder). Training only: inference never runs them.
     """
 
     vocab_size: int
@@ -91,6 +93,7 @@ class ModelConfig:
     patch_size: int = 8
     stem_channels: int = 32
     stem_layers: int = 0
+    keypoints: int = 0
     proprio_dim: int = 7
     max_text_len: int = 32
     num_action_bins: int = NUM_BINS
@@ -134,8 +137,8 @@ class ModelConfig:
 
     @property
     def num_visual_tokens(self) -> int:
-        """Patch tokens per image."""
-        return (self.image_size // self.patch_size) ** 2
+        """Patch tokens per image (+1 keypoint token)."""
+        return (self.image_size // self.patch_size) ** 2 + (1 if self.keypoints else 0)
 
     @property
     def prefix_len(self) -> int:
@@ -204,7 +207,7 @@ class VoteModel(nn.Module):
         self.cfg = cfg
         h = cfg.hidden_size
         self.encoder = PatchEncoder(cfg.image_size, cfg.patch_size, h, cfg.stem_channels,
-                                    cfg.stem_layers)
+                                    cfg.stem_layers, cfg.keypoints)
         self.proprio_proj = nn.Linear(cfg.proprio_dim, h) if cfg.proprio_dim > 0 else None
         self.tok_emb = nn.Embedding(cfg.vocab_size, h)
         self.decoder = Decoder(h, cfg.num_layers, cfg.num_heads, cfg.mlp_width,
@@ -216,6 +219,8 @@ class VoteModel(nn.Module):
         elif cfg.head == "isotropic":
             self.head = isotropic_head(h, cfg.chunk_size, cfg.head_blocks, cfg.head_dropout)
         self.aux_head = nn.Linear(h, cfg.aux_dim) if cfg.aux_dim > 0 else None
+        self.aux_kp_head = (nn.Linear(h, cfg.aux_dim) if cfg.aux_dim > 0 and cfg.keypoints > 0
+                            else None)
         self._init_backbone()
 
     def _init_backbone(self) -> None:
@@ -342,7 +347,9 @@ class VoteModel(nn.Module):
             ids[:, :length] = prompt_ids
             cols = act_index[:, None] + torch.arange(1, AR_STEPS)[None]  # a_1..a_6 fed back
             ids.scatter_(1, cols, bins[:, :-1])
-            hs = self.decoder(self.embed(images, proprio, ids))[:, p0:]
+            x = self.embed(images, proprio, ids)
+            kp_token = x[:, cfg.num_visual_tokens - 1] if cfg.keypoints else None
+            hs = self.decoder(x)[:, p0:]
             logits = self.lm_head(hs)  # [B, L + 6, V]
             tgt_tok = torch.full(ids.shape, IGNORE, dtype=torch.long)
             tgt_tok[:, :length] = tgt_text
@@ -355,7 +362,9 @@ class VoteModel(nn.Module):
             act_h = hs[torch.arange(b), act_index]
         else:
             assert self.head is not None
-            hs = self.decoder(self.embed(images, proprio, prompt_ids))[:, p0:]
+            x = self.embed(images, proprio, prompt_ids)
+            kp_token = x[:, cfg.num_visual_tokens - 1] if cfg.keypoints else None
+            hs = self.decoder(x)[:, p0:]
             logits = self.lm_head(hs[:, :-1])
             token = F.cross_entropy(logits.reshape(-1, cfg.vocab_size),
                                     tgt_text[:, :-1].flatten(), ignore_index=IGNORE)
@@ -375,7 +384,10 @@ class VoteModel(nn.Module):
             if self.aux_head is None or aux_target.shape != (b, cfg.aux_dim):
                 raise ValueError(f"aux_target {tuple(aux_target.shape)} needs a model with "
                                  f"aux_dim = {aux_target.shape[-1]} (this one: {cfg.aux_dim})")
-            aux = (self.aux_head(act_h) - aux_target.to(act_h.dtype)).abs().mean()
+            tgt = aux_target.to(act_h.dtype)
+            aux = (self.aux_head(act_h) - tgt).abs().mean()
+            if self.aux_kp_head is not None and kp_token is not None:
+                aux = 0.5 * (aux + (self.aux_kp_head(kp_token) - tgt).abs().mean())
         total = lambda_token * token + lambda_action * action + lambda_aux * aux
         return LossTerms(total=total, token=token, action=action, aux=aux)
 
@@ -400,7 +412,7 @@ def parameter_counts(model: VoteModel) -> dict[str, int]:
         "decoder": n(model.decoder),
         "lm_head": n(model.lm_head),
         "head": n(model.head),
-        "aux_probe": n(model.aux_head),
+        "aux_probe": n(model.aux_head) + n(model.aux_kp_head),
     }
     counts["total"] = sum(counts.values())
     return counts

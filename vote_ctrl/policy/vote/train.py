@@ -10,8 +10,9 @@ small model from scratch, full-rank, hence the higher default lr 3e-4.
 
 Auxiliary probe (our addition, off by default): with ``aux_weight > 0`` the loss gains
 ``aux_weight * L_aux``, the L1 of a linear probe on the ``<ACT>`` hidden state against the
-dataset's standardized ``extra_<aux_key>`` (by default ``target``: where the instructed cube
-is relative to the gripper, privileged simulator state). It gives the vision encoder a direct
+dataset's standardized ``extra_<key>`` arrays side by side (``aux_key`` is comma-separated;
+default ``target,cubes``: where the instructed cube is relative to the gripper and where every
+cube is on the table, privileged simulator state). It gives the vision encoder a direct
 signal to localize the cube, which the action L1 alone supplies only weakly on a CPU budget.
 The probe is never an input and never runs at inference; its mean/std are in the checkpoint's
 ``training.aux``.
@@ -110,12 +111,13 @@ class TrainConfig:
     patch_size: int = 8
     stem_channels: int = 32
     stem_layers: int = 0
+    keypoints: int = 0
     head_blocks: int = 4
     head_dropout: float = 0.1
     max_text_len: int = 32
     text_vocab_size: int = 0
     aux_weight: float = 0.0
-    aux_key: str = "target"
+    aux_key: str = "target,cubes"
 
     def __post_init__(self) -> None:
         checks = [
@@ -147,7 +149,7 @@ class TrainConfig:
                 hidden_size=self.hidden_size, num_layers=self.num_layers,
                 num_heads=self.num_heads, mlp_inner=self.mlp_inner, image_size=image_size,
                 patch_size=self.patch_size, stem_channels=self.stem_channels,
-                stem_layers=self.stem_layers,
+                stem_layers=self.stem_layers, keypoints=self.keypoints,
                 proprio_dim=proprio_dim if self.use_proprio else 0,
                 max_text_len=self.max_text_len, head_blocks=self.head_blocks,
                 head_dropout=self.head_dropout,
@@ -340,7 +342,7 @@ def train(cfg: TrainConfig, *, progress: TrainCallback | None = None, resume: bo
             raw = aux_targets([episodes[i] for i in train_eps], aux_key)
         except DatasetError as e:
             raise TrainError(f"{cfg.dataset}: --aux-weight needs extra_{aux_key} in every "
-                             f"episode: {e}") from None
+                             f"episode ({aux_key!r} names extra_<key> arrays): {e}") from None
         aux_norm = (raw.mean(0), raw.std(0))
         aux_dim = raw.shape[1]
 
