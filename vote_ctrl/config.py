@@ -255,6 +255,8 @@ class SimSection:
                                      lo=0.0, hi=0.25)
     wrong_mode_prob: float = _num(0.0, "expert noise: probability of a wrong-mode chunk (wrong "
                                   "cube or gripper)", lo=0.0, hi=1.0)
+    expert_square_up: bool = _opt(True, "scripted expert: turn the fingers square to the cube "
+                                  "before descending (false: keep the yaw)")
 
 
 @dataclass(frozen=True)

@@ -289,3 +289,30 @@ def test_tokenizer_prompt_unknown_words_and_truncation() -> None:
     assert tok.decode(ids) == "<bos> pick the <unk> <ACT>"
     assert Tokenizer.from_dict(tok.to_dict()) == tok
     assert np.all(np.diff([tok.encode("cube")[0], tok.encode("up")[0]]) != 0)
+
+
+def test_keypoint_token_and_aux_probes_join_the_loss_only() -> None:
+    model = build_model(tiny_config("bottleneck", keypoints=3, aux_dim=5)).eval()
+    plain = build_model(tiny_config("bottleneck")).eval()
+    assert model.cfg.num_visual_tokens == plain.cfg.num_visual_tokens + 1
+    assert model.aux_head is not None and model.aux_kp_head is not None
+    counts = parameter_counts(model)
+    assert counts["aux_probe"] == 2 * (32 * 5 + 5)
+    images, proprio, ids = _inputs(model.cfg)
+    act = torch.full((2,), ids.shape[1] - 1)
+    actions = torch.rand(2, model.cfg.chunk_size, 7) * 2 - 1
+    target = torch.randn(2, 5)
+    t = model.losses(images, proprio, ids, act, actions, aux_target=target, lambda_aux=0.5)
+    assert torch.isclose(t.total, 0.01 * t.token + 0.99 * t.action + 0.5 * t.aux)
+    with torch.no_grad():
+        x = model.embed(images, proprio, ids)
+        h = model.act_hidden(images, proprio, ids, act)
+        kp = x[:, model.cfg.num_visual_tokens - 1]
+    want = 0.5 * ((model.aux_head(h) - target).abs().mean()
+                  + (model.aux_kp_head(kp) - target).abs().mean())
+    assert torch.isclose(t.aux, want, atol=1e-6)
+    # without targets the aux term is zero and the action loss is unchanged
+    t0 = model.losses(images, proprio, ids, act, actions)
+    assert float(t0.aux) == 0.0 and torch.isclose(t0.action, t.action)
+    with pytest.raises(ValueError, match="aux_dim"):
+        plain.losses(images, proprio, ids, act, actions, aux_target=target)

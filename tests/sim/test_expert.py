@@ -73,6 +73,7 @@ def run_episode(
     replan_every: int = 1,
     chunk_size: int = 8,
     noise: ExpertNoise | None = None,
+    config: ExpertConfig | None = None,
 ) -> EpisodeResult:
     """One closed-loop episode (see the module docstring)."""
     task = scene.task
@@ -82,7 +83,8 @@ def run_episode(
     clock = SimClock()
     driver = MujocoDriver(scene, clock, episode=episode)
     source = SimObservationSource(driver, episode)
-    expert = ScriptedExpert.from_robot(task, robot, chunk_size=chunk_size, noise=noise, seed=seed)
+    expert = ScriptedExpert.from_robot(task, robot, chunk_size=chunk_size, noise=noise, seed=seed,
+                                       config=config)
     assert isinstance(expert, Policy)
     ee = EndEffectorStage.from_robot(robot)
     ik = make_ik(robot, "mink")
@@ -151,6 +153,15 @@ def test_pick_cube(
     # lift closes the gripper instead.
     expected = ["approach", "descend", "close", "lift"] if delay == 0 else ["descend", "lift"]
     assert in_order(result.phases, expected), result.phases
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_pick_cube_without_squaring_up(robot: Robot, scenes: dict[str, SimScene],
+                                       seed: int) -> None:
+    # square_up=False: the fingers keep their yaw (no turn about z) and still grasp the cube
+    result = run_episode(robot, scenes["pick_cube"], seed, config=ExpertConfig(square_up=False))
+    assert result.success, (result.steps, result.phases)
+    assert np.abs(np.array(result.actions)[:, 5]).max() < 1e-3  # yaw: pointing-down fixes only
 
 
 @pytest.mark.parametrize(("delay", "replan_every"), [(0, 1), (1, 1), (3, 4)])

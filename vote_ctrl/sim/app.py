@@ -23,7 +23,7 @@ from vote_ctrl.progress import TextProgressBar
 from vote_ctrl.resources import robot_dir
 from vote_ctrl.robot import Robot, load_robot
 from vote_ctrl.runlog import RunLog
-from vote_ctrl.sim.expert import ExpertNoise, ScriptedExpert
+from vote_ctrl.sim.expert import ExpertConfig, ExpertNoise, ScriptedExpert
 from vote_ctrl.sim.scene import SimScene, build_scene
 from vote_ctrl.sim.session import EpisodeResult, run_episode, write_episode
 from vote_ctrl.sim.tasks import TaskSpec, load_task
@@ -83,6 +83,11 @@ def expert_noise(config: Config) -> ExpertNoise | None:
                        rotation_sigma_rad=s.noise_rotation_rad, wrong_mode_prob=s.wrong_mode_prob)
 
 
+def expert_config(config: Config) -> ExpertConfig:
+    """The scripted expert's motion parameters from ``[sim]``."""
+    return ExpertConfig(square_up=config.sim.expert_square_up)
+
+
 def setup(resolved: ResolvedConfig) -> SimSetup:
     config = resolved.config
     if not config.run.robot:
@@ -124,6 +129,7 @@ class PolicyFactory:
         if s.learned is not None:
             return s.learned
         return ScriptedExpert.from_robot(s.task, s.robot, chunk_size=s.config.sim.chunk,
+                                         config=expert_config(s.config),
                                          noise=expert_noise(s.config), seed=seed)
 
 

@@ -38,7 +38,13 @@ from vote_ctrl.policy.base import Observation
 from vote_ctrl.policy.vote.data import DatasetWriter
 from vote_ctrl.robot.model import Robot
 from vote_ctrl.sim import observe as keys
-from vote_ctrl.sim.expert import ExpertNoise, ScriptedExpert, cube_yaw, gripper_yaw
+from vote_ctrl.sim.expert import (
+    ExpertConfig,
+    ExpertNoise,
+    ScriptedExpert,
+    cube_yaw,
+    gripper_yaw,
+)
 from vote_ctrl.sim.observe import ImagePreparer
 from vote_ctrl.sim.scene import SimScene
 from vote_ctrl.sim.session import run_episode
@@ -135,18 +141,21 @@ def collect(
     info = {
         "simulator": "mujoco", "robot": robot.name, "task": task.name,
         "camera": camera, "expert": "ScriptedExpert", "chunk": chunk,
+        "expert_square_up": config.sim.expert_square_up,
         "noise": dataclasses.asdict(noise) if noise else None,
         "labels": "clean expert on the observed state (DART)" if noise else "executed actions",
         "settings": "latency 0, idle trigger, ensemble none (see vote_ctrl/sim/collect.py)",
     }
+    motion = ExpertConfig(square_up=config.sim.expert_square_up)
     seed = seed0
     with DatasetWriter(out, image_size=(height, width), proprio_dim=robot.n_joints + 1,
                        control_hz=cfg.control.action_hz, info=info,
                        overwrite=overwrite) as writer:
         while stats.kept < episodes:
-            expert = ScriptedExpert.from_robot(task, robot, chunk_size=chunk, noise=noise,
-                                               seed=seed)
-            labeller = (ScriptedExpert.from_robot(task, robot, chunk_size=chunk, seed=seed)
+            expert = ScriptedExpert.from_robot(task, robot, chunk_size=chunk, config=motion,
+                                               noise=noise, seed=seed)
+            labeller = (ScriptedExpert.from_robot(task, robot, chunk_size=chunk, config=motion,
+                                                  seed=seed)
                         if noise is not None else None)
             recorder = _Recorder(ImagePreparer(scene, width, height, camera=camera),
                                  len(task.cubes.cubes), labeller)

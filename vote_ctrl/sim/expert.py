@@ -102,10 +102,16 @@ class ExpertConfig:
     closed_fraction: float = 0.6
     """A measured open fraction below this is a closed gripper (on a 3 cm cube the WidowX
     fingers stop at ~0.41)."""
+    square_up: bool = True
+    """Turn the fingers square to the cube's faces before descending. False keeps the current
+    yaw: a 3 cm cube fits between the open WidowX fingers at any yaw (30 of 30 pick episodes
+    succeed), and a policy that cannot see a 4 px cube's yaw can imitate such demonstrations."""
 
     def __post_init__(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
+            if isinstance(value, bool):
+                continue
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"ExpertConfig.{f.name} must be a finite number > 0, got {value}")
         if not isinstance(self.min_segment_steps, int):
@@ -407,6 +413,8 @@ class ScriptedExpert:
     def _goal_yaw(self, s: _State, i: int) -> float:
         """The yaw aligning the fingers with the cube's side faces nearest the current yaw."""
         current = gripper_yaw(s.r)
+        if not self.config.square_up:
+            return current
         quarter = 0.5 * math.pi
         offset = _wrap(s.cube_yaw[i] - current)
         offset -= quarter * round(offset / quarter)
