@@ -202,7 +202,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         }
         for name in ("steps", "batch_size", "lr", "hidden_size", "num_layers", "num_heads",
                      "head_blocks", "stem_layers", "val_every", "save_every", "num_threads",
-                     "aux_weight", "keypoints"):
+                     "aux_weight", "aux_key", "keypoints"):
             value = getattr(args, name)
             if value is not None:
                 fields[name] = value
@@ -351,8 +351,11 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--keypoints", type=int,
                     help="spatial soft-argmax keypoints as one extra visual token (0)")
     tr.add_argument("--aux-weight", type=float, dest="aux_weight",
-                    help="weight of the auxiliary cube-localization probe on the dataset's "
-                         "extra_target (0 = off; see vote_ctrl/policy/vote/train.py)")
+                    help="weight of the auxiliary cube-localization probe (0 = off; see "
+                         "vote_ctrl/policy/vote/train.py)")
+    tr.add_argument("--aux-keys", dest="aux_key",
+                    help="dataset extra_<key> arrays the probe predicts, comma-separated "
+                         "(target,cubes)")
     tr.add_argument("--val-every", type=int, dest="val_every", help="steps between validations")
     tr.add_argument("--save-every", type=int, dest="save_every", help="steps between saves")
     tr.add_argument("--threads", type=int, dest="num_threads", help="torch threads (all)")

@@ -44,6 +44,7 @@ from vote_ctrl.sim.expert import (
     ScriptedExpert,
     cube_yaw,
     gripper_yaw,
+    square_up_offset,
 )
 from vote_ctrl.sim.observe import ImagePreparer
 from vote_ctrl.sim.scene import SimScene
@@ -59,9 +60,7 @@ def target_features(extras: dict[str, np.ndarray]) -> np.ndarray:
     i = int(extras[keys.TARGET_INDEX])
     cube = np.asarray(extras[keys.OBJECT_POS], dtype=np.float64)[i]
     yaw = cube_yaw(np.asarray(extras[keys.OBJECT_QUAT], dtype=np.float64)[i])
-    quarter = 0.5 * np.pi
-    off = (yaw - gripper_yaw(pose[:3, :3]) + np.pi) % (2 * np.pi) - np.pi
-    off -= quarter * round(off / quarter)
+    off = square_up_offset(yaw, gripper_yaw(pose[:3, :3]))
     return np.array([*(cube - pose[:3, 3]), off])
 
 

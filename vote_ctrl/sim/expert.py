@@ -198,6 +198,14 @@ def _wrap(angle: float) -> float:
     return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
+def square_up_offset(cube_yaw_rad: float, gripper_yaw_rad: float) -> float:
+    """The smallest turn about z (rad, in [-pi/4, pi/4]) that squares the fingers with a cube's
+    side faces (a cube repeats every quarter turn)."""
+    quarter = 0.5 * math.pi
+    offset = _wrap(cube_yaw_rad - gripper_yaw_rad)
+    return offset - quarter * round(offset / quarter)
+
+
 def gripper_yaw(r: npt.ArrayLike) -> float:
     """Yaw (rad) of a TCP rotation about the base z axis in Bridge's convention:
     ``R = Rz(yaw) @ POINT_DOWN`` for a gripper pointing down."""
@@ -415,10 +423,7 @@ class ScriptedExpert:
         current = gripper_yaw(s.r)
         if not self.config.square_up:
             return current
-        quarter = 0.5 * math.pi
-        offset = _wrap(s.cube_yaw[i] - current)
-        offset -= quarter * round(offset / quarter)
-        return current + offset
+        return current + square_up_offset(float(s.cube_yaw[i]), current)
 
     def _lift_speed(self, c: FloatArray) -> float:
         cfg = self.config
