@@ -285,7 +285,8 @@ def collect_command(resolved: ResolvedConfig, args: argparse.Namespace) -> int:
         raise VoteCtrlError(f"sim.camera: {exc}") from None
     st = collect(cfg, robot, scene, task, Path(args.out), episodes=args.episodes,
                  seed0=cfg.run.seed, image_size=tuple(args.image_size), chunk=cfg.sim.chunk,
-                 noise=expert_noise(cfg), overwrite=args.overwrite, progress=progress,
+                 noise=expert_noise(cfg), motion=expert_config(cfg),
+                 overwrite=args.overwrite, progress=progress,
                  camera=cfg.sim.camera)
     bar.close()
     print(f"collected {st.kept} episodes ({st.steps} steps, {st.failed} failed and dropped) "

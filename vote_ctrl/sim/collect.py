@@ -128,24 +128,25 @@ def collect(
     image_size: tuple[int, int],
     chunk: int,
     noise: ExpertNoise | None = None,
+    motion: ExpertConfig | None = None,
     overwrite: bool = False,
     progress: Callable[[int, CollectStats], None] | None = None,
     camera: str = "policy",
 ) -> CollectStats:
     """Record ``episodes`` successful expert episodes (seeds from ``seed0`` upward, skipping
-    failures) into the dataset directory ``out``. ``image_size`` is (width, height)."""
+    failures) into the dataset directory ``out``. ``image_size`` is (width, height);
+    ``motion``: the expert's motion parameters (default ExpertConfig())."""
     cfg = collection_config(config)
     width, height = image_size
     stats = CollectStats()
     info = {
         "simulator": "mujoco", "robot": robot.name, "task": task.name,
         "camera": camera, "expert": "ScriptedExpert", "chunk": chunk,
-        "expert_square_up": config.sim.expert_square_up,
+        "expert_square_up": (motion or ExpertConfig()).square_up,
         "noise": dataclasses.asdict(noise) if noise else None,
         "labels": "clean expert on the observed state (DART)" if noise else "executed actions",
         "settings": "latency 0, idle trigger, ensemble none (see vote_ctrl/sim/collect.py)",
     }
-    motion = ExpertConfig(square_up=config.sim.expert_square_up)
     seed = seed0
     with DatasetWriter(out, image_size=(height, width), proprio_dim=robot.n_joints + 1,
                        control_hz=cfg.control.action_hz, info=info,
