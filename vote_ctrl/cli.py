@@ -188,10 +188,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
     command = "vote-ctrl " + shlex.join(sys.argv[1:])
     if args.resume:
         cfg = resume_config(args.out)
-        if args.steps is not None:
-            import dataclasses
+        import dataclasses
 
+        if args.steps is not None:
             cfg = dataclasses.replace(cfg, steps=args.steps)
+        if args.precision is not None:
+            cfg = dataclasses.replace(cfg, precision=args.precision)
         result = train(cfg, progress=TextProgress(), resume=True, command=command)
     else:
         if args.data is None:
@@ -202,7 +204,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         }
         for name in ("steps", "batch_size", "lr", "hidden_size", "num_layers", "num_heads",
                      "head_blocks", "stem_layers", "val_every", "save_every", "num_threads",
-                     "aux_weight", "aux_key", "keypoints"):
+                     "aux_weight", "aux_key", "keypoints", "precision"):
             value = getattr(args, name)
             if value is not None:
                 fields[name] = value
@@ -359,6 +361,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--val-every", type=int, dest="val_every", help="steps between validations")
     tr.add_argument("--save-every", type=int, dest="save_every", help="steps between saves")
     tr.add_argument("--threads", type=int, dest="num_threads", help="torch threads (all)")
+    tr.add_argument("--precision", choices=("fp32", "bf16"),
+                    help="forward-pass precision (fp32); bf16 autocast is ~1.35x faster on a "
+                         "CPU with AMX, slower on one without")
     tr.add_argument("--no-proprio", action="store_true",
                     help="image and instruction only, as in the paper (no proprio token)")
     tr.add_argument("--seed", type=int, default=0)

@@ -45,10 +45,11 @@ def _weights(path: Path) -> dict[str, torch.Tensor]:
     return load_checkpoint(path).model.state_dict()
 
 
-@pytest.mark.parametrize("head", ["bottleneck", "ar"])
-def test_losses_decrease(dataset: Path, tmp_path: Path, head: str) -> None:
+@pytest.mark.parametrize(("head", "precision"),
+                         [("bottleneck", "fp32"), ("ar", "fp32"), ("bottleneck", "bf16")])
+def test_losses_decrease(dataset: Path, tmp_path: Path, head: str, precision: str) -> None:
     res = train(_cfg(dataset, tmp_path / "out", head=head, steps=30, val_every=30, log_every=1,
-                     save_every=30, warmup_steps=3))
+                     save_every=30, warmup_steps=3, precision=precision))
     steps = [h for h in res.history if h["kind"] == "step"]
     first = np.mean([h["loss_action"] for h in steps[:3]])
     last = np.mean([h["loss_action"] for h in steps[-3:]])
@@ -64,6 +65,13 @@ def test_losses_decrease(dataset: Path, tmp_path: Path, head: str) -> None:
     assert (res.best / "config.json").is_file() and (res.last / "optimizer.safetensors").is_file()
     pol = VotePolicy(res.best, num_threads=None)
     assert pol.chunk_size == (1 if head == "ar" else 4)
+    # bf16 autocast trains float32 master weights: the checkpoint holds no bfloat16 tensor
+    assert {t.dtype for t in _weights(res.best).values()} == {torch.float32}
+
+
+def test_unknown_precision_is_refused(dataset: Path, tmp_path: Path) -> None:
+    with pytest.raises(TrainError, match="precision must be 'fp32' or 'bf16'"):
+        _cfg(dataset, tmp_path / "out", precision="fp16")
 
 
 def test_same_seed_same_weights_and_resume_is_exact(dataset: Path, tmp_path: Path) -> None:

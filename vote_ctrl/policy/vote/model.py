@@ -369,8 +369,9 @@ class VoteModel(nn.Module):
             token = F.cross_entropy(logits.reshape(-1, cfg.vocab_size),
                                     tgt_text[:, :-1].flatten(), ignore_index=IGNORE)
             act_h = hs[torch.arange(b), act_index]
-            pred = self.head(act_h)  # [B, N, 7]
-            target = actions[:, : cfg.chunk_size].to(pred.dtype)
+            # errors in float32 even under bf16 autocast (targets keep their precision)
+            pred = self.head(act_h).float()  # [B, N, 7]
+            target = actions[:, : cfg.chunk_size].float()
             err = (pred - target).abs()
             if action_mask is None:
                 action = err.mean()
@@ -378,16 +379,16 @@ class VoteModel(nn.Module):
                 m = action_mask[:, : cfg.chunk_size, None].to(err.dtype).expand_as(err)
                 action = (err * m).sum() / m.sum().clamp_min(1.0)
         if not torch.isfinite(token):  # a batch without text targets (prompt "<bos> <ACT>")
-            token = torch.zeros((), dtype=logits.dtype)
-        aux = torch.zeros((), dtype=act_h.dtype)
+            token = torch.zeros((), dtype=torch.float32)
+        aux = torch.zeros(())
         if aux_target is not None:
             if self.aux_head is None or aux_target.shape != (b, cfg.aux_dim):
                 raise ValueError(f"aux_target {tuple(aux_target.shape)} needs a model with "
                                  f"aux_dim = {aux_target.shape[-1]} (this one: {cfg.aux_dim})")
-            tgt = aux_target.to(act_h.dtype)
-            aux = (self.aux_head(act_h) - tgt).abs().mean()
+            tgt = aux_target.float()
+            aux = (self.aux_head(act_h).float() - tgt).abs().mean()
             if self.aux_kp_head is not None and kp_token is not None:
-                aux = 0.5 * (aux + (self.aux_kp_head(kp_token) - tgt).abs().mean())
+                aux = 0.5 * (aux + (self.aux_kp_head(kp_token).float() - tgt).abs().mean())
         total = lambda_token * token + lambda_action * action + lambda_aux * aux
         return LossTerms(total=total, token=token, action=action, aux=aux)
 
