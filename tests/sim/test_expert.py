@@ -155,10 +155,16 @@ def test_pick_cube(
     assert in_order(result.phases, expected), result.phases
 
 
-@pytest.mark.parametrize("seed", [0, 3])
+@pytest.mark.parametrize("seed", [0, 3, 6])
 def test_pick_cube_without_squaring_up(robot: Robot, scenes: dict[str, SimScene],
                                        seed: int) -> None:
-    # square_up=False: the fingers keep their yaw (no turn about z) and still grasp the cube
+    # square_up=False: the fingers keep their yaw (no turn about z) and still grasp the cube.
+    # Seed 6's cube is turned -0.77 rad (near the diagonal): the pads jam on two edges at an
+    # open fraction of ~0.66, which must read as closed, or the expert waits in "close" forever
+    # when its first action is the one executed (delay 0, as in `vote-ctrl collect`).
+    if seed == 6:
+        ep = sample_episode(scenes["pick_cube"].task, seed)
+        assert abs(ep.objects[ep.target_index].yaw_rad) > 0.7
     result = run_episode(robot, scenes["pick_cube"], seed, config=ExpertConfig(square_up=False))
     assert result.success, (result.steps, result.phases)
     assert np.abs(np.array(result.actions)[:, 5]).max() < 1e-3  # yaw: pointing-down fixes only

@@ -99,13 +99,17 @@ class ExpertConfig:
     """A cube centre this close to the TCP axis (and within ``grasp_z_m`` of the TCP height)
     lies between the fingers."""
     grasp_z_m: float = 0.02
-    closed_fraction: float = 0.6
-    """A measured open fraction below this is a closed gripper (on a 3 cm cube the WidowX
-    fingers stop at ~0.41)."""
+    closed_fraction: float = 0.75
+    """A measured open fraction below this is a closed gripper. On a 3 cm cube the WidowX
+    fingers stop at ~0.41 when they close on two faces and at ~0.66 when they close across
+    the diagonal (an unsquared cube turned ~45 degrees: the pads jam on two edges, and that
+    grip lifts the cube). Open is 1.0. A threshold under 0.66 (it was 0.6) read the jammed
+    diagonal grip as "still closing", and without latency the expert then waited forever."""
     square_up: bool = True
     """Turn the fingers square to the cube's faces before descending. False keeps the current
-    yaw: a 3 cm cube fits between the open WidowX fingers at any yaw (30 of 30 pick episodes
-    succeed), and a policy that cannot see a 4 px cube's yaw can imitate such demonstrations."""
+    yaw: a 3 cm cube fits between the open WidowX fingers at any yaw (50 of 50 held-out pick
+    episodes succeed, with latency 0 as in `vote-ctrl collect` and with 50 ms), and a policy
+    that cannot see a 4 px cube's yaw can imitate such demonstrations."""
 
     def __post_init__(self) -> None:
         for f in fields(self):
