@@ -24,6 +24,13 @@ import torch
 from torch import nn
 
 
+def _xy_grid(side: int) -> torch.Tensor:
+    """Pixel-centre coordinates ``[2, side, side]``: x then y, each in [-1, 1], row-major."""
+    lin = torch.linspace(-1.0, 1.0, side)
+    yy, xx = torch.meshgrid(lin, lin, indexing="ij")
+    return torch.stack([xx, yy])
+
+
 class PatchEncoder(nn.Module):
     """``uint8 [B, S, S, 3]`` RGB image -> ``float [B, (S/p)^2, H]`` patch tokens.
 
@@ -57,19 +64,14 @@ class PatchEncoder(nn.Module):
         p = patch_size // shrink
         self.patchify = nn.Conv2d(ch, hidden_size, kernel_size=p, stride=p)
         if stem_layers:
-            lin = torch.linspace(-1.0, 1.0, image_size)
-            yy, xx = torch.meshgrid(lin, lin, indexing="ij")
-            self.register_buffer("coords", torch.stack([xx, yy])[None], persistent=False)
+            self.register_buffer("coords", _xy_grid(image_size)[None], persistent=False)
         self.pos = nn.Parameter(torch.zeros(1, self.grid * self.grid, hidden_size))
         nn.init.normal_(self.pos, std=0.02)
         if keypoints < 0:
             raise ValueError(f"keypoints must be >= 0, got {keypoints}")
         self.keypoints = keypoints
         if keypoints:
-            side = image_size // shrink
-            lin = torch.linspace(-1.0, 1.0, side)
-            yy, xx = torch.meshgrid(lin, lin, indexing="ij")
-            self.register_buffer("kp_grid", torch.stack([xx.flatten(), yy.flatten()], 1),
+            self.register_buffer("kp_grid", _xy_grid(image_size // shrink).flatten(1).T,
                                  persistent=False)  # [side*side, 2]
             self.kp_maps = nn.Conv2d(ch, keypoints, kernel_size=1)
             self.kp_log_temp = nn.Parameter(torch.zeros(()))
