@@ -204,7 +204,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         }
         for name in ("steps", "batch_size", "lr", "hidden_size", "num_layers", "num_heads",
                      "head_blocks", "stem_layers", "val_every", "save_every", "num_threads",
-                     "aux_weight", "aux_key", "keypoints", "precision"):
+                     "aux_weight", "aux_key", "keypoints", "precision", "wrist_patch_size"):
             value = getattr(args, name)
             if value is not None:
                 fields[name] = value
@@ -332,6 +332,10 @@ def build_parser() -> argparse.ArgumentParser:
     col.add_argument("--image-size", type=int, nargs=2, metavar=("W", "H"), default=(64, 64),
                      help="camera image size of the dataset (64 64)")
     col.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+    col.add_argument("--wrist", action="store_true",
+                     help="also record the wrist camera (same size) for wrist-view policies")
+    col.add_argument("--workers", type=int, default=1,
+                     help="parallel collector processes (1); seeds interleave, merged in order")
     col.set_defaults(handler=_cmd_collect, robot="widowx", task="pick_cube")
 
     tr = sub.add_parser("train", help="train a VOTE policy on recorded demonstrations")
@@ -352,6 +356,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="stride-2 conv layers (CoordConv) before the patchify (0)")
     tr.add_argument("--keypoints", type=int,
                     help="spatial soft-argmax keypoints as one extra visual token (0)")
+    tr.add_argument("--wrist-patch", type=int, dest="wrist_patch_size",
+                    help="add the wrist camera as a second view with patches of this many px "
+                         "(0 = none; the dataset needs `collect --wrist`)")
     tr.add_argument("--aux-weight", type=float, dest="aux_weight",
                     help="weight of the auxiliary cube-localization probe (0 = off; see "
                          "vote_ctrl/policy/vote/train.py)")

@@ -178,6 +178,27 @@ def test_policy_rejects_bad_observations(tmp_path: Path) -> None:
     assert issubclass(PolicyInputError, VoteCtrlError)
 
 
+def test_wrist_view_policy_needs_the_wrist_image(tmp_path: Path) -> None:
+    model = build_model(tiny_config("bottleneck", wrist_patch_size=8), seed=1)
+    path = save_checkpoint(tmp_path / "ckpt_wrist", model, tiny_tokenizer(), _stats(),
+                           training={"command": "test", "step": 0})
+    pol = VotePolicy(path, num_threads=None)
+    assert pol.wrist_size == (IMAGE, IMAGE)
+    good = _obs()
+    with pytest.raises(PolicyInputError, match="no wrist image"):
+        pol.predict(good)
+    with pytest.raises(PolicyInputError, match=r"wrist image .* must be uint8"):
+        pol.predict(Observation(step=0, t_obs_s=0, image=good.image, proprio=good.proprio,
+                                extras={"wrist_image": np.zeros((8, 8, 3), np.uint8)}))
+    rng = np.random.default_rng(5)
+    with_wrist = [Observation(step=0, t_obs_s=0, image=good.image, proprio=good.proprio,
+                              extras={"wrist_image": rng.integers(0, 256, (IMAGE, IMAGE, 3),
+                                                                  dtype=np.uint8)})
+                  for _ in range(2)]
+    a, b = (pol.predict(o) for o in with_wrist)
+    assert a.shape == (4, 7) and not np.allclose(a, b)  # the wrist image is an input
+
+
 def test_ar_policy_returns_one_action_from_seven_forward_passes(tmp_path: Path) -> None:
     path, _ = _save(tmp_path, "ar")
     pol = VotePolicy(path, num_threads=None)

@@ -26,6 +26,7 @@ from vote_ctrl.policy.vote.data import (
     split_episodes,
     unnormalize_actions,
 )
+from vote_ctrl.policy.vote.tokenizer import Tokenizer
 
 BRIDGE_Q01 = np.array([-0.028727, -0.041703, -0.026094, -0.080921, -0.092887, -0.207183, 0])
 BRIDGE_Q99 = np.array([0.028310, 0.040855, 0.040162, 0.081920, 0.077929, 0.203826, 1])
@@ -83,6 +84,35 @@ def test_writer_rejects_bad_episodes_and_non_empty_dirs(tmp_path: Path) -> None:
     assert len(DemoDataset(tmp_path / "ds")) == 2
     with pytest.raises(DatasetError, match="cannot append"):
         DatasetWriter(tmp_path / "ds", image_size=(16, 16), proprio_dim=3, append=True)
+
+
+def test_wrist_images_round_trip_and_are_checked(tmp_path: Path) -> None:
+    w = DatasetWriter(tmp_path / "ds", image_size=(8, 8), proprio_dim=3,
+                      wrist_image_size=(8, 8))
+    img = np.zeros((4, 8, 8, 3), np.uint8)
+    wrist = np.full((4, 8, 8, 3), 7, np.uint8)
+    with pytest.raises(DatasetError, match="wrist_images must be uint8 \\[4, 8, 8, 3\\], got none"):
+        w.add_episode(img, np.zeros((4, 3)), np.zeros((4, 7)), instruction="x", task="t",
+                      seed=0)
+    w.add_episode(img, np.zeros((4, 3)), np.zeros((4, 7)), instruction="x", task="t", seed=0,
+                  wrist_images=wrist)
+    w.close()
+    ds = DemoDataset(tmp_path / "ds")
+    assert ds.meta.wrist_image_size == (8, 8)
+    assert np.array_equal(ds.episode(0).wrist_images, wrist)
+    stacked = ChunkDataset(ds.episodes(), Tokenizer.from_texts(["x"]), dataset_stats(
+        ds.episodes()), 2, wrist=True)
+    assert stacked.images.shape == (4, 2, 8, 8, 3)
+    assert np.array_equal(stacked.images[:, 1].numpy(), wrist)
+    plain = write_dataset(tmp_path / "plain", episodes=1, length=4)
+    assert DemoDataset(plain).meta.wrist_image_size is None
+    with pytest.raises(ValueError, match="no wrist images"):
+        ChunkDataset(DemoDataset(plain).episodes(), tiny_tokenizer(),
+                     dataset_stats(DemoDataset(plain).episodes()), 2, wrist=True)
+    w2 = DatasetWriter(tmp_path / "nowrist", image_size=(8, 8), proprio_dim=3)
+    with pytest.raises(DatasetError, match="no wrist_image_size"):
+        w2.add_episode(img, np.zeros((4, 3)), np.zeros((4, 7)), instruction="x", task="t",
+                       seed=0, wrist_images=wrist)
 
 
 def test_reader_errors_name_the_file(tmp_path: Path) -> None:

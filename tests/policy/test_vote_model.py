@@ -316,3 +316,27 @@ def test_keypoint_token_and_aux_probes_join_the_loss_only() -> None:
     assert float(t0.aux) == 0.0 and torch.isclose(t0.action, t.action)
     with pytest.raises(ValueError, match="aux_dim"):
         plain.losses(images, proprio, ids, act, actions, aux_target=target)
+
+
+def test_wrist_view_adds_its_own_tokens_and_changes_the_prediction() -> None:
+    model = build_model(tiny_config("bottleneck", wrist_patch_size=8, keypoints=2)).eval()
+    cfg = model.cfg
+    assert cfg.num_views == 2
+    assert cfg.num_main_tokens == (IMAGE // 4) ** 2 + 1
+    assert cfg.num_wrist_tokens == (IMAGE // 8) ** 2 + 1
+    assert cfg.num_visual_tokens == cfg.num_main_tokens + cfg.num_wrist_tokens
+    main, proprio, ids = _inputs(cfg, seed=0)
+    wrist_a, _, _ = _inputs(cfg, seed=1)
+    wrist_b, _, _ = _inputs(cfg, seed=2)
+    with torch.no_grad():
+        x = model.embed(torch.stack([main, wrist_a], dim=1), proprio, ids)
+        a = model.predict_chunk(torch.stack([main, wrist_a], dim=1), proprio, ids)
+        b = model.predict_chunk(torch.stack([main, wrist_b], dim=1), proprio, ids)
+    assert x.shape[1] == cfg.prefix_len + ids.shape[1]
+    assert a.shape == (2, cfg.chunk_size, 7) and not torch.allclose(a, b)
+    assert parameter_counts(model)["encoder"] > parameter_counts(
+        build_model(tiny_config("bottleneck", keypoints=2)))["encoder"]
+    with pytest.raises(ValueError, match=r"wrist view expects images \[B, 2"):
+        model.predict_chunk(main, proprio, ids)
+    with pytest.raises(ValueError, match="wrist_patch_size"):
+        tiny_config("bottleneck", wrist_patch_size=5)

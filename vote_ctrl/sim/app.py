@@ -51,6 +51,8 @@ class SimSetup:
     """The loaded checkpoint (stateless between calls, shared by every episode)."""
     camera: str = "policy"
     """The scene camera the policy sees."""
+    wrist_size: tuple[int, int] | None = None
+    """(width, height) of the wrist image the policy also sees; None: no wrist view."""
 
 
 def default_checkpoint(robot: str, task: str) -> Path | None:
@@ -98,6 +100,7 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
     scene = build_scene(robot, task)
     policy_name = resolve_policy(config)
     image_size: tuple[int, int] | None = None
+    wrist_size: tuple[int, int] | None = None
     learned: Policy | None = None
     camera = config.sim.camera
     if policy_name != "scripted":
@@ -106,6 +109,8 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
         vote = VotePolicy(policy_name)
         h, w = vote.image_size
         image_size = (w, h)
+        if vote.wrist_size is not None:
+            wrist_size = (vote.wrist_size[1], vote.wrist_size[0])
         learned = vote
         # The camera the checkpoint was trained on wins over the configuration.
         info = vote.training.get("dataset_info") or {}
@@ -114,7 +119,8 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
         scene.camera_id(camera)
     except ValueError as exc:
         raise VoteCtrlError(f"sim.camera: {exc}") from None
-    return SimSetup(config, robot, task, scene, policy_name, image_size, learned, camera)
+    return SimSetup(config, robot, task, scene, policy_name, image_size, learned, camera,
+                    wrist_size)
 
 
 class PolicyFactory:
@@ -200,7 +206,8 @@ def run_episodes(
     results, rows = [], []
     for i, seed in enumerate(seeds):
         ep = run_episode(s.config, s.robot, s.scene, s.task, factory(seed), seed,
-                         image_size=s.image_size, video_fps=video_fps, camera=s.camera)
+                         image_size=s.image_size, video_fps=video_fps, camera=s.camera,
+                         wrist_size=s.wrist_size)
         results.append(ep)
         row = ep.summary()
         rows.append(row)
@@ -267,7 +274,7 @@ def _summary_text(sm: dict[str, Any]) -> str:
 
 
 def collect_command(resolved: ResolvedConfig, args: argparse.Namespace) -> int:
-    from vote_ctrl.sim.collect import collect
+    from vote_ctrl.sim.collect import CollectJob, collect, collect_parallel
 
     cfg = resolved.config
     robot = load_robot(cfg.run.robot or "widowx")
@@ -283,11 +290,20 @@ def collect_command(resolved: ResolvedConfig, args: argparse.Namespace) -> int:
         scene.camera_id(cfg.sim.camera)
     except ValueError as exc:
         raise VoteCtrlError(f"sim.camera: {exc}") from None
-    st = collect(cfg, robot, scene, task, Path(args.out), episodes=args.episodes,
-                 seed0=cfg.run.seed, image_size=tuple(args.image_size), chunk=cfg.sim.chunk,
-                 noise=expert_noise(cfg), motion=expert_config(cfg),
-                 overwrite=args.overwrite, progress=progress,
-                 camera=cfg.sim.camera)
+    size = (int(args.image_size[0]), int(args.image_size[1]))
+    if args.workers > 1:
+        job = CollectJob(config=cfg, robot=robot.name, task=task.name, episodes=args.episodes,
+                         seed0=cfg.run.seed, seed_step=1, image_size=size, chunk=cfg.sim.chunk,
+                         noise=expert_noise(cfg), motion=expert_config(cfg),
+                         camera=cfg.sim.camera, wrist=args.wrist)
+        st = collect_parallel(job, Path(args.out), workers=args.workers,
+                              overwrite=args.overwrite, progress=progress)
+    else:
+        st = collect(cfg, robot, scene, task, Path(args.out), episodes=args.episodes,
+                     seed0=cfg.run.seed, image_size=size, chunk=cfg.sim.chunk,
+                     noise=expert_noise(cfg), motion=expert_config(cfg),
+                     overwrite=args.overwrite, progress=progress,
+                     camera=cfg.sim.camera, wrist=args.wrist)
     bar.close()
     print(f"collected {st.kept} episodes ({st.steps} steps, {st.failed} failed and dropped) "
           f"in {time.perf_counter() - t0:.0f} s -> {args.out}")

@@ -22,20 +22,33 @@ frame), cubes in the task's order (pick_cube: red, green, blue); from the fixed 
 that is a plain function of where the cube is in the image. Both are
 privileged simulator state, never a policy input: training may use them as auxiliary targets
 (``vote-ctrl train --aux-weight``) so the vision encoder learns to localize the cubes.
+
+``wrist=True`` (``vote-ctrl collect --wrist``) also records the robot's wrist camera at the
+same size and instant as the policy camera (``wrist_images``), for policies with a wrist view.
+
+``workers=W > 1`` (``--workers``) runs W processes: worker i runs seeds ``seed0 + i``,
+``seed0 + i + W``, ... into a shard directory ``<out>/.shard_<i>``, and the shards are merged
+into ``<out>`` in seed order (the episode files are moved, not rewritten). A worker that fails
+leaves the shards in place and the error names them; nothing recorded is deleted.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import multiprocessing as mp
+import queue
+import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from vote_ctrl.config import Config
+from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.policy.base import Observation
-from vote_ctrl.policy.vote.data import DatasetWriter
+from vote_ctrl.policy.vote.data import DatasetWriter, DemoDataset
 from vote_ctrl.robot.model import Robot
 from vote_ctrl.sim import observe as keys
 from vote_ctrl.sim.expert import (
@@ -79,6 +92,7 @@ class _Recorder:
         self.n_cubes = n_cubes
         self.labeller = labeller
         self.by_step: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.wrist: dict[int, np.ndarray] = {}
         self.labels: dict[int, np.ndarray] = {}
         self.targets: dict[int, np.ndarray] = {}
         self.cubes: dict[int, np.ndarray] = {}
@@ -87,6 +101,8 @@ class _Recorder:
         out = self.inner(obs)
         assert out.image is not None
         self.by_step[obs.step] = (out.image.copy(), np.array(obs.proprio, dtype=np.float64))
+        if keys.WRIST_IMAGE in out.extras:
+            self.wrist[obs.step] = np.array(out.extras[keys.WRIST_IMAGE])
         self.targets[obs.step] = target_features(obs.extras)
         self.cubes[obs.step] = cube_positions(obs.extras, self.n_cubes)
         if self.labeller is not None:
@@ -132,16 +148,19 @@ def collect(
     overwrite: bool = False,
     progress: Callable[[int, CollectStats], None] | None = None,
     camera: str = "policy",
+    wrist: bool = False,
+    seed_step: int = 1,
 ) -> CollectStats:
-    """Record ``episodes`` successful expert episodes (seeds from ``seed0`` upward, skipping
-    failures) into the dataset directory ``out``. ``image_size`` is (width, height);
-    ``motion``: the expert's motion parameters (default ExpertConfig())."""
+    """Record ``episodes`` successful expert episodes (seeds ``seed0``, ``seed0 + seed_step``,
+    ..., skipping failures) into the dataset directory ``out``. ``image_size`` is (width,
+    height) of the policy camera (and of the wrist camera with ``wrist``); ``motion``: the
+    expert's motion parameters (default ExpertConfig())."""
     cfg = collection_config(config)
     width, height = image_size
     stats = CollectStats()
     info = {
         "simulator": "mujoco", "robot": robot.name, "task": task.name,
-        "camera": camera, "expert": "ScriptedExpert", "chunk": chunk,
+        "camera": camera, "wrist_camera": wrist, "expert": "ScriptedExpert", "chunk": chunk,
         "expert_square_up": (motion or ExpertConfig()).square_up,
         "noise": dataclasses.asdict(noise) if noise else None,
         "labels": "clean expert on the observed state (DART)" if noise else "executed actions",
@@ -149,15 +168,16 @@ def collect(
     }
     seed = seed0
     with DatasetWriter(out, image_size=(height, width), proprio_dim=robot.n_joints + 1,
-                       control_hz=cfg.control.action_hz, info=info,
-                       overwrite=overwrite) as writer:
+                       control_hz=cfg.control.action_hz, info=info, overwrite=overwrite,
+                       wrist_image_size=(height, width) if wrist else None) as writer:
         while stats.kept < episodes:
             expert = ScriptedExpert.from_robot(task, robot, chunk_size=chunk, config=motion,
                                                noise=noise, seed=seed)
             labeller = (ScriptedExpert.from_robot(task, robot, chunk_size=chunk, config=motion,
                                                   seed=seed)
                         if noise is not None else None)
-            recorder = _Recorder(ImagePreparer(scene, width, height, camera=camera),
+            recorder = _Recorder(ImagePreparer(scene, width, height, camera=camera,
+                                               wrist_size=image_size if wrist else None),
                                  len(task.cubes.cubes), labeller)
             ep = run_episode(cfg, robot, scene, task, expert, seed, image_size=None,
                              prepare=recorder)
@@ -173,16 +193,137 @@ def collect(
                 extras = {name: np.stack([rec[int(steps[i])] for i in rows])
                           for name, rec in (("target", recorder.targets),
                                             ("cubes", recorder.cubes))}
+                wrist_images = (np.stack([recorder.wrist[int(steps[i])] for i in rows])
+                                if wrist else None)
                 writer.add_episode(images, proprio, labels,
                                    instruction=ep.episode.instruction, task=task.name,
-                                   seed=seed, success=True, extras=extras)
+                                   seed=seed, success=True, extras=extras,
+                                   wrist_images=wrist_images)
                 stats.kept += 1
                 stats.steps += len(rows)
             else:
                 stats.failed += 1
-            seed += 1
+            seed += seed_step
             if progress is not None:
-                progress(seed - seed0, stats)
+                progress((seed - seed0) // seed_step, stats)
             if stats.failed > 10 + episodes:
                 break
     return stats
+
+
+# -- parallel collection -----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CollectJob:
+    """What a worker process needs to rebuild the run (everything picklable)."""
+
+    config: Config
+    robot: str
+    task: str
+    episodes: int
+    seed0: int
+    seed_step: int
+    image_size: tuple[int, int]
+    chunk: int
+    noise: ExpertNoise | None
+    motion: ExpertConfig | None
+    camera: str
+    wrist: bool
+
+
+def _worker(job: CollectJob, shard: str, index: int, report: Any) -> None:
+    """Worker process: collect ``job`` into ``shard``, reporting ``(index, kept, failed,
+    steps)`` after every episode and ``(index, "done"|"error", message)`` at the end."""
+    from vote_ctrl.robot.model import load_robot
+    from vote_ctrl.sim.scene import build_scene
+    from vote_ctrl.sim.tasks import load_task
+
+    try:
+        robot = load_robot(job.robot)
+        task = load_task(job.task)
+        scene = build_scene(robot, task)
+
+        def progress(_tried: int, st: CollectStats) -> None:
+            report.put((index, st.kept, st.failed, st.steps))
+
+        st = collect(job.config, robot, scene, task, Path(shard), episodes=job.episodes,
+                     seed0=job.seed0, image_size=job.image_size, chunk=job.chunk,
+                     noise=job.noise, motion=job.motion, overwrite=True, progress=progress,
+                     camera=job.camera, wrist=job.wrist, seed_step=job.seed_step)
+        report.put((index, "done", f"{st.kept} {st.failed} {st.steps}"))
+    except BaseException as exc:  # reported to the parent, which raises
+        report.put((index, "error", f"{type(exc).__name__}: {exc}"))
+
+
+def merge_shards(out: Path, shards: list[Path], *, overwrite: bool = False) -> int:
+    """Move the episodes of ``shards`` into the dataset ``out`` in seed order; returns the
+    number of episodes. Shard directories are removed once emptied."""
+    sources = [DemoDataset(p) for p in shards]
+    first = sources[0].meta
+    entries = sorted(((e.seed, d, e) for d in sources for e in d.meta.episodes),
+                     key=lambda x: x[0])
+    with DatasetWriter(out, image_size=first.image_size, proprio_dim=first.proprio_dim,
+                       control_hz=first.control_hz, info=first.info, overwrite=overwrite,
+                       wrist_image_size=first.wrist_image_size) as writer:
+        for _, d, e in entries:
+            writer.adopt_episode(d.root / e.file, e)
+    for p in shards:
+        shutil.rmtree(p)
+    return len(entries)
+
+
+def collect_parallel(job: CollectJob, out: Path, *, workers: int, overwrite: bool = False,
+                     progress: Callable[[int, CollectStats], None] | None = None
+                     ) -> CollectStats:
+    """``collect`` in ``workers`` processes (see the module docstring), merged into ``out``."""
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if (out.exists() and not overwrite
+            and any(p for p in out.iterdir() if not p.name.startswith(".shard_"))):
+        raise VoteCtrlError(f"{out}: directory exists and is not empty (pass --overwrite)")
+    out.mkdir(parents=True, exist_ok=True)
+    ctx = mp.get_context("spawn")  # MuJoCo/GL state must not be forked
+    report = ctx.Queue()
+    shards = [out / f".shard_{i}" for i in range(workers)]
+    per = [job.episodes // workers + (1 if i < job.episodes % workers else 0)
+           for i in range(workers)]
+    procs = []
+    for i in range(workers):
+        part = dataclasses.replace(job, episodes=per[i], seed0=job.seed0 + i,
+                                   seed_step=job.seed_step * workers)
+        proc = ctx.Process(target=_worker, args=(part, str(shards[i]), i, report), daemon=True)
+        proc.start()
+        procs.append(proc)
+    state = [CollectStats() for _ in range(workers)]
+    errors: list[str] = []
+    finished = 0
+    while finished < workers:
+        try:
+            msg = report.get(timeout=1.0)
+        except queue.Empty:
+            dead = [i for i, p in enumerate(procs) if not p.is_alive() and p.exitcode != 0]
+            if dead:
+                errors += [f"worker {i} exited with code {procs[i].exitcode}" for i in dead]
+                break
+            continue
+        i = msg[0]
+        if msg[1] == "done":
+            finished += 1
+        elif msg[1] == "error":
+            errors.append(f"worker {i}: {msg[2]}")
+            finished += 1
+        else:
+            state[i] = CollectStats(kept=msg[1], failed=msg[2], steps=msg[3])
+            if progress is not None:
+                total = CollectStats(sum(s.kept for s in state), sum(s.failed for s in state),
+                                     sum(s.steps for s in state))
+                progress(total.kept + total.failed, total)
+    for p in procs:
+        p.join(timeout=10.0)
+    if errors:
+        raise VoteCtrlError("collect: " + "; ".join(errors) + f" (recorded shards kept in "
+                            f"{', '.join(str(p) for p in shards)})")
+    merge_shards(out, shards, overwrite=True)
+    return CollectStats(sum(s.kept for s in state), sum(s.failed for s in state),
+                        sum(s.steps for s in state))

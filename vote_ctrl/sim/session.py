@@ -134,6 +134,7 @@ def run_episode(
     max_steps: int | None = None,
     prepare: Prepare | None = None,
     camera: str = "policy",
+    wrist_size: tuple[int, int] | None = None,
 ) -> EpisodeResult:
     """Run one episode of ``task`` with ``policy`` (seeded), the whole stack under ``config``.
 
@@ -144,6 +145,8 @@ def run_episode(
         max_steps: action-step limit (default: the task's).
         prepare: replaces the image renderer on the planner thread (e.g. a recording one).
         camera: the scene camera ``obs.image`` is rendered from.
+        wrist_size: (width, height) of the wrist camera image in ``obs.extras["wrist_image"]``
+            (policies with a wrist view); None: no wrist image.
     """
     config = dataclasses.replace(config, run=dataclasses.replace(config.run, seed=seed))
     episode = sample_episode(task, seed)
@@ -183,7 +186,7 @@ def run_episode(
         action_stage.start(state.q)
 
     if prepare is None and image_size is not None:
-        prepare = ImagePreparer(scene, *image_size, camera=camera)
+        prepare = ImagePreparer(scene, *image_size, camera=camera, wrist_size=wrist_size)
     rested: list[bool] = []
 
     def _wind_down() -> None:

@@ -13,7 +13,8 @@ On-disk format (open, no pickle): one directory per dataset,
 ``meta.json``::
 
     {"format": "vote-ctrl-demos", "version": 1,
-     "image_size": [H, W], "proprio_dim": P, "action_dim": 7,
+     "image_size": [H, W], "wrist_image_size": [H, W] or null, "proprio_dim": P,
+     "action_dim": 7,
      "action_convention": "bridge", "control_hz": 5.0,
      "num_episodes": E, "num_steps": sum of lengths,
      "info": {...free-form provenance from the collector (simulator, camera, expert)...},
@@ -23,6 +24,8 @@ On-disk format (open, no pickle): one directory per dataset,
 Each ``episode_XXXXX.npz`` holds (T = steps of the episode):
 
 - ``images``   uint8   ``[T, H, W, 3]``  RGB camera image at step t, at the policy input size;
+- ``wrist_images`` uint8 ``[T, H, W, 3]`` (only when ``wrist_image_size`` is set) the wrist
+  camera's image at step t, the same instant as ``images``;
 - ``proprio``  float64 ``[T, P]``        proprioception at step t (WidowX: 6 joint angles, rad,
   then the gripper opening);
 - ``actions``  float64 ``[T, 7]``        action taken at step t, Bridge convention
@@ -54,7 +57,7 @@ import json
 import os
 import tempfile
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -114,6 +117,7 @@ class Episode:
     seed: int
     success: bool = True
     extras: dict[str, np.ndarray] = field(default_factory=dict)
+    wrist_images: np.ndarray | None = None  # uint8 [T, H, W, 3] when recorded
 
     @property
     def length(self) -> int:
@@ -130,6 +134,7 @@ class DatasetMeta:
     episodes: tuple[EpisodeInfo, ...]
     info: dict[str, Any] = field(default_factory=dict)
     action_dim: int = ACTION_DIM
+    wrist_image_size: tuple[int, int] | None = None
 
     @property
     def num_steps(self) -> int:
@@ -138,8 +143,11 @@ class DatasetMeta:
     def to_dict(self) -> dict[str, Any]:
         return {
             "format": FORMAT, "version": VERSION,
-            "image_size": list(self.image_size), "proprio_dim": self.proprio_dim,
-            "action_dim": self.action_dim, "action_convention": "bridge",
+            "image_size": list(self.image_size),
+            "wrist_image_size": (None if self.wrist_image_size is None
+                                 else list(self.wrist_image_size)),
+            "proprio_dim": self.proprio_dim, "action_dim": self.action_dim,
+            "action_convention": "bridge",
             "control_hz": self.control_hz,
             "num_episodes": len(self.episodes), "num_steps": self.num_steps,
             "info": self.info,
@@ -161,6 +169,7 @@ class DatasetWriter:
         root: dataset directory (created; must be empty or absent unless ``overwrite``, or
             ``append=True`` to add episodes to an existing dataset of the same shape).
         image_size: (H, W) of every image, px.  proprio_dim: P.
+        wrist_image_size: (H, W) of the wrist images every episode then carries; None: none.
         control_hz: the action rate the actions were recorded at (metadata).
         info: free-form JSON-serializable provenance stored in ``meta.json``.
     """
@@ -168,9 +177,11 @@ class DatasetWriter:
     def __init__(self, root: str | os.PathLike[str], *, image_size: tuple[int, int] = (64, 64),
                  proprio_dim: int = 7, control_hz: float | None = None,
                  info: dict[str, Any] | None = None, overwrite: bool = False,
-                 append: bool = False) -> None:
+                 append: bool = False, wrist_image_size: tuple[int, int] | None = None) -> None:
         self.root = Path(root)
         self.image_size = (int(image_size[0]), int(image_size[1]))
+        self.wrist_image_size = (None if wrist_image_size is None
+                                 else (int(wrist_image_size[0]), int(wrist_image_size[1])))
         self.proprio_dim = int(proprio_dim)
         self.control_hz = control_hz
         self.info = dict(info or {})
@@ -178,10 +189,13 @@ class DatasetWriter:
         if self.root.exists() and any(self.root.iterdir()):
             if append:
                 meta = read_meta(self.root)
-                if meta.image_size != self.image_size or meta.proprio_dim != self.proprio_dim:
+                if (meta.image_size != self.image_size or meta.proprio_dim != self.proprio_dim
+                        or meta.wrist_image_size != self.wrist_image_size):
                     raise DatasetError(self.root, f"cannot append: dataset has images "
-                                       f"{meta.image_size} and proprio {meta.proprio_dim}, "
-                                       f"writer has {self.image_size} and {self.proprio_dim}")
+                                       f"{meta.image_size}, wrist images "
+                                       f"{meta.wrist_image_size} and proprio "
+                                       f"{meta.proprio_dim}, writer has {self.image_size}, "
+                                       f"{self.wrist_image_size} and {self.proprio_dim}")
                 self.episodes = list(meta.episodes)
                 self.info = {**meta.info, **self.info}
             elif overwrite:
@@ -203,10 +217,12 @@ class DatasetWriter:
 
     def add_episode(self, images: np.ndarray, proprio: np.ndarray, actions: np.ndarray, *,
                     instruction: str, task: str, seed: int, success: bool = True,
-                    extras: dict[str, np.ndarray] | None = None) -> int:
+                    extras: dict[str, np.ndarray] | None = None,
+                    wrist_images: np.ndarray | None = None) -> int:
         """Validate and write one episode; returns its index.
 
-        ``images`` uint8 ``[T, H, W, 3]``, ``proprio`` ``[T, P]``, ``actions`` ``[T, 7]``.
+        ``images`` uint8 ``[T, H, W, 3]``, ``proprio`` ``[T, P]``, ``actions`` ``[T, 7]``;
+        ``wrist_images`` uint8 ``[T, h, w, 3]`` exactly when the writer has a wrist size.
         """
         images = np.asarray(images)
         proprio = np.asarray(proprio, dtype=np.float64)
@@ -219,11 +235,22 @@ class DatasetWriter:
         if images.dtype != np.uint8 or images.shape != (t, h, w, 3):
             problems.append(f"images must be uint8 [{t}, {h}, {w}, 3], got {images.dtype} "
                             f"{images.shape}")
+        arrays: dict[str, np.ndarray] = {}
+        if self.wrist_image_size is None:
+            if wrist_images is not None:
+                problems.append("wrist_images given, but the dataset has no wrist_image_size")
+        else:
+            wh, ww = self.wrist_image_size
+            wrist = None if wrist_images is None else np.asarray(wrist_images)
+            if wrist is None or wrist.dtype != np.uint8 or wrist.shape != (t, wh, ww, 3):
+                got = "none" if wrist is None else f"{wrist.dtype} {wrist.shape}"
+                problems.append(f"wrist_images must be uint8 [{t}, {wh}, {ww}, 3], got {got}")
+            else:
+                arrays["wrist_images"] = wrist
         if proprio.shape != (t, self.proprio_dim):
             problems.append(f"proprio must be [{t}, {self.proprio_dim}], got {proprio.shape}")
         if not (np.isfinite(actions).all() and np.isfinite(proprio).all()):
             problems.append("actions/proprio contain NaN or inf")
-        arrays: dict[str, np.ndarray] = {}
         for name, arr in (extras or {}).items():
             a = np.asarray(arr)
             if a.dtype == object:
@@ -244,10 +271,21 @@ class DatasetWriter:
         self._write_meta()
         return index
 
+    def adopt_episode(self, src: str | os.PathLike[str], info: EpisodeInfo) -> int:
+        """Move an episode file written by another writer of the same shape (e.g. a worker's
+        shard) into this dataset as the next episode; returns its index. The file is moved,
+        not rewritten, so its arrays are exactly those recorded."""
+        index = len(self.episodes)
+        name = f"episode_{index:05d}.npz"
+        os.replace(src, self.root / name)
+        self.episodes.append(replace(info, file=name))
+        self._write_meta()
+        return index
+
     def _write_meta(self) -> None:
         meta = DatasetMeta(image_size=self.image_size, proprio_dim=self.proprio_dim,
                            control_hz=self.control_hz, episodes=tuple(self.episodes),
-                           info=self.info)
+                           info=self.info, wrist_image_size=self.wrist_image_size)
         _atomic_write_text(self.root / "meta.json", json.dumps(meta.to_dict(), indent=1))
 
     def close(self) -> None:
@@ -272,7 +310,10 @@ def read_meta(root: str | os.PathLike[str]) -> DatasetMeta:
                            f"(this build reads {VERSION})")
     try:
         episodes = tuple(EpisodeInfo(**e) for e in d["episodes"])
+        wrist = d.get("wrist_image_size")
         return DatasetMeta(image_size=(int(d["image_size"][0]), int(d["image_size"][1])),
+                           wrist_image_size=(None if wrist is None
+                                             else (int(wrist[0]), int(wrist[1]))),
                            proprio_dim=int(d["proprio_dim"]), control_hz=d.get("control_hz"),
                            episodes=episodes, info=dict(d.get("info") or {}),
                            action_dim=int(d.get("action_dim", ACTION_DIM)))
@@ -309,9 +350,17 @@ class DemoDataset:
         ep = Episode(images=arrays["images"], proprio=arrays["proprio"],
                      actions=arrays["actions"], instruction=info.instruction, task=info.task,
                      seed=info.seed, success=info.success,
-                     extras={k[6:]: v for k, v in arrays.items() if k.startswith("extra_")})
+                     extras={k[6:]: v for k, v in arrays.items() if k.startswith("extra_")},
+                     wrist_images=arrays.get("wrist_images"))
         t = info.length
         h, w = self.meta.image_size
+        if self.meta.wrist_image_size is not None:
+            wh, ww = self.meta.wrist_image_size
+            wi = ep.wrist_images
+            if wi is None or wi.dtype != np.uint8 or wi.shape != (t, wh, ww, 3):
+                got = "missing" if wi is None else f"{wi.dtype} {wi.shape}"
+                raise DatasetError(path, f"wrist_images must be uint8 [{t}, {wh}, {ww}, 3] "
+                                   f"(meta.json wrist_image_size), got {got}")
         if (ep.actions.shape != (t, ACTION_DIM) or ep.images.shape != (t, h, w, 3)
                 or ep.images.dtype != np.uint8 or ep.proprio.shape != (t, self.meta.proprio_dim)):
             raise DatasetError(path, f"arrays do not match meta.json (T={t}, image {h}x{w}, "
@@ -413,7 +462,8 @@ def normalize_proprio(p: np.ndarray, stats: NormStats) -> np.ndarray:
 class Batch:
     """A collated batch (every tensor on the CPU).
 
-    images uint8 ``[B, H, W, 3]``; prompt_ids int64 ``[B, L]`` (right-padded with ``<pad>``);
+    images uint8 ``[B, H, W, 3]`` (``[B, 2, H, W, 3]`` with the wrist view); prompt_ids
+    int64 ``[B, L]`` (right-padded with ``<pad>``);
     act_index int64 ``[B]`` column of ``<ACT>``; proprio float32 ``[B, P]`` (normalized);
     actions float32 ``[B, N, 7]`` normalized; action_mask bool ``[B, N]``; aux float32
     ``[B, D]`` standardized auxiliary targets (None unless the dataset was built with them).
@@ -440,11 +490,14 @@ class ChunkDataset(torch.utils.data.Dataset):
 
     ``aux_key`` names an episode extra (e.g. ``"target"``) to serve as standardized auxiliary
     targets ``(x - mean) / std`` with ``aux_norm = (mean, std)`` (in :meth:`batch` only).
+
+    ``wrist=True`` stacks each step's camera and wrist images: images ``[2, H, W, 3]``.
     """
 
     def __init__(self, episodes: Sequence[Episode], tokenizer: Tokenizer, stats: NormStats,
                  chunk_size: int, *, pad: PadMode = "mask", aux_key: str | None = None,
-                 aux_norm: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+                 aux_norm: tuple[np.ndarray, np.ndarray] | None = None,
+                 wrist: bool = False) -> None:
         if pad not in ("mask", "repeat"):
             raise ValueError(f"pad must be 'mask' or 'repeat', got {pad!r}")
         if not episodes:
@@ -459,7 +512,12 @@ class ChunkDataset(torch.utils.data.Dataset):
             norm = normalize_actions(ep.actions, stats)
             actions.append(norm[np.minimum(idx, t - 1)])
             masks.append(valid if pad == "mask" else np.ones_like(valid))
-            images.append(ep.images)
+            if wrist:
+                if ep.wrist_images is None:
+                    raise ValueError(f"episode (seed {ep.seed}) has no wrist images")
+                images.append(np.stack([ep.images, ep.wrist_images], axis=1))
+            else:
+                images.append(ep.images)
             proprio.append(normalize_proprio(ep.proprio, stats))
             if ep.instruction not in cache:
                 cache[ep.instruction] = len(prompts)

@@ -4,8 +4,15 @@ Sequence layout (one row of the batch; P visual tokens, an optional proprio toke
 tokenizer's prompt):
 
 ```
-[ v_0 .. v_{P-1} | s (proprio, if proprio_dim > 0) | <bos> w_1 .. w_k <ACT> | pad ... ]
+[ v_0 .. v_{P-1} | u_0 .. u_{Q-1} (wrist view, if any) | s (proprio, if proprio_dim > 0)
+  | <bos> w_1 .. w_k <ACT> | pad ... ]
 ```
+
+A model with a wrist view (``wrist_patch_size > 0``) takes ``images`` of shape
+``[B, 2, S, S, 3]``: view 0 the policy camera, view 1 the wrist camera at the same instant. The
+wrist view has its own encoder (same stem, coarser patches: the cube is large in it) whose Q
+tokens follow the policy camera's; this is our addition for the last centimetre of a grasp,
+which a 64 px over-the-shoulder image barely resolves (README).
 
 VOTE heads (``head = "bottleneck" | "isotropic"``): one forward pass; the last-layer hidden
 state (after the final RMSNorm) **at the ``<ACT>`` position itself** goes to the action head,
@@ -72,6 +79,7 @@ class ModelConfig:
         stem_layers: stride-2 conv layers (with coordinate channels) before the patchify.
         keypoints: spatial soft-argmax keypoints summarized in one extra visual token (0 = none).
         proprio_dim: length of the proprio vector (one extra token); 0 = not used.
+        wrist_patch_size: px per patch of the wrist view's encoder; 0 = no wrist view.
         max_text_len: longest prompt in tokens (``<bos>``, words, ``<ACT>``).
         num_action_bins: action-bin tokens at the end of the vocabulary (256, OpenVLA).
         head_blocks: residual blocks of a VOTE head.  head_dropout: their dropout.
@@ -102,6 +110,7 @@ class ModelConfig:
     rope_theta: float = 10000.0
     norm_eps: float = 1e-5
     aux_dim: int = 0
+    wrist_patch_size: int = 0
 
     def __post_init__(self) -> None:
         if self.head not in HEAD_TYPES:
@@ -127,6 +136,10 @@ class ModelConfig:
             raise ValueError("max_text_len must be >= 3")
         if self.aux_dim < 0:
             raise ValueError(f"aux_dim must be >= 0, got {self.aux_dim}")
+        if self.wrist_patch_size < 0 or (self.wrist_patch_size
+                                         and self.image_size % self.wrist_patch_size):
+            raise ValueError(f"wrist_patch_size {self.wrist_patch_size} must be 0 (no wrist "
+                             f"view) or divide image_size {self.image_size}")
 
     @property
     def mlp_width(self) -> int:
@@ -136,9 +149,26 @@ class ModelConfig:
         return 32 * math.ceil(8 * self.hidden_size / 3 / 32)
 
     @property
-    def num_visual_tokens(self) -> int:
-        """Patch tokens per image (+1 keypoint token)."""
+    def num_views(self) -> int:
+        """Camera images per observation: 1, or 2 with a wrist view."""
+        return 2 if self.wrist_patch_size else 1
+
+    @property
+    def num_main_tokens(self) -> int:
+        """Tokens of the policy camera: patches (+1 keypoint token, the last of them)."""
         return (self.image_size // self.patch_size) ** 2 + (1 if self.keypoints else 0)
+
+    @property
+    def num_wrist_tokens(self) -> int:
+        """Tokens of the wrist view (0 without one)."""
+        if not self.wrist_patch_size:
+            return 0
+        return (self.image_size // self.wrist_patch_size) ** 2 + (1 if self.keypoints else 0)
+
+    @property
+    def num_visual_tokens(self) -> int:
+        """Visual tokens of every view."""
+        return self.num_main_tokens + self.num_wrist_tokens
 
     @property
     def prefix_len(self) -> int:
@@ -196,7 +226,8 @@ class LossTerms:
 class VoteModel(nn.Module):
     """Vision encoder + token embeddings + decoder + LM output layer + (VOTE) action head.
 
-    Inputs everywhere: ``images`` uint8 ``[B, S, S, 3]``; ``proprio`` float32 ``[B, P]``
+    Inputs everywhere: ``images`` uint8 ``[B, S, S, 3]`` (``[B, 2, S, S, 3]`` with a wrist
+    view: policy camera, then wrist); ``proprio`` float32 ``[B, P]``
     (normalized, ignored if ``proprio_dim == 0``); ``prompt_ids`` int64 ``[B, L]`` right-padded
     ``<bos> words <ACT> <pad>...``; ``act_index`` int64 ``[B]``, the column of ``<ACT>`` in
     ``prompt_ids`` (None = the last column for every row).
@@ -208,6 +239,9 @@ class VoteModel(nn.Module):
         h = cfg.hidden_size
         self.encoder = PatchEncoder(cfg.image_size, cfg.patch_size, h, cfg.stem_channels,
                                     cfg.stem_layers, cfg.keypoints)
+        self.wrist_encoder = (PatchEncoder(cfg.image_size, cfg.wrist_patch_size, h,
+                                           cfg.stem_channels, cfg.stem_layers, cfg.keypoints)
+                              if cfg.wrist_patch_size else None)
         self.proprio_proj = nn.Linear(cfg.proprio_dim, h) if cfg.proprio_dim > 0 else None
         self.tok_emb = nn.Embedding(cfg.vocab_size, h)
         self.decoder = Decoder(h, cfg.num_layers, cfg.num_heads, cfg.mlp_width,
@@ -238,7 +272,14 @@ class VoteModel(nn.Module):
     def embed(self, images: torch.Tensor, proprio: torch.Tensor | None,
               prompt_ids: torch.Tensor) -> torch.Tensor:
         """Input embeddings ``[B, prefix_len + L, H]``."""
-        parts = [self.encoder(images)]
+        if self.wrist_encoder is None:
+            parts = [self.encoder(images)]
+        else:
+            s = self.cfg.image_size
+            if images.dim() != 5 or images.shape[1:] != (2, s, s, 3):
+                raise ValueError(f"a model with a wrist view expects images [B, 2, {s}, {s}, 3] "
+                                 f"(policy camera, wrist), got {tuple(images.shape)}")
+            parts = [self.encoder(images[:, 0]), self.wrist_encoder(images[:, 1])]
         if self.proprio_proj is not None:
             if proprio is None or proprio.shape[-1] != self.cfg.proprio_dim:
                 got = None if proprio is None else tuple(proprio.shape)
@@ -348,7 +389,7 @@ class VoteModel(nn.Module):
             cols = act_index[:, None] + torch.arange(1, AR_STEPS)[None]  # a_1..a_6 fed back
             ids.scatter_(1, cols, bins[:, :-1])
             x = self.embed(images, proprio, ids)
-            kp_token = x[:, cfg.num_visual_tokens - 1] if cfg.keypoints else None
+            kp_token = x[:, cfg.num_main_tokens - 1] if cfg.keypoints else None
             hs = self.decoder(x)[:, p0:]
             logits = self.lm_head(hs)  # [B, L + 6, V]
             tgt_tok = torch.full(ids.shape, IGNORE, dtype=torch.long)
@@ -363,7 +404,7 @@ class VoteModel(nn.Module):
         else:
             assert self.head is not None
             x = self.embed(images, proprio, prompt_ids)
-            kp_token = x[:, cfg.num_visual_tokens - 1] if cfg.keypoints else None
+            kp_token = x[:, cfg.num_main_tokens - 1] if cfg.keypoints else None
             hs = self.decoder(x)[:, p0:]
             logits = self.lm_head(hs[:, :-1])
             token = F.cross_entropy(logits.reshape(-1, cfg.vocab_size),
@@ -408,7 +449,7 @@ def parameter_counts(model: VoteModel) -> dict[str, int]:
         return 0 if m is None else sum(p.numel() for p in m.parameters())
 
     counts = {
-        "encoder": n(model.encoder) + n(model.proprio_proj),
+        "encoder": n(model.encoder) + n(model.wrist_encoder) + n(model.proprio_proj),
         "embedding": n(model.tok_emb),
         "decoder": n(model.decoder),
         "lm_head": n(model.lm_head),

@@ -5,7 +5,9 @@
 error), its instruction and (if the model uses it) its proprio vector, and returns the chunk
 ``[chunk_size, 7]`` float64, unnormalized, Bridge convention ``[dx, dy, dz, droll, dpitch,
 dyaw, gripper]``: dims 0..5 clipped to [-1, 1] in normalized space, then unnormalized with the
-checkpoint's bounds_q99 statistics; the gripper clipped to [0, 1] (1 = open).
+checkpoint's bounds_q99 statistics; the gripper clipped to [0, 1] (1 = open). A checkpoint
+with a wrist view also needs ``obs.extras["wrist_image"]`` (uint8 ``[S, S, 3]``, the same
+instant; the simulator's ``ImagePreparer`` renders it when ``wrist_size`` is set).
 
 VOTE checkpoints: one forward pass per call, ``chunk_size`` = N (8 or 16). Autoregressive
 checkpoints: ``chunk_size`` = 1, each call decodes 7 tokens with 7 forward passes.
@@ -43,6 +45,7 @@ class VotePolicy:
     Attributes:
         chunk_size: N actions per call.  image_size: ``(S, S)`` the image must have, px.
         proprio_dim: length of ``obs.proprio`` required (0 = ignored).
+        wrist_size: ``(S, S)`` of the wrist image the policy needs, or None (no wrist view).
         head: ``bottleneck`` | ``isotropic`` | ``ar``.  stats: normalization statistics.
         path: the checkpoint directory (None when built from a model in memory).
     """
@@ -75,6 +78,7 @@ class VotePolicy:
         cfg = model.cfg
         self.chunk_size = cfg.chunk_size
         self.image_size = (cfg.image_size, cfg.image_size)
+        self.wrist_size = self.image_size if cfg.num_views == 2 else None
         self.proprio_dim = cfg.proprio_dim
         self.head = cfg.head
         self._prompt_text: str | None = None
@@ -86,18 +90,25 @@ class VotePolicy:
             self._prompt_text = text
         return self._prompt_ids
 
-    def _inputs(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor | None]:
-        img = obs.image
+    def _image(self, img: object, what: str) -> np.ndarray:
         s = self.image_size[0]
         if img is None:
-            raise PolicyInputError("observation has no camera image (the VOTE policy needs an "
-                                   f"RGB image of {s}x{s})")
+            raise PolicyInputError(f"observation has no {what} (the VOTE policy needs an RGB "
+                                   f"image of {s}x{s})")
         if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.shape != (s, s, 3):
             got = (f"{img.dtype} {img.shape}" if isinstance(img, np.ndarray)
                    else type(img).__name__)
-            raise PolicyInputError(f"camera image must be uint8 [{s}, {s}, 3] (render at the "
+            raise PolicyInputError(f"{what} must be uint8 [{s}, {s}, 3] (render at the "
                                    f"policy's image_size {s}x{s}), got {got}")
-        image = torch.from_numpy(np.ascontiguousarray(img))[None]
+        return np.ascontiguousarray(img)
+
+    def _inputs(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor | None]:
+        img = self._image(obs.image, "camera image")
+        if self.wrist_size is not None:
+            wrist = self._image(obs.extras.get("wrist_image"), "wrist image "
+                                "(extras['wrist_image'])")
+            img = np.stack([img, wrist])
+        image = torch.from_numpy(img)[None]
         if self.proprio_dim == 0:
             return image, None
         p = np.asarray(obs.proprio, dtype=np.float64)

@@ -132,6 +132,7 @@ class TrainConfig:
     aux_weight: float = 0.0
     aux_key: str = "target,cubes"
     precision: Precision = "fp32"
+    wrist_patch_size: int = 0
 
     def __post_init__(self) -> None:
         checks = [
@@ -168,7 +169,8 @@ class TrainConfig:
                 proprio_dim=proprio_dim if self.use_proprio else 0,
                 max_text_len=self.max_text_len, head_blocks=self.head_blocks,
                 head_dropout=self.head_dropout,
-                aux_dim=aux_dim if self.aux_weight > 0 else 0)
+                aux_dim=aux_dim if self.aux_weight > 0 else 0,
+                wrist_patch_size=self.wrist_patch_size)
         except ValueError as e:
             raise TrainError(f"train config: {e}") from None
 
@@ -343,6 +345,11 @@ def train(cfg: TrainConfig, *, progress: TrainCallback | None = None, resume: bo
     h, w = demos.meta.image_size
     if h != w:
         raise TrainError(f"{cfg.dataset}: images are {h}x{w}; the model needs square images")
+    wrist = cfg.wrist_patch_size > 0
+    if wrist and demos.meta.wrist_image_size != demos.meta.image_size:
+        raise TrainError(f"{cfg.dataset}: --wrist-patch needs wrist images of the camera's size "
+                         f"{demos.meta.image_size} (record with `vote-ctrl collect --wrist`); "
+                         f"the dataset has {demos.meta.wrist_image_size or 'none'}")
     train_eps, val_eps = split_episodes(len(demos), cfg.val_fraction, cfg.seed)
     episodes = demos.episodes()
     aux_key: str | None = None
@@ -385,9 +392,9 @@ def train(cfg: TrainConfig, *, progress: TrainCallback | None = None, resume: bo
 
     chunk = mcfg.chunk_size
     train_ds = ChunkDataset([episodes[i] for i in train_eps], tokenizer, stats, chunk,
-                            pad=cfg.pad, aux_key=aux_key, aux_norm=aux_norm)
+                            pad=cfg.pad, aux_key=aux_key, aux_norm=aux_norm, wrist=wrist)
     val_ds = (ChunkDataset([episodes[i] for i in val_eps], tokenizer, stats, chunk, pad=cfg.pad,
-                           aux_key=aux_key, aux_norm=aux_norm)
+                           aux_key=aux_key, aux_norm=aux_norm, wrist=wrist)
               if val_eps else None)
     val_idx = np.array([], dtype=np.int64)
     if val_ds is not None:
