@@ -267,3 +267,22 @@ def test_collect_writes_a_dataset(tmp_path: Path) -> None:
     tcp = np.array([robot.tcp_pose(q[:6])[:3, 3] for q in ep.proprio])
     np.testing.assert_allclose(cubes[:, colour] - tcp, tgt[:, :3], atol=1e-6)
     assert np.all(np.abs(cubes[0, :, 2] - 0.015) < 1e-3)  # resting on the table at the start
+
+
+def test_parallel_collect_reports_a_failing_worker_and_keeps_its_shards(tmp_path: Path) -> None:
+    from vote_ctrl.errors import VoteCtrlError
+    from vote_ctrl.sim.collect import CollectJob, collect_parallel
+
+    cfg = load_config(robot="widowx", task="pick_cube", preset=None, config_file=None,
+                      overrides=[]).config
+    job = CollectJob(config=cfg, robot="widowx", task="pick_cube", episodes=2, seed0=0,
+                     seed_step=1, image_size=(16, 16), chunk=8, noise=None, motion=None,
+                     camera="no_such_camera", wrist=False)
+    out = tmp_path / "demos"
+    with pytest.raises(VoteCtrlError, match=r"worker 0: .*no_such_camera.*shards kept in"):
+        collect_parallel(job, out, workers=2)
+    assert sorted(p.name for p in out.iterdir()) == [".shard_0", ".shard_1"]
+    (out / "episode_00000.npz").write_bytes(b"recorded earlier")
+    with pytest.raises(VoteCtrlError, match="not empty"):
+        collect_parallel(dataclasses.replace(job, camera="policy"), out, workers=2)
+    assert (out / "episode_00000.npz").read_bytes() == b"recorded earlier"
