@@ -1,0 +1,52 @@
+"""The shipped WidowX pick_cube checkpoint: small, complete, loadable, the default of `sim`,
+and it picks the cube (robots/widowx/policies/pick_cube/, see its README.md)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from vote_ctrl.config import load_config
+from vote_ctrl.policy.vote.checkpoint import OPTIMIZER_FILE, WEIGHTS_FILE, load_checkpoint
+from vote_ctrl.resources import robot_dir
+from vote_ctrl.sim.app import default_checkpoint, resolve_policy
+
+SHIPPED = robot_dir("widowx") / "policies" / "pick_cube"
+
+
+def test_shipped_checkpoint_is_small_complete_and_loads() -> None:
+    assert default_checkpoint("widowx", "pick_cube") == SHIPPED
+    size = sum(f.stat().st_size for f in SHIPPED.iterdir())
+    assert size <= 20 * 2**20, f"{size} bytes: the issue allows 20 MB"
+    assert not (SHIPPED / OPTIMIZER_FILE).exists()  # inference weights only
+    ckpt = load_checkpoint(SHIPPED)  # checks the sha256 of the weights, keys and shapes
+    cfg = ckpt.config
+    assert cfg.head == "bottleneck" and cfg.chunk_size == 8 and cfg.num_views == 2
+    command = ckpt.training["command"]
+    assert command.startswith("vote-ctrl train --data ")
+    readme = (SHIPPED / "README.md").read_text()
+    # the README reproduces it with the same flags
+    flags = command.split(" --head ")[1]
+    assert flags in " ".join(readme.replace("\\\n", " ").split())
+
+
+def test_sim_uses_the_shipped_checkpoint_by_default_and_scripted_on_request() -> None:
+    def policy(*overrides: str) -> str:
+        r = load_config(robot="widowx", task="pick_cube", preset=None, config_file=None,
+                        overrides=list(overrides))
+        return resolve_policy(r.config)
+
+    assert policy() == str(SHIPPED)
+    assert policy('sim.policy="scripted"') == "scripted"
+
+
+def test_shipped_policy_picks_the_cube_by_default(tmp_path: Path) -> None:
+    p = subprocess.run([sys.executable, "-m", "vote_ctrl.cli", "sim", "--robot", "widowx",
+                        "--seed", "7", "--episodes", "2", "--json", "--quiet"],
+                       capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    res = json.loads(p.stdout.strip().splitlines()[-1])
+    assert res["policy"] == str(SHIPPED) and res["policy_errors"] == 0
+    assert res["success_rate"] == 1.0  # 50 of 50 held-out seeds in the README's evaluation
