@@ -21,6 +21,7 @@ def test_shipped_checkpoint_is_small_complete_and_loads() -> None:
     size = sum(f.stat().st_size for f in SHIPPED.iterdir())
     assert size <= 20 * 2**20, f"{size} bytes: the issue allows 20 MB"
     assert not (SHIPPED / OPTIMIZER_FILE).exists()  # inference weights only
+    assert sorted(p.name for p in SHIPPED.iterdir()) == ["README.md", "config.json", WEIGHTS_FILE]
     ckpt = load_checkpoint(SHIPPED)  # checks the sha256 of the weights, keys and shapes
     cfg = ckpt.config
     assert cfg.head == "bottleneck" and cfg.chunk_size == 8 and cfg.num_views == 2
