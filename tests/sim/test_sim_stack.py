@@ -282,6 +282,8 @@ def test_parallel_collect_reports_a_failing_worker_and_keeps_its_shards(tmp_path
     with pytest.raises(VoteCtrlError, match=r"worker 0: .*no_such_camera.*shards kept in"):
         collect_parallel(job, out, workers=2)
     assert sorted(p.name for p in out.iterdir()) == [".shard_0", ".shard_1"]
+    with pytest.raises(VoteCtrlError, match="not empty"):  # a rerun keeps the shards
+        collect_parallel(dataclasses.replace(job, camera="policy"), out, workers=2)
     (out / "episode_00000.npz").write_bytes(b"recorded earlier")
     with pytest.raises(VoteCtrlError, match="not empty"):
         collect_parallel(dataclasses.replace(job, camera="policy"), out, workers=2)

@@ -279,8 +279,7 @@ def collect_parallel(job: CollectJob, out: Path, *, workers: int, overwrite: boo
     """``collect`` in ``workers`` processes (see the module docstring), merged into ``out``."""
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
-    if (out.exists() and not overwrite
-            and any(p for p in out.iterdir() if not p.name.startswith(".shard_"))):
+    if out.exists() and not overwrite and any(out.iterdir()):  # shards of a failed run too
         raise VoteCtrlError(f"{out}: directory exists and is not empty (pass --overwrite)")
     out.mkdir(parents=True, exist_ok=True)
     ctx = mp.get_context("spawn")  # MuJoCo/GL state must not be forked
