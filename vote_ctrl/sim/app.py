@@ -274,7 +274,7 @@ def _summary_text(sm: dict[str, Any]) -> str:
 
 
 def collect_command(resolved: ResolvedConfig, args: argparse.Namespace) -> int:
-    from vote_ctrl.sim.collect import CollectJob, collect, collect_parallel
+    from vote_ctrl.sim.collect import CollectJob, collect_parallel
 
     cfg = resolved.config
     robot = load_robot(cfg.run.robot or "widowx")
@@ -291,19 +291,12 @@ def collect_command(resolved: ResolvedConfig, args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise VoteCtrlError(f"sim.camera: {exc}") from None
     size = (int(args.image_size[0]), int(args.image_size[1]))
-    if args.workers > 1:
-        job = CollectJob(config=cfg, robot=robot.name, task=task.name, episodes=args.episodes,
-                         seed0=cfg.run.seed, seed_step=1, image_size=size, chunk=cfg.sim.chunk,
-                         noise=expert_noise(cfg), motion=expert_config(cfg),
-                         camera=cfg.sim.camera, wrist=args.wrist)
-        st = collect_parallel(job, Path(args.out), workers=args.workers,
-                              overwrite=args.overwrite, progress=progress)
-    else:
-        st = collect(cfg, robot, scene, task, Path(args.out), episodes=args.episodes,
-                     seed0=cfg.run.seed, image_size=size, chunk=cfg.sim.chunk,
-                     noise=expert_noise(cfg), motion=expert_config(cfg),
-                     overwrite=args.overwrite, progress=progress,
-                     camera=cfg.sim.camera, wrist=args.wrist)
+    job = CollectJob(config=cfg, robot=robot.name, task=task.name, episodes=args.episodes,
+                     seed0=cfg.run.seed, seed_step=1, image_size=size, chunk=cfg.sim.chunk,
+                     noise=expert_noise(cfg), motion=expert_config(cfg), camera=cfg.sim.camera,
+                     wrist=args.wrist)
+    st = collect_parallel(job, Path(args.out), workers=args.workers, overwrite=args.overwrite,
+                          progress=progress)
     bar.close()
     print(f"collected {st.kept} episodes ({st.steps} steps, {st.failed} failed and dropped) "
           f"in {time.perf_counter() - t0:.0f} s -> {args.out}")

@@ -232,26 +232,31 @@ class CollectJob:
     wrist: bool
 
 
-def _worker(job: CollectJob, shard: str, index: int, report: Any) -> None:
-    """Worker process: collect ``job`` into ``shard``, reporting ``(index, kept, failed,
-    steps)`` after every episode and ``(index, "done"|"error", message)`` at the end."""
+def collect_job(job: CollectJob, out: Path, *, overwrite: bool = False,
+                progress: Callable[[int, CollectStats], None] | None = None) -> CollectStats:
+    """:func:`collect` of ``job`` in this process (robot, task and scene loaded by name)."""
     from vote_ctrl.robot.model import load_robot
     from vote_ctrl.sim.scene import build_scene
     from vote_ctrl.sim.tasks import load_task
 
-    try:
-        robot = load_robot(job.robot)
-        task = load_task(job.task)
-        scene = build_scene(robot, task)
+    robot = load_robot(job.robot)
+    task = load_task(job.task)
+    scene = build_scene(robot, task)
+    return collect(job.config, robot, scene, task, out, episodes=job.episodes,
+                   seed0=job.seed0, image_size=job.image_size, chunk=job.chunk,
+                   noise=job.noise, motion=job.motion, overwrite=overwrite, progress=progress,
+                   camera=job.camera, wrist=job.wrist, seed_step=job.seed_step)
 
+
+def _worker(job: CollectJob, shard: str, index: int, report: Any) -> None:
+    """Worker process: collect ``job`` into ``shard``, reporting ``(index, kept, failed,
+    steps)`` after every episode and ``(index, "done"|"error", message)`` at the end."""
+    try:
         def progress(_tried: int, st: CollectStats) -> None:
             report.put((index, st.kept, st.failed, st.steps))
 
-        st = collect(job.config, robot, scene, task, Path(shard), episodes=job.episodes,
-                     seed0=job.seed0, image_size=job.image_size, chunk=job.chunk,
-                     noise=job.noise, motion=job.motion, overwrite=True, progress=progress,
-                     camera=job.camera, wrist=job.wrist, seed_step=job.seed_step)
-        report.put((index, "done", f"{st.kept} {st.failed} {st.steps}"))
+        collect_job(job, Path(shard), overwrite=True, progress=progress)
+        report.put((index, "done", ""))
     except BaseException as exc:  # reported to the parent, which raises
         report.put((index, "error", f"{type(exc).__name__}: {exc}"))
 
@@ -276,9 +281,12 @@ def merge_shards(out: Path, shards: list[Path], *, overwrite: bool = False) -> i
 def collect_parallel(job: CollectJob, out: Path, *, workers: int, overwrite: bool = False,
                      progress: Callable[[int, CollectStats], None] | None = None
                      ) -> CollectStats:
-    """``collect`` in ``workers`` processes (see the module docstring), merged into ``out``."""
+    """``collect`` in ``workers`` processes (see the module docstring), merged into ``out``;
+    ``workers = 1`` collects straight into ``out`` in this process."""
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
+    if workers == 1:
+        return collect_job(job, out, overwrite=overwrite, progress=progress)
     if out.exists() and not overwrite and any(out.iterdir()):  # shards of a failed run too
         raise VoteCtrlError(f"{out}: directory exists and is not empty (pass --overwrite)")
     out.mkdir(parents=True, exist_ok=True)
