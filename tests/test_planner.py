@@ -10,8 +10,8 @@ import pytest
 from doubles import BlockingPolicy, StepTaggedPolicy, step_action
 
 from vote_ctrl.chunks import ChunkHistory
-from vote_ctrl.planner import Planner
 from vote_ctrl.policy.base import Observation
+from vote_ctrl.runtime.planner import Planner
 from vote_ctrl.timing import Constant, SimClock, WallClock
 
 

@@ -9,8 +9,8 @@ import pytest
 from doubles import RecordingDriver, RecordingStage, StepSource, StepTaggedPolicy, decode_step
 
 from vote_ctrl.config import load_config
-from vote_ctrl.control.loop import ControlFault
-from vote_ctrl.runner import Runner, build_clock, latency_model, lateness_model
+from vote_ctrl.control.faults import ControlFault
+from vote_ctrl.runtime.runner import Runner, build_clock, latency_model, lateness_model
 from vote_ctrl.timing import Constant, Exponential, LogNormal, Normal, SimClock, WallClock
 
 

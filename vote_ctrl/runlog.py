@@ -30,7 +30,7 @@ import numpy as np
 
 from vote_ctrl.config import ResolvedConfig
 from vote_ctrl.errors import VoteCtrlError
-from vote_ctrl.planner import ChunkRecord
+from vote_ctrl.runtime.planner import ChunkRecord
 
 
 class RunLogError(VoteCtrlError):

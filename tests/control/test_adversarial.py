@@ -341,7 +341,7 @@ def test_servo_path_resyncs_the_smoother_when_held_back(robot: Robot) -> None:
 
 
 def test_servo_path_faults_on_bad_feedback(robot: Robot) -> None:
-    from vote_ctrl.control.loop import ControlFault
+    from vote_ctrl.control.faults import ControlFault
 
     path = ServoPath.for_robot(robot, backend="daqp", breach_tolerance_rad=0.02)
     path.reset(robot.home_q)

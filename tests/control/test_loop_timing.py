@@ -16,7 +16,7 @@ from doubles import RecordingStage, StepSource, StepTaggedPolicy, decode_step
 from vote_ctrl.chunks import ChunkHistory
 from vote_ctrl.control.loop import ControlLoop, LoopConfig, LoopResult
 from vote_ctrl.ensemble import make_ensemble
-from vote_ctrl.planner import Planner
+from vote_ctrl.runtime.planner import Planner
 from vote_ctrl.timing import Constant, Exponential, LogNormal, Normal, SimClock, TimeModel
 
 HZ = 46.0

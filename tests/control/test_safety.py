@@ -7,7 +7,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from vote_ctrl.control.loop import ControlFault
+from vote_ctrl.control.faults import ControlFault
 from vote_ctrl.control.safety import Backend, SafetyConfig, SafetyFilter
 from vote_ctrl.robot import Robot, load_robot
 

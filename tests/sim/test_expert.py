@@ -23,11 +23,11 @@ from hypothesis import strategies as st
 from vote_ctrl.config import load_config
 from vote_ctrl.control.ee import EndEffectorStage
 from vote_ctrl.control.ik import IKSolver, make_ik
-from vote_ctrl.drivers.mujoco import MujocoDriver
 from vote_ctrl.policy.base import Observation, Policy
 from vote_ctrl.robot import Robot, load_robot
-from vote_ctrl.runner import Runner, build_clock
+from vote_ctrl.runtime.runner import Runner, build_clock
 from vote_ctrl.sim import observe as keys
+from vote_ctrl.sim.driver import MujocoDriver
 from vote_ctrl.sim.expert import (
     POINT_DOWN,
     ExpertConfig,

@@ -12,10 +12,10 @@ import pytest
 
 from vote_ctrl.control.ik import IKConfig, PinocchioIK
 from vote_ctrl.drivers.base import Driver
-from vote_ctrl.drivers.mujoco import DriverStateError, MujocoDriver
 from vote_ctrl.policy.base import Observation
 from vote_ctrl.robot import Robot, load_robot
 from vote_ctrl.sim import observe as keys
+from vote_ctrl.sim.driver import DriverStateError, MujocoDriver
 from vote_ctrl.sim.observe import ImagePreparer, SimObservationSource, snapshot_from_extras
 from vote_ctrl.sim.render import SnapshotRenderer, render_snapshot
 from vote_ctrl.sim.scene import (

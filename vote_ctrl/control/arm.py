@@ -23,8 +23,8 @@ from collections.abc import Callable
 import numpy as np
 
 from vote_ctrl.control.ee import EndEffectorStage
+from vote_ctrl.control.faults import ControlFault
 from vote_ctrl.control.ik import IKSolver
-from vote_ctrl.control.loop import ControlFault
 from vote_ctrl.control.record import TickRecord
 from vote_ctrl.control.servo import ServoPath
 from vote_ctrl.control.watchdog import (

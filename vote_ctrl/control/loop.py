@@ -26,6 +26,7 @@ from typing import Literal, Protocol, runtime_checkable
 import numpy as np
 
 from vote_ctrl.chunks import ChunkHistory
+from vote_ctrl.control.faults import ControlFault, Fault
 from vote_ctrl.control.record import TickRecord
 from vote_ctrl.control.watchdog import PolicyState, StalePolicyWatchdog
 from vote_ctrl.ensemble import Ensemble
@@ -68,18 +69,6 @@ class ServoStage(Protocol):
     def servo(self, j: int, now_s: float) -> None: ...
 
 
-class ControlFault(Exception):
-    """Raised by a stage to end the run on a fault (e.g. stale feedback, limit breach).
-
-    ``estop`` tells the runner to e-stop the driver rather than hold it.
-    """
-
-    def __init__(self, kind: str, message: str, *, estop: bool = True) -> None:
-        self.kind = kind
-        self.estop = estop
-        super().__init__(f"{kind}: {message}")
-
-
 # -- configuration and results -----------------------------------------------------------------
 
 
@@ -101,17 +90,6 @@ class LoopConfig:
             raise ValueError("action_hz and servo_hz must be > 0")
         if self.max_committee < 1:
             raise ValueError("max_committee must be >= 1")
-
-
-@dataclass(frozen=True)
-class Fault:
-    """A fault the loop reported."""
-
-    t_s: float
-    step: int
-    kind: str
-    message: str
-    estop: bool
 
 
 @dataclass

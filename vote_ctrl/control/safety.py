@@ -104,7 +104,7 @@ import osqp
 import pinocchio as pin
 from scipy import sparse
 
-from vote_ctrl.control.loop import ControlFault
+from vote_ctrl.control.faults import ControlFault
 from vote_ctrl.robot.model import Robot
 
 FloatArray = npt.NDArray[np.float64]

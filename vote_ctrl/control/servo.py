@@ -36,7 +36,7 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
-from vote_ctrl.control.loop import ControlFault
+from vote_ctrl.control.faults import ControlFault
 from vote_ctrl.control.safety import Backend, SafetyConfig, SafetyFilter
 from vote_ctrl.control.smoothing import JointSmoother, SmootherConfig
 from vote_ctrl.robot.model import Robot

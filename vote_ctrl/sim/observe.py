@@ -39,8 +39,8 @@ import dataclasses
 
 import numpy as np
 
-from vote_ctrl.drivers.mujoco import MujocoDriver
 from vote_ctrl.policy.base import Observation
+from vote_ctrl.sim.driver import MujocoDriver
 from vote_ctrl.sim.render import SnapshotRenderer, check_image_size
 from vote_ctrl.sim.scene import THIRD_PERSON_CAMERA, SimScene, SimSnapshot
 from vote_ctrl.sim.tasks import BOWL_NAME, Episode

@@ -2,7 +2,7 @@
 safety filter -> MuJoCo (DESIGN.md sections 1-3).
 
 :func:`run_episode` builds the per-episode objects (clock, driver, stages, observation source,
-success checker), runs them through :class:`~vote_ctrl.runner.Runner` and returns an
+success checker), runs them through :class:`~vote_ctrl.runtime.runner.Runner` and returns an
 :class:`EpisodeResult` with everything the run log, the report and the summary need.
 """
 
@@ -25,10 +25,10 @@ from vote_ctrl.control.safety import SafetyConfig
 from vote_ctrl.control.servo import ServoCounters, ServoPath
 from vote_ctrl.control.watchdog import FeedbackWatchdog, TrackingWatchdog
 from vote_ctrl.drivers.base import JointState
-from vote_ctrl.drivers.mujoco import MujocoDriver
 from vote_ctrl.policy.base import Observation, Policy
 from vote_ctrl.robot.model import Robot
-from vote_ctrl.runner import Runner, RunResult, build_clock
+from vote_ctrl.runtime.runner import Runner, RunResult, build_clock
+from vote_ctrl.sim.driver import MujocoDriver
 from vote_ctrl.sim.observe import ImagePreparer, SimObservationSource
 from vote_ctrl.sim.scene import SimScene, SimSnapshot
 from vote_ctrl.sim.tasks import Episode, SuccessChecker, TaskSpec, sample_episode

@@ -19,11 +19,10 @@ import numpy as np
 
 from vote_ctrl.chunks import ChunkHistory, HistoryStats
 from vote_ctrl.config import Config, LatencyConfig, LatenessConfig
+from vote_ctrl.control.faults import ControlFault, Fault
 from vote_ctrl.control.loop import (
     ActionStage,
-    ControlFault,
     ControlLoop,
-    Fault,
     LoopConfig,
     LoopResult,
     ObservationSource,
@@ -31,8 +30,8 @@ from vote_ctrl.control.loop import (
 )
 from vote_ctrl.drivers.base import Driver, JointState
 from vote_ctrl.ensemble import ensemble_from_config
-from vote_ctrl.planner import ChunkRecord, Planner, PlannerStats
 from vote_ctrl.policy.base import Observation, Policy
+from vote_ctrl.runtime.planner import ChunkRecord, Planner, PlannerStats
 from vote_ctrl.timing.clock import Clock, SimClock, WallClock
 from vote_ctrl.timing.models import (
     Constant,

@@ -1,0 +1,160 @@
+"""The package's imports point down only (DESIGN.md section 1): no module imports a higher
+layer, and neither packages nor modules form an import cycle.
+
+Every ``import`` statement counts, module-level or inside a function (a deferred import is a
+dependency all the same); only imports under ``if TYPE_CHECKING:`` are skipped.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import vote_ctrl
+
+ROOT = Path(vote_ctrl.__file__).parent
+
+# Lower numbers are lower layers; a module may import its own package or a lower layer.
+LAYERS: dict[str, int] = {
+    "__init__": 0, "errors": 0, "resources": 0, "strict_toml": 0, "config": 0, "timing": 0,
+    "chunks": 0, "ensemble": 0, "progress": 0,
+    "robot": 1,
+    "control": 2, "policy": 2, "drivers": 2,
+    "runtime": 3,
+    "runlog": 4,
+    "sim": 5, "report": 5,
+    "bench": 6,
+    "cli": 7,
+}
+
+
+def _module_name(path: Path) -> str:
+    rel = path.relative_to(ROOT.parent).with_suffix("")
+    parts = list(rel.parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def _is_type_checking(node: ast.If) -> bool:
+    t = node.test
+    return (isinstance(t, ast.Name) and t.id == "TYPE_CHECKING") or (
+        isinstance(t, ast.Attribute) and t.attr == "TYPE_CHECKING")
+
+
+def _imports(path: Path, module: str) -> set[str]:
+    tree = ast.parse(path.read_text(), filename=str(path))
+    is_pkg = path.name == "__init__.py"
+    out: set[str] = set()
+
+    def visit(node: ast.AST) -> None:
+        if isinstance(node, ast.If) and _is_type_checking(node):
+            for child in node.orelse:
+                visit(child)
+            return
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names if a.name.startswith("vote_ctrl"))
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = module.split(".") if is_pkg else module.split(".")[:-1]
+                base = base[: len(base) - (node.level - 1)]
+                target = ".".join([*base, *(node.module.split(".") if node.module else [])])
+            else:
+                target = node.module or ""
+            if target.startswith("vote_ctrl"):
+                out.add(target)
+                out.update(f"{target}.{a.name}" for a in node.names)
+        for child in ast.iter_child_nodes(node):
+            visit(child)
+
+    visit(tree)
+    return out
+
+
+def _graph() -> dict[str, set[str]]:
+    modules = {_module_name(p): p for p in ROOT.rglob("*.py")}
+    graph: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        deps = {d for d in _imports(path, name) if d in modules and d != name}
+        graph[name] = deps
+    return graph
+
+
+def _top(module: str) -> str:
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else "__init__"
+
+
+def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def dfs(n: str) -> list[str] | None:
+        state[n] = 1
+        stack.append(n)
+        for m in sorted(graph.get(n, ())):
+            if state.get(m) == 1:
+                return [*stack[stack.index(m):], m]
+            if m not in state:
+                found = dfs(m)
+                if found:
+                    return found
+        stack.pop()
+        state[n] = 2
+        return None
+
+    for n in sorted(graph):
+        if n not in state:
+            found = dfs(n)
+            if found:
+                return found
+    return None
+
+
+def test_every_package_has_a_layer() -> None:
+    missing = sorted({_top(m) for m in _graph()} - set(LAYERS))
+    assert not missing, f"add these to LAYERS: {missing}"
+
+
+def test_imports_point_down_only() -> None:
+    bad = []
+    for mod, deps in _graph().items():
+        for dep in deps:
+            a, b = _top(mod), _top(dep)
+            if a != b and LAYERS[b] > LAYERS[a]:
+                bad.append(f"{mod} (layer {LAYERS[a]}) imports {dep} (layer {LAYERS[b]})")
+    assert not bad, "\n".join(sorted(bad))
+
+
+def test_no_package_cycle() -> None:
+    pkgs: dict[str, set[str]] = {}
+    for mod, deps in _graph().items():
+        pkgs.setdefault(_top(mod), set()).update(_top(d) for d in deps if _top(d) != _top(mod))
+    assert _cycle(pkgs) is None, f"package import cycle: {' -> '.join(_cycle(pkgs) or [])}"
+
+
+def test_no_module_cycle() -> None:
+    graph = _graph()
+    # A package's __init__ re-exporting its modules is not a cycle of behaviour.
+    for mod in list(graph):
+        graph[mod] = {d for d in graph[mod] if not mod.startswith(d + ".")}
+    cycle = _cycle(graph)
+    assert cycle is None, f"module import cycle: {' -> '.join(cycle or [])}"
+
+
+def test_named_boundaries() -> None:
+    """The boundaries DESIGN.md names: control never imports runtime or sim; policy and
+    drivers never import the simulator."""
+    graph = _graph()
+    forbidden = {"control": {"runtime", "sim"}, "policy": {"sim", "runtime"},
+                 "drivers": {"sim", "runtime"}, "runtime": {"sim", "bench", "cli"}}
+    bad = [f"{m} imports {d}" for m, deps in graph.items() for d in deps
+           if _top(d) in forbidden.get(_top(m), set())]
+    assert not bad, "\n".join(sorted(bad))
+
+
+def test_the_walk_sees_imports() -> None:
+    """The walk itself works: it finds a known import and would flag an upward one."""
+    graph = _graph()
+    assert "vote_ctrl.chunks" in graph["vote_ctrl.ensemble"] or graph["vote_ctrl.cli"]
+    assert any(_top(d) == "sim" for d in graph["vote_ctrl.cli"])
