@@ -135,3 +135,26 @@ def test_resolved_toml_round_trips(tmp_path: Path) -> None:
     assert "# from --set ensemble.tau=0.25" in text
     again = load_config(config_file=write(tmp_path / "resolved.toml", text)).config
     assert again == r.config
+
+
+def test_rates_and_gains_are_cross_checked() -> None:
+    """action_hz above servo_hz, or a filter gain above 1/dt, is a one-line ConfigError
+    naming the key, before anything runs."""
+    with pytest.raises(ConfigError, match=r"control\.action_hz: expected at most "
+                                          r"control\.servo_hz = 500"):
+        load_config(overrides=["control.action_hz=1000"])
+    with pytest.raises(ConfigError, match=r"safety\.kp_1_s: expected at most"):
+        load_config(overrides=["control.servo_hz=10", "control.action_hz=5"])
+    with pytest.raises(ConfigError, match=r"planner\.worker_cpus: CPUs \[1\]"):
+        load_config(overrides=["planner.worker_cpus=[1]", "realtime.control_cpus=[0, 1]"])
+
+
+def test_sections_built_in_python_are_validated_too() -> None:
+    from vote_ctrl.config import IKConfig, PlannerConfig, SafetyConfig
+
+    with pytest.raises(ValueError, match=r"ik\.max_iterations: expected an integer"):
+        IKConfig(max_iterations=0)
+    with pytest.raises(ValueError, match=r"planner\.mode: expected one of"):
+        PlannerConfig(mode="fork")  # type: ignore[arg-type]
+    assert SafetyConfig(kp_1_s=5).kp_1_s == 5.0 and isinstance(SafetyConfig(kp_1_s=5).kp_1_s,
+                                                               float)

@@ -49,7 +49,26 @@ def _opt(default: Any, doc: str, **meta: Any) -> Any:
 
 
 # ----------------------------------------------------------------------------------------------
-# Schema. Sections are frozen dataclasses; names carry units where they matter.
+# Schema. Sections are frozen dataclasses; names carry units where they matter. Each section is
+# THE configuration type of its component (the IK takes an IKConfig, the filter a SafetyConfig,
+# ...): a default lives in the field here and nowhere else.
+
+
+class _Section:
+    """Validates every field against its metadata when built directly (tests, Python API):
+    ValueError naming ``section.key``. Merged layers were checked before, with the source."""
+
+    def __post_init__(self) -> None:
+        name = _SECTION_NAMES.get(type(self).__name__, type(self).__name__)
+        hints = _section_hints(type(self))
+        for f in dataclasses.fields(self):  # type: ignore[arg-type]
+            value = getattr(self, f.name)
+            checked = _check_value(hints[f.name], value, f.metadata)
+            if checked is None:
+                raise ValueError(f"{name}.{f.name}: expected "
+                                 f"{_describe(hints[f.name], f.metadata)}, got {value!r}")
+            if checked is not value:
+                object.__setattr__(self, f.name, checked)
 
 EnsembleKind = Literal["vote", "none", "temporal", "adaptive", "average", "blend"]
 LatenessModel = Literal["none", "constant", "normal", "exponential"]
@@ -57,7 +76,7 @@ LatencyModel = Literal["constant", "normal", "lognormal", "trace"]
 
 
 @dataclass(frozen=True)
-class RunConfig:
+class RunConfig(_Section):
     """What a run is: robot, task, seed, clock and where its record goes."""
 
     robot: str = _opt("", "robot name (robots/<name>/); set by --robot")
@@ -68,7 +87,7 @@ class RunConfig:
 
 
 @dataclass(frozen=True)
-class ControlConfig:
+class ControlConfig(_Section):
     """Rates and the step grid of the control loop (DESIGN.md section 3)."""
 
     action_hz: float = _num(5.0, "action ticks per second (one ensemble vote each)", lo=0.0,
@@ -82,7 +101,7 @@ class ControlConfig:
 
 
 @dataclass(frozen=True)
-class EnsembleConfig:
+class EnsembleConfig(_Section):
     """How the committee of predictions for one step becomes one action (vote-method.md 6-7)."""
 
     kind: EnsembleKind = _opt("vote", "vote | none | temporal | adaptive | average | blend")
@@ -101,7 +120,7 @@ class EnsembleConfig:
 
 
 @dataclass(frozen=True)
-class ChunksConfig:
+class ChunksConfig(_Section):
     """Admission of chunks into the history (safety layer 1: reject)."""
 
     action_dim: int = _opt(7, "numbers per action", lo=1, hi=64)
@@ -114,20 +133,31 @@ class ChunksConfig:
 
 
 @dataclass(frozen=True)
-class PlannerConfig:
-    """When the planner thread asks the policy for a new chunk."""
+class PlannerConfig(_Section):
+    """Where the policy runs and when it is asked for a new chunk (``vote_ctrl.runtime``)."""
 
+    mode: Literal["process", "thread"] = _opt(
+        "process", "process = the policy (and, in simulation, its camera rendering) runs in a "
+        "worker process; thread = on a thread of the control process (shares the GIL)")
     trigger: Literal["idle", "every"] = _opt(
         "idle", "idle = as soon as the previous chunk is done; every = every `every_steps` steps"
     )
     every_steps: int = _opt(4, "trigger = every: action steps between observations", lo=1,
                             hi=10_000)
-    stop_timeout_s: float = _num(5.0, "how long stop() waits for a running predict()", lo=0.0,
-                                 hi=600.0, lo_open=True)
+    worker_cpus: list[int] = _opt([], "CPUs the policy worker runs on (empty = auto: the last "
+                                  "CPU on a machine with 2 or more)", lo=0, hi=4095,
+                                  unique=True)
+    start_timeout_s: float = _num(120.0, "the worker must start and load the policy within "
+                                  "this, s", lo=0.0, hi=3600.0, lo_open=True)
+    stop_timeout_s: float = _num(5.0, "how long stop() waits for a running predict() before "
+                                 "the worker is killed, s", lo=0.0, hi=600.0, lo_open=True)
+    virtual_timeout_s: float = _num(120.0, "SimClock: real seconds to wait for one chunk before "
+                                    "the policy counts as hung", lo=0.0, hi=3600.0,
+                                    lo_open=True)
 
 
 @dataclass(frozen=True)
-class LatencyConfig:
+class LatencyConfig(_Section):
     """Policy latency model served by the SimClock (the planner releases chunks at
     ``t_obs + latency``). Ignored under the wall clock, where latency is real."""
 
@@ -143,7 +173,7 @@ class LatencyConfig:
 
 
 @dataclass(frozen=True)
-class LatenessConfig:
+class LatenessConfig(_Section):
     """Per-tick wake-up lateness injected by the SimClock (jitter tests)."""
 
     model: LatenessModel = _opt("none", "none | constant | normal | exponential")
@@ -154,7 +184,7 @@ class LatenessConfig:
 
 
 @dataclass(frozen=True)
-class WatchdogConfig:
+class WatchdogConfig(_Section):
     """Stale-policy watchdog: hold while nothing covers the current step; fault after a while."""
 
     stale_timeout_s: float = _num(1.0, "no prediction for this long -> stale-policy fault",
@@ -174,8 +204,8 @@ class WatchdogConfig:
 
 
 @dataclass(frozen=True)
-class RealtimeConfig:
-    """How the wall clock meets deadlines (WallClock scheduler)."""
+class RealtimeConfig(_Section):
+    """How the wall clock meets deadlines (WallClock scheduler, the control thread)."""
 
     spin_s: float = _num(0.0004, "spin this long before each deadline after a coarse sleep, s",
                          lo=0.0, hi=0.1)
@@ -189,22 +219,50 @@ class RealtimeConfig:
     hold_switch_interval_s: float = _num(5e-3, "switch interval while the loop spins and works "
                                          "(the GIL stays with the control thread), s",
                                          lo=1e-6, hi=1.0)
+    control_cpus: list[int] = _opt([], "CPUs the control thread runs on (empty = auto: every "
+                                   "CPU but the worker's)", lo=0, hi=4095, unique=True)
+    pin_cpus: bool = _opt(True, "pin the control thread and the policy worker to different CPUs "
+                          "(on a machine with 2 or more)")
+    gc_freeze: bool = _opt(True, "collect and freeze the heap before the loop and pause "
+                           "automatic garbage collection until it ends (no collector pauses in "
+                           "the loop)")
+    start_lead_s: float = _num(0.002, "the first tick's deadline is this far after the loop "
+                               "starts (so tick 0 is not late), s", lo=0.0, hi=1.0)
 
 
 @dataclass(frozen=True)
-class IKSection:
-    """Inverse kinematics at action ticks."""
+class IKConfig(_Section):
+    """Inverse kinematics at action ticks (``vote_ctrl.control.ik``).
+
+    The defaults keep one solve inside the 1 ms action-tick budget: a warm-started solve for
+    one Bridge step needs ~2 iterations (mink + daqp ~110 us each, osqp ~6x more; Pinocchio
+    DLS ~45 us each), and 6 iterations bound the worst case (mink + daqp p99 ~0.9 ms). Each
+    solve moves a joint at most velocity limit / action_hz (the motion budget of one step).
+    """
 
     backend: Literal["mink", "pinocchio"] = _opt("pinocchio", "pinocchio (damped least "
                                                  "squares) or mink (QP on the MuJoCo model)")
     solver: Literal["daqp", "osqp"] = _opt("daqp", "mink's QP solver")
     max_iterations: int = _opt(6, "iterations per solve (bounds the action-tick cost)", lo=1,
                                hi=100)
+    position_tolerance_m: float = _num(1e-4, "converged below this position error, m", lo=0.0,
+                                       hi=0.1, lo_open=True)
+    rotation_tolerance_rad: float = _num(1e-3, "converged below this rotation error, rad",
+                                         lo=0.0, hi=1.0, lo_open=True)
+    orientation_weight: float = _num(0.5, "weight of 1 rad of orientation error against 1 m of "
+                                     "position error", lo=0.0, hi=100.0, lo_open=True)
+    posture_cost: float = _num(1e-3, "mink: cost of the posture task toward home, per rad (a "
+                               "regulariser: it biases the converged pose, keep it small)",
+                               lo=0.0, hi=10.0)
+    lm_damping: float = _num(1.0, "Levenberg-Marquardt damping scale on the squared weighted "
+                             "task error", lo=0.0, hi=100.0)
+    damping: float = _num(1e-9, "constant diagonal damping (mink global damping; DLS minimum)",
+                          lo=0.0, hi=1.0)
 
 
 @dataclass(frozen=True)
-class SmoothingSection:
-    """Ruckig smoothing at servo ticks."""
+class SmoothingConfig(_Section):
+    """Ruckig smoothing at servo ticks (``vote_ctrl.control.smoothing``)."""
 
     pass_through: bool = _opt(True, "pass consecutive targets through with a target velocity "
                               "(false: stop at every target)")
@@ -214,15 +272,15 @@ class SmoothingSection:
 
 
 @dataclass(frozen=True)
-class SafetySection:
-    """The QP safety filter at servo ticks."""
+class SafetyConfig(_Section):
+    """The QP safety filter at servo ticks (``vote_ctrl.control.safety``)."""
 
     backend: Literal["osqp", "daqp"] = _opt("osqp", "QP solver of the filter")
     base: Literal["measured", "commanded"] = _opt(
         "measured", "integrate commands from the measured joints or from the previous command "
         "(position-servoed arms)")
-    kp_1_s: float = _num(20.0, "position feedback gain of the reference velocity, 1/s", lo=0.0,
-                         hi=10_000.0)
+    kp_1_s: float = _num(20.0, "position feedback gain of the reference velocity, 1/s (at most "
+                         "control.servo_hz)", lo=0.0, hi=10_000.0, lo_open=True)
     breach_tolerance_rad: float = _num(0.02, "measured joints this far past a limit -> e-stop, "
                                        "rad", lo=0.0, hi=1.0, lo_open=True)
     workspace_margin_m: float = _num(0.001, "the workspace boxes shrink by this for the filter "
@@ -230,10 +288,31 @@ class SafetySection:
                                      lo=0.0, hi=0.05)
     workspace_decel_m_s2: float = _num(2.0, "deceleration the workspace barrier assumes toward "
                                        "a wall, m/s^2", lo=0.0, hi=100.0, lo_open=True)
+    brake_fraction: float = _num(0.9, "fraction of the acceleration limit the joint braking "
+                                 "barrier assumes", lo=0.0, hi=1.0, lo_open=True)
+    workspace_recover_m_s: float = _num(0.02, "speed at which a point outside its box is pushed "
+                                        "back in, m/s", lo=0.0, hi=10.0, lo_open=True)
+    workspace_weight: float = _num(1e4, "QP weight per (m/s)^2 of workspace slack (tracking: 1 "
+                                   "per (rad/s)^2)", lo=0.0, hi=1e9, lo_open=True)
+    workspace_slack_tolerance_m_s: float = _num(
+        0.05, "workspace slack above this drops the acceleration window and counts as a slack "
+        "use, m/s", lo=0.0, hi=10.0, lo_open=True)
+    intervention_tolerance_rad_s: float = _num(1e-4, "|v - v_ref| above this counts as an "
+                                               "intervention, rad/s", lo=0.0, hi=10.0,
+                                               lo_open=True)
+    active_tolerance: float = _num(1e-6, "a row within this of its bound counts as active "
+                                   "(rad/s or m/s)", lo=0.0, hi=1.0, lo_open=True)
+    skip_qp_when_feasible: bool = _opt(True, "skip the QP when the reference satisfies every row")
+    osqp_eps: float = _num(1e-5, "OSQP absolute and relative tolerance", lo=0.0, hi=1.0,
+                           lo_open=True)
+    osqp_max_iter: int = _opt(4000, "OSQP iteration limit (a run that hits it brakes)", lo=1,
+                              hi=1_000_000)
+    daqp_iter_limit: int = _opt(1000, "DAQP iteration limit (a run that hits it brakes)", lo=1,
+                                hi=1_000_000)
 
 
 @dataclass(frozen=True)
-class SimSection:
+class SimSection(_Section):
     """`vote-ctrl sim` / `eval` / `collect`: policy, episodes, rendering, expert noise."""
 
     policy: str = _opt("default", "default (the shipped checkpoint of the robot and task, else "
@@ -272,9 +351,9 @@ class Config:
     lateness: LatenessConfig = field(default_factory=LatenessConfig)
     watchdog: WatchdogConfig = field(default_factory=WatchdogConfig)
     realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
-    ik: IKSection = field(default_factory=IKSection)
-    smoothing: SmoothingSection = field(default_factory=SmoothingSection)
-    safety: SafetySection = field(default_factory=SafetySection)
+    ik: IKConfig = field(default_factory=IKConfig)
+    smoothing: SmoothingConfig = field(default_factory=SmoothingConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
     sim: SimSection = field(default_factory=SimSection)
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
@@ -284,6 +363,8 @@ class Config:
 
 SECTIONS: dict[str, type] = {f.name: f.default_factory for f in dataclasses.fields(Config)}  # type: ignore[misc]
 """Section name -> section dataclass."""
+
+_SECTION_NAMES: dict[str, str] = {cls.__name__: name for name, cls in SECTIONS.items()}
 
 DESCRIPTION_TABLES: dict[str, str] = {"robot": "robot.toml", "task": "task"}
 """Tables that describe a robot or a task (not configuration); allowed only in their files."""
@@ -491,6 +572,23 @@ def merge_layers(layers: Sequence[Layer]) -> tuple[Config, dict[str, str]]:
 
 def _cross_check(config: Config, origin: Mapping[str, str]) -> None:
     """Constraints that span keys."""
+    c = config.control
+    if c.action_hz > c.servo_hz:
+        key = "control.action_hz"
+        raise ConfigError(origin.get(key, origin.get("control.servo_hz", "config/default.toml")),
+                          key, f"expected at most control.servo_hz = {c.servo_hz:g}, got "
+                          f"{c.action_hz:g} (one servo tick at least per action)")
+    if config.safety.kp_1_s > c.servo_hz:
+        key = "safety.kp_1_s"
+        raise ConfigError(origin.get(key, origin.get("control.servo_hz", "config/default.toml")),
+                          key, f"expected at most control.servo_hz = {c.servo_hz:g} (1/dt is "
+                          f"deadbeat), got {config.safety.kp_1_s:g}")
+    both = set(config.planner.worker_cpus) & set(config.realtime.control_cpus)
+    if both:
+        key = "planner.worker_cpus"
+        raise ConfigError(origin.get(key, "config/default.toml"), key,
+                          f"CPUs {sorted(both)} are also in realtime.control_cpus: the worker and "
+                          "the control thread must not share a CPU")
     dims = config.ensemble.dims
     if max(dims) >= config.chunks.action_dim:
         key = "ensemble.dims"

@@ -28,6 +28,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from vote_ctrl.config import ControlConfig, IKConfig, SafetyConfig
 from vote_ctrl.control.ee import EndEffectorStage
 from vote_ctrl.control.ik import make_ik
 from vote_ctrl.control.safety import Backend
@@ -50,7 +51,9 @@ def robot() -> Robot:
 def paths(robot: Robot) -> dict[Backend, ServoPath]:
     out: dict[Backend, ServoPath] = {}
     for backend in ("daqp", "osqp"):
-        path = ServoPath.for_robot(robot, servo_hz=SERVO_HZ, action_hz=ACTION_HZ, backend=backend)
+        path = ServoPath.for_robot(
+            robot, control=ControlConfig(servo_hz=SERVO_HZ, action_hz=ACTION_HZ),
+            safety=SafetyConfig(backend=backend))
         path.warm_up(robot.home_q)
         out[backend] = path
     return out
@@ -223,7 +226,7 @@ def test_hostile_ee_poses_through_the_ik(
     robot: Robot, paths: dict[Backend, ServoPath], backend: Backend
 ) -> None:
     path = paths[backend]
-    ik = make_ik(robot, "pinocchio")
+    ik = make_ik(robot, IKConfig(backend="pinocchio"), tick_s=0.2)
     ik.reset(robot.home_q)
     rng = np.random.default_rng(300)
     targets = np.array([ik.solve(pose).q for pose in hostile_poses(robot, rng, 40)])
@@ -238,7 +241,7 @@ def test_garbage_actions_through_the_ee_stage_and_ik(
     path = paths["daqp"]
     ee = EndEffectorStage.from_robot(robot)
     ee.reset(robot.tcp_pose(robot.home_q))
-    ik = make_ik(robot, "pinocchio")
+    ik = make_ik(robot, IKConfig(backend="pinocchio"), tick_s=0.2)
     ik.reset(robot.home_q)
     rng = np.random.default_rng(400)
     targets = []
@@ -276,7 +279,8 @@ def test_mujoco_physics_plant(robot: Robot) -> None:
     guarantee, and the simulated arm follows it into neither the table nor the joint limits."""
     import mujoco
 
-    path = ServoPath.for_robot(robot, backend="daqp", base="commanded", tracking_error_rad=0.5)
+    path = ServoPath.for_robot(robot, safety=SafetyConfig(backend="daqp", base="commanded"),
+                               tracking_error_rad=0.5)
     path.warm_up(robot.home_q)
     m = robot.mj_model
     d = mujoco.MjData(m)
@@ -319,7 +323,7 @@ def test_mujoco_physics_plant(robot: Robot) -> None:
 
 
 def test_servo_path_starts_from_the_measured_joints(robot: Robot) -> None:
-    path = ServoPath.for_robot(robot, backend="daqp")
+    path = ServoPath.for_robot(robot, safety=SafetyConfig(backend="daqp"))
     q0 = np.array(robot.pose("bridge_neutral"))
     path.reset(q0)
     path.set_target(robot.home_q)
@@ -329,7 +333,7 @@ def test_servo_path_starts_from_the_measured_joints(robot: Robot) -> None:
 
 
 def test_servo_path_resyncs_the_smoother_when_held_back(robot: Robot) -> None:
-    path = ServoPath.for_robot(robot, backend="daqp")
+    path = ServoPath.for_robot(robot, safety=SafetyConfig(backend="daqp"))
     path.warm_up(robot.home_q)
     rng = np.random.default_rng(600)
     run_stream(path, robot, hostile_targets(robot, rng, "table", 10))
@@ -343,7 +347,8 @@ def test_servo_path_resyncs_the_smoother_when_held_back(robot: Robot) -> None:
 def test_servo_path_faults_on_bad_feedback(robot: Robot) -> None:
     from vote_ctrl.control.faults import ControlFault
 
-    path = ServoPath.for_robot(robot, backend="daqp", breach_tolerance_rad=0.02)
+    path = ServoPath.for_robot(robot, safety=SafetyConfig(backend="daqp",
+                                                     breach_tolerance_rad=0.02))
     path.reset(robot.home_q)
     q = np.array(robot.home_q)
     q[2] = robot.upper_rad[2] + 0.03
@@ -355,8 +360,9 @@ def test_servo_path_faults_on_bad_feedback(robot: Robot) -> None:
     with pytest.raises(ControlFault, match="invalid_feedback"):
         path.tick(q)
     with pytest.raises(ValueError, match="tick before reset"):
-        ServoPath.for_robot(robot, backend="daqp").tick(np.array(robot.home_q))
-    tracked = ServoPath.for_robot(robot, backend="daqp", tracking_error_rad=0.1)
+        ServoPath.for_robot(robot, safety=SafetyConfig(backend="daqp")).tick(np.array(robot.home_q))
+    tracked = ServoPath.for_robot(robot, safety=SafetyConfig(backend="daqp"),
+                                  tracking_error_rad=0.1)
     tracked.reset(robot.home_q)
     tracked.tick(robot.home_q)
     q = np.array(robot.home_q)

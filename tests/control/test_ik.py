@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from vote_ctrl.config import IKConfig
 from vote_ctrl.control.ik import (
-    IKConfig,
     IKResult,
     IKSolver,
     MinkIK,
@@ -32,9 +32,9 @@ def robot() -> Robot:
 @pytest.fixture(scope="module")
 def solvers(robot: Robot) -> dict[str, IKSolver]:
     return {
-        "mink": make_ik(robot, "mink"),
-        "pinocchio": make_ik(robot, "pinocchio"),
-        "mink-osqp": make_ik(robot, "mink", IKConfig(solver="osqp")),
+        "mink": make_ik(robot, IKConfig(backend="mink"), tick_s=0.2),
+        "pinocchio": make_ik(robot, IKConfig(backend="pinocchio"), tick_s=0.2),
+        "mink-osqp": make_ik(robot, IKConfig(backend="mink", solver="osqp"), tick_s=0.2),
     }
 
 
@@ -194,7 +194,7 @@ def test_deterministic(robot: Robot, backend: str) -> None:
     target = robot.tcp_pose(near_home(robot, np.array([0.2, -0.3, 0.25, 0.1, -0.2, 0.3])))
     results = []
     for _ in range(2):
-        ik = make_ik(robot, backend)
+        ik = make_ik(robot, IKConfig(backend=backend), tick_s=0.2)
         ik.reset(robot.home_q)
         results.append(ik.solve(target).q)
     np.testing.assert_array_equal(results[0], results[1])
@@ -230,14 +230,14 @@ def test_q_start_resyncs(robot: Robot, solvers: dict[str, IKSolver]) -> None:
 
 
 def test_factory_and_config_validation(robot: Robot) -> None:
-    assert isinstance(make_ik(robot, "mink"), MinkIK)
-    assert isinstance(make_ik(robot, "pinocchio"), PinocchioIK)
+    assert isinstance(make_ik(robot, IKConfig(backend="mink"), tick_s=0.2), MinkIK)
+    assert isinstance(make_ik(robot, IKConfig(backend="pinocchio"), tick_s=0.2), PinocchioIK)
     with pytest.raises(ValueError, match="backend"):
-        make_ik(robot, "ikfast")  # type: ignore[arg-type]
+        IKConfig(backend="ikfast")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="solver"):
-        IKConfig(solver="quadprog-typo")
+        IKConfig(solver="quadprog-typo")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="tick_s"):
-        IKConfig(tick_s=0.0)
+        make_ik(robot, IKConfig(), tick_s=0.0)
     with pytest.raises(ValueError, match="max_iterations"):
         IKConfig(max_iterations=0)
 

@@ -14,7 +14,8 @@ import pytest
 from doubles import RecordingStage, StepSource, StepTaggedPolicy, decode_step
 
 from vote_ctrl.chunks import ChunkHistory
-from vote_ctrl.control.loop import ControlLoop, LoopConfig, LoopResult
+from vote_ctrl.config import ControlConfig, WatchdogConfig
+from vote_ctrl.control.loop import ControlLoop, LoopResult
 from vote_ctrl.ensemble import make_ensemble
 from vote_ctrl.runtime.planner import Planner
 from vote_ctrl.timing import Constant, Exponential, LogNormal, Normal, SimClock, TimeModel
@@ -54,9 +55,10 @@ def run_loop(
 
     loop = ControlLoop(
         clock, history, make_ensemble(ensemble),
-        LoopConfig(action_hz=HZ, servo_hz=servo_hz or 500.0, max_committee=max_committee,
-                   stale_timeout_s=stale_timeout_s, first_chunk_timeout_s=first_chunk_timeout_s,
-                   on_stale_fault=on_fault),  # type: ignore[arg-type]
+        ControlConfig(action_hz=HZ, servo_hz=servo_hz or 500.0, max_committee=max_committee),
+        WatchdogConfig(stale_timeout_s=stale_timeout_s,
+                       first_chunk_timeout_s=first_chunk_timeout_s,
+                       on_fault=on_fault),  # type: ignore[arg-type]
         action_stage=stage,
         servo_stage=NullServo() if servo_hz else None,
         observer=planner,
@@ -248,20 +250,26 @@ def test_random_latency_and_lateness_never_execute_stale_predictions() -> None:
     assert_never_stale(result, planner, stage)
 
 
+def result_steps(stage: RecordingStage) -> list[tuple[int, float]]:
+    return [*stage.held, *((k, t) for k, t, _ in stage.applied)]
+
+
 def test_records_grow_past_their_initial_capacity_without_losing_rows() -> None:
-    # An open-ended run (no duration: stops on max_steps) starts with a small record and grows.
+    # An open-ended run (no duration or step limit: it stops when `until` says so) starts with a
+    # record for 60 s and grows.
     clock = SimClock(latency=Constant(0.0))
     history = ChunkHistory(7, 64)
     planner = Planner(StepTaggedPolicy(16), history, clock)
     stage = RecordingStage()
-    loop = ControlLoop(clock, history, make_ensemble("vote"), LoopConfig(action_hz=HZ),
-                       action_stage=stage, observer=planner, source=StepSource())
+    loop = ControlLoop(clock, history, make_ensemble("vote"), ControlConfig(action_hz=HZ),
+                       WatchdogConfig(), action_stage=stage, observer=planner,
+                       source=StepSource())
     planner.start()
     try:
-        result = loop.run(max_steps=5000)
+        result = loop.run(until=lambda: len(result_steps(stage)) >= 5000)
     finally:
         planner.stop()
-    assert result.stopped_by == "max_steps" and len(result.action) == 5000
+    assert result.stopped_by == "until" and len(result.action) == 5000
     np.testing.assert_array_equal(result.action["step"], np.arange(5000))
     np.testing.assert_allclose(result.action["t_start_s"], np.arange(5000) / HZ)
     assert [decode_step(a) for a in result.action["action"][1:]] == list(range(1, 5000))

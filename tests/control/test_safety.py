@@ -7,8 +7,9 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from vote_ctrl.config import SafetyConfig
 from vote_ctrl.control.faults import ControlFault
-from vote_ctrl.control.safety import Backend, SafetyConfig, SafetyFilter
+from vote_ctrl.control.safety import Backend, SafetyFilter
 from vote_ctrl.robot import Robot, load_robot
 
 DT = 0.002
@@ -25,7 +26,7 @@ def robot() -> Robot:
 
 
 def make(robot: Robot, backend: Backend, **config: float | bool | int) -> SafetyFilter:
-    f = SafetyFilter(robot, DT, backend, SafetyConfig(**config))  # type: ignore[arg-type]
+    f = SafetyFilter(robot, DT, SafetyConfig(backend=backend, **config))  # type: ignore[arg-type]
     f.warm_up(robot.home_q)
     return f
 
@@ -233,7 +234,7 @@ def test_jacobian_entries_at_exact_zero_keep_the_osqp_pattern(robot: Robot) -> N
 def test_solver_failure_brakes_and_is_counted(
     robot: Robot, backend: Backend, config: dict[str, int]
 ) -> None:
-    f = SafetyFilter(robot, DT, backend, SafetyConfig(**config))
+    f = SafetyFilter(robot, DT, SafetyConfig(backend=backend, **config))
     q = np.array(robot.home_q)
     v_prev = np.full(robot.n_joints, 0.5)
     f.reset(q, v_prev)
@@ -316,10 +317,16 @@ def test_the_filter_uses_its_own_kinematics_workspace(robot: Robot) -> None:
 
 def test_bad_configuration_is_rejected_with_its_name(robot: Robot) -> None:
     with pytest.raises(ValueError, match="kp_1_s \\* dt_s must be <= 1"):
-        SafetyFilter(robot, DT, "daqp", SafetyConfig(kp_1_s=1000.0))
-    with pytest.raises(ValueError, match="unknown safety filter backend 'qp'"):
-        SafetyFilter(robot, DT, "qp")  # type: ignore[arg-type]
+        SafetyFilter(robot, DT, SafetyConfig(backend="daqp", kp_1_s=1000.0))
+    with pytest.raises(ValueError, match=r"safety\.backend"):
+        SafetyConfig(backend="qp")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="brake_fraction"):
         SafetyConfig(brake_fraction=1.5)
+    with pytest.raises(ValueError, match="workspace_margin_m"):
+        SafetyConfig(workspace_margin_m=0.2)
+    # The filter's own check stands behind the schema's (a robot with a small box): force a
+    # margin past the schema's bound to reach it.
+    wide = SafetyConfig(backend="daqp")
+    object.__setattr__(wide, "workspace_margin_m", 0.2)
     with pytest.raises(ValueError, match="empty workspace box"):
-        SafetyFilter(robot, DT, "daqp", SafetyConfig(workspace_margin_m=0.2))
+        SafetyFilter(robot, DT, wide)

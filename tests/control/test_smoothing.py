@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vote_ctrl.control.smoothing import JointSmoother, SmootherConfig
+from vote_ctrl.config import SmoothingConfig
+from vote_ctrl.control.smoothing import JointSmoother
 from vote_ctrl.robot import Robot, load_robot
 
 SERVO_HZ = 500.0
@@ -22,7 +23,8 @@ def robot() -> Robot:
 
 
 def make(robot: Robot, pass_through: bool = True) -> JointSmoother:
-    s = JointSmoother(robot, SmootherConfig(SERVO_HZ, ACTION_HZ, pass_through))
+    s = JointSmoother(robot, SmoothingConfig(pass_through=pass_through), servo_hz=SERVO_HZ,
+                      action_hz=ACTION_HZ)
     s.warm_up(robot.home_q)
     return s
 
@@ -214,8 +216,8 @@ def test_reset_from_a_moving_state_stops_jerk_limited(robot: Robot) -> None:
 
 
 def test_warm_up_leaves_the_smoother_as_if_fresh(robot: Robot) -> None:
-    fresh = JointSmoother(robot, SmootherConfig(SERVO_HZ, ACTION_HZ))
-    warmed = JointSmoother(robot, SmootherConfig(SERVO_HZ, ACTION_HZ))
+    fresh = JointSmoother(robot, SmoothingConfig(), servo_hz=SERVO_HZ, action_hz=ACTION_HZ)
+    warmed = JointSmoother(robot, SmoothingConfig(), servo_hz=SERVO_HZ, action_hz=ACTION_HZ)
     spent = warmed.warm_up(robot.home_q)
     assert spent > 0.0
     assert warmed.counters.updates == 0 and warmed.counters.targets == 0
@@ -227,7 +229,7 @@ def test_warm_up_leaves_the_smoother_as_if_fresh(robot: Robot) -> None:
 
 
 def test_bad_calls_raise_named_errors(robot: Robot) -> None:
-    s = JointSmoother(robot)
+    s = JointSmoother(robot, SmoothingConfig(), servo_hz=SERVO_HZ, action_hz=ACTION_HZ)
     with pytest.raises(ValueError, match="set_target before reset"):
         s.set_target(robot.home_q)
     with pytest.raises(ValueError, match="update before reset"):
@@ -238,4 +240,4 @@ def test_bad_calls_raise_named_errors(robot: Robot) -> None:
     with pytest.raises(ValueError, match="qd contains NaN"):
         s.reset(robot.home_q, qd=np.full(6, np.nan))
     with pytest.raises(ValueError, match="action_hz"):
-        SmootherConfig(servo_hz=100.0, action_hz=200.0)
+        JointSmoother(robot, SmoothingConfig(), servo_hz=100.0, action_hz=200.0)

@@ -9,7 +9,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from vote_ctrl.control.ik import IKConfig, PinocchioIK
+from vote_ctrl.config import IKConfig
+from vote_ctrl.control.ik import PinocchioIK
 from vote_ctrl.resources import robot_dir
 from vote_ctrl.robot import Robot, RobotDescriptionError, load_description, load_robot
 
@@ -397,7 +398,7 @@ def test_grasps_and_lifts_a_small_cube(robot: Robot) -> None:
     m = scene.compile()
     d = mujoco.MjData(m)
 
-    ik = PinocchioIK(robot, IKConfig(tick_s=10.0, max_iterations=30))
+    ik = PinocchioIK(robot, IKConfig(max_iterations=30), tick_s=10.0)
     above = robot.tcp_pose(robot.home_q)
     above[:3, 3] = [0.30, 0.0, 0.12]
     grasp = above.copy()

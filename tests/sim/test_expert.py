@@ -20,7 +20,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from vote_ctrl.config import load_config
+from vote_ctrl.config import IKConfig, load_config
 from vote_ctrl.control.ee import EndEffectorStage
 from vote_ctrl.control.ik import IKSolver, make_ik
 from vote_ctrl.policy.base import Observation, Policy
@@ -87,7 +87,7 @@ def run_episode(
                                        config=config)
     assert isinstance(expert, Policy)
     ee = EndEffectorStage.from_robot(robot)
-    ik = make_ik(robot, "mink")
+    ik = make_ik(robot, IKConfig(backend="mink"), tick_s=0.2)
     state = driver.connect()
     driver.enable()
     ee.reset(robot.tcp_pose(state.q))
@@ -203,7 +203,7 @@ class RampStages:
         self.robot = robot
         self.driver = driver
         self.ee = EndEffectorStage.from_robot(robot)
-        self.ik: IKSolver = make_ik(robot, "mink")
+        self.ik: IKSolver = make_ik(robot, IKConfig(backend="mink"), tick_s=0.2)
         self.ramp_s = RAMP_FRACTION / action_hz
         self.q_from = np.zeros(6)
         self.q_goal = np.zeros(6)

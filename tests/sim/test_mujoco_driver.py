@@ -10,7 +10,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from vote_ctrl.control.ik import IKConfig, PinocchioIK
+from vote_ctrl.config import IKConfig
+from vote_ctrl.control.ik import PinocchioIK
 from vote_ctrl.drivers.base import Driver
 from vote_ctrl.policy.base import Observation
 from vote_ctrl.robot import Robot, load_robot
@@ -212,7 +213,7 @@ def test_physics_follows_the_wall_clock(scene: SimScene) -> None:
 
 
 def reach_target(robot: Robot) -> np.ndarray:
-    ik = PinocchioIK(robot, IKConfig(tick_s=10.0, max_iterations=50))
+    ik = PinocchioIK(robot, IKConfig(max_iterations=50), tick_s=10.0)
     goal = robot.tcp_pose(robot.home_q)
     goal[:3, 3] = [0.33, 0.12, 0.06]
     result = ik.solve(goal, q_start=robot.home_q)

@@ -33,7 +33,7 @@ import numpy as np
 
 from vote_ctrl.config import Config, load_config
 from vote_ctrl.control.ee import EndEffectorStage
-from vote_ctrl.control.ik import IKConfig, make_ik
+from vote_ctrl.control.ik import make_ik
 from vote_ctrl.control.watchdog import LimitWatchdog
 from vote_ctrl.ensemble import ensemble_from_config
 from vote_ctrl.robot import Robot, load_robot
@@ -84,10 +84,8 @@ def run_pipeline_bench(
     per_action = round(s_hz / a_hz)
     ensemble = ensemble_from_config(config.ensemble)
     ee = EndEffectorStage.from_robot(robot)
-    ik_cfg = IKConfig(tick_s=1.0 / a_hz, max_iterations=config.ik.max_iterations,
-                      solver=config.ik.solver)
-    iks = {"mink": make_ik(robot, "mink", ik_cfg), "pinocchio": make_ik(robot, "pinocchio",
-                                                                       ik_cfg)}
+    iks = {b: make_ik(robot, dataclasses.replace(config.ik, backend=b), tick_s=1.0 / a_hz)
+           for b in ("mink", "pinocchio")}
     default_ik = config.ik.backend
     def path_for(backend: str) -> Any:
         cfg = dataclasses.replace(config, safety=dataclasses.replace(config.safety,

@@ -51,6 +51,7 @@ import numpy.typing as npt
 import pinocchio as pin
 from qpsolvers.warnings import SparseConversionWarning
 
+from vote_ctrl.config import IKConfig
 from vote_ctrl.robot.model import Robot
 
 FloatArray = npt.NDArray[np.float64]
@@ -63,48 +64,6 @@ _STALL_RELATIVE_DECREASE = 1e-3
 _REJECT_DAMPING = 1e-4
 _MAX_REJECTED_STEPS = 3
 _ORTHONORMAL_TOLERANCE = 1e-6
-
-
-@dataclass(frozen=True)
-class IKConfig:
-    """IK settings (units in the names).
-
-    The defaults keep one solve inside the 1 ms action-tick budget: a warm-started solve for
-    one Bridge step needs ~2 iterations (mink + daqp ~110 us each, osqp ~6x more; Pinocchio
-    DLS ~45 us each), and 6 iterations bound the worst case (mink + daqp p99 ~0.9 ms).
-    """
-
-    tick_s: float = 0.2
-    """Motion budget window (s): each joint moves at most velocity limit * tick_s per solve."""
-    max_iterations: int = 6
-    """Upper bound on iterations per solve."""
-    position_tolerance_m: float = 1e-4
-    rotation_tolerance_rad: float = 1e-3
-    orientation_weight: float = 0.5
-    """Weight of 1 rad of orientation error relative to 1 m of position error."""
-    posture_cost: float = 1e-3
-    """mink PostureTask cost toward home (per rad). A regulariser: on a 6-DOF arm it biases
-    the converged pose, so it is kept small (bias < 1e-5 m near home)."""
-    lm_damping: float = 1.0
-    """Levenberg-Marquardt damping scale on the squared weighted task error (both back ends)."""
-    damping: float = 1e-9
-    """Constant diagonal damping (mink global damping; DLS minimum damping)."""
-    solver: str = "daqp"
-    """mink QP solver: 'daqp' (default) or 'osqp'."""
-
-    def __post_init__(self) -> None:
-        if not self.tick_s > 0.0:
-            raise ValueError(f"tick_s must be > 0, got {self.tick_s}")
-        if self.max_iterations < 1:
-            raise ValueError(f"max_iterations must be >= 1, got {self.max_iterations}")
-        for name in ("position_tolerance_m", "rotation_tolerance_rad", "orientation_weight"):
-            if not getattr(self, name) > 0.0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("posture_cost", "lm_damping", "damping"):
-            if not getattr(self, name) >= 0.0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if self.solver not in ("daqp", "osqp"):
-            raise ValueError(f"solver must be 'daqp' or 'osqp', got {self.solver!r}")
 
 
 @dataclass(frozen=True)
@@ -185,13 +144,16 @@ def _reach_bound(robot: Robot) -> tuple[FloatArray, float]:
 class _IKBase:
     """Shared state and the solve loop; back ends implement ``_sync``, ``_pose``, ``_iterate``."""
 
-    def __init__(self, robot: Robot, config: IKConfig) -> None:
+    def __init__(self, robot: Robot, config: IKConfig, tick_s: float) -> None:
+        if not (math.isfinite(tick_s) and tick_s > 0.0):
+            raise ValueError(f"tick_s must be a finite number > 0, got {tick_s}")
         self.robot = robot
         self.config = config
+        self.tick_s = float(tick_s)
         self.n = robot.n_joints
         self.lower = np.array(robot.lower_safe_rad, dtype=np.float64)
         self.upper = np.array(robot.upper_safe_rad, dtype=np.float64)
-        self.budget = np.array(robot.velocity_rad_s, dtype=np.float64) * config.tick_s
+        self.budget = np.array(robot.velocity_rad_s, dtype=np.float64) * tick_s
         self._q = np.clip(np.array(robot.home_q, dtype=np.float64), self.lower, self.upper)
         self._q_start = self._q.copy()
         self._best_q = self._q.copy()
@@ -357,8 +319,8 @@ class MinkIK(_IKBase):
     step by velocity * tick_s as well) and integrates the commanded configuration in place.
     """
 
-    def __init__(self, robot: Robot, config: IKConfig | None = None) -> None:
-        super().__init__(robot, config or IKConfig())
+    def __init__(self, robot: Robot, config: IKConfig, tick_s: float) -> None:
+        super().__init__(robot, config, tick_s)
         cfg = self.config
         model = robot.ik_mj_model
         self.model = model
@@ -405,7 +367,7 @@ class MinkIK(_IKBase):
         return mink.solve_ik(
             self.configuration,
             self.tasks,
-            cfg.tick_s,
+            self.tick_s,
             cfg.solver,
             damping=cfg.damping + self._extra_damping,
             limits=self.limits,
@@ -429,7 +391,7 @@ class MinkIK(_IKBase):
                 v = self._solve_qp()
         except mink.NoSolutionFound:
             return False
-        conf.integrate_inplace(v, cfg.tick_s)
+        conf.integrate_inplace(v, self.tick_s)
         # QP solvers meet the bounds only to their tolerance: enforce them exactly.
         q = conf.data.qpos
         np.clip(q, self._lo, self._hi, out=self._q)
@@ -446,8 +408,8 @@ class PinocchioIK(_IKBase):
     ``lambda = damping + lm_damping * |ew|^2``.
     """
 
-    def __init__(self, robot: Robot, config: IKConfig | None = None) -> None:
-        super().__init__(robot, config or IKConfig())
+    def __init__(self, robot: Robot, config: IKConfig, tick_s: float) -> None:
+        super().__init__(robot, config, tick_s)
         self.kinematics = robot.new_kinematics()
         self._frame = self.kinematics.tcp_frame_id
         w = self.config.orientation_weight
@@ -500,13 +462,14 @@ class PinocchioIK(_IKBase):
         return True
 
 
-def make_ik(robot: Robot, backend: Backend = "mink", config: IKConfig | None = None) -> IKSolver:
-    """Build the IK back end ``backend`` ('mink' or 'pinocchio') for ``robot``."""
-    if backend == "mink":
-        return MinkIK(robot, config)
-    if backend == "pinocchio":
-        return PinocchioIK(robot, config)
-    raise ValueError(f"unknown IK backend {backend!r}; expected 'mink' or 'pinocchio'")
+def make_ik(robot: Robot, config: IKConfig, *, tick_s: float) -> IKSolver:
+    """Build the IK back end ``config.backend`` ('mink' or 'pinocchio') for ``robot``;
+    ``tick_s`` is the action period (s): one solve moves a joint at most velocity * tick_s."""
+    if config.backend == "mink":
+        return MinkIK(robot, config, tick_s)
+    if config.backend == "pinocchio":
+        return PinocchioIK(robot, config, tick_s)
+    raise ValueError(f"unknown IK backend {config.backend!r}; expected 'mink' or 'pinocchio'")
 
 
 def measure_solve_cost(

@@ -9,11 +9,18 @@ derived from the clock, ``k = floor((now - t0) * action_hz)``, never from a tick
 tick that wakes more than one period late executes the action that belongs to *now* and counts
 the steps it skipped as missed deadlines.
 
-At an action tick the loop (1) offers an observation to the planner when it asks for one,
-(2) releases chunks that became ready, (3) asks the chunk history for the committee of step k,
-(4) combines it with the ensemble and hands the action to the action stage, or holds when
-nothing covers k (stale-policy watchdog). At a servo tick it runs the servo stage (smoothing,
-safety filter, driver). Stages are injected; the loop never imports the planner.
+At a servo tick it runs the servo stage (smoothing, safety filter, driver). At an action tick
+the loop (1) offers an observation to the planner when it asks for one, (2) releases chunks
+that became ready, (3) asks the chunk history for the committee of step k, (4) combines it with
+the ensemble and hands the action to the action stage, or holds when nothing covers k
+(stale-policy watchdog). When both fall due at once (every servo_hz / action_hz ticks) the
+servo tick runs first: its deadline is the hard one, and the action tick's work (observation,
+EE, IK: a few hundred microseconds) then delays nothing until the next servo deadline. The new
+joint target reaches the smoother one servo tick later (2 ms at 500 Hz).
+
+Stopping: ``stop()`` (e.g. a signal handler's request) is polled at every tick, so a request
+ends the loop within one servo period; the reason it returns becomes ``stopped_by``.
+Stages are injected; the loop never imports the planner.
 """
 
 from __future__ import annotations
@@ -21,11 +28,12 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal, Protocol, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
 from vote_ctrl.chunks import ChunkHistory
+from vote_ctrl.config import ControlConfig, WatchdogConfig
 from vote_ctrl.control.faults import ControlFault, Fault
 from vote_ctrl.control.record import TickRecord
 from vote_ctrl.control.watchdog import PolicyState, StalePolicyWatchdog
@@ -72,26 +80,6 @@ class ServoStage(Protocol):
 # -- configuration and results -----------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class LoopConfig:
-    """Rates and watchdog settings of the loop (from ``[control]`` and ``[watchdog]``)."""
-
-    action_hz: float = 5.0
-    servo_hz: float = 500.0
-    max_committee: int = 8
-    stale_timeout_s: float = 1.0
-    first_chunk_timeout_s: float = 30.0
-    on_stale_fault: Literal["hold", "stop"] = "stop"
-    start_lead_s: float = 0.002
-    """Wall clock only: the first deadline is this far after start, so tick 0 is not late."""
-
-    def __post_init__(self) -> None:
-        if not (self.action_hz > 0 and self.servo_hz > 0):
-            raise ValueError("action_hz and servo_hz must be > 0")
-        if self.max_committee < 1:
-            raise ValueError("max_committee must be >= 1")
-
-
 @dataclass
 class LoopResult:
     """Everything the loop recorded."""
@@ -104,7 +92,9 @@ class LoopResult:
     servo_misses: int = 0
     held_steps: int = 0
     interrupted: bool = False
+    """A stop request (signal, Ctrl-C) ended the loop, not the episode's own end."""
     stopped_by: str = ""
+    """duration | max_steps | until | fault:<kind> | the stop request's reason (SIGINT, ...)"""
 
     def action_jitter(self, hz: float) -> JitterStats:
         return jitter_stats(self.action["t_start_s"], hz, deadline_s=self.action["t_deadline_s"],
@@ -154,7 +144,8 @@ class ControlLoop:
         clock: shared clock.
         history: chunk history (filled by the planner).
         ensemble: committee -> action.
-        config: rates and watchdog settings.
+        control: rates and the committee size (``[control]``).
+        watchdog: stale-policy timeouts and what a stale-policy fault does (``[watchdog]``).
         action_stage: receives the action of each step (or a hold).
         servo_stage: runs at servo rate (None: no servo ticks, e.g. timing tests).
         observer: the planner's observation sink (None: chunks come from elsewhere).
@@ -166,7 +157,8 @@ class ControlLoop:
         clock: Clock,
         history: ChunkHistory,
         ensemble: Ensemble,
-        config: LoopConfig,
+        control: ControlConfig,
+        watchdog: WatchdogConfig,
         *,
         action_stage: ActionStage,
         servo_stage: ServoStage | None = None,
@@ -178,46 +170,50 @@ class ControlLoop:
         self.clock = clock
         self.history = history
         self.ensemble = ensemble
-        self.config = config
+        self.control = control
+        self.on_stale_fault = watchdog.on_fault
         self.action_stage = action_stage
         self.servo_stage = servo_stage
         self.observer = observer
         self.source = source
-        self.watchdog = StalePolicyWatchdog(config.stale_timeout_s, config.first_chunk_timeout_s)
+        self.watchdog = StalePolicyWatchdog(watchdog.stale_timeout_s,
+                                            watchdog.first_chunk_timeout_s)
         self._action_dim = history.action_dim
 
     def run(
         self,
         *,
+        t0_s: float | None = None,
         duration_s: float | None = None,
         max_steps: int | None = None,
         until: Callable[[], bool] | None = None,
-        stop_flag: Callable[[], bool] | None = None,
+        stop: Callable[[], str | None] | None = None,
     ) -> LoopResult:
         """Run until ``duration_s`` of clock time, ``max_steps`` action steps, ``until()`` true
-        (checked after each action tick, e.g. task success), a fault, or ``stop_flag()`` /
-        Ctrl-C. Returns the records; never raises for a stage fault (see ``result.faults``).
+        (checked after each action tick, e.g. task success), a fault, a stop request
+        (``stop()`` returns a reason, polled at every tick) or Ctrl-C. Returns the records;
+        never raises for a stage fault (see ``result.faults``).
+
+        ``t0_s``: clock time of tick 0 (default: now); the runner sets it a little ahead on
+        the wall clock so that tick 0 is not late.
         """
-        if duration_s is None and max_steps is None and until is None and stop_flag is None:
-            raise ValueError("give duration_s, max_steps, until or stop_flag: the loop must end")
-        cfg = self.config
+        if duration_s is None and max_steps is None and until is None and stop is None:
+            raise ValueError("give duration_s, max_steps, until or stop: the loop must end")
         clock = self.clock
-        a_hz, s_hz = cfg.action_hz, cfg.servo_hz
-        t0 = clock.now() + (0.0 if clock.is_virtual else cfg.start_lead_s)
+        a_hz, s_hz = self.control.action_hz, self.control.servo_hz
+        t0 = clock.now() if t0_s is None else t0_s
         t_end = t0 + duration_s if duration_s is not None else float("inf")
         self.watchdog.reset(t0)
-        cap = 1024
-        if duration_s is not None and np.isfinite(duration_s):
-            cap = max(cap, int(duration_s * a_hz) + 2)
+        # Records sized for the whole run, so they never grow (reallocate) inside it.
+        span_s = duration_s if duration_s is not None and np.isfinite(duration_s) else None
+        if max_steps is not None:
+            span_s = min(span_s, max_steps / a_hz) if span_s is not None else max_steps / a_hz
+        span_s = 60.0 if span_s is None else min(span_s, 3600.0)
         result = LoopResult(
             t0_s=t0,
-            action=TickRecord(action_columns(self._action_dim), cap),
-            servo=TickRecord(
-                SERVO_COLUMNS,
-                max(1024, int(min(duration_s or 60.0, 3600.0) * s_hz) + 2)
-                if self.servo_stage is not None
-                else 1,
-            ),
+            action=TickRecord(action_columns(self._action_dim), int(span_s * a_hz) + 2),
+            servo=TickRecord(SERVO_COLUMNS, int(span_s * s_hz) + 2
+                             if self.servo_stage is not None else 1),
         )
         rec = result.action
         col = rec.col  # re-fetched per write: the record may grow (reallocate) at next_row()
@@ -233,33 +229,13 @@ class ControlLoop:
                     result.stopped_by = "duration"
                     break
                 clock.sleep_until(t_next)
+                if stop is not None:
+                    reason = stop()
+                    if reason:
+                        result.stopped_by = reason
+                        result.interrupted = True
+                        break
                 now = clock.now()
-                if now >= t_a:
-                    c0 = perf()
-                    k = step_at(now, t0, a_hz)
-                    if k < k_next:  # float edge: a wake-up a hair before the boundary
-                        k = k_next
-                    i = rec.next_row()
-                    col("t_deadline_s")[i] = t_a
-                    col("t_start_s")[i] = now
-                    col("step")[i] = k
-                    col("missed")[i] = k - k_next
-                    result.action_misses += k - k_next
-                    k_next = k + 1
-                    stop = self._action_tick(k, now, i, result)
-                    col("compute_s")[i] = perf() - c0
-                    if stop:
-                        break
-                    if max_steps is not None and len(rec) >= max_steps:
-                        result.stopped_by = "max_steps"
-                        break
-                    if until is not None and until():
-                        result.stopped_by = "until"
-                        break
-                    if stop_flag is not None and stop_flag():
-                        result.stopped_by = "stop_flag"
-                        break
-                    now = clock.now()
                 if servo is not None and now >= t_s:
                     c0 = perf()
                     j = max(step_at(now, t0, s_hz), j_next)
@@ -277,9 +253,33 @@ class ControlLoop:
                         self._fault(result, now, k_next - 1, exc)
                         break
                     srec.col("compute_s")[si] = perf() - c0
+                    if now >= t_a:
+                        now = clock.now()
+                if now >= t_a:
+                    c0 = perf()
+                    k = step_at(now, t0, a_hz)
+                    if k < k_next:  # float edge: a wake-up a hair before the boundary
+                        k = k_next
+                    i = rec.next_row()
+                    col("t_deadline_s")[i] = t_a
+                    col("t_start_s")[i] = now
+                    col("step")[i] = k
+                    col("missed")[i] = k - k_next
+                    result.action_misses += k - k_next
+                    k_next = k + 1
+                    end = self._action_tick(k, now, i, result)
+                    col("compute_s")[i] = perf() - c0
+                    if end:
+                        break
+                    if max_steps is not None and len(rec) >= max_steps:
+                        result.stopped_by = "max_steps"
+                        break
+                    if until is not None and until():
+                        result.stopped_by = "until"
+                        break
         except KeyboardInterrupt:
             result.interrupted = True
-            result.stopped_by = "interrupt"
+            result.stopped_by = "SIGINT"
         result.held_steps = self.watchdog.held_steps
         return result
 
@@ -296,7 +296,7 @@ class ControlLoop:
             self.observer.offer(self.source.observe(k, now))
             observed = True
         self.history.advance(now)
-        committee, sources = self.history.predictions_with_sources(k, self.config.max_committee)
+        committee, sources = self.history.predictions_with_sources(k, self.control.max_committee)
         n = committee.shape[0]
         rec.col("committee")[i] = n
         rec.col("observed")[i] = observed
@@ -318,7 +318,7 @@ class ControlLoop:
             return True
         if state is PolicyState.FAULT:
             limit = self.watchdog.last_limit_s
-            stop = self.config.on_stale_fault == "stop"
+            stop = self.on_stale_fault == "stop"
             result.faults.append(Fault(
                 now, k, "stale_policy",
                 f"no prediction covers step {k}: none for "

@@ -104,6 +104,7 @@ import osqp
 import pinocchio as pin
 from scipy import sparse
 
+from vote_ctrl.config import SafetyConfig
 from vote_ctrl.control.faults import ControlFault
 from vote_ctrl.robot.model import Robot
 
@@ -126,70 +127,6 @@ def _clip(x: FloatArray, lo: FloatArray | float, hi: FloatArray | float, out: Fl
     ~1 us more per call, a lot at 500 Hz)."""
     np.maximum(x, lo, out=out)
     np.minimum(out, hi, out=out)
-
-
-@dataclass(frozen=True)
-class SafetyConfig:
-    """Gains, weights and solver settings of the filter (units in the names).
-
-    Attributes:
-        kp_1_s: position feedback gain of the reference velocity (0 < kp <= 1/dt).
-        brake_fraction: fraction of the acceleration limit the joint braking barrier assumes.
-        workspace_margin_m: the boxes are shrunk by this on every side (linearization).
-        workspace_decel_m_s2: deceleration toward a wall the workspace braking barrier assumes.
-        workspace_recover_m_s: speed at which a point outside its box is pushed back in.
-        workspace_weight: w, per (m/s)^2 of workspace slack (tracking: 1 per (rad/s)^2).
-        workspace_slack_tolerance_m_s: stage-1 workspace slack above this drops the
-            acceleration window (stage 2); final slack above it counts as a workspace slack
-            use (m/s).
-        intervention_tolerance_rad_s: ``|v - v_ref|`` above this counts as an intervention.
-        active_tolerance: a row within this of its bound counts as active (rad/s or m/s).
-        skip_qp_when_feasible: skip the QP when ``v_ref`` satisfies every row.
-        osqp_eps: OSQP absolute and relative tolerance.
-        osqp_max_iter: OSQP iteration limit (a run that hits it brakes).
-        daqp_iter_limit: DAQP iteration limit (a run that hits it brakes).
-    """
-
-    kp_1_s: float = 20.0
-    brake_fraction: float = 0.9
-    workspace_margin_m: float = 1e-3
-    workspace_decel_m_s2: float = 2.0
-    workspace_recover_m_s: float = 0.02
-    workspace_weight: float = 1e4
-    workspace_slack_tolerance_m_s: float = 5e-2
-    intervention_tolerance_rad_s: float = 1e-4
-    active_tolerance: float = 1e-6
-    skip_qp_when_feasible: bool = True
-    osqp_eps: float = 1e-5
-    osqp_max_iter: int = 4000
-    daqp_iter_limit: int = 1000
-
-    def __post_init__(self) -> None:
-        positive = (
-            "kp_1_s",
-            "workspace_decel_m_s2",
-            "workspace_recover_m_s",
-            "workspace_weight",
-            "workspace_slack_tolerance_m_s",
-            "intervention_tolerance_rad_s",
-            "active_tolerance",
-            "osqp_eps",
-        )
-        for name in positive:
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0.0):
-                raise ValueError(f"SafetyConfig.{name} must be a finite number > 0, got {value}")
-        if not 0.0 < self.brake_fraction <= 1.0:
-            raise ValueError(
-                f"SafetyConfig.brake_fraction must be in (0, 1], got {self.brake_fraction}"
-            )
-        if not (math.isfinite(self.workspace_margin_m) and self.workspace_margin_m >= 0.0):
-            raise ValueError(
-                f"SafetyConfig.workspace_margin_m must be >= 0, got {self.workspace_margin_m}"
-            )
-        for name in ("osqp_max_iter", "daqp_iter_limit"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"SafetyConfig.{name} must be >= 1, got {getattr(self, name)}")
 
 
 @dataclass(slots=True)
@@ -457,27 +394,22 @@ class SafetyFilter:
         robot: limits, workspace boxes and kinematics (the filter takes its own Pinocchio
             data workspace).
         dt_s: servo period (s).
-        backend: "osqp" or "daqp".
-        config: gains, weights and solver settings.
+        config: back end ("osqp" or "daqp"), gains, weights and solver settings
+            (``[safety]``).
     """
 
-    def __init__(
-        self,
-        robot: Robot,
-        dt_s: float,
-        backend: Backend = "osqp",
-        config: SafetyConfig | None = None,
-    ) -> None:
+    def __init__(self, robot: Robot, dt_s: float, config: SafetyConfig) -> None:
         if not (math.isfinite(dt_s) and dt_s > 0.0):
             raise ValueError(f"dt_s must be a finite number > 0, got {dt_s}")
+        backend = config.backend
         if backend not in ("osqp", "daqp"):
             raise ValueError(
                 f"unknown safety filter backend {backend!r}; expected 'osqp' or 'daqp'"
             )
-        cfg = config or SafetyConfig()
+        cfg = config
         if cfg.kp_1_s * dt_s > 1.0:
             raise ValueError(
-                f"SafetyConfig.kp_1_s * dt_s must be <= 1 (1/dt is deadbeat), got "
+                f"safety.kp_1_s * dt_s must be <= 1 (1/dt is deadbeat), got "
                 f"{cfg.kp_1_s} * {dt_s}"
             )
         self.config = cfg
@@ -510,7 +442,7 @@ class SafetyFilter:
         hi6 -= margin
         if np.any(lo6 >= hi6):
             raise ValueError(
-                f"SafetyConfig.workspace_margin_m = {margin} m leaves an empty workspace box "
+                f"safety.workspace_margin_m = {margin} m leaves an empty workspace box "
                 f"(lo {lo6.tolist()}, hi {hi6.tolist()})"
             )
         self.box_lo_m = lo6

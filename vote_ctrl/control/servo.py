@@ -36,9 +36,10 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
+from vote_ctrl.config import ControlConfig, SafetyConfig, SmoothingConfig
 from vote_ctrl.control.faults import ControlFault
-from vote_ctrl.control.safety import Backend, SafetyConfig, SafetyFilter
-from vote_ctrl.control.smoothing import JointSmoother, SmootherConfig
+from vote_ctrl.control.safety import SafetyFilter
+from vote_ctrl.control.smoothing import JointSmoother
 from vote_ctrl.robot.model import Robot
 
 FloatArray = npt.NDArray[np.float64]
@@ -142,29 +143,26 @@ class ServoPath:
         cls,
         robot: Robot,
         *,
-        servo_hz: float = 500.0,
-        action_hz: float = 5.0,
-        backend: Backend = "osqp",
-        pass_through: bool = True,
-        safety_config: SafetyConfig | None = None,
-        base: Base = "measured",
-        resync_error_rad: float | None = 0.05,
-        breach_tolerance_rad: float | None = 0.02,
+        control: ControlConfig | None = None,
+        smoothing: SmoothingConfig | None = None,
+        safety: SafetyConfig | None = None,
         tracking_error_rad: float | None = None,
     ) -> ServoPath:
-        """A servo path with a smoother and a filter built for ``robot`` at these rates."""
-        smoother = JointSmoother(
-            robot,
-            SmootherConfig(servo_hz=servo_hz, action_hz=action_hz, pass_through=pass_through),
-        )
-        safety = SafetyFilter(robot, 1.0 / servo_hz, backend, safety_config)
+        """The smoother -> filter path for ``robot`` configured by ``[control]`` (rates),
+        ``[smoothing]`` (pass-through, anti wind-up) and ``[safety]`` (back end, base, gains,
+        breach tolerance); an omitted section takes its defaults."""
+        control = control or ControlConfig()
+        smoothing = smoothing or SmoothingConfig()
+        safety = safety or SafetyConfig()
+        smoother = JointSmoother(robot, smoothing, servo_hz=control.servo_hz,
+                                 action_hz=control.action_hz)
         return cls(
             robot,
             smoother,
-            safety,
-            base=base,
-            resync_error_rad=resync_error_rad,
-            breach_tolerance_rad=breach_tolerance_rad,
+            SafetyFilter(robot, 1.0 / control.servo_hz, safety),
+            base=safety.base,
+            resync_error_rad=smoothing.resync_error_rad,
+            breach_tolerance_rad=safety.breach_tolerance_rad,
             tracking_error_rad=tracking_error_rad,
         )
 

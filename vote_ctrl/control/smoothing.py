@@ -71,6 +71,7 @@ import numpy as np
 import numpy.typing as npt
 import ruckig
 
+from vote_ctrl.config import SmoothingConfig
 from vote_ctrl.robot.model import Robot
 
 FloatArray = npt.NDArray[np.float64]
@@ -78,32 +79,6 @@ Mode = Literal["tracking", "stopping", "holding", "braking", "fallback"]
 
 _RUCKIG_FAILURES = (ruckig.RuckigError, ValueError, RuntimeError)
 _OK_RESULTS = (ruckig.Result.Working, ruckig.Result.Finished)
-
-
-@dataclass(frozen=True)
-class SmootherConfig:
-    """Rates and the pass-through scheme (see the module docstring).
-
-    Attributes:
-        servo_hz: servo rate (Hz); Ruckig's cycle time is ``1/servo_hz``.
-        action_hz: rate of the targets (Hz); one segment lasts at least ``1/action_hz``.
-        pass_through: True: pass consecutive targets through with an estimated target
-            velocity; False: stop at every target (baseline).
-    """
-
-    servo_hz: float = 500.0
-    action_hz: float = 5.0
-    pass_through: bool = True
-
-    def __post_init__(self) -> None:
-        if not (math.isfinite(self.servo_hz) and self.servo_hz > 0.0):
-            raise ValueError(f"servo_hz must be a finite number > 0, got {self.servo_hz}")
-        if not (math.isfinite(self.action_hz) and self.action_hz > 0.0):
-            raise ValueError(f"action_hz must be a finite number > 0, got {self.action_hz}")
-        if self.action_hz > self.servo_hz:
-            raise ValueError(
-                f"action_hz ({self.action_hz}) must not exceed servo_hz ({self.servo_hz})"
-            )
 
 
 @dataclass(slots=True)
@@ -152,18 +127,33 @@ class JointSmoother:
 
     Typical use::
 
-        smoother = JointSmoother(robot, SmootherConfig(servo_hz=500, action_hz=5))
+        smoother = JointSmoother(robot, SmoothingConfig(), servo_hz=500, action_hz=5)
         smoother.warm_up(q_measured)          # also resets to q_measured
         ...
         smoother.set_target(q_star)           # at each action tick
         q_ref, qd_ref, qdd_ref = smoother.update()   # at each servo tick
+
+    Args:
+        robot: joint limits (velocity, acceleration, jerk; positions minus the margin).
+        config: the pass-through scheme (``[smoothing]``).
+        servo_hz: servo rate (Hz); Ruckig's cycle time is ``1/servo_hz``.
+        action_hz: rate of the targets (Hz, at most ``servo_hz``); one segment lasts at least
+            ``1/action_hz``.
     """
 
-    def __init__(self, robot: Robot, config: SmootherConfig | None = None) -> None:
-        self.config = config or SmootherConfig()
+    def __init__(self, robot: Robot, config: SmoothingConfig, *, servo_hz: float,
+                 action_hz: float) -> None:
+        for name, hz in (("servo_hz", servo_hz), ("action_hz", action_hz)):
+            if not (math.isfinite(hz) and hz > 0.0):
+                raise ValueError(f"{name} must be a finite number > 0, got {hz}")
+        if action_hz > servo_hz:
+            raise ValueError(f"action_hz ({action_hz}) must not exceed servo_hz ({servo_hz})")
+        self.config = config
+        self.servo_hz = float(servo_hz)
+        self.action_hz = float(action_hz)
         self.n = robot.n_joints
-        self.dt_s = 1.0 / self.config.servo_hz
-        self.period_s = 1.0 / self.config.action_hz
+        self.dt_s = 1.0 / self.servo_hz
+        self.period_s = 1.0 / self.action_hz
         n = self.n
         self.lower_safe_rad = np.array(robot.lower_safe_rad, dtype=np.float64)
         self.upper_safe_rad = np.array(robot.upper_safe_rad, dtype=np.float64)
@@ -344,7 +334,7 @@ class JointSmoother:
         v = self._target_v
         if self.config.pass_through and self._has_prev:
             np.subtract(tgt, self._prev_target, out=v)
-            v *= self.config.action_hz
+            v *= self.action_hz
             np.clip(v, -self.velocity_rad_s, self.velocity_rad_s, out=v)
             if any_clamped:
                 v[clamped] = 0.0

@@ -1,8 +1,9 @@
 """Watchdogs of the control loop.
 
 Servo rate (e-stop): stale feedback, tracking error, a limit breach after filtering, a motor
-fault. Each ``check`` returns None or a message; the servo stage turns a message into a
-``ControlFault`` so the runner e-stops the driver.
+fault. Thresholds come from ``[watchdog]`` (:class:`vote_ctrl.config.WatchdogConfig`, where
+their defaults live). Each ``check`` returns None or a message; the servo stage turns a
+message into a ``ControlFault`` so the runner e-stops the driver.
 
 Stale policy (DESIGN.md section 5, layer 6): when no prediction covers the current step the
 loop holds (the arm decelerates to rest at its last target) and counts the step; if that lasts
@@ -35,8 +36,8 @@ class StalePolicyWatchdog:
         first_chunk_timeout_s: allowance (s) from start until the first covered step.
     """
 
-    stale_timeout_s: float = 1.0
-    first_chunk_timeout_s: float = 30.0
+    stale_timeout_s: float
+    first_chunk_timeout_s: float
 
     def __post_init__(self) -> None:
         if not (self.stale_timeout_s > 0 and self.first_chunk_timeout_s > 0):
@@ -92,7 +93,7 @@ class FeedbackWatchdog:
     flying blind, so the run e-stops.
     """
 
-    timeout_s: float = 0.05
+    timeout_s: float
 
     def __post_init__(self) -> None:
         if not self.timeout_s > 0:
@@ -112,7 +113,7 @@ class TrackingWatchdog:
     than ``ticks`` consecutive servo ticks (a collision, a stalled motor, a wrong model)."""
 
     threshold_rad: np.ndarray
-    ticks: int = 25
+    ticks: int
 
     def __post_init__(self) -> None:
         self.threshold_rad = np.asarray(self.threshold_rad, dtype=np.float64)

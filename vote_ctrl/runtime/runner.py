@@ -23,7 +23,6 @@ from vote_ctrl.control.faults import ControlFault, Fault
 from vote_ctrl.control.loop import (
     ActionStage,
     ControlLoop,
-    LoopConfig,
     LoopResult,
     ObservationSource,
     ServoStage,
@@ -104,17 +103,6 @@ def build_history(config: Config, chunk_size: int | None = None) -> ChunkHistory
     )
 
 
-def loop_config(config: Config) -> LoopConfig:
-    return LoopConfig(
-        action_hz=config.control.action_hz,
-        servo_hz=config.control.servo_hz,
-        max_committee=config.control.max_committee,
-        stale_timeout_s=config.watchdog.stale_timeout_s,
-        first_chunk_timeout_s=config.watchdog.first_chunk_timeout_s,
-        on_stale_fault=config.watchdog.on_fault,
-    )
-
-
 @dataclass
 class RunResult:
     """What one run produced (the run log is written from this)."""
@@ -184,7 +172,8 @@ class Runner:
             self.clock,
             self.history,
             ensemble_from_config(config.ensemble),
-            loop_config(config),
+            config.control,
+            config.watchdog,
             action_stage=action_stage,
             servo_stage=servo_stage,
             observer=self.planner,
@@ -198,7 +187,7 @@ class Runner:
         duration_s: float | None = None,
         max_steps: int | None = None,
         until: Callable[[], bool] | None = None,
-        stop_flag: Callable[[], bool] | None = None,
+        stop: Callable[[], str | None] | None = None,
     ) -> RunResult:
         """Run one episode; always stops the planner and parks the driver."""
         initial: JointState | None = None
@@ -231,8 +220,10 @@ class Runner:
                 else contextlib.nullcontext(None)
             )
             with ctx as rt_report:
+                lead = 0.0 if self.clock.is_virtual else self.config.realtime.start_lead_s
                 result = self.loop.run(
-                    duration_s=duration_s, max_steps=max_steps, until=until, stop_flag=stop_flag
+                    t0_s=self.clock.now() + lead, duration_s=duration_s, max_steps=max_steps,
+                    until=until, stop=stop,
                 )
             estop = any(f.estop for f in result.faults)
             if not estop and self.wind_down is not None:

@@ -20,8 +20,7 @@ import numpy as np
 from vote_ctrl.config import Config
 from vote_ctrl.control.arm import ArmActionStage, ArmServoStage, wind_down
 from vote_ctrl.control.ee import EndEffectorStage
-from vote_ctrl.control.ik import IKConfig, make_ik
-from vote_ctrl.control.safety import SafetyConfig
+from vote_ctrl.control.ik import make_ik
 from vote_ctrl.control.servo import ServoCounters, ServoPath
 from vote_ctrl.control.watchdog import FeedbackWatchdog, TrackingWatchdog
 from vote_ctrl.drivers.base import JointState
@@ -106,19 +105,8 @@ class EpisodeResult:
 
 def build_servo_path(robot: Robot, config: Config) -> ServoPath:
     """The smoothing -> safety-filter path configured by ``[smoothing]`` and ``[safety]``."""
-    return ServoPath.for_robot(
-        robot,
-        servo_hz=config.control.servo_hz,
-        action_hz=config.control.action_hz,
-        backend=config.safety.backend,
-        pass_through=config.smoothing.pass_through,
-        safety_config=SafetyConfig(kp_1_s=min(config.safety.kp_1_s, config.control.servo_hz),
-                                   workspace_margin_m=config.safety.workspace_margin_m,
-                                   workspace_decel_m_s2=config.safety.workspace_decel_m_s2),
-        base=config.safety.base,
-        resync_error_rad=config.smoothing.resync_error_rad,
-        breach_tolerance_rad=config.safety.breach_tolerance_rad,
-    )
+    return ServoPath.for_robot(robot, control=config.control, smoothing=config.smoothing,
+                               safety=config.safety)
 
 
 def run_episode(
@@ -154,10 +142,7 @@ def run_episode(
     driver = MujocoDriver(scene, clock, episode=episode)
     servo = build_servo_path(robot, config)
     ee = EndEffectorStage.from_robot(robot)
-    ik = make_ik(robot, config.ik.backend, IKConfig(
-        tick_s=1.0 / config.control.action_hz, max_iterations=config.ik.max_iterations,
-        solver=config.ik.solver,
-    ))
+    ik = make_ik(robot, config.ik, tick_s=1.0 / config.control.action_hz)
     action_stage = ArmActionStage(robot, ee, ik, servo, driver,
                                   capacity=(max_steps or task.step_limit) + 16)
     wd = config.watchdog
