@@ -2,13 +2,19 @@
 
 from __future__ import annotations
 
+import os
 import threading
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from vote_ctrl.drivers.base import JointState
 from vote_ctrl.policy.base import Observation
+from vote_ctrl.runtime.host import HostSpec, PolicyAsHost
+from vote_ctrl.runtime.inference import ProcessInference, ThreadInference
+
+TESTS_DIR = os.path.dirname(os.path.abspath(__file__))
 
 STEP_SCALE = 1e-5
 """StepTaggedPolicy writes ``step * STEP_SCALE`` into action dim 0."""
@@ -119,3 +125,85 @@ class RecordingDriver:
 
     def close(self) -> None:
         self.calls.append("close")
+
+
+class FlakyPolicy:
+    """Raises, returns NaN, a wrong shape, a list, then behaves (``step_action`` chunks)."""
+
+    def __init__(self, chunk_size: int = 4) -> None:
+        self.chunk_size = chunk_size
+        self.calls = 0
+
+    def predict(self, o: Observation) -> np.ndarray:
+        self.calls += 1
+        n = self.chunk_size
+        if self.calls == 1:
+            raise ZeroDivisionError("division by zero in the action head")
+        if self.calls == 2:
+            return np.full((n, 7), np.nan)
+        if self.calls == 3:
+            return np.zeros((n - 1, 7))
+        if self.calls == 4:
+            return [[0.0] * 7] * n  # type: ignore[return-value]
+        return np.tile(step_action(o.step), (n, 1))
+
+
+class SleepyPolicy(StepTaggedPolicy):
+    """A StepTaggedPolicy that takes ``sleep_s`` per chunk (real time)."""
+
+    def __init__(self, chunk_size: int = 8, sleep_s: float = 0.2) -> None:
+        super().__init__(chunk_size)
+        self.sleep_s = sleep_s
+
+    def predict(self, obs: Observation) -> np.ndarray:
+        time.sleep(self.sleep_s)
+        return super().predict(obs)
+
+
+class HangingPolicy(StepTaggedPolicy):
+    """Answers ``answer`` requests, then never returns (a hung inference)."""
+
+    def __init__(self, chunk_size: int = 8, answer: int = 2) -> None:
+        super().__init__(chunk_size)
+        self.answer = answer
+
+    def predict(self, obs: Observation) -> np.ndarray:
+        if self.calls >= self.answer:
+            time.sleep(3600.0)
+        return super().predict(obs)
+
+
+class DyingPolicy(StepTaggedPolicy):
+    """Answers ``answer`` requests, then ends its process (worker processes only)."""
+
+    def __init__(self, chunk_size: int = 8, answer: int = 2) -> None:
+        super().__init__(chunk_size)
+        self.answer = answer
+
+    def predict(self, obs: Observation) -> np.ndarray:
+        if self.calls >= self.answer:
+            os._exit(3)
+        return super().predict(obs)
+
+
+POLICIES = {"step_tagged": StepTaggedPolicy, "flaky": FlakyPolicy, "sleepy": SleepyPolicy,
+            "hanging": HangingPolicy, "dying": DyingPolicy}
+
+
+def host(policy: str, **kwargs: object) -> PolicyAsHost:
+    """Host factory for HostSpec("doubles:host", {"policy": name, ...}), in either process."""
+    return PolicyAsHost(POLICIES[policy](**kwargs))  # type: ignore[arg-type]
+
+
+def spec(policy: str, **kwargs: object) -> HostSpec:
+    return HostSpec("doubles:host", {"policy": policy, **kwargs})
+
+
+def start(mode: str, policy: str, **kwargs: object) -> ThreadInference | ProcessInference:
+    """A started inference of ``mode`` ("thread" | "process") running a test policy; the
+    worker finds this module through PYTHONPATH."""
+    if mode == "thread":
+        return ThreadInference(spec(policy, **kwargs)).start()
+    path = os.pathsep.join(p for p in (TESTS_DIR, os.environ.get("PYTHONPATH", "")) if p)
+    return ProcessInference(spec(policy, **kwargs), env={"PYTHONPATH": path},
+                            start_timeout_s=60.0, timeout_s=30.0).start()

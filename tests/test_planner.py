@@ -1,170 +1,199 @@
-"""Planner: latest observation wins, failures are counted not fatal, clean stop, triggers."""
+"""Planner: latest observation wins, failures are counted not fatal, clean stop, triggers,
+priming; the same behaviour whether the policy runs on a thread or in a worker process."""
 
 from __future__ import annotations
 
-import threading
 import time
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
-from doubles import BlockingPolicy, StepTaggedPolicy, step_action
+from doubles import start, step_action
 
 from vote_ctrl.chunks import ChunkHistory
+from vote_ctrl.config import PlannerConfig
 from vote_ctrl.policy.base import Observation
+from vote_ctrl.runtime.inference import Inference, PolicyStartError
 from vote_ctrl.runtime.planner import Planner
 from vote_ctrl.timing import Constant, SimClock, WallClock
 
+MODES = ["thread", "process"]
+
 
 def obs(k: int, t: float = 0.0) -> Observation:
-    return Observation(step=k, t_obs_s=t)
+    return Observation(step=k, t_obs_s=t, proprio=np.zeros(7))
 
 
-def wait_for(cond, timeout: float = 5.0) -> None:  # type: ignore[no-untyped-def]
+def wait_for(cond, timeout: float = 10.0) -> None:  # type: ignore[no-untyped-def]
     t_end = time.monotonic() + timeout
     while not cond():
         if time.monotonic() > t_end:
             raise AssertionError("condition not reached")
-        time.sleep(0.001)
+        time.sleep(0.002)
 
 
-def test_newest_observation_replaces_an_unprocessed_older_one() -> None:
+@pytest.fixture
+def running() -> Iterator[list[Inference]]:
+    started: list[Inference] = []
+    yield started
+    for inf in started:
+        inf.close()
+
+
+def make(running: list[Inference], mode: str, policy: str, **kw: object) -> Inference:
+    inf = start(mode, policy, **kw)
+    running.append(inf)
+    inf.reset({"seed": 0})
+    return inf
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_newest_observation_replaces_an_unprocessed_older_one(
+        running: list[Inference], mode: str) -> None:
     clock = WallClock()
     history = ChunkHistory(7, 16)
-    pol = BlockingPolicy(4)
-    p = Planner(pol, history, clock, trigger="every", every_steps=1)
-    p.start()
-    try:
-        p.offer(obs(0, clock.now()))
-        assert pol.entered.wait(5.0)  # the worker is busy with step 0
-        for k in (1, 2, 3):
-            p.offer(obs(k, clock.now()))
-        assert p.stats.superseded == 2  # 1 and 2 never reached the policy
-        pol.release.set()
-        wait_for(lambda: p.stats.chunks == 2)
-    finally:
-        assert p.stop()
-    assert pol.seen == [0, 3]
+    inf = make(running, mode, "sleepy", chunk_size=4, sleep_s=0.3)
+    p = Planner(inf, history, clock, PlannerConfig(trigger="every", every_steps=1))
+    p.offer(obs(0, clock.now()))
+    time.sleep(0.1)  # the policy is busy with step 0
+    for k in (1, 2, 3):
+        p.offer(obs(k, clock.now()))
+    wait_for(lambda: (p.poll(clock.now()), p.stats.chunks)[1] == 2)
+    assert p.stop()
+    assert p.stats.superseded == 2  # 1 and 2 never reached the policy
+    statuses = {r.step_obs: r.status for r in p.records}
+    assert statuses == {0: "ok", 1: "superseded", 2: "superseded", 3: "ok"}
     history.advance(clock.now())
     np.testing.assert_allclose(history.predictions_for(3, 8)[-1], step_action(3))
 
 
-def test_idle_trigger_asks_only_when_free() -> None:
+@pytest.mark.parametrize("mode", MODES)
+def test_idle_trigger_asks_only_when_free(running: list[Inference], mode: str) -> None:
     clock = WallClock()
-    pol = BlockingPolicy(4)
-    p = Planner(pol, ChunkHistory(7, 16), clock, trigger="idle")
-    p.start()
-    try:
-        assert p.wants_observation(0, clock.now())
-        p.offer(obs(0, clock.now()))
-        assert pol.entered.wait(5.0)
-        assert not p.wants_observation(1, clock.now())
-        pol.release.set()
-        wait_for(lambda: p.stats.chunks == 1)
-        wait_for(lambda: p.wants_observation(2, clock.now()))
-    finally:
-        p.stop()
+    inf = make(running, mode, "sleepy", chunk_size=4, sleep_s=0.2)
+    p = Planner(inf, ChunkHistory(7, 16), clock, PlannerConfig(trigger="idle"))
+    assert p.wants_observation(0, clock.now())
+    p.offer(obs(0, clock.now()))
+    assert not p.wants_observation(0, clock.now())  # at most one observation per step
+    assert not p.wants_observation(1, clock.now())  # busy
+    wait_for(lambda: p.wants_observation(2, clock.now()))
+    assert p.stats.chunks == 1
+    rec = p.records[0]
+    assert rec.status == "ok" and rec.compute_s >= 0.2 and rec.t_ready_s <= rec.t_received_s
+    assert p.stop()
 
 
-def test_every_trigger_counts_steps() -> None:
+def test_every_trigger_counts_steps(running: list[Inference]) -> None:
     clock = SimClock(latency=Constant(0.0))
-    p = Planner(StepTaggedPolicy(8), ChunkHistory(7, 16), clock, trigger="every", every_steps=3)
-    p.start()
-    try:
-        asked = []
-        for k in range(10):
-            if p.wants_observation(k, clock.now()):
-                asked.append(k)
-                p.offer(obs(k, clock.now()))
-    finally:
-        p.stop()
+    inf = make(running, "thread", "step_tagged", chunk_size=8)
+    p = Planner(inf, ChunkHistory(7, 16), clock, PlannerConfig(trigger="every", every_steps=3))
+    asked = []
+    for k in range(10):
+        if p.wants_observation(k, clock.now()):
+            asked.append(k)
+            p.offer(obs(k, clock.now()))
+    assert p.stop()
     assert asked == [0, 3, 6, 9]
 
 
-class FlakyPolicy:
-    """Raises, returns NaN, returns a wrong shape, then behaves."""
-
-    chunk_size = 4
-
-    def __init__(self) -> None:
-        self.calls = 0
-
-    def predict(self, o: Observation) -> np.ndarray:
-        self.calls += 1
-        if self.calls == 1:
-            raise ZeroDivisionError("division by zero in the action head")
-        if self.calls == 2:
-            return np.full((4, 7), np.nan)
-        if self.calls == 3:
-            return np.zeros((3, 7))
-        if self.calls == 4:
-            return [[0.0] * 7] * 4  # type: ignore[return-value]
-        return np.tile(step_action(o.step), (4, 1))
-
-
-def test_policy_exceptions_and_invalid_outputs_are_counted_not_fatal() -> None:
+@pytest.mark.parametrize("mode", MODES)
+def test_policy_exceptions_and_invalid_outputs_are_counted_not_fatal(
+        running: list[Inference], mode: str) -> None:
     clock = SimClock(latency=Constant(0.01))
-    history = ChunkHistory(7, 16)
-    p = Planner(FlakyPolicy(), history, clock, trigger="idle")  # type: ignore[arg-type]
-    p.start()
-    try:
-        for k in range(5):
-            clock.sleep_until(k * 0.1)
-            assert p.wants_observation(k, clock.now())
-            p.offer(obs(k, clock.now()))
-    finally:
-        assert p.stop()
+    history = ChunkHistory(7, 16, chunk_size=4)
+    inf = make(running, mode, "flaky", chunk_size=4)
+    p = Planner(inf, history, clock, PlannerConfig(trigger="idle"))
+    for k in range(5):
+        clock.sleep_until(k * 0.1)
+        assert p.wants_observation(k, clock.now())
+        p.offer(obs(k, clock.now()))
+    assert p.stop()
     assert p.stats.errors == 1 and "ZeroDivisionError" in p.records[0].detail
     assert p.stats.invalid == {"nonfinite": 1, "shape": 1, "not_array": 1}
     assert [r.status for r in p.records] == ["error", "invalid", "invalid", "invalid", "ok"]
     assert p.stats.chunks == 1 and history.stats.added == 1
-    assert p.running is False
+    assert inf.alive  # a policy bug never ends the worker
 
 
-def test_simclock_release_at_obs_time_plus_latency() -> None:
+@pytest.mark.parametrize("mode", MODES)
+def test_simclock_release_at_obs_time_plus_latency(running: list[Inference], mode: str) -> None:
     clock = SimClock(5.0, latency=Constant(0.3))
     history = ChunkHistory(7, 16)
-    p = Planner(StepTaggedPolicy(8), history, clock)
-    p.start()
-    try:
-        p.offer(obs(10, clock.now()))
-        rec = p.records[0]
-        assert rec.t_ready_s == pytest.approx(5.3) and rec.t_start_s == 5.0
-        assert not p.wants_observation(11, 5.2)  # busy until 5.3 in virtual time
-        history.advance(5.29)
-        assert len(history.predictions_for(11, 8)) == 0
-        history.advance(5.3)
-        assert len(history.predictions_for(12, 8)) == 1
-        assert p.wants_observation(12, 5.3)
-    finally:
-        p.stop()
+    inf = make(running, mode, "step_tagged", chunk_size=8)
+    p = Planner(inf, history, clock, PlannerConfig())
+    p.offer(obs(10, clock.now()))
+    rec = p.records[0]
+    assert rec.t_ready_s == pytest.approx(5.3) and rec.t_start_s == 5.0
+    assert not p.wants_observation(11, 5.2)  # busy until 5.3 in virtual time
+    history.advance(5.29)
+    assert len(history.predictions_for(11, 8)) == 0
+    history.advance(5.3)
+    assert len(history.predictions_for(12, 8)) == 1
+    assert p.wants_observation(12, 5.3)
+    assert p.stop()
 
 
-def test_stop_joins_cleanly_and_reports_a_hung_policy() -> None:
+@pytest.mark.parametrize("mode", MODES)
+def test_a_hung_policy_is_given_up_at_stop(running: list[Inference], mode: str) -> None:
     clock = WallClock()
-    pol = BlockingPolicy(4)
-    p = Planner(pol, ChunkHistory(7, 16), clock, stop_timeout_s=0.2)
-    p.start()
+    inf = make(running, mode, "hanging", chunk_size=4, answer=0)
+    p = Planner(inf, ChunkHistory(7, 16), clock, PlannerConfig(stop_timeout_s=0.3))
     p.offer(obs(0, clock.now()))
-    assert pol.entered.wait(5.0)
     t = time.monotonic()
-    assert p.stop() is False  # predict() is stuck; stop returns after the timeout
-    assert time.monotonic() - t < 2.0
-    pol.release.set()
-    idle = Planner(StepTaggedPolicy(4), ChunkHistory(7, 16), clock)
-    idle.start()
-    assert idle.running
-    assert idle.stop() is True and not idle.running
-    assert threading.active_count() < 10
+    assert p.stop() is False  # infer is stuck; stop returns after the timeout
+    assert time.monotonic() - t < 3.0
+    assert p.records[-1].status == "hung" and p.stats.hung == 1
+    assert not inf.alive
+    if mode == "process":  # a fresh worker takes over at the next episode
+        inf.reset({"seed": 1})
+        assert inf.alive and inf.restarts == 1
+    else:  # a thread cannot be stopped: the next episode is refused, clearly
+        with pytest.raises(PolicyStartError, match="unusable"):
+            inf.reset({"seed": 1})
 
 
-def test_offer_before_start_is_an_error() -> None:
-    p = Planner(StepTaggedPolicy(4), ChunkHistory(7, 16), SimClock())
-    with pytest.raises(RuntimeError, match="not started"):
-        p.offer(obs(0))
+def test_a_hung_policy_under_simclock_stops_being_asked(running: list[Inference]) -> None:
+    clock = SimClock(latency=Constant(0.05))
+    inf = make(running, "process", "hanging", chunk_size=8, answer=1)
+    p = Planner(inf, ChunkHistory(7, 16), clock, PlannerConfig(virtual_timeout_s=0.5))
+    p.offer(obs(0))
+    clock.sleep_until(0.2)
+    assert p.wants_observation(1, 0.2)
+    p.offer(obs(1, 0.2))  # waits 0.5 s of real time, then declares the policy hung
+    assert p.stats.hung == 1 and p.records[-1].status == "hung"
+    assert not p.wants_observation(2, 0.4)
+    assert p.stop() is False
 
 
-def test_bad_planner_arguments() -> None:
-    with pytest.raises(ValueError, match="trigger"):
-        Planner(StepTaggedPolicy(4), ChunkHistory(7, 16), SimClock(), trigger="sometimes")  # type: ignore[arg-type]
+@pytest.mark.parametrize("mode", MODES)
+def test_prime_then_begin_covers_step_zero_at_t0(running: list[Inference], mode: str) -> None:
+    clock = SimClock(2.0, latency=Constant(0.05))
+    history = ChunkHistory(7, 16)
+    inf = make(running, mode, "step_tagged", chunk_size=8)
+    p = Planner(inf, history, clock, PlannerConfig())
+    p.prime(obs(0, 1.5), timeout_s=10.0)
+    assert len(history.visible()) == 0  # nothing before begin
+    p.begin(2.0)
+    history.advance(2.0)
+    np.testing.assert_allclose(history.predictions_for(0, 8)[0], step_action(0))
+    assert p.records[0].primed and p.stats.chunks == 1
+    assert not p.wants_observation(0, 2.0)  # step 0 was observed already
+    assert p.wants_observation(1, 2.2)
+    assert p.stop()
+
+
+def test_a_failing_first_chunk_is_a_start_error(running: list[Inference]) -> None:
+    inf = make(running, "thread", "flaky", chunk_size=4)
+    p = Planner(inf, ChunkHistory(7, 16, chunk_size=4), SimClock(), PlannerConfig())
+    with pytest.raises(PolicyStartError, match="ZeroDivisionError"):
+        p.prime(obs(0), timeout_s=10.0)
+    with pytest.raises(PolicyStartError, match="nonfinite"):
+        p.prime(obs(0), timeout_s=10.0)
+
+
+def test_bad_planner_arguments(running: list[Inference]) -> None:
+    with pytest.raises(ValueError, match=r"planner\.trigger"):
+        PlannerConfig(trigger="sometimes")  # type: ignore[arg-type]
+    inf = make(running, "thread", "step_tagged", chunk_size=0)
     with pytest.raises(ValueError, match="chunk_size"):
-        Planner(StepTaggedPolicy(0), ChunkHistory(7, 16), SimClock())
+        Planner(inf, ChunkHistory(7, 16), SimClock(), PlannerConfig())

@@ -1,6 +1,7 @@
 """Timing-jitter tests of the control loop at 46 Hz (the paper's edge throughput) on SimClock.
 
-Every chunk comes from a real Planner thread and enters a real ChunkHistory; the policy tags
+Every chunk comes from a real Planner (the policy on its thread) and enters a real
+ChunkHistory; the policy tags
 each action with the step it is for (tests/doubles.py), so an executed action tells which
 step it was predicted for and stale execution cannot hide.
 """
@@ -14,9 +15,11 @@ import pytest
 from doubles import RecordingStage, StepSource, StepTaggedPolicy, decode_step
 
 from vote_ctrl.chunks import ChunkHistory
-from vote_ctrl.config import ControlConfig, WatchdogConfig
+from vote_ctrl.config import ControlConfig, PlannerConfig, WatchdogConfig
 from vote_ctrl.control.loop import ControlLoop, LoopResult
 from vote_ctrl.ensemble import make_ensemble
+from vote_ctrl.runtime.host import PolicyAsHost
+from vote_ctrl.runtime.inference import ThreadInference
 from vote_ctrl.runtime.planner import Planner
 from vote_ctrl.timing import Constant, Exponential, LogNormal, Normal, SimClock, TimeModel
 
@@ -43,7 +46,9 @@ def run_loop(
     clock = SimClock(lateness=lateness, latency=latency or Constant(0.05))
     history = ChunkHistory(7, 64, max_abs=[1.0] * 7)
     pol = policy or StepTaggedPolicy(chunk)
-    planner = Planner(pol, history, clock, trigger=trigger, every_steps=every)  # type: ignore[arg-type]
+    inference = ThreadInference(PolicyAsHost(pol)).start()
+    planner = Planner(inference, history, clock,
+                      PlannerConfig(trigger=trigger, every_steps=every))  # type: ignore[arg-type]
     stage = RecordingStage()
 
     class NullServo:
@@ -64,11 +69,11 @@ def run_loop(
         observer=planner,
         source=StepSource(),
     )
-    planner.start()
     try:
         result = loop.run(duration_s=seconds)
     finally:
         assert planner.stop()
+        inference.close()
     return result, planner, history, stage
 
 
@@ -259,16 +264,17 @@ def test_records_grow_past_their_initial_capacity_without_losing_rows() -> None:
     # record for 60 s and grows.
     clock = SimClock(latency=Constant(0.0))
     history = ChunkHistory(7, 64)
-    planner = Planner(StepTaggedPolicy(16), history, clock)
+    inference = ThreadInference(PolicyAsHost(StepTaggedPolicy(16))).start()
+    planner = Planner(inference, history, clock, PlannerConfig())
     stage = RecordingStage()
     loop = ControlLoop(clock, history, make_ensemble("vote"), ControlConfig(action_hz=HZ),
                        WatchdogConfig(), action_stage=stage, observer=planner,
                        source=StepSource())
-    planner.start()
     try:
         result = loop.run(until=lambda: len(result_steps(stage)) >= 5000)
     finally:
         planner.stop()
+        inference.close()
     assert result.stopped_by == "until" and len(result.action) == 5000
     np.testing.assert_array_equal(result.action["step"], np.arange(5000))
     np.testing.assert_allclose(result.action["t_start_s"], np.arange(5000) / HZ)

@@ -25,7 +25,11 @@ from vote_ctrl.control.ee import EndEffectorStage
 from vote_ctrl.control.ik import IKSolver, make_ik
 from vote_ctrl.policy.base import Observation, Policy
 from vote_ctrl.robot import Robot, load_robot
-from vote_ctrl.runtime.runner import Runner, build_clock
+from vote_ctrl.runtime.clocks import build_clock
+from vote_ctrl.runtime.host import PolicyAsHost
+from vote_ctrl.runtime.inference import ThreadInference
+from vote_ctrl.runtime.runner import Runner
+from vote_ctrl.runtime.stack import BareStack
 from vote_ctrl.sim import observe as keys
 from vote_ctrl.sim.driver import MujocoDriver
 from vote_ctrl.sim.expert import (
@@ -36,7 +40,7 @@ from vote_ctrl.sim.expert import (
     cube_yaw,
     gripper_yaw,
 )
-from vote_ctrl.sim.observe import ImagePreparer, SimObservationSource
+from vote_ctrl.sim.observe import SimInputs, SimObservationSource
 from vote_ctrl.sim.scene import SimScene, build_scene
 from vote_ctrl.sim.tasks import SuccessChecker, TaskSpec, load_task, sample_episode, yaw_quat
 from vote_ctrl.timing.clock import SimClock
@@ -83,6 +87,8 @@ def run_episode(
     clock = SimClock()
     driver = MujocoDriver(scene, clock, episode=episode)
     source = SimObservationSource(driver, episode)
+    inputs = SimInputs(scene)  # the privileged state the expert reads, from the snapshot
+    inputs.set_episode(episode)
     expert = ScriptedExpert.from_robot(task, robot, chunk_size=chunk_size, noise=noise, seed=seed,
                                        config=config)
     assert isinstance(expert, Policy)
@@ -100,7 +106,7 @@ def run_episode(
     result = EpisodeResult(success=False, steps=task.step_limit)
     for k in range(task.step_limit):
         if k % replan_every == 0:
-            obs = source.observe(k, clock.now())
+            obs = inputs(source.observe(k, clock.now()))
             chunks.append((k, expert.predict(obs), expert.last.phases))
         ready = [c for c in chunks if c[0] + delay <= k]
         if ready:
@@ -249,8 +255,8 @@ class RampStages:
 def test_full_async_stack(
     robot: Robot, scenes: dict[str, SimScene], task_name: str, seed: int, ensemble: str
 ) -> None:
-    # The real planner thread (rendering in prepare), chunk history, ensemble and control loop
-    # under a SimClock with the default 50 ms policy latency.
+    # The real planner (the policy on its thread, rendering there), chunk history, ensemble
+    # and control loop under a SimClock with the default 50 ms policy latency.
     resolved = load_config(
         robot="widowx", task=task_name, overrides=[f"ensemble.kind={ensemble}", f"run.seed={seed}"]
     )
@@ -263,21 +269,19 @@ def test_full_async_stack(
     driver = MujocoDriver(scene, clock, episode=episode)
     stages = RampStages(robot, driver, config.control.action_hz)
     checker = SuccessChecker(episode)
-    prepare = ImagePreparer(scene, 32, 32)
-    runner = Runner(
-        config,
-        ScriptedExpert.from_robot(task, robot),
-        action_stage=stages,
-        source=SimObservationSource(driver, episode),
-        servo_stage=stages,
-        driver=driver,
-        clock=clock,
-        prepare=prepare,
-    )
-    result = runner.run(
-        max_steps=task.step_limit,
-        until=lambda: checker.update_from(clock.now(), scene, driver.data),
-    )
+    inputs = SimInputs(scene, image_size=(32, 32))
+    inputs.set_episode(episode)
+    inference = ThreadInference(PolicyAsHost(ScriptedExpert.from_robot(task, robot),
+                                             prepare=inputs)).start()
+    runner = Runner(config, BareStack(stages, stages), inference,
+                    source=SimObservationSource(driver, episode), driver=driver, clock=clock)
+    try:
+        result = runner.run(
+            max_steps=task.step_limit,
+            until=lambda: checker.update_from(clock.now(), scene, driver.data),
+        )
+    finally:
+        inference.close()
     assert result.loop.stopped_by == "until", (result.loop.stopped_by, result.loop.faults)
     assert checker.succeeded
     assert result.planner.chunks > 5 and result.planner.errors == 0

@@ -17,7 +17,7 @@ from vote_ctrl.policy.base import Observation
 from vote_ctrl.robot import Robot, load_robot
 from vote_ctrl.sim import observe as keys
 from vote_ctrl.sim.driver import DriverStateError, MujocoDriver
-from vote_ctrl.sim.observe import ImagePreparer, SimObservationSource, snapshot_from_extras
+from vote_ctrl.sim.observe import SimInputs, SimObservationSource, snapshot_from_extras
 from vote_ctrl.sim.render import SnapshotRenderer, render_snapshot
 from vote_ctrl.sim.scene import (
     ROBOT_PREFIX,
@@ -348,21 +348,29 @@ def test_observe_is_a_snapshot(scene: SimScene, episode: Episode, robot: Robot) 
     assert obs.instruction == episode.instruction
     assert obs.proprio.shape == (7,)
     np.testing.assert_allclose(obs.proprio[:6], driver.data.qpos[scene.arm_qpos_adr])
-    ex = obs.extras
+    # The control side sends the snapshot only: nothing privileged, nothing rendered.
+    assert sorted(obs.extras) == sorted(["sim/t_s", "sim/physics_time", "sim/qpos", "sim/qvel",
+                                         "sim/mocap_pos", "sim/mocap_quat"])
+    snap = snapshot_from_extras(obs.extras)
+    assert snap.t_s == pytest.approx(0.2)
+    np.testing.assert_array_equal(snap.qpos, driver.data.qpos)
+    assert all(isinstance(v, np.ndarray) for v in obs.extras.values())
+    with pytest.raises(KeyError, match="sim/qpos"):
+        snapshot_from_extras({})
+    # Where the policy runs, SimInputs makes the privileged state from that snapshot.
+    inputs = SimInputs(scene)
+    inputs.set_episode(episode)
+    ex = inputs(obs).extras
     assert ex[keys.TCP_POSE].shape == (4, 4)
     np.testing.assert_allclose(ex[keys.TCP_POSE], robot.tcp_pose(obs.proprio[:6]))
+    assert float(ex[keys.GRIPPER]) == obs.proprio[6]
     assert ex[keys.OBJECT_POS].shape == (4, 3) and ex[keys.OBJECT_QUAT].shape == (4, 4)
     assert int(ex[keys.TARGET_INDEX]) == episode.target_index
     np.testing.assert_allclose(
         ex[keys.TARGET_POS], scene.object_position(driver.data, episode.target_name)
     )
     np.testing.assert_allclose(ex["bowl/pos"], ex[keys.BOWL_POS])
-    snap = snapshot_from_extras(ex)
-    assert snap.t_s == pytest.approx(0.2)
-    np.testing.assert_array_equal(snap.qpos, driver.data.qpos)
-    assert all(isinstance(v, np.ndarray) for v in ex.values())
-    with pytest.raises(KeyError, match="sim/qpos"):
-        snapshot_from_extras({})
+    assert inputs(obs).image is None  # no image size: nothing rendered
 
 
 def test_render_off_thread(scene: SimScene, episode: Episode) -> None:
@@ -372,7 +380,8 @@ def test_render_off_thread(scene: SimScene, episode: Episode) -> None:
     driver.enable()
     source = SimObservationSource(driver, episode)
     obs = source.observe(0, clock.now())
-    prepare = ImagePreparer(scene, 64, 48, wrist_size=(32, 32))
+    prepare = SimInputs(scene, image_size=(64, 48), wrist_size=(32, 32))
+    prepare.set_episode(episode)
     out: dict[str, Observation] = {}
     errors: list[BaseException] = []
 
@@ -423,7 +432,7 @@ def test_image_size_limits(scene: SimScene) -> None:
     with pytest.raises(ValueError, match="offscreen buffer"):
         SnapshotRenderer(scene, 2048, 2048)
     with pytest.raises(ValueError, match="positive"):
-        ImagePreparer(scene, 0, 32)
+        SimInputs(scene, image_size=(0, 32))
     data = scene.new_data()
     scene.reset(data)
     image = render_snapshot(scene, scene.snapshot(data, 0.0), 40, 30)

@@ -19,7 +19,9 @@ from vote_ctrl.config import Config, load_config
 from vote_ctrl.policy.base import Observation
 from vote_ctrl.robot import Robot, load_robot
 from vote_ctrl.runlog import read_arrays
-from vote_ctrl.sim.expert import ScriptedExpert
+from vote_ctrl.runtime.inference import start_inference
+from vote_ctrl.sim.expert import ExpertConfig, ScriptedExpert
+from vote_ctrl.sim.host import SimPolicyHost, host_spec
 from vote_ctrl.sim.scene import SimScene, build_scene
 from vote_ctrl.sim.session import EpisodeResult, run_episode, write_episode
 from vote_ctrl.sim.tasks import TaskSpec, load_task
@@ -44,10 +46,22 @@ def config(task: str, *overrides: str) -> Config:
 
 
 def episode(robot: Robot, worlds, task_name: str, seed: int, *overrides: str,  # type: ignore[no-untyped-def]
-            policy=None, chunk: int = 8, **kw) -> EpisodeResult:  # type: ignore[no-untyped-def]
+            policy=None, chunk: int = 8, mode: str = "thread", **kw) -> EpisodeResult:  # type: ignore[no-untyped-def]
+    """One episode through the whole stack; the scripted expert (or ``policy``, an object of
+    this process: thread mode) runs as sim and eval run it."""
     task, scene = worlds[task_name]
-    pol = policy or ScriptedExpert.from_robot(task, robot, chunk_size=chunk, seed=seed)
-    return run_episode(config(task_name, *overrides), robot, scene, task, pol, seed, **kw)
+    cfg = config(task_name, f"planner.mode={mode}", *overrides)
+    if policy is None:
+        host = host_spec(robot=robot.name, task=task.name, policy="scripted", camera="policy",
+                         image_size=None, wrist_size=None, chunk=chunk, expert=ExpertConfig(),
+                         noise=None)
+    else:
+        host = SimPolicyHost(build_scene(robot, task), task, policy)
+    inference = start_inference(cfg, host)
+    try:
+        return run_episode(cfg, robot, scene, task, inference, seed, **kw)
+    finally:
+        inference.close()
 
 
 def assert_never_stale(ep: EpisodeResult) -> None:
@@ -77,11 +91,12 @@ def test_expert_succeeds_through_the_whole_stack(robot: Robot, worlds, task_name
     assert np.all(q >= robot.lower_rad - 1e-9) and np.all(q <= robot.upper_rad + 1e-9)
 
 
-def test_a_sim_clock_run_is_bit_for_bit_repeatable(robot: Robot, worlds) -> None:  # type: ignore[no-untyped-def]
+@pytest.mark.parametrize("mode", ["thread", "process"])
+def test_a_sim_clock_run_is_bit_for_bit_repeatable(robot: Robot, worlds, mode: str) -> None:  # type: ignore[no-untyped-def]
     a = episode(robot, worlds, "pick_cube", 5, "latency.model=lognormal", "latency.median_s=0.2",
-                "lateness.model=normal", "lateness.std_s=0.001")
+                "lateness.model=normal", "lateness.std_s=0.001", mode=mode)
     b = episode(robot, worlds, "pick_cube", 5, "latency.model=lognormal", "latency.median_s=0.2",
-                "lateness.model=normal", "lateness.std_s=0.001")
+                "lateness.model=normal", "lateness.std_s=0.001", mode=mode)
     for name in ("t_start_s", "step", "committee", "action", "newest_chunk"):
         np.testing.assert_array_equal(a.run.loop.action[name], b.run.loop.action[name], name)
     for name in ("q_cmd_rad", "q_measured_rad", "qd_cmd_rad_s", "filter_delta_rad_s"):
@@ -96,8 +111,10 @@ def test_300_ms_latency_chunk_16_succeeds_and_executes_nothing_stale(robot: Robo
         s = ep.summary()
         assert ep.success, s
         assert s["latency_p50_ms"] == pytest.approx(300.0)
-        # 300 ms at 5 Hz = 1.5 steps: the first two actions of every chunk are past on arrival.
-        assert s["stale_dropped"] >= 2 * (s["chunks"] - 1)
+        # 300 ms at 5 Hz = 1.5 steps: the first two actions of every chunk are past on arrival
+        # (but the primed one, ready at tick 0, and the last, perhaps still pending).
+        assert s["stale_dropped"] >= 2 * (s["chunks"] - 2)
+        assert ep.run.chunks[0].primed and ep.run.loop.action["committee"][0] > 0
         assert_never_stale(ep)
 
 

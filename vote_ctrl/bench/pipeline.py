@@ -37,6 +37,7 @@ from vote_ctrl.control.ik import make_ik
 from vote_ctrl.control.watchdog import LimitWatchdog
 from vote_ctrl.ensemble import ensemble_from_config
 from vote_ctrl.robot import Robot, load_robot
+from vote_ctrl.runtime.stack import build_servo_path
 from vote_ctrl.timing.jitter import Percentiles
 
 
@@ -47,20 +48,31 @@ def _figures(samples_ns: list[int] | np.ndarray) -> dict[str, float]:
 
 
 def record_trajectory(config: Config, robot: Robot, episodes: int) -> list[np.ndarray]:
-    """The per-step actions the expert commanded in ``episodes`` pick_cube episodes."""
-    from vote_ctrl.sim.expert import ScriptedExpert
+    """The per-step actions the expert commanded in ``episodes`` pick_cube episodes (run
+    through the whole stack, the expert on a thread: only its actions are kept)."""
+    from vote_ctrl.runtime.inference import start_inference
+    from vote_ctrl.sim.expert import ExpertConfig
+    from vote_ctrl.sim.host import host_spec
     from vote_ctrl.sim.scene import build_scene
     from vote_ctrl.sim.session import run_episode
     from vote_ctrl.sim.tasks import load_task
 
     task = load_task("pick_cube")
     scene = build_scene(robot, task)
+    config = dataclasses.replace(config, planner=dataclasses.replace(config.planner,
+                                                                     mode="thread"))
+    spec = host_spec(robot=robot.name, task=task.name, policy="scripted", camera="policy",
+                     image_size=None, wrist_size=None, chunk=config.sim.chunk,
+                     expert=ExpertConfig(), noise=None)
+    inference = start_inference(config, spec)
     out = []
-    for seed in range(episodes):
-        ep = run_episode(config, robot, scene, task,
-                         ScriptedExpert.from_robot(task, robot, seed=seed), seed)
-        rec = ep.run.loop.action
-        out.append(rec["action"][rec["committee"] > 0].copy())
+    try:
+        for seed in range(episodes):
+            ep = run_episode(config, robot, scene, task, inference, seed)
+            rec = ep.run.loop.action
+            out.append(rec["action"][rec["committee"] > 0].copy())
+    finally:
+        inference.close()
     return out
 
 
@@ -73,8 +85,6 @@ def run_pipeline_bench(
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Measure every stage; ``repeats`` replays of the ``episodes`` recorded streams."""
-    from vote_ctrl.sim.session import build_servo_path
-
     tell = progress or (lambda _m: None)
     config = load_config(robot=robot_name, task="pick_cube").config
     robot = load_robot(robot_name)
@@ -90,7 +100,7 @@ def run_pipeline_bench(
     def path_for(backend: str) -> Any:
         cfg = dataclasses.replace(config, safety=dataclasses.replace(config.safety,
                                                                      backend=backend))
-        return build_servo_path(robot, cfg)
+        return build_servo_path(cfg, robot)
 
     # Per-stage timing drives smoother and filter by hand; whole-tick timing uses
     # ServoPath.tick on twin paths that receive the same targets.

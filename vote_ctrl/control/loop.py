@@ -47,11 +47,14 @@ from vote_ctrl.timing.jitter import JitterStats, jitter_stats
 
 @runtime_checkable
 class ObservationSink(Protocol):
-    """Receives observations (the planner)."""
+    """Receives observations (the planner). ``poll`` runs at every servo tick: it takes in
+    answers that arrived (cheap when there are none), so the action tick has less to do."""
 
     def wants_observation(self, k: int, now_s: float) -> bool: ...
 
     def offer(self, obs: Observation) -> None: ...
+
+    def poll(self, now_s: float) -> None: ...
 
 
 @runtime_checkable
@@ -179,6 +182,9 @@ class ControlLoop:
         self.watchdog = StalePolicyWatchdog(watchdog.stale_timeout_s,
                                             watchdog.first_chunk_timeout_s)
         self._action_dim = history.action_dim
+        self.result: LoopResult | None = None
+        """The records of the current (or last) run, also while it runs: what an exception
+        that ends the run from outside (an emergency stop) leaves of it."""
 
     def run(
         self,
@@ -215,10 +221,12 @@ class ControlLoop:
             servo=TickRecord(SERVO_COLUMNS, int(span_s * s_hz) + 2
                              if self.servo_stage is not None else 1),
         )
+        self.result = result
         rec = result.action
         col = rec.col  # re-fetched per write: the record may grow (reallocate) at next_row()
         k_next, j_next = 0, 0
         servo = self.servo_stage
+        observer = self.observer
         perf = time.perf_counter
         try:
             while True:
@@ -252,6 +260,8 @@ class ControlLoop:
                     except ControlFault as exc:
                         self._fault(result, now, k_next - 1, exc)
                         break
+                    if observer is not None:
+                        observer.poll(now)
                     srec.col("compute_s")[si] = perf() - c0
                     if now >= t_a:
                         now = clock.now()

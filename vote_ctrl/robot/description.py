@@ -81,6 +81,12 @@ class GripperSpec:
         c = min(max(command, 0.0), 1.0)
         return self.closed_m + c * (self.open_m - self.closed_m)
 
+    def open_fraction(self, finger_m: float) -> float:
+        """The open fraction in [0, 1] of a left-finger position (m): the inverse of
+        :meth:`finger_target_m`, clamped."""
+        f = (finger_m - self.closed_m) / (self.open_m - self.closed_m)
+        return min(max(f, 0.0), 1.0)
+
 
 @dataclass(frozen=True, eq=False)
 class Box:

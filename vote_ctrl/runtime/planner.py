@@ -1,47 +1,64 @@
-"""The planner: runs a Policy on a background thread and feeds chunks into the history.
+"""The planner: asks the policy for chunks and feeds the valid ones into the chunk history.
 
-- The newest observation wins: one that arrives while an older one is still waiting replaces
-  it (counted as superseded); the running predict() is never interrupted.
-- A policy exception or an invalid output (shape, NaN/inf, far out of range) is counted and
-  logged and never reaches the control loop; the planner keeps serving.
-- Triggers: ``idle`` asks for a new observation as soon as the previous chunk is done;
-  ``every`` asks every ``every_steps`` action steps.
-- Wall clock: the chunk is ready when predict() returns (``t_ready = clock.now()``).
-  SimClock: the chunk is computed at once but released at ``max(t_obs, busy_until) +
-  latency`` from the clock's latency model, so asynchronous behaviour is deterministic.
+The policy runs elsewhere (:mod:`vote_ctrl.runtime.inference`: a worker process by default,
+or a thread); the planner lives in the control process and does everything else the same way
+for both: when to ask, what to do with an answer, what to record.
 
-The control loop talks to the planner only through the :class:`ObservationSink` methods
-``wants_observation`` and ``offer`` (it never imports this module).
+- **Priming** (warm start): before the episode's clock starts, :meth:`Planner.prime` warms the
+  policy up on the first real observation and gets its chunk; :meth:`Planner.begin` puts that
+  chunk in the history for step 0 at ``t0``. So tick 0 already has an action, and no first
+  inference, renderer or GL context is created while the loop runs.
+- The newest observation wins: one that arrives while an older one waits replaces it (counted
+  as superseded); a running ``infer`` is never interrupted.
+- Every answer is validated here (shape, NaN/inf, far out of range; safety layer 1): a policy
+  exception or an invalid output is counted and recorded and never reaches the control loop.
+- Triggers: ``idle`` asks for a new observation as soon as no request is outstanding;
+  ``every`` every ``every_steps`` action steps. At most one observation per step.
+- Wall clock: results are taken in at action ticks (:meth:`wants_observation`, on the control
+  thread, never blocking); a chunk is ready when ``infer`` returned (``t_ready``: the
+  worker's ``perf_counter``, the same monotonic clock).
+- SimClock: the request runs at once, the control thread waiting for it (virtual time stands
+  still), and its chunk is released at ``max(t_obs, busy_until) + latency`` from the clock's
+  latency model: deterministic whatever the mode, since the policy sees the same observations
+  in the same order. A request that does not return within ``planner.virtual_timeout_s`` real
+  seconds marks the policy hung (the stale-policy watchdog takes over).
+- A worker that dies is counted (``worker_exits``) and its request recorded as an error; no
+  more observations are offered, so the loop holds (stale policy) until the episode ends.
+
+The control loop talks to the planner only through ``wants_observation`` and ``offer`` (it
+never imports this module).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
-import threading
-import time
+import math
 from collections import Counter
-from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal
 
 import numpy as np
 
 from vote_ctrl.chunks import ActionChunk, ChunkHistory, ChunkRejected, check_actions
-from vote_ctrl.policy.base import Observation, Policy
+from vote_ctrl.config import PlannerConfig
+from vote_ctrl.policy.base import Observation
+from vote_ctrl.runtime.inference import Inference, PolicyStartError
+from vote_ctrl.runtime.wire import Result
 from vote_ctrl.timing.clock import Clock
 
 log = logging.getLogger(__name__)
-
-Trigger = Literal["idle", "every"]
 
 
 @dataclass(frozen=True)
 class ChunkRecord:
     """What happened to one request (one observation handed to the policy).
 
-    ``status``: ``ok`` (entered the history), ``error`` (predict raised), ``invalid`` (bad
-    output), ``stale`` (every action already past on arrival), ``hung`` (predict did not
-    return within the virtual-clock allowance).
+    ``status``: ``ok`` (entered the history), ``error`` (the policy raised, or its worker
+    died), ``invalid`` (bad output), ``stale`` (every action already past on arrival),
+    ``superseded`` (a newer observation replaced it before it ran), ``hung`` (no answer
+    within the allowance). ``primed``: the warm-start chunk, computed (with the warm-up) before
+    the clock started and ready at tick 0 (``t_ready_s = t0``; statistics of the loop leave it
+    out).
     """
 
     request_id: int
@@ -50,9 +67,12 @@ class ChunkRecord:
     t_start_s: float
     t_ready_s: float
     compute_s: float
-    """Wall-clock seconds spent in prepare() + predict() (real cost, even under SimClock)."""
+    """Seconds spent in the host's infer (prepare + predict), measured where it ran."""
     status: str
     detail: str = ""
+    primed: bool = False
+    t_received_s: float = math.nan
+    """Clock time the control process took the answer in (wall clock; NaN under SimClock)."""
 
 
 @dataclass
@@ -65,236 +85,259 @@ class PlannerStats:
     errors: int = 0
     invalid: Counter[str] = field(default_factory=Counter)
     stale: int = 0
+    hung: int = 0
+    worker_exits: int = 0
     last_error: str = ""
 
 
+@dataclass
+class _Pending:
+    step: int
+    t_obs_s: float
+    t_start_s: float  # virtual start (SimClock) or the time it was sent
+
+
 class Planner:
-    """Runs ``policy`` asynchronously; the loop offers observations, chunks go to ``history``.
+    """Runs requests on ``inference``; the loop offers observations, chunks go to ``history``.
 
     Args:
-        policy: the Policy (``predict(obs) -> [chunk_size, d]``).
+        inference: where the policy runs (reset for this episode by the runner).
         history: where valid chunks go.
         clock: the shared clock (``is_virtual`` selects the deterministic SimClock behaviour).
-        trigger: ``"idle"`` or ``"every"``.
-        every_steps: steps between observations for ``trigger="every"``.
+        config: ``[planner]`` (trigger, every_steps, timeouts).
         step_offset: chunk action i is for step ``obs.step + i + step_offset``.
-        prepare: run on the planner thread before predict (e.g. render the camera image from
-            a state snapshot), so rendering never runs on the control thread.
-        stop_timeout_s: how long :meth:`stop` waits for a running predict().
-        virtual_timeout_s: under SimClock, how long (real seconds) the loop waits for
-            predict() before declaring the policy hung (the watchdog then takes over).
     """
 
-    def __init__(
-        self,
-        policy: Policy,
-        history: ChunkHistory,
-        clock: Clock,
-        *,
-        trigger: Trigger = "idle",
-        every_steps: int = 4,
-        step_offset: int = 0,
-        prepare: Callable[[Observation], Observation] | None = None,
-        stop_timeout_s: float = 5.0,
-        virtual_timeout_s: float = 120.0,
-    ) -> None:
-        if trigger not in ("idle", "every"):
-            raise ValueError(f"trigger must be 'idle' or 'every', got {trigger!r}")
-        if every_steps < 1:
-            raise ValueError(f"every_steps must be >= 1, got {every_steps}")
-        chunk_size = int(policy.chunk_size)
+    def __init__(self, inference: Inference, history: ChunkHistory, clock: Clock,
+                 config: PlannerConfig, *, step_offset: int = 0) -> None:
+        chunk_size = int(inference.chunk_size)
         if chunk_size < 1:
             raise ValueError(f"policy chunk_size must be >= 1, got {chunk_size}")
-        self.policy = policy
-        self.chunk_size = chunk_size
+        self.inference = inference
         self.history = history
         self.clock = clock
-        self.trigger: Trigger = trigger
-        self.every_steps = every_steps
+        self.config = config
+        self.chunk_size = chunk_size
         self.step_offset = step_offset
-        self.prepare = prepare
-        self.stop_timeout_s = stop_timeout_s
-        self.virtual_timeout_s = virtual_timeout_s
         self.stats = PlannerStats()
         self.records: list[ChunkRecord] = []
-
-        self._cv = threading.Condition()
-        self._mailbox: Observation | None = None
-        self._busy = False  # a request is being computed (wall) / handed over (virtual)
-        self._stopping = False
-        self._thread: threading.Thread | None = None
-        self._last_offer_step: int | None = None
         self._next_id = 0
-        # SimClock bookkeeping: when the (virtual) worker becomes free again.
-        self._busy_until = -float("inf")
+        self._pending: dict[int, _Pending] = {}
+        self._last_offer_step: int | None = None
+        self._mailbox: Observation | None = None  # SimClock: waits for the virtual worker
+        self._busy_until = -math.inf
         self._hung = False
-        self._done = threading.Event()
-        self._pending_virtual: tuple[Observation, float] | None = None
+        self._dead = False
+        self._primed: tuple[Observation, np.ndarray] | None = None
+        self._primed_record: ChunkRecord | None = None
 
-    # -- lifecycle -----------------------------------------------------------------------------
-    def start(self) -> None:
-        """Start the worker thread (idempotent)."""
-        if self._thread is not None:
+    # -- warm start ----------------------------------------------------------------------------
+    def prime(self, obs: Observation, timeout_s: float) -> None:
+        """Warm the policy up on ``obs`` (the first real observation) and compute its chunk,
+        before the clock starts. Raises PolicyStartError when there is no valid chunk."""
+        t_start = self.clock.now()
+        self.inference.warm_up(obs)
+        rid = self._new_id()
+        self.inference.submit(rid, obs)
+        res = self.inference.wait(rid, timeout_s)
+        if res is None:
+            raise PolicyStartError(f"no first chunk within {timeout_s:g} s "
+                                   "(watchdog.first_chunk_timeout_s)")
+        if res.status != "ok":
+            raise PolicyStartError(f"the first chunk failed ({res.status}): {res.detail}")
+        try:
+            actions = self._validate(res.actions)
+        except ChunkRejected as exc:
+            raise PolicyStartError(f"the first chunk is invalid ({exc.reason}): {exc}"
+                                   ) from None
+        self.stats.requests += 1
+        self._primed = (obs, actions)
+        self._primed_record = ChunkRecord(rid, obs.step, obs.t_obs_s, t_start, math.nan,
+                                          res.compute_s, "ok", primed=True)
+
+    def begin(self, t0_s: float) -> None:
+        """Put the primed chunk in the history for its step, ready at ``t0_s`` (the episode's
+        tick 0; the arm was held still from the observation until then)."""
+        if self._primed is None:
             return
-        self._stopping = False
-        self._thread = threading.Thread(target=self._worker, name="vote-ctrl-planner",
-                                        daemon=True)
-        self._thread.start()
-
-    def stop(self) -> bool:
-        """Stop the worker and join it; returns False if predict() was still running after
-        ``stop_timeout_s`` (the daemon thread is then abandoned and the fact logged)."""
-        with self._cv:
-            self._stopping = True
-            self._mailbox = None
-            self._cv.notify_all()
-        thread, self._thread = self._thread, None
-        if thread is None:
-            return True
-        thread.join(self.stop_timeout_s)
-        if thread.is_alive():
-            log.warning("planner: predict() still running %.1f s after stop; abandoning it",
-                        self.stop_timeout_s)
-            return False
-        return True
-
-    @property
-    def running(self) -> bool:
-        return self._thread is not None and self._thread.is_alive()
+        obs, actions = self._primed
+        self._primed = None
+        assert self._primed_record is not None
+        rec = dataclasses.replace(self._primed_record, t_ready_s=t0_s, t_received_s=t0_s)
+        self.records.append(rec)
+        self.history.add(ActionChunk(obs.step + self.step_offset, actions, t0_s, t0_s,
+                                     rec.request_id))
+        self.stats.chunks += 1
+        self._last_offer_step = obs.step
+        self._busy_until = t0_s
 
     # -- ObservationSink -----------------------------------------------------------------------
     def wants_observation(self, k: int, now_s: float) -> bool:
-        """Whether the loop should take an observation at step ``k`` (time ``now_s``)."""
-        if self.clock.is_virtual:
+        """Whether the loop should take an observation at step ``k`` (time ``now_s``); takes
+        in the answers that arrived (wall clock) or runs a waiting request (SimClock)."""
+        virtual = self.clock.is_virtual
+        if virtual:
             self._service_virtual(now_s)
-        if self.trigger == "every":
-            return self._last_offer_step is None or k - self._last_offer_step >= self.every_steps
-        if self.clock.is_virtual:
-            return not self._hung and now_s >= self._busy_until and self._mailbox is None
-        with self._cv:
-            return not self._busy and self._mailbox is None
+        else:
+            self._take_results(now_s)
+        if self._dead or self._hung:
+            return False
+        if self._last_offer_step is not None and k <= self._last_offer_step:
+            return False
+        if self.config.trigger == "every":
+            return self._last_offer_step is None or (
+                k - self._last_offer_step >= self.config.every_steps)
+        if virtual:
+            return now_s >= self._busy_until and self._mailbox is None
+        return not self._pending
+
+    def poll(self, now_s: float) -> None:
+        """Take in the answers that arrived (wall clock; at every servo tick). Under SimClock
+        there is nothing to do: requests run when offered."""
+        if not self.clock.is_virtual:
+            self._take_results(now_s)
 
     def offer(self, obs: Observation) -> None:
-        """Hand an observation to the planner; the newest replaces one still waiting."""
-        if self._thread is None:
-            raise RuntimeError("planner not started")
+        """Hand an observation to the policy; the newest replaces one still waiting."""
         self._last_offer_step = obs.step
-        with self._cv:
+        if self.clock.is_virtual:
             if self._mailbox is not None:
                 self.stats.superseded += 1
             self._mailbox = obs
-        if self.clock.is_virtual:
             self._service_virtual(obs.t_obs_s)
-        else:
-            with self._cv:
-                self._cv.notify_all()
-
-    # -- virtual-clock scheduling ----------------------------------------------------------------
-    def _service_virtual(self, now_s: float) -> None:
-        """Under SimClock: if the virtual worker is free at ``now_s``, run the waiting request
-        (synchronously on the worker thread) and schedule its chunk's release."""
-        if self._hung:
             return
-        with self._cv:
-            obs = self._mailbox
-            if obs is None or now_s < self._busy_until:
-                return
-            self._mailbox = None
-            t_start = max(obs.t_obs_s, self._busy_until)
-            self._pending_virtual = (obs, t_start)
-            self._busy = True
-            self._done.clear()
-            self._cv.notify_all()
-        if not self._done.wait(self.virtual_timeout_s):
-            self._hung = True
-            self.stats.errors += 1
-            self.stats.last_error = f"predict() did not return within {self.virtual_timeout_s} s"
-            log.error("planner: %s; treating the policy as hung", self.stats.last_error)
+        rid = self._new_id()
+        self.stats.requests += 1
+        self._pending[rid] = _Pending(obs.step, obs.t_obs_s, self.clock.now())
+        self.inference.submit(rid, obs)
 
-    # -- worker --------------------------------------------------------------------------------
-    def _worker(self) -> None:
-        try:
-            self._serve()
-        finally:
-            # Resources that prepare() bound to this thread (e.g. a GL context) are freed here.
-            close = getattr(self.prepare, "close", None)
-            if callable(close):
-                try:
-                    close()
-                except Exception as exc:  # never let cleanup mask the run's outcome
-                    log.warning("planner: prepare.close() failed: %s", exc)
+    # -- end of the episode --------------------------------------------------------------------
+    def stop(self) -> bool:
+        """Settle outstanding requests: wait up to ``planner.stop_timeout_s`` for them, then
+        give the inference up (a worker is killed; the next episode starts a new one).
+        Returns False when something had to be given up."""
+        clean = not self._hung
+        for rid in list(self._pending):
+            res = self.inference.wait(rid, self.config.stop_timeout_s)
+            if res is not None:
+                self._handle(res, self.clock.now())
+        for rid, p in list(self._pending.items()):
+            self._record(rid, p, math.nan, 0.0, "hung",
+                         f"no answer {self.config.stop_timeout_s:g} s after the episode ended")
+            self.stats.hung += 1
+            clean = False
+        self._pending.clear()
+        if not clean and self.inference.alive:
+            self.inference.abandon("a request outlived the episode")
+        self._take_dead()
+        return clean
 
-    def _serve(self) -> None:
-        virtual = self.clock.is_virtual
-        while True:
-            with self._cv:
-                while not self._stopping and (
-                    (virtual and not self._busy) or (not virtual and self._mailbox is None)
-                ):
-                    self._cv.wait()
-                if self._stopping:
-                    return
-                if virtual:
-                    assert self._pending_virtual is not None
-                    obs, t_start = self._pending_virtual
-                    self._pending_virtual = None
-                else:
-                    obs, self._mailbox = self._mailbox, None
-                    t_start = self.clock.now()
-                    self._busy = True
-            try:
-                self._run_request(obs, t_start)
-            finally:
-                with self._cv:
-                    self._busy = False
-                if virtual:
-                    self._done.set()
-
-    def _run_request(self, obs: Observation, t_start_s: float) -> None:
+    # -- internals -----------------------------------------------------------------------------
+    def _new_id(self) -> int:
         rid = self._next_id
         self._next_id += 1
-        self.stats.requests += 1
-        wall0 = time.perf_counter()
-        status, detail = "ok", ""
-        actions: np.ndarray | None = None
-        try:
-            prepared = self.prepare(obs) if self.prepare is not None else obs
-            raw = self.policy.predict(prepared)
-            actions = check_actions(raw, self.history.action_dim, chunk_size=self.chunk_size,
-                                    max_abs=self.history.max_abs)
-        except ChunkRejected as exc:
-            status, detail = "invalid", f"{exc.reason}: {exc}"
-            self.stats.invalid[exc.reason] += 1
-        except Exception as exc:  # a policy bug must never take the control loop down
-            status, detail = "error", f"{type(exc).__name__}: {exc}"
-            self.stats.errors += 1
-        compute_s = time.perf_counter() - wall0
-        if self.clock.is_virtual:
-            latency = self.clock.policy_latency()  # type: ignore[attr-defined]
-            t_ready = t_start_s + latency
-            self._busy_until = t_ready
-        else:
-            t_ready = self.clock.now()
-        if status != "ok":
-            self.stats.last_error = detail
-            self._log_problem(rid, status, detail)
-        else:
-            assert actions is not None
-            chunk = ActionChunk(obs.step + self.step_offset, actions, obs.t_obs_s, t_ready, rid)
-            try:
-                self.history.add(chunk)
-                self.stats.chunks += 1
-            except ChunkRejected as exc:
-                status, detail = exc.reason, str(exc)
-                if exc.reason == "stale":
-                    self.stats.stale += 1
-                else:
-                    self.stats.invalid[exc.reason] += 1
-        self.records.append(
-            ChunkRecord(rid, obs.step, obs.t_obs_s, t_start_s, t_ready, compute_s, status, detail)
-        )
+        return rid
 
-    def _log_problem(self, rid: int, status: str, detail: str) -> None:
-        n = self.stats.errors + sum(self.stats.invalid.values())
-        if n <= 5 or n % 100 == 0:
-            log.warning("planner: request %d %s: %s (%d so far)", rid, status, detail, n)
+    def _validate(self, actions: object) -> np.ndarray:
+        return check_actions(actions, self.history.action_dim, chunk_size=self.chunk_size,
+                             max_abs=self.history.max_abs)
+
+    def _take_results(self, now_s: float) -> None:
+        for res in self.inference.poll():
+            self._handle(res, now_s)
+        self._take_dead()
+
+    def _take_dead(self) -> None:
+        if self._dead or self.inference.alive:
+            return
+        self._dead = True
+        self.stats.worker_exits += 1
+        why = getattr(self.inference, "exits", None)
+        detail = f"policy worker died ({why[-1] if why else 'gone'})"
+        self.stats.last_error = detail
+        log.error("planner: %s; holding until the episode ends", detail)
+        for rid, p in list(self._pending.items()):
+            self._record(rid, p, math.nan, 0.0, "error", detail)
+            self.stats.errors += 1
+        self._pending.clear()
+
+    def _handle(self, res: Result, now_s: float) -> None:
+        p = self._pending.pop(res.request_id, None)
+        if p is None:
+            return  # an answer nobody waits for (a previous episode's): dropped
+        t_ready = min(res.t_done_s, now_s) if math.isfinite(res.t_done_s) else now_s
+        self._finish(res, p, t_ready, res.t_start_s, now_s)
+
+    def _finish(self, res: Result, p: _Pending, t_ready: float, t_start: float,
+                received: float) -> None:
+        status, detail = res.status, res.detail
+        if status == "superseded":
+            self.stats.superseded += 1
+        elif status == "error":
+            self.stats.errors += 1
+        elif status == "invalid":
+            self.stats.invalid[res.reason or "not_array"] += 1
+            detail = f"{res.reason or 'not_array'}: {detail}"
+        elif status == "ok":
+            try:
+                actions = self._validate(res.actions)
+            except ChunkRejected as exc:
+                status, detail = "invalid", f"{exc.reason}: {exc}"
+                self.stats.invalid[exc.reason] += 1
+            else:
+                chunk = ActionChunk(p.step + self.step_offset, actions, p.t_obs_s, t_ready,
+                                    res.request_id)
+                try:
+                    self.history.add(chunk)
+                    self.stats.chunks += 1
+                except ChunkRejected as exc:
+                    status, detail = exc.reason, str(exc)
+                    if exc.reason == "stale":
+                        self.stats.stale += 1
+                    else:
+                        self.stats.invalid[exc.reason] += 1
+        if status in ("error", "invalid"):
+            self.stats.last_error = detail
+            n = self.stats.errors + sum(self.stats.invalid.values())
+            if n <= 5 or n % 100 == 0:
+                log.warning("planner: request %d %s: %s (%d so far)", res.request_id, status,
+                            detail, n)
+        self.records.append(ChunkRecord(res.request_id, p.step, p.t_obs_s, t_start, t_ready,
+                                        res.compute_s, status, detail, t_received_s=received))
+
+    def _record(self, rid: int, p: _Pending, t_ready: float, compute_s: float, status: str,
+                detail: str) -> None:
+        self.records.append(ChunkRecord(rid, p.step, p.t_obs_s, p.t_start_s, t_ready,
+                                        compute_s, status, detail))
+
+    def _service_virtual(self, now_s: float) -> None:
+        """Under SimClock: if the virtual worker is free at ``now_s``, run the waiting request
+        (the control thread waits for it) and schedule its chunk's release."""
+        obs = self._mailbox
+        if obs is None or self._hung or self._dead or now_s < self._busy_until:
+            return
+        self._mailbox = None
+        rid = self._new_id()
+        self.stats.requests += 1
+        t_start = max(obs.t_obs_s, self._busy_until)
+        p = _Pending(obs.step, obs.t_obs_s, t_start)
+        self.inference.submit(rid, obs)
+        res = self.inference.wait(rid, self.config.virtual_timeout_s)
+        if res is None:
+            self._take_dead()
+            if self._dead:
+                self.stats.errors += 1
+                self._record(rid, p, math.nan, 0.0, "error", self.stats.last_error)
+                return
+            self._hung = True
+            self.stats.hung += 1
+            self.stats.errors += 1
+            self.stats.last_error = (f"predict() did not return within "
+                                     f"{self.config.virtual_timeout_s:g} s")
+            log.error("planner: %s; treating the policy as hung", self.stats.last_error)
+            self._record(rid, p, math.nan, 0.0, "hung", self.stats.last_error)
+            return
+        latency = self.clock.policy_latency()  # type: ignore[attr-defined]
+        t_ready = t_start + latency
+        self._busy_until = t_ready
+        self._finish(res, p, t_ready, t_start, math.nan)

@@ -1,111 +1,75 @@
-"""The composition root shared by ``sim`` and ``hw``: planner + chunk history + control loop +
-driver, built from one configuration (DESIGN.md section 2).
+"""One episode through the whole stack: the life cycle shared by ``sim``, ``eval``,
+``collect``, ``bench`` and ``hw`` (DESIGN.md sections 2, 3 and 5).
 
-Life cycle: ``driver.connect()`` (reads only) -> ``driver.enable()`` -> planner start ->
-control loop -> planner stop -> ``driver.estop()`` after an e-stop fault, else
-``driver.hold()`` -> ``driver.close()``. Whatever happens (policy errors, faults, Ctrl-C), the
-records are returned so the run can be written.
+Life cycle of :meth:`Runner.run`, in order:
+
+1. ``driver.connect()`` (reads the joints, never moves), ``stack.warm_up(q)``: Ruckig, the QP
+   filter and the IK pay their first-call costs.
+2. ``inference.reset(episode)``; the first real observation; ``planner.prime``: the policy
+   warms up on it (renderer, first forward pass) and computes its chunk. If that fails, the
+   arm is never enabled (fault ``policy_not_ready``).
+3. ``driver.enable()``; the stack starts from the joints measured now; the primed chunk is
+   put in the history for step 0 at ``t0``; the episode's clock starts at ``t0``. So no stage
+   is cold when tick 0 runs.
+4. The control loop, on the wall clock with the real-time measures of ``[realtime]`` (the
+   control thread pinned away from the worker, SCHED_FIFO where allowed, the garbage collector
+   paused), until the episode ends, a fault, or a stop request (a signal).
+5. Unless a fault e-stopped it, the arm is brought to rest through the servo path
+   (``stack.wind_down``); then ``driver.hold()`` (or ``driver.estop()``), the planner settles
+   its requests, ``driver.close()``. A second signal during 4-5 raises
+   :class:`~vote_ctrl.runtime.signals.EmergencyStop`: the driver e-stops at once.
+
+Whatever happens, the records come back in :class:`RunResult` so the run can be written.
 """
 
 from __future__ import annotations
 
 import contextlib
+import gc
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
-
 from vote_ctrl.chunks import ChunkHistory, HistoryStats
-from vote_ctrl.config import Config, LatencyConfig, LatenessConfig
+from vote_ctrl.config import Config
 from vote_ctrl.control.faults import ControlFault, Fault
 from vote_ctrl.control.loop import (
-    ActionStage,
+    SERVO_COLUMNS,
     ControlLoop,
     LoopResult,
     ObservationSource,
-    ServoStage,
+    action_columns,
 )
+from vote_ctrl.control.record import TickRecord
 from vote_ctrl.drivers.base import Driver, JointState
 from vote_ctrl.ensemble import ensemble_from_config
-from vote_ctrl.policy.base import Observation, Policy
+from vote_ctrl.runtime.clocks import build_clock
+from vote_ctrl.runtime.cpus import CpuPlan, plan_cpus
+from vote_ctrl.runtime.inference import Inference, PolicyStartError
 from vote_ctrl.runtime.planner import ChunkRecord, Planner, PlannerStats
-from vote_ctrl.timing.clock import Clock, SimClock, WallClock
-from vote_ctrl.timing.models import (
-    Constant,
-    Exponential,
-    LogNormal,
-    Normal,
-    TimeModel,
-    Trace,
-    load_trace,
-)
+from vote_ctrl.runtime.signals import EmergencyStop, StopRequest
+from vote_ctrl.runtime.stack import Stack
+from vote_ctrl.timing.clock import Clock
 from vote_ctrl.timing.realtime import RealtimeReport, realtime_thread
 
 log = logging.getLogger(__name__)
 
-# Stream ids of the run seed: every random source draws from its own stream.
-STREAM_LATENCY = 1
-STREAM_LATENESS = 2
-
-
-def stream_seed(seed: int, stream: int) -> int:
-    """A seed for one named random stream of a run (independent of the others)."""
-    return int(np.random.SeedSequence([seed, stream]).generate_state(1)[0])
-
-
-def latency_model(cfg: LatencyConfig, seed: int) -> TimeModel:
-    """The policy-latency model of ``[latency]`` (seconds)."""
-    s = stream_seed(seed, STREAM_LATENCY)
-    if cfg.model == "constant":
-        return Constant(max(cfg.constant_s, cfg.min_s))
-    if cfg.model == "normal":
-        return Normal(cfg.mean_s, cfg.std_s, s, floor_s=cfg.min_s)
-    if cfg.model == "lognormal":
-        return LogNormal(cfg.median_s, cfg.sigma, s, floor_s=cfg.min_s)
-    if not cfg.trace_path:
-        from vote_ctrl.errors import ConfigError
-
-        raise ConfigError("configuration", "latency.trace_path",
-                          "expected a file of recorded latencies for latency.model = 'trace'")
-    return Trace(load_trace(cfg.trace_path), s, floor_s=cfg.min_s)
-
-
-def lateness_model(cfg: LatenessConfig, seed: int) -> TimeModel | None:
-    """The tick-lateness model of ``[lateness]`` (None for ``model = "none"``)."""
-    s = stream_seed(seed, STREAM_LATENESS)
-    if cfg.model == "none":
-        return None
-    if cfg.model == "constant":
-        return Constant(cfg.constant_s)
-    if cfg.model == "normal":
-        return Normal(cfg.mean_s, cfg.std_s, s)
-    return Exponential(cfg.exp_mean_s, s)
-
-
-def build_clock(config: Config) -> Clock:
-    """SimClock (seeded lateness and latency models) or WallClock, per ``run.clock``."""
-    if config.run.clock == "sim":
-        return SimClock(
-            lateness=lateness_model(config.lateness, config.run.seed),
-            latency=latency_model(config.latency, config.run.seed),
-        )
-    return WallClock.from_config(config.realtime)
-
 
 def build_history(config: Config, chunk_size: int | None = None) -> ChunkHistory:
-    return ChunkHistory(
-        config.chunks.action_dim,
-        config.chunks.capacity,
-        max_abs=config.chunks.max_abs,
-        chunk_size=chunk_size,
-    )
+    """The chunk history of ``[chunks]`` (safety layer 1: reject)."""
+    return ChunkHistory(config.chunks.action_dim, config.chunks.capacity,
+                        max_abs=config.chunks.max_abs, chunk_size=chunk_size)
 
 
 @dataclass
 class RunResult:
-    """What one run produced (the run log is written from this)."""
+    """What one episode produced (the run log is written from this).
+
+    ``started``: the policy primed and the arm was enabled (False: the loop never ran).
+    ``rested``: the arm was brought to rest through the servo path (False after an e-stop, a
+    wind-down that timed out, or when it never started).
+    """
 
     loop: LoopResult
     planner: PlannerStats
@@ -114,145 +78,212 @@ class RunResult:
     initial_state: JointState | None
     realtime: RealtimeReport | None
     planner_stopped_cleanly: bool
+    started: bool = True
+    rested: bool = False
+    estopped: bool = False
+    cpus: CpuPlan | None = None
+    inference: dict[str, Any] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
-    def faults(self) -> list[Any]:
+    def faults(self) -> list[Fault]:
         return self.loop.faults
 
 
+@contextlib.contextmanager
+def paused_gc(enabled: bool) -> Iterator[None]:
+    """Collect, freeze the heap and pause automatic collection for the block: no collector
+    pause inside the loop (it allocates little, all freed by reference counting)."""
+    if not enabled:
+        yield
+        return
+    was = gc.isenabled()
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+        if was:
+            gc.enable()
+
+
+def _empty_loop(t0_s: float, action_dim: int) -> LoopResult:
+    return LoopResult(t0_s=t0_s, action=TickRecord(action_columns(action_dim), 1),
+                      servo=TickRecord(SERVO_COLUMNS, 1))
+
+
 class Runner:
-    """Composes planner, chunk history, control loop and driver for one run.
+    """Composes the stack, the planner (on ``inference``) and the control loop for one
+    episode (see the module docstring).
 
     Args:
         config: resolved configuration.
-        policy: the policy the planner runs.
-        action_stage: receives one action per step (EE -> IK in the full stack).
-        source: builds observations (a state snapshot; rendering goes in ``prepare``).
-        servo_stage: servo-rate stage (Ruckig -> safety -> driver in the full stack).
-        driver: the arm (None for pure timing runs).
-        clock: defaults to :func:`build_clock` of the configuration.
-        prepare: run on the planner thread before predict (e.g. rendering).
-        on_start: called with the measured state after ``connect``/``enable``, before the
-            loop (stages start from the measured joints, warm up).
-        wind_down: called after the loop ends without an e-stop fault (Ctrl-C, stale policy,
-            end of the episode) to bring the arm to rest before the driver holds.
+        stack: the stages (:class:`~vote_ctrl.runtime.stack.ArmStack` for an arm).
+        inference: where the policy runs (one per command, shared by its episodes).
+        source: builds observations on the control thread (a state snapshot; rendering
+            happens where the policy runs).
+        driver: the arm (None for timing runs without one).
+        clock: defaults to :func:`~vote_ctrl.runtime.clocks.build_clock` of the config.
     """
 
     def __init__(
         self,
         config: Config,
-        policy: Policy,
+        stack: Stack,
+        inference: Inference,
         *,
-        action_stage: ActionStage,
         source: ObservationSource,
-        servo_stage: ServoStage | None = None,
         driver: Driver | None = None,
         clock: Clock | None = None,
-        prepare: Callable[[Observation], Observation] | None = None,
-        on_start: Callable[[JointState], None] | None = None,
-        wind_down: Callable[[], None] | None = None,
     ) -> None:
         self.config = config
-        self.on_start = on_start
-        self.wind_down = wind_down
-        self.clock = clock if clock is not None else build_clock(config)
-        self.history = build_history(config, policy.chunk_size)
-        self.planner = Planner(
-            policy,
-            self.history,
-            self.clock,
-            trigger=config.planner.trigger,
-            every_steps=config.planner.every_steps,
-            step_offset=config.control.step_offset,
-            prepare=prepare,
-            stop_timeout_s=config.planner.stop_timeout_s,
-        )
-        self.loop = ControlLoop(
-            self.clock,
-            self.history,
-            ensemble_from_config(config.ensemble),
-            config.control,
-            config.watchdog,
-            action_stage=action_stage,
-            servo_stage=servo_stage,
-            observer=self.planner,
-            source=source,
-        )
+        self.stack = stack
+        self.inference = inference
+        self.source = source
         self.driver = driver
+        self.clock = clock if clock is not None else build_clock(config)
+        self.history = build_history(config, inference.chunk_size)
+        self.planner = Planner(inference, self.history, self.clock, config.planner,
+                               step_offset=config.control.step_offset)
+        self.loop = ControlLoop(
+            self.clock, self.history, ensemble_from_config(config.ensemble), config.control,
+            config.watchdog, action_stage=stack.action_stage, servo_stage=stack.servo_stage,
+            observer=self.planner, source=source,
+        )
+
+    def _realtime(self, plan: CpuPlan) -> contextlib.AbstractContextManager[Any]:
+        if self.clock.is_virtual:
+            return contextlib.nullcontext(None)
+        rt = self.config.realtime
+        return realtime_thread(sched_fifo=rt.sched_fifo, fifo_priority=rt.fifo_priority,
+                               timer_slack_ns=rt.timer_slack_ns,
+                               switch_interval_s=rt.hold_switch_interval_s, spin_s=rt.spin_s,
+                               cpus=plan.control)
 
     def run(
         self,
         *,
+        episode: Mapping[str, Any] | None = None,
         duration_s: float | None = None,
         max_steps: int | None = None,
         until: Callable[[], bool] | None = None,
-        stop: Callable[[], str | None] | None = None,
+        stop: StopRequest | None = None,
     ) -> RunResult:
-        """Run one episode; always stops the planner and parks the driver."""
+        """Run one episode (``episode``: what ``inference.reset`` gets, e.g. the seed)."""
+        stop = stop if stop is not None else StopRequest()
+        clock, driver, cfg = self.clock, self.driver, self.config
+        plan = plan_cpus(cfg)
         initial: JointState | None = None
-        driver = self.driver
-        if driver is not None:
-            initial = driver.connect()
-            driver.enable()
-        rt_report: RealtimeReport | None = None
-        estop = False
         try:
-            if self.on_start is not None and initial is not None:
-                self.on_start(initial)
+            if driver is not None:
+                initial = driver.connect()
+                self.stack.warm_up(initial.q)
+            self.inference.reset(dict(episode or {}))
+            self.planner.prime(self.source.observe(0, clock.now()),
+                               cfg.watchdog.first_chunk_timeout_s)
+        except PolicyStartError as exc:
+            log.error("the policy is not ready: %s; the arm was not enabled", exc)
+            loop = _empty_loop(clock.now(), cfg.chunks.action_dim)
+            loop.faults.append(Fault(clock.now(), -1, "policy_not_ready", str(exc), False))
+            loop.stopped_by = "fault:policy_not_ready"
+            return self._finish(loop, initial, None, plan, started=False, rested=False,
+                                estop=False)
         except BaseException:
             if driver is not None:
-                driver.hold()
-                driver.close()
+                with contextlib.suppress(Exception):
+                    driver.close()
             raise
-        self.planner.start()
+        if stop.requested:  # a signal during set-up: never enable the arm
+            loop = _empty_loop(clock.now(), cfg.chunks.action_dim)
+            loop.stopped_by, loop.interrupted = str(stop.reason), True
+            return self._finish(loop, initial, None, plan, started=False, rested=True,
+                                estop=False)
+        return self._run_enabled(initial, plan, stop, duration_s=duration_s,
+                                 max_steps=max_steps, until=until)
+
+    def _run_enabled(self, initial: JointState | None, plan: CpuPlan, stop: StopRequest, *,
+                     duration_s: float | None, max_steps: int | None,
+                     until: Callable[[], bool] | None) -> RunResult:
+        clock, driver, cfg = self.clock, self.driver, self.config
+        estop = rested = False
+        rt_report: RealtimeReport | None = None
+        loop: LoopResult | None = None
+        if driver is not None:
+            driver.enable()
+        stop.moving = True
         try:
-            rt = self.config.realtime
-            ctx = (
-                realtime_thread(
-                    sched_fifo=rt.sched_fifo,
-                    fifo_priority=rt.fifo_priority,
-                    timer_slack_ns=rt.timer_slack_ns,
-                    switch_interval_s=rt.hold_switch_interval_s,
-                    spin_s=rt.spin_s,
-                )
-                if not self.clock.is_virtual
-                else contextlib.nullcontext(None)
-            )
-            with ctx as rt_report:
-                lead = 0.0 if self.clock.is_virtual else self.config.realtime.start_lead_s
-                result = self.loop.run(
-                    t0_s=self.clock.now() + lead, duration_s=duration_s, max_steps=max_steps,
-                    until=until, stop=stop,
-                )
-            estop = any(f.estop for f in result.faults)
-            if not estop and self.wind_down is not None:
-                try:
-                    self.wind_down()
-                except ControlFault as exc:  # a fault while coming to rest still e-stops
-                    estop = True
-                    result.faults.append(Fault(self.clock.now(), -1, exc.kind, str(exc), True))
+            if driver is not None:
+                self.stack.start(driver.read().q)
+            lead = 0.0 if clock.is_virtual else cfg.realtime.start_lead_s
+            with self._realtime(plan) as rt_report, paused_gc(
+                    cfg.realtime.gc_freeze and not clock.is_virtual):
+                t0 = clock.now() + lead  # after the collection: tick 0 is not late
+                self.planner.begin(t0)
+                loop = self.loop.run(t0_s=t0, duration_s=duration_s, max_steps=max_steps,
+                                     until=until, stop=stop)
+                estop = any(f.estop for f in loop.faults)
+                if not estop:
+                    try:
+                        rested = self.stack.wind_down(clock)
+                    except ControlFault as exc:  # a fault while coming to rest still e-stops
+                        estop = True
+                        loop.faults.append(Fault(clock.now(), -1, exc.kind, str(exc), True))
+        except EmergencyStop as exc:
+            estop, rested = True, False
+            loop = loop or self.loop.result or _empty_loop(clock.now(), cfg.chunks.action_dim)
+            loop.faults.append(Fault(clock.now(), -1, "emergency_stop", str(exc), True))
+            loop.interrupted = True
+            loop.stopped_by = loop.stopped_by if stop.reason is None else str(stop.reason)
         except BaseException:
             estop = True
+            self._park(estop=True)
+            self.planner.stop()
             raise
         finally:
-            clean = self.planner.stop()
-            if driver is not None:
-                try:
-                    if estop:
-                        driver.estop()
-                    else:
-                        driver.hold()
-                finally:
-                    driver.close()
-        for f in result.faults:
+            stop.moving = False
+        self._park(estop=estop)
+        assert loop is not None
+        return self._finish(loop, initial, rt_report, plan, started=True, rested=rested,
+                            estop=estop)
+
+    def _park(self, *, estop: bool) -> None:
+        driver = self.driver
+        if driver is None:
+            return
+        try:
+            if estop:
+                driver.estop()
+            else:
+                driver.hold()
+        finally:
+            driver.close()
+
+    def _finish(self, loop: LoopResult, initial: JointState | None,
+                rt_report: RealtimeReport | None, plan: CpuPlan, *, started: bool,
+                rested: bool, estop: bool) -> RunResult:
+        if not started and self.driver is not None:
+            with contextlib.suppress(Exception):
+                self.driver.close()
+        clean = self.planner.stop()
+        stats = self.planner.stats
+        if stats.worker_exits:
+            loop.faults.append(Fault(self.clock.now(), -1, "policy_worker_died",
+                                     stats.last_error, False))
+        for f in loop.faults:
             log.warning("fault at step %d (t=%.3f s): %s", f.step, f.t_s, f.message)
         return RunResult(
-            loop=result,
-            planner=self.planner.stats,
+            loop=loop,
+            planner=stats,
             chunks=list(self.planner.records),
             history=self.history.stats,
             initial_state=initial,
             realtime=rt_report,
             planner_stopped_cleanly=clean,
+            started=started,
+            rested=rested,
+            estopped=estop,
+            cpus=plan,
+            inference=self.inference.info(),
         )

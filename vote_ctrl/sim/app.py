@@ -7,9 +7,11 @@ run them, print progress and tables, and leave a run directory (DESIGN.md sectio
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,14 +20,19 @@ import numpy as np
 
 from vote_ctrl.config import Config, ResolvedConfig
 from vote_ctrl.errors import VoteCtrlError
-from vote_ctrl.policy.base import Policy
+from vote_ctrl.policy.vote.meta import read_policy_info
 from vote_ctrl.progress import TextProgressBar
 from vote_ctrl.resources import robot_dir
 from vote_ctrl.robot import Robot, load_robot
 from vote_ctrl.runlog import RunLog
-from vote_ctrl.sim.expert import ExpertConfig, ExpertNoise, ScriptedExpert
+from vote_ctrl.runtime.host import HostSpec
+from vote_ctrl.runtime.inference import Inference, PolicyStartError, start_inference
+from vote_ctrl.runtime.signals import StopRequest, exit_code, stop_signals
+from vote_ctrl.sim.expert import ExpertConfig, ExpertNoise
+from vote_ctrl.sim.host import host_spec
+from vote_ctrl.sim.render import check_image_size
 from vote_ctrl.sim.scene import SimScene, build_scene
-from vote_ctrl.sim.session import EpisodeResult, run_episode, write_episode
+from vote_ctrl.sim.session import EpisodeResult, chunk_latencies_s, run_episode, write_episode
 from vote_ctrl.sim.tasks import TaskSpec, load_task
 
 DEFAULT_TASK = "pick_cube"
@@ -47,12 +54,14 @@ class SimSetup:
     """``scripted`` or the checkpoint directory."""
     image_size: tuple[int, int] | None
     """(width, height) the policy sees; None for the scripted expert."""
-    learned: Policy | None = None
-    """The loaded checkpoint (stateless between calls, shared by every episode)."""
     camera: str = "policy"
     """The scene camera the policy sees."""
     wrist_size: tuple[int, int] | None = None
     """(width, height) of the wrist image the policy also sees; None: no wrist view."""
+    host: HostSpec | None = None
+    """How the policy side is built (in the worker, or on the planner thread)."""
+    chunk_size: int = 0
+    """Actions per chunk of the policy."""
 
 
 def default_checkpoint(robot: str, task: str) -> Path | None:
@@ -91,6 +100,8 @@ def expert_config(config: Config) -> ExpertConfig:
 
 
 def setup(resolved: ResolvedConfig) -> SimSetup:
+    """Load the robot, the task and the scene, read what the policy needs (a checkpoint's
+    config.json only: its weights load where the policy runs) and describe the policy host."""
     config = resolved.config
     if not config.run.robot:
         raise VoteCtrlError("sim needs --robot (e.g. --robot widowx)")
@@ -101,42 +112,30 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
     policy_name = resolve_policy(config)
     image_size: tuple[int, int] | None = None
     wrist_size: tuple[int, int] | None = None
-    learned: Policy | None = None
     camera = config.sim.camera
+    chunk = config.sim.chunk
     if policy_name != "scripted":
-        from vote_ctrl.policy.vote.policy import VotePolicy
-
-        vote = VotePolicy(policy_name)
-        h, w = vote.image_size
+        info = read_policy_info(policy_name)
+        h, w = info.image_size
         image_size = (w, h)
-        if vote.wrist_size is not None:
-            wrist_size = (vote.wrist_size[1], vote.wrist_size[0])
-        learned = vote
-        # The camera the checkpoint was trained on wins over the configuration.
-        info = vote.training.get("dataset_info") or {}
-        camera = str(info.get("camera", camera))
+        if info.wrist_size is not None:
+            wrist_size = (info.wrist_size[1], info.wrist_size[0])
+        camera = info.camera or camera  # the camera the checkpoint was trained on wins
+        chunk = info.chunk_size
     try:
         scene.camera_id(camera)
     except ValueError as exc:
         raise VoteCtrlError(f"sim.camera: {exc}") from None
-    return SimSetup(config, robot, task, scene, policy_name, image_size, learned, camera,
-                    wrist_size)
-
-
-class PolicyFactory:
-    """One policy per episode: the scripted expert is seeded per episode; a checkpoint is
-    loaded once (in :func:`setup`) and shared."""
-
-    def __init__(self, s: SimSetup) -> None:
-        self.s = s
-
-    def __call__(self, seed: int) -> Policy:
-        s = self.s
-        if s.learned is not None:
-            return s.learned
-        return ScriptedExpert.from_robot(s.task, s.robot, chunk_size=s.config.sim.chunk,
-                                         config=expert_config(s.config),
-                                         noise=expert_noise(s.config), seed=seed)
+    if image_size is not None:
+        try:
+            check_image_size(scene, *image_size)
+        except ValueError as exc:
+            raise VoteCtrlError(f"{policy_name}: {exc}") from None
+    host = host_spec(robot=robot.name, task=task.name, policy=policy_name, camera=camera,
+                     image_size=image_size, wrist_size=wrist_size, chunk=config.sim.chunk,
+                     expert=expert_config(config), noise=expert_noise(config))
+    return SimSetup(config, robot, task, scene, policy_name, image_size, camera, wrist_size,
+                    host, chunk)
 
 
 # -- tables ------------------------------------------------------------------------------------
@@ -170,12 +169,16 @@ def episode_table(rows: list[dict[str, Any]]) -> str:
 
 
 def summarize(rows: list[dict[str, Any]], results: list[EpisodeResult]) -> dict[str, Any]:
-    lat = np.array([r.t_ready_s - r.t_obs_s for ep in results for r in ep.run.chunks
-                    if r.status == "ok"])
-    succ = [r for r in rows if r["success"]]
+    """The run's totals. An interrupted episode (a signal) is neither a success nor a failure:
+    ``success_rate`` is over the episodes that ran to their end."""
+    lat = np.concatenate([chunk_latencies_s(ep.run.chunks) for ep in results]) if results else (
+        np.zeros(0))
+    done = [r for r in rows if not r["interrupted"]]
+    succ = [r for r in done if r["success"]]
     return {
-        "episodes": len(rows),
-        "success_rate": len(succ) / len(rows) if rows else 0.0,
+        "episodes": len(done),
+        "interrupted_episodes": len(rows) - len(done),
+        "success_rate": len(succ) / len(done) if done else 0.0,
         "steps_to_success_mean": (float(np.mean([r["steps_to_success"] for r in succ]))
                                   if succ else None),
         "action_ticks": int(sum(r["action_ticks"] for r in rows)),
@@ -184,6 +187,7 @@ def summarize(rows: list[dict[str, Any]], results: list[EpisodeResult]) -> dict[
         "stale_dropped": int(sum(r["stale_dropped"] for r in rows)),
         "policy_errors": int(sum(r["policy_errors"] for r in rows)),
         "faults": int(sum(len(r["faults"]) for r in rows)),
+        "policy_worker_exits": int(sum(r["policy_worker_exits"] for r in rows)),
         "latency_p50_ms": round(float(np.quantile(lat, 0.5)) * 1e3, 3) if lat.size else None,
         "latency_p99_ms": round(float(np.quantile(lat, 0.99)) * 1e3, 3) if lat.size else None,
     }
@@ -195,33 +199,53 @@ def summarize(rows: list[dict[str, Any]], results: list[EpisodeResult]) -> dict[
 def run_episodes(
     s: SimSetup,
     seeds: list[int],
+    inference: Inference,
     *,
     run_dir: Path | None,
+    stop: StopRequest | None = None,
     video_fps: float | None = None,
     label: str = "episodes",
     quiet: bool = False,
 ) -> tuple[list[EpisodeResult], list[dict[str, Any]]]:
-    factory = PolicyFactory(s)
+    """Run ``seeds`` one after the other on ``inference``; a stop request (a signal) ends the
+    series after the episode it interrupted (that one is recorded as interrupted)."""
     bar = TextProgressBar(len(seeds), label=label, stream=sys.stderr, line_interval_s=0.0)
     results, rows = [], []
     for i, seed in enumerate(seeds):
-        ep = run_episode(s.config, s.robot, s.scene, s.task, factory(seed), seed,
-                         image_size=s.image_size, video_fps=video_fps, camera=s.camera,
-                         wrist_size=s.wrist_size)
+        if stop is not None and stop.requested:
+            break
+        ep = run_episode(s.config, s.robot, s.scene, s.task, inference, seed,
+                         video_fps=video_fps, stop=stop)
         results.append(ep)
         row = ep.summary()
         rows.append(row)
         if run_dir is not None:
             write_episode(run_dir, i, ep, s.config)
         if not quiet:
-            bar.update(i + 1, success=sum(r["success"] for r in rows))
-        if ep.run.loop.interrupted:  # Ctrl-C: the arm was brought to rest and recorded
-            print("\ninterrupted: the arm was brought to rest; episodes so far are recorded",
-                  file=sys.stderr)
+            bar.update(i + 1, success=sum(r["success"] for r in rows if not r["interrupted"]))
+        if ep.run.loop.interrupted:
+            how = "brought to rest" if ep.rested else "e-stopped"
+            print(f"\n{ep.run.loop.stopped_by}: the arm was {how}; the episodes so far are "
+                  "recorded", file=sys.stderr)
             break
     if not quiet:
         bar.close()
     return results, rows
+
+
+@contextlib.contextmanager
+def policy_inference(s: SimSetup) -> Iterator[Inference]:
+    """The command's inference (worker process or thread, ``planner.mode``), started and
+    loaded before any episode; stopped at the end whatever happens."""
+    assert s.host is not None
+    try:
+        inference = start_inference(s.config, s.host)
+    except PolicyStartError as exc:
+        raise VoteCtrlError(f"the policy could not start: {exc}") from None
+    try:
+        yield inference
+    finally:
+        inference.close()
 
 
 def sim_command(resolved: ResolvedConfig, args: argparse.Namespace) -> int:
@@ -234,27 +258,33 @@ def sim_command(resolved: ResolvedConfig, args: argparse.Namespace) -> int:
     print(f"vote-ctrl sim: robot {cfg.run.robot}, task {s.task.name}, policy "
           f"{s.policy_name}, ensemble {cfg.ensemble.kind}, clock {cfg.run.clock}, "
           f"{cfg.control.action_hz:g} Hz actions / {cfg.control.servo_hz:g} Hz servo, "
-          f"{len(seeds)} episode(s)", file=out)
+          f"planner {cfg.planner.mode}, {len(seeds)} episode(s)", file=out)
     t0 = time.perf_counter()
     video_fps = cfg.sim.video_fps if args.video else None
-    results, rows = run_episodes(s, seeds, run_dir=log.path, video_fps=video_fps,
-                                 quiet=args.quiet)
-    summary = summarize(rows, results) | {
-        "robot": cfg.run.robot, "task": s.task.name, "policy": s.policy_name,
-        "ensemble": cfg.ensemble.kind, "clock": cfg.run.clock,
-        "wall_s": round(time.perf_counter() - t0, 2), "run_dir": str(log.path),
-    }
-    if args.video:
-        from vote_ctrl.sim.video import write_video
+    with stop_signals() as stop:
+        with policy_inference(s) as inference:
+            results, rows = run_episodes(s, seeds, inference, run_dir=log.path, stop=stop,
+                                         video_fps=video_fps, quiet=args.quiet)
+            worker = inference.info()
+        summary = summarize(rows, results) | {
+            "robot": cfg.run.robot, "task": s.task.name, "policy": s.policy_name,
+            "ensemble": cfg.ensemble.kind, "clock": cfg.run.clock,
+            "planner": cfg.planner.mode, "inference": worker,
+            "stopped_by": stop.reason or "completed",
+            "rested": bool(results[-1].rested) if results else True,
+            "wall_s": round(time.perf_counter() - t0, 2), "run_dir": str(log.path),
+        }
+        if args.video and results and not stop.requested:
+            from vote_ctrl.sim.video import write_video
 
-        video = write_video(Path(args.video), s, results[0], cfg)
-        summary["video"] = str(video)
-    log.write_json("summary", summary | {"per_episode": rows})
-    print(episode_table(rows), file=out)
-    print(_summary_text(summary), file=out)
-    if args.json:
-        print(json.dumps(summary))
-    return 0
+            video = write_video(Path(args.video), s, results[0], cfg)
+            summary["video"] = str(video)
+        log.write_json("summary", summary | {"per_episode": rows})
+        print(episode_table(rows), file=out)
+        print(_summary_text(summary), file=out)
+        if args.json:
+            print(json.dumps(summary))
+    return stop.exit_code or 0
 
 
 def _summary_text(sm: dict[str, Any]) -> str:
@@ -295,11 +325,16 @@ def collect_command(resolved: ResolvedConfig, args: argparse.Namespace) -> int:
                      seed0=cfg.run.seed, seed_step=1, image_size=size, chunk=cfg.sim.chunk,
                      noise=expert_noise(cfg), motion=expert_config(cfg), camera=cfg.sim.camera,
                      wrist=args.wrist)
-    st = collect_parallel(job, Path(args.out), workers=args.workers, overwrite=args.overwrite,
-                          progress=progress)
-    bar.close()
-    print(f"collected {st.kept} episodes ({st.steps} steps, {st.failed} failed and dropped) "
-          f"in {time.perf_counter() - t0:.0f} s -> {args.out}")
+    with stop_signals() as stop:
+        st = collect_parallel(job, Path(args.out), workers=args.workers,
+                              overwrite=args.overwrite, progress=progress, stop=stop)
+        bar.close()
+        print(f"collected {st.kept} episodes ({st.steps} steps, {st.failed} failed and dropped) "
+              f"in {time.perf_counter() - t0:.0f} s -> {args.out}")
+        if st.stopped_by or stop.requested:
+            print(f"collect: stopped by {st.stopped_by or stop.reason}; the interrupted episode "
+                  f"was dropped, the {st.kept} before it are in {args.out}", file=sys.stderr)
+            return stop.exit_code or exit_code(st.stopped_by)
     if st.kept < args.episodes:
         raise VoteCtrlError(f"collect: only {st.kept} of {args.episodes} episodes succeeded")
     return 0

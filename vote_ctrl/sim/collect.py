@@ -34,11 +34,14 @@ leaves the shards in place and the error names them; nothing recorded is deleted
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import multiprocessing as mp
+import os
 import queue
 import shutil
-from collections.abc import Callable
+import signal
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -50,6 +53,8 @@ from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.policy.base import Observation
 from vote_ctrl.policy.vote.data import DatasetWriter, DemoDataset
 from vote_ctrl.robot.model import Robot
+from vote_ctrl.runtime.inference import ThreadInference
+from vote_ctrl.runtime.signals import StopRequest, stop_signals
 from vote_ctrl.sim import observe as keys
 from vote_ctrl.sim.expert import (
     ExpertConfig,
@@ -59,10 +64,10 @@ from vote_ctrl.sim.expert import (
     gripper_yaw,
     square_up_offset,
 )
-from vote_ctrl.sim.observe import ImagePreparer
+from vote_ctrl.sim.observe import SimInputs
 from vote_ctrl.sim.scene import SimScene
-from vote_ctrl.sim.session import run_episode
-from vote_ctrl.sim.tasks import TaskSpec
+from vote_ctrl.sim.session import EpisodeResult, run_episode
+from vote_ctrl.sim.tasks import TaskSpec, sample_episode
 
 
 def target_features(extras: dict[str, np.ndarray]) -> np.ndarray:
@@ -82,54 +87,87 @@ def cube_positions(extras: dict[str, np.ndarray], n_cubes: int) -> np.ndarray:
     return np.asarray(extras[keys.OBJECT_POS], dtype=np.float64)[:n_cubes].ravel().copy()
 
 
-class _Recorder:
-    """Wraps the planner's prepare: keeps the image and proprio of every observation, and the
-    clean expert's first action for it when a labeller is given (DART-style collection)."""
+class RecordingHost:
+    """The collection's policy host (thread mode): the scripted expert drives; every
+    observation's rendered image, proprio, privileged targets and (DART) clean label are kept
+    per step for the dataset. :meth:`take` hands an episode's records over and clears them."""
 
-    def __init__(self, inner: ImagePreparer, n_cubes: int,
-                 labeller: ScriptedExpert | None = None) -> None:
-        self.inner = inner
-        self.n_cubes = n_cubes
-        self.labeller = labeller
+    def __init__(self, robot: Robot, scene: SimScene, task: TaskSpec, *,
+                 image_size: tuple[int, int], camera: str, wrist: bool, chunk: int,
+                 noise: ExpertNoise | None, motion: ExpertConfig | None) -> None:
+        self.robot, self.task = robot, task
+        self.inputs = SimInputs(scene, image_size=image_size, camera=camera,
+                                wrist_size=image_size if wrist else None)
+        self.n_cubes = len(task.cubes.cubes)
+        self.chunk, self.noise, self.motion = chunk, noise, motion
+        self.chunk_size = chunk
+        self.expert = self._expert(0, noise)
+        self.labeller: ScriptedExpert | None = None
+        self._clear()
+
+    def _clear(self) -> None:
         self.by_step: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.wrist: dict[int, np.ndarray] = {}
         self.labels: dict[int, np.ndarray] = {}
         self.targets: dict[int, np.ndarray] = {}
         self.cubes: dict[int, np.ndarray] = {}
 
-    def __call__(self, obs: Observation) -> Observation:
-        out = self.inner(obs)
+    def _expert(self, seed: int, noise: ExpertNoise | None) -> ScriptedExpert:
+        return ScriptedExpert.from_robot(self.task, self.robot, chunk_size=self.chunk,
+                                         config=self.motion, noise=noise, seed=seed)
+
+    def reset(self, episode: Mapping[str, Any]) -> None:
+        seed = int(episode["seed"])
+        self.inputs.set_episode(sample_episode(self.task, seed))
+        self.expert = self._expert(seed, self.noise)
+        self.labeller = self._expert(seed, None) if self.noise is not None else None
+        self._clear()
+
+    def warm_up(self, obs: Observation) -> None:
+        self.inputs(obs)  # creates the GL contexts; records nothing
+
+    def infer(self, obs: Observation) -> np.ndarray:
+        out = self.inputs(obs)
         assert out.image is not None
         self.by_step[obs.step] = (out.image.copy(), np.array(obs.proprio, dtype=np.float64))
         if keys.WRIST_IMAGE in out.extras:
             self.wrist[obs.step] = np.array(out.extras[keys.WRIST_IMAGE])
-        self.targets[obs.step] = target_features(obs.extras)
-        self.cubes[obs.step] = cube_positions(obs.extras, self.n_cubes)
+        self.targets[obs.step] = target_features(out.extras)
+        self.cubes[obs.step] = cube_positions(out.extras, self.n_cubes)
         if self.labeller is not None:
-            self.labels[obs.step] = self.labeller.predict(obs)[0].copy()
-        return out
+            self.labels[obs.step] = self.labeller.predict(out)[0].copy()
+        return self.expert.predict(out)
 
     def close(self) -> None:
-        self.inner.close()
+        self.inputs.close()
 
 
 def collection_config(config: Config) -> Config:
-    """``config`` with the settings that make recorded pairs clean (see the module docstring)."""
+    """``config`` with the settings that make recorded pairs clean (see the module docstring).
+
+    The policy runs on a thread (``planner.mode = "thread"``): the rendered images must come
+    back to this process to be written, and on the SimClock nothing here is real-time.
+    """
     return dataclasses.replace(
         config,
         ensemble=dataclasses.replace(config.ensemble, kind="none"),
         latency=dataclasses.replace(config.latency, model="constant", constant_s=0.0),
         lateness=dataclasses.replace(config.lateness, model="none"),
-        planner=dataclasses.replace(config.planner, trigger="idle"),
+        planner=dataclasses.replace(config.planner, trigger="idle", mode="thread"),
         run=dataclasses.replace(config.run, clock="sim"),
     )
 
 
 @dataclass
 class CollectStats:
+    """``kept`` episodes written, ``failed`` ones dropped, ``steps`` written; ``stopped_by``:
+    the signal that ended the series ("" when it ran to the end; the episode it interrupted
+    is neither kept nor counted as failed)."""
+
     kept: int = 0
     failed: int = 0
     steps: int = 0
+    stopped_by: str = ""
 
 
 def collect(
@@ -150,11 +188,13 @@ def collect(
     camera: str = "policy",
     wrist: bool = False,
     seed_step: int = 1,
+    stop: StopRequest | None = None,
 ) -> CollectStats:
     """Record ``episodes`` successful expert episodes (seeds ``seed0``, ``seed0 + seed_step``,
     ..., skipping failures) into the dataset directory ``out``. ``image_size`` is (width,
     height) of the policy camera (and of the wrist camera with ``wrist``); ``motion``: the
-    expert's motion parameters (default ExpertConfig())."""
+    expert's motion parameters (default ExpertConfig()). ``stop``: a signal ends the series;
+    the episodes written so far stay a consistent, loadable dataset."""
     cfg = collection_config(config)
     width, height = image_size
     stats = CollectStats()
@@ -170,45 +210,52 @@ def collect(
     with DatasetWriter(out, image_size=(height, width), proprio_dim=robot.n_joints + 1,
                        control_hz=cfg.control.action_hz, info=info, overwrite=overwrite,
                        wrist_image_size=(height, width) if wrist else None) as writer:
-        while stats.kept < episodes:
-            expert = ScriptedExpert.from_robot(task, robot, chunk_size=chunk, config=motion,
-                                               noise=noise, seed=seed)
-            labeller = (ScriptedExpert.from_robot(task, robot, chunk_size=chunk, config=motion,
-                                                  seed=seed)
-                        if noise is not None else None)
-            recorder = _Recorder(ImagePreparer(scene, width, height, camera=camera,
-                                               wrist_size=image_size if wrist else None),
-                                 len(task.cubes.cubes), labeller)
-            ep = run_episode(cfg, robot, scene, task, expert, seed, image_size=None,
-                             prepare=recorder)
-            actions = ep.run.loop.action
-            steps = actions["step"]
-            rows = [i for i in range(len(steps))
-                    if actions["committee"][i] > 0 and int(steps[i]) in recorder.by_step]
-            if ep.success and rows:
-                images = np.stack([recorder.by_step[int(steps[i])][0] for i in rows])
-                proprio = np.stack([recorder.by_step[int(steps[i])][1] for i in rows])
-                labels = (np.stack([recorder.labels[int(steps[i])] for i in rows])
-                          if labeller is not None else actions["action"][rows])
-                extras = {name: np.stack([rec[int(steps[i])] for i in rows])
-                          for name, rec in (("target", recorder.targets),
-                                            ("cubes", recorder.cubes))}
-                wrist_images = (np.stack([recorder.wrist[int(steps[i])] for i in rows])
-                                if wrist else None)
-                writer.add_episode(images, proprio, labels,
-                                   instruction=ep.episode.instruction, task=task.name,
-                                   seed=seed, success=True, extras=extras,
-                                   wrist_images=wrist_images)
-                stats.kept += 1
-                stats.steps += len(rows)
-            else:
-                stats.failed += 1
-            seed += seed_step
-            if progress is not None:
-                progress((seed - seed0) // seed_step, stats)
-            if stats.failed > 10 + episodes:
-                break
+        host = RecordingHost(robot, scene, task, image_size=image_size, camera=camera,
+                             wrist=wrist, chunk=chunk, noise=noise, motion=motion)
+        inference = ThreadInference(host).start()
+        try:
+            while stats.kept < episodes:
+                if stop is not None and stop.requested:
+                    stats.stopped_by = str(stop.reason)
+                    break
+                ep = run_episode(cfg, robot, scene, task, inference, seed, stop=stop)
+                if ep.run.loop.interrupted:  # neither kept nor a failure: the series ends
+                    stats.stopped_by = ep.run.loop.stopped_by
+                    break
+                _write(writer, host, ep, task, seed, stats, dart=noise is not None,
+                       wrist=wrist)
+                seed += seed_step
+                if progress is not None:
+                    progress((seed - seed0) // seed_step, stats)
+                if stats.failed > 10 + episodes:
+                    break
+        finally:
+            inference.close()
     return stats
+
+
+def _write(writer: DatasetWriter, host: RecordingHost, ep: EpisodeResult, task: TaskSpec,
+           seed: int, stats: CollectStats, *, dart: bool, wrist: bool) -> None:
+    """Add a successful episode's recorded steps to the dataset (else count a failure)."""
+    actions = ep.run.loop.action
+    steps = actions["step"]
+    rows = [i for i in range(len(steps))
+            if actions["committee"][i] > 0 and int(steps[i]) in host.by_step]
+    if not (ep.success and rows):
+        stats.failed += 1
+        return
+    at = [int(steps[i]) for i in rows]
+    images = np.stack([host.by_step[k][0] for k in at])
+    proprio = np.stack([host.by_step[k][1] for k in at])
+    labels = np.stack([host.labels[k] for k in at]) if dart else actions["action"][rows]
+    extras = {"target": np.stack([host.targets[k] for k in at]),
+              "cubes": np.stack([host.cubes[k] for k in at])}
+    wrist_images = np.stack([host.wrist[k] for k in at]) if wrist else None
+    writer.add_episode(images, proprio, labels, instruction=ep.episode.instruction,
+                       task=task.name, seed=seed, success=True, extras=extras,
+                       wrist_images=wrist_images)
+    stats.kept += 1
+    stats.steps += len(rows)
 
 
 # -- parallel collection -----------------------------------------------------------------------
@@ -233,7 +280,8 @@ class CollectJob:
 
 
 def collect_job(job: CollectJob, out: Path, *, overwrite: bool = False,
-                progress: Callable[[int, CollectStats], None] | None = None) -> CollectStats:
+                progress: Callable[[int, CollectStats], None] | None = None,
+                stop: StopRequest | None = None) -> CollectStats:
     """:func:`collect` of ``job`` in this process (robot, task and scene loaded by name)."""
     from vote_ctrl.robot.model import load_robot
     from vote_ctrl.sim.scene import build_scene
@@ -245,18 +293,22 @@ def collect_job(job: CollectJob, out: Path, *, overwrite: bool = False,
     return collect(job.config, robot, scene, task, out, episodes=job.episodes,
                    seed0=job.seed0, image_size=job.image_size, chunk=job.chunk,
                    noise=job.noise, motion=job.motion, overwrite=overwrite, progress=progress,
-                   camera=job.camera, wrist=job.wrist, seed_step=job.seed_step)
+                   camera=job.camera, wrist=job.wrist, seed_step=job.seed_step, stop=stop)
 
 
 def _worker(job: CollectJob, shard: str, index: int, report: Any) -> None:
     """Worker process: collect ``job`` into ``shard``, reporting ``(index, kept, failed,
-    steps)`` after every episode and ``(index, "done"|"error", message)`` at the end."""
+    steps)`` after every episode and ``(index, "done"|"interrupted"|"error", message)`` at the
+    end. It leaves the terminal's process group (a Ctrl-C reaches the parent only, which
+    forwards one SIGTERM) and stops its series on that signal like the parent would."""
+    os.setpgrp()
     try:
         def progress(_tried: int, st: CollectStats) -> None:
             report.put((index, st.kept, st.failed, st.steps))
 
-        collect_job(job, Path(shard), overwrite=True, progress=progress)
-        report.put((index, "done", ""))
+        with stop_signals() as stop:
+            st = collect_job(job, Path(shard), overwrite=True, progress=progress, stop=stop)
+        report.put((index, "interrupted" if st.stopped_by else "done", st.stopped_by))
     except BaseException as exc:  # reported to the parent, which raises
         report.put((index, "error", f"{type(exc).__name__}: {exc}"))
 
@@ -279,14 +331,15 @@ def merge_shards(out: Path, shards: list[Path], *, overwrite: bool = False) -> i
 
 
 def collect_parallel(job: CollectJob, out: Path, *, workers: int, overwrite: bool = False,
-                     progress: Callable[[int, CollectStats], None] | None = None
-                     ) -> CollectStats:
+                     progress: Callable[[int, CollectStats], None] | None = None,
+                     stop: StopRequest | None = None) -> CollectStats:
     """``collect`` in ``workers`` processes (see the module docstring), merged into ``out``;
-    ``workers = 1`` collects straight into ``out`` in this process."""
+    ``workers = 1`` collects straight into ``out`` in this process. On a stop request every
+    worker is sent SIGTERM, ends its series, and what they wrote is merged."""
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     if workers == 1:
-        return collect_job(job, out, overwrite=overwrite, progress=progress)
+        return collect_job(job, out, overwrite=overwrite, progress=progress, stop=stop)
     if out.exists() and not overwrite and any(out.iterdir()):  # shards of a failed run too
         raise VoteCtrlError(f"{out}: directory exists and is not empty (pass --overwrite)")
     out.mkdir(parents=True, exist_ok=True)
@@ -305,9 +358,17 @@ def collect_parallel(job: CollectJob, out: Path, *, workers: int, overwrite: boo
     state = [CollectStats() for _ in range(workers)]
     errors: list[str] = []
     finished = 0
+    forwarded = False
+    stopped_by = ""
     while finished < workers:
+        if stop is not None and stop.requested and not forwarded:
+            forwarded, stopped_by = True, str(stop.reason)
+            for p in procs:
+                if p.is_alive() and p.pid is not None:
+                    with contextlib.suppress(ProcessLookupError):
+                        os.kill(p.pid, signal.SIGTERM)
         try:
-            msg = report.get(timeout=1.0)
+            msg = report.get(timeout=0.5)
         except queue.Empty:
             dead = [i for i, p in enumerate(procs) if not p.is_alive() and p.exitcode != 0]
             if dead:
@@ -315,8 +376,10 @@ def collect_parallel(job: CollectJob, out: Path, *, workers: int, overwrite: boo
                 break
             continue
         i = msg[0]
-        if msg[1] == "done":
+        if msg[1] in ("done", "interrupted"):
             finished += 1
+            if msg[1] == "interrupted":
+                stopped_by = stopped_by or msg[2]
         elif msg[1] == "error":
             errors.append(f"worker {i}: {msg[2]}")
             finished += 1
@@ -333,4 +396,4 @@ def collect_parallel(job: CollectJob, out: Path, *, workers: int, overwrite: boo
                             f"{', '.join(str(p) for p in shards)})")
     merge_shards(out, shards, overwrite=True)
     return CollectStats(sum(s.kept for s in state), sum(s.failed for s in state),
-                        sum(s.steps for s in state))
+                        sum(s.steps for s in state), stopped_by)

@@ -291,9 +291,7 @@ class MujocoDriver:
 
     def _state(self) -> JointState:
         d = self.data
-        finger = float(d.qpos[self._finger_qpos])
-        g = self._gripper
-        opening = min(max((finger - g.closed_m) / (g.open_m - g.closed_m), 0.0), 1.0)
+        opening = self._gripper.open_fraction(float(d.qpos[self._finger_qpos]))
         return JointState(
             t_s=self._t0_s + self._steps * self.timestep_s,
             q=np.array(d.qpos[self._arm_qpos]),

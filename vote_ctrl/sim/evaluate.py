@@ -18,7 +18,8 @@ from typing import Any
 from vote_ctrl.config import Config, ResolvedConfig
 from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.runlog import RunLog
-from vote_ctrl.sim.app import run_episodes, setup, summarize
+from vote_ctrl.runtime.signals import StopRequest, stop_signals
+from vote_ctrl.sim.app import policy_inference, run_episodes, setup, summarize
 from vote_ctrl.sim.session import write_episode
 
 ENSEMBLES = ("vote", "none", "temporal", "adaptive", "average", "blend")
@@ -86,13 +87,27 @@ def markdown_table(table: dict[str, Any]) -> str:
         "| policy | " + " | ".join(ens) + " |",
         "|---|" + "---|" * len(ens),
     ]
+    partial = False
     for row in table["rows"]:
-        cells = [f"{row['success'][e] * 100:.1f}" for e in ens]
+        cells = []
+        for e in ens:
+            if e not in row["success"]:
+                cells.append("-")
+                partial = True
+                continue
+            n = row.get("episodes", {}).get(e, table["episodes"])
+            partial = partial or n != table["episodes"]
+            cells.append(f"{row['success'][e] * 100:.1f}" + ("" if n == table["episodes"]
+                                                             else f" ({n} ep.)"))
         lines.append(f"| {row['policy']} | " + " | ".join(cells) + " |")
     lines.append("")
     lines.append(f"Success % over {table['episodes']} episodes per cell (seeds "
                  f"{table['seeds'][0]}..{table['seeds'][-1]}, the same for every cell); task "
                  f"{table['task']}, noise {table['noise']}, latency {table['latency']}.")
+    if partial or table.get("stopped_by", "completed") != "completed":
+        lines.append(f"Stopped by {table.get('stopped_by')}: '-' cells did not run; a cell "
+                     "marked (n ep.) ran n episodes to their end (the interrupted one is not "
+                     "counted).")
     return "\n".join(lines)
 
 
@@ -112,31 +127,42 @@ def eval_command(resolved: ResolvedConfig, args: argparse.Namespace) -> int:
     rows: list[dict[str, Any]] = []
     t0 = time.perf_counter()
     task_name = ""
-    for policy in policies:
-        cfg = _with(base, sim={"policy": policy})
-        s = setup(dataclasses.replace(resolved, config=cfg))
-        task_name = s.task.name
-        label = Path(s.policy_name).name if s.policy_name != "scripted" else "scripted expert"
-        row: dict[str, Any] = {"policy": label, "path": s.policy_name, "success": {},
-                               "steps_to_success": {}, "stale_dropped": {},
-                               "safety_interventions": {}}
-        for ens in ensembles:
-            s.config = _with(cfg, ensemble=_ensemble_settings(ens))
-            sub = log.path / f"{label.replace(' ', '_')}-{ens.replace(':', '_')}"
-            results, ep_rows = run_episodes(s, seeds, run_dir=None, label=f"{label} {ens}",
-                                            quiet=args.quiet)
-            sm = summarize(ep_rows, results)
-            sub.mkdir(parents=True, exist_ok=True)
-            for i, ep in enumerate(results):
-                if not ep.success:  # keep the failures for inspection
-                    write_episode(sub, i, ep, s.config)
-            RunLog(sub).write_json("summary", sm | {"per_episode": ep_rows})
-            row["success"][ens] = sm["success_rate"]
-            row["steps_to_success"][ens] = sm["steps_to_success_mean"]
-            row["stale_dropped"][ens] = sm["stale_dropped"]
-            row["safety_interventions"][ens] = sm["safety_interventions"]
-            print(f"{label:>24} {ens:>9}: success {sm['success_rate'] * 100:5.1f}%", file=out)
-        rows.append(row)
+    stop = StopRequest()
+    with stop_signals(stop):
+        for policy in policies:
+            if stop.requested:
+                break
+            cfg = _with(base, sim={"policy": policy})
+            s = setup(dataclasses.replace(resolved, config=cfg))
+            task_name = s.task.name
+            label = (Path(s.policy_name).name if s.policy_name != "scripted"
+                     else "scripted expert")
+            row: dict[str, Any] = {"policy": label, "path": s.policy_name, "success": {},
+                                   "steps_to_success": {}, "stale_dropped": {},
+                                   "safety_interventions": {}, "episodes": {}}
+            with policy_inference(s) as inference:
+                for ens in ensembles:
+                    if stop.requested:
+                        break
+                    s.config = _with(cfg, ensemble=_ensemble_settings(ens))
+                    sub = log.path / f"{label.replace(' ', '_')}-{ens.replace(':', '_')}"
+                    results, ep_rows = run_episodes(s, seeds, inference, run_dir=None,
+                                                    stop=stop, label=f"{label} {ens}",
+                                                    quiet=args.quiet)
+                    sm = summarize(ep_rows, results)
+                    sub.mkdir(parents=True, exist_ok=True)
+                    for i, ep in enumerate(results):
+                        if not ep.success:  # keep the failures (and an interrupted one)
+                            write_episode(sub, i, ep, s.config)
+                    RunLog(sub).write_json("summary", sm | {"per_episode": ep_rows})
+                    row["success"][ens] = sm["success_rate"]
+                    row["episodes"][ens] = sm["episodes"]
+                    row["steps_to_success"][ens] = sm["steps_to_success_mean"]
+                    row["stale_dropped"][ens] = sm["stale_dropped"]
+                    row["safety_interventions"][ens] = sm["safety_interventions"]
+                    print(f"{label:>24} {ens:>9}: success {sm['success_rate'] * 100:5.1f}% "
+                          f"of {sm['episodes']}", file=out)
+            rows.append(row)
     lat = base.latency
     table = {
         "task": task_name,
@@ -147,6 +173,7 @@ def eval_command(resolved: ResolvedConfig, args: argparse.Namespace) -> int:
         "latency": (f"{lat.constant_s * 1e3:g} ms" if lat.model == "constant"
                     else lat.model),
         "rows": rows,
+        "stopped_by": stop.reason or "completed",
         "wall_s": round(time.perf_counter() - t0, 1),
         "run_dir": str(log.path),
     }
@@ -162,4 +189,4 @@ def eval_command(resolved: ResolvedConfig, args: argparse.Namespace) -> int:
     print(f"saved {dest / 'table.md'} and table.json; run: {log.path}", file=out)
     if args.json:
         print(json.dumps(table))
-    return 0
+    return stop.exit_code or 0

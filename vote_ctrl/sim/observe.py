@@ -1,13 +1,15 @@
-"""Observations of the simulated episode: a cheap snapshot on the control thread, the image
-rendered later on the planner thread.
+"""Observations of the simulated episode: a small state snapshot on the control thread; the
+images and the privileged state made from it where the policy runs.
 
 - :class:`SimObservationSource` implements the control loop's ``ObservationSource``:
-  ``observe(k, now_s)`` reads the driver (stepping the physics to now), copies the simulator
-  state and fills the proprioception, the instruction and ``extras`` with privileged state for
-  the scripted expert plus the raw snapshot arrays. No rendering (tens of microseconds).
-- :class:`ImagePreparer` is the planner's ``prepare``: it renders ``obs.image`` (and optionally a
-  wrist image) at the size the policy asks for, from the snapshot in ``obs.extras``, with a
-  renderer owned by the calling thread.
+  ``observe(k, now_s)`` reads the driver (stepping the physics to now) and copies the simulator
+  state: proprio, instruction and the raw snapshot arrays in ``extras`` (``sim/...`` keys, a
+  few hundred bytes). No rendering, nothing privileged: this is all that crosses to the policy
+  worker.
+- :class:`SimInputs` runs where the policy runs (the worker process, or the planner thread):
+  from the snapshot in ``obs.extras`` and the episode it renders ``obs.image`` (and optionally
+  a wrist image) with its own copy of the scene, and adds the privileged state the scripted
+  expert reads. Both modes therefore see the same pixels and the same numbers.
 
 Frames and units: base frame (= the MuJoCo world), m, rad; quaternions (w, x, y, z).
 Keys of ``extras`` (fixed shapes; n = number of task bodies, cubes first then the bowl):
@@ -92,15 +94,15 @@ def snapshot_from_extras(extras: dict[str, np.ndarray]) -> SimSnapshot:
 
 
 class SimObservationSource:
-    """``observe(k, now_s)`` for the control loop: proprio, instruction, privileged extras.
+    """``observe(k, now_s)`` for the control loop: proprio, instruction, the state snapshot.
 
     Call on the control thread only (it steps the driver's physics to the clock). Proprio is
-    ``[q (n joints, rad), gripper open fraction]``. The image stays None; the planner's
-    ``prepare`` (:class:`ImagePreparer`) renders it from the snapshot in ``extras``.
+    ``[q (n joints, rad), gripper open fraction]``; ``extras`` holds the raw snapshot
+    (:func:`snapshot_extras`). The image stays None; :class:`SimInputs` renders it.
 
     Args:
         driver: the MuJoCo driver of the episode.
-        episode: the episode being run (instruction, target cube, start poses).
+        episode: the episode being run (its instruction).
     """
 
     def __init__(self, driver: MujocoDriver, episode: Episode) -> None:
@@ -108,95 +110,112 @@ class SimObservationSource:
         if scene.task is None or scene.task.name != episode.task.name:
             raise ValueError(f"episode of task {episode.task.name!r} for a scene without it")
         self.driver = driver
-        self.scene = scene
         self.episode = episode
-        self._kinematics = scene.robot.new_kinematics()
-        self._names = tuple(o.name for o in scene.objects)
-        self._target = episode.target_index
-        self._start = episode.objects[episode.target_index].pos_m
-        self._has_bowl = scene.task.bowl is not None
 
     def observe(self, k: int, now_s: float) -> Observation:
         """The observation of action step ``k`` (state at the latest physics step <= now)."""
         state = self.driver.read()
         snap = self.driver.snapshot()
-        scene = self.scene
-        data_pos = np.empty((len(self._names), 3))
-        data_quat = np.empty((len(self._names), 4))
-        extras: dict[str, np.ndarray] = {}
-        for i, obj in enumerate(scene.objects):
-            if obj.mocap_id >= 0:
-                data_pos[i] = snap.mocap_pos[obj.mocap_id]
-                data_quat[i] = snap.mocap_quat[obj.mocap_id]
-            else:
-                data_pos[i] = snap.qpos[obj.qpos_adr : obj.qpos_adr + 3]
-                data_quat[i] = snap.qpos[obj.qpos_adr + 3 : obj.qpos_adr + 7]
-            extras[f"{obj.name}/pos"] = data_pos[i]
-            extras[f"{obj.name}/quat"] = data_quat[i]
-        extras[TCP_POSE] = self._kinematics.tcp_pose(state.q).copy()
-        extras[GRIPPER] = np.array(state.gripper)
-        extras[OBJECT_POS] = data_pos
-        extras[OBJECT_QUAT] = data_quat
-        extras[TARGET_INDEX] = np.array(self._target, dtype=np.int64)
-        extras[TARGET_POS] = data_pos[self._target]
-        extras[TARGET_QUAT] = data_quat[self._target]
-        extras[TARGET_START_POS] = self._start
-        if self._has_bowl:
-            extras[BOWL_POS] = data_pos[self._names.index(BOWL_NAME)]
-        extras.update(snapshot_extras(snap))
         return Observation(
             step=k,
             t_obs_s=now_s,
             instruction=self.episode.instruction,
             image=None,
             proprio=np.append(state.q, state.gripper),
-            extras=extras,
+            extras=snapshot_extras(snap),
         )
 
 
-class ImagePreparer:
-    """The planner's ``prepare``: renders the image the policy asks for from the snapshot.
+class SimInputs:
+    """The policy's inputs made from an observation's snapshot (see the module docstring).
 
-    Call it on one thread only (the planner's): its renderer is created on the first call and
-    bound to that thread.
+    Call it on one thread only: its renderers are created on the first call and bound to that
+    thread. :meth:`set_episode` before the first observation of each episode.
 
     Args:
-        scene: the episode's scene.
-        width, height: ``obs.image`` size (pixels), e.g. 224 x 224.
-        camera: camera of ``obs.image`` (``third_person`` by default).
+        scene: a scene of the episode's task (this object's own copy: a worker builds it).
+        image_size: ``(width, height)`` of ``obs.image`` (pixels); None: no image (the scripted
+            expert reads privileged state only).
+        camera: camera of ``obs.image``.
         wrist_size: also render the wrist camera into ``extras["wrist_image"]`` at this
-            (width, height); None: no wrist image.
+            ``(width, height)``; None: no wrist image.
     """
 
     def __init__(
         self,
         scene: SimScene,
-        width: int = 224,
-        height: int = 224,
         *,
+        image_size: tuple[int, int] | None = None,
         camera: str = THIRD_PERSON_CAMERA,
         wrist_size: tuple[int, int] | None = None,
     ) -> None:
-        check_image_size(scene, width, height)
+        if scene.task is None:
+            raise ValueError("SimInputs needs a scene with a task")
         self.scene = scene
-        self.renderer = SnapshotRenderer(scene, width, height, camera=camera)
+        self.renderer: SnapshotRenderer | None = None
+        if image_size is not None:
+            check_image_size(scene, *image_size)
+            self.renderer = SnapshotRenderer(scene, *image_size, camera=camera)
         self.wrist_renderer: SnapshotRenderer | None = None
         if wrist_size is not None:
-            w, h = wrist_size
-            self.wrist_renderer = SnapshotRenderer(scene, w, h, camera="wrist")
+            self.wrist_renderer = SnapshotRenderer(scene, *wrist_size, camera="wrist")
+        self._kinematics = scene.robot.new_kinematics()
+        self._arm = np.asarray(scene.arm_qpos_adr)
+        self._finger = int(scene.finger_qpos_adr[0])
+        self._gripper = scene.robot.gripper
+        self._names = tuple(o.name for o in scene.objects)
+        self._has_bowl = scene.task.bowl is not None
+        self.episode: Episode | None = None
+
+    def set_episode(self, episode: Episode) -> None:
+        if self.scene.task is None or episode.task.name != self.scene.task.name:
+            raise ValueError(f"episode of task {episode.task.name!r} for a scene of another")
+        self.episode = episode
+
+    def privileged(self, snap: SimSnapshot) -> dict[str, np.ndarray]:
+        """The privileged state of ``snap`` (the keys of the module docstring)."""
+        ep = self.episode
+        if ep is None:
+            raise RuntimeError("SimInputs.set_episode() before the first observation")
+        n = len(self._names)
+        pos = np.empty((n, 3))
+        quat = np.empty((n, 4))
+        extras: dict[str, np.ndarray] = {}
+        for i, obj in enumerate(self.scene.objects):
+            if obj.mocap_id >= 0:
+                pos[i] = snap.mocap_pos[obj.mocap_id]
+                quat[i] = snap.mocap_quat[obj.mocap_id]
+            else:
+                pos[i] = snap.qpos[obj.qpos_adr : obj.qpos_adr + 3]
+                quat[i] = snap.qpos[obj.qpos_adr + 3 : obj.qpos_adr + 7]
+            extras[f"{obj.name}/pos"] = pos[i]
+            extras[f"{obj.name}/quat"] = quat[i]
+        target = ep.target_index
+        extras[TCP_POSE] = self._kinematics.tcp_pose(np.array(snap.qpos[self._arm])).copy()
+        extras[GRIPPER] = np.array(self._gripper.open_fraction(float(snap.qpos[self._finger])))
+        extras[OBJECT_POS] = pos
+        extras[OBJECT_QUAT] = quat
+        extras[TARGET_INDEX] = np.array(target, dtype=np.int64)
+        extras[TARGET_POS] = pos[target]
+        extras[TARGET_QUAT] = quat[target]
+        extras[TARGET_START_POS] = ep.objects[target].pos_m
+        if self._has_bowl:
+            extras[BOWL_POS] = pos[self._names.index(BOWL_NAME)]
+        return extras
 
     def __call__(self, obs: Observation) -> Observation:
-        """``obs`` with ``image`` (uint8 [H, W, 3]) rendered; the input is not modified."""
+        """``obs`` with ``image`` (uint8 [H, W, 3]) rendered and the privileged state added;
+        the input is not modified."""
         snap = snapshot_from_extras(obs.extras)
-        image = self.renderer.render(snap)
-        if self.wrist_renderer is None:
-            return dataclasses.replace(obs, image=image)
         extras = dict(obs.extras)
-        extras[WRIST_IMAGE] = self.wrist_renderer.render(snap)
+        extras.update(self.privileged(snap))
+        image = self.renderer.render(snap) if self.renderer is not None else obs.image
+        if self.wrist_renderer is not None:
+            extras[WRIST_IMAGE] = self.wrist_renderer.render(snap)
         return dataclasses.replace(obs, image=image, extras=extras)
 
     def close(self) -> None:
         """Free the GL contexts (call on the thread that rendered)."""
-        self.renderer.close()
-        if self.wrist_renderer is not None:
-            self.wrist_renderer.close()
+        for r in (self.renderer, self.wrist_renderer):
+            if r is not None:
+                r.close()

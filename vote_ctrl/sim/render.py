@@ -20,7 +20,6 @@ Images larger than the model's offscreen buffer (``<visual><global offwidth offh
 
 from __future__ import annotations
 
-import contextlib
 import threading
 from typing import Any
 
@@ -145,8 +144,11 @@ class SnapshotRenderer:
             gl.free()
 
     def __del__(self) -> None:
-        with contextlib.suppress(Exception):
+        # Not contextlib.suppress: at interpreter exit module globals may already be None.
+        try:  # noqa: SIM105
             self.close()
+        except Exception:
+            pass
 
 
 def render_snapshot(

@@ -1,8 +1,10 @@
 """One simulated episode through the whole stack: planner -> voting -> EE -> IK -> Ruckig ->
 safety filter -> MuJoCo (DESIGN.md sections 1-3).
 
-:func:`run_episode` builds the per-episode objects (clock, driver, stages, observation source,
-success checker), runs them through :class:`~vote_ctrl.runtime.runner.Runner` and returns an
+:func:`run_episode` builds what is particular to a simulated episode (the episode draw, the
+clock, the MuJoCo driver, the observation source, the success check) and hands the rest to the
+runtime: :class:`~vote_ctrl.runtime.stack.ArmStack` (the arm stack, the same for hardware) and
+:class:`~vote_ctrl.runtime.runner.Runner` (the life cycle). It returns an
 :class:`EpisodeResult` with everything the run log, the report and the summary need.
 """
 
@@ -10,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -18,22 +19,19 @@ from typing import Any
 import numpy as np
 
 from vote_ctrl.config import Config
-from vote_ctrl.control.arm import ArmActionStage, ArmServoStage, wind_down
-from vote_ctrl.control.ee import EndEffectorStage
-from vote_ctrl.control.ik import make_ik
-from vote_ctrl.control.servo import ServoCounters, ServoPath
-from vote_ctrl.control.watchdog import FeedbackWatchdog, TrackingWatchdog
-from vote_ctrl.drivers.base import JointState
-from vote_ctrl.policy.base import Observation, Policy
+from vote_ctrl.control.servo import ServoCounters
 from vote_ctrl.robot.model import Robot
-from vote_ctrl.runtime.runner import Runner, RunResult, build_clock
+from vote_ctrl.runtime.clocks import build_clock
+from vote_ctrl.runtime.inference import Inference
+from vote_ctrl.runtime.planner import ChunkRecord
+from vote_ctrl.runtime.runner import Runner, RunResult
+from vote_ctrl.runtime.signals import StopRequest
+from vote_ctrl.runtime.stack import ArmStack
 from vote_ctrl.sim.driver import MujocoDriver
-from vote_ctrl.sim.observe import ImagePreparer, SimObservationSource
+from vote_ctrl.sim.observe import SimObservationSource
 from vote_ctrl.sim.scene import SimScene, SimSnapshot
 from vote_ctrl.sim.tasks import Episode, SuccessChecker, TaskSpec, sample_episode
 from vote_ctrl.timing.jitter import Percentiles
-
-Prepare = Callable[[Observation], Observation]
 
 
 @dataclass
@@ -50,6 +48,13 @@ class FrameTap:
         if now_s >= self._next_t:
             self.frames.append(self.driver.snapshot())
             self._next_t = (now_s if self._next_t == -math.inf else self._next_t) + 1.0 / self.fps
+
+
+def chunk_latencies_s(records: list[ChunkRecord]) -> np.ndarray:
+    """Observation-to-ready latency (s) of every chunk that entered the history inside the
+    loop (the primed chunk was computed before the clock started: left out)."""
+    return np.array([r.t_ready_s - r.t_obs_s for r in records
+                     if r.status == "ok" and not r.primed])
 
 
 @dataclass
@@ -73,7 +78,7 @@ class EpisodeResult:
     def summary(self) -> dict[str, Any]:
         """One JSON-ready row of the per-episode table."""
         loop = self.run.loop
-        lat = np.array([r.t_ready_s - r.t_obs_s for r in self.run.chunks if r.status == "ok"])
+        lat = chunk_latencies_s(self.run.chunks)
         pl = Percentiles.of(lat) if lat.size else None
         committee = loop.action["committee"]
         return {
@@ -99,14 +104,12 @@ class EpisodeResult:
             "latency_p99_ms": round(pl.p99_us / 1e3, 3) if pl else None,
             "faults": [f"{f.kind}: {f.message}" for f in loop.faults],
             "stopped_by": loop.stopped_by,
+            "interrupted": loop.interrupted,
+            "started": self.run.started,
             "rested": self.rested,
+            "policy_worker_exits": self.run.planner.worker_exits,
+            "policy_hung": self.run.planner.hung,
         }
-
-
-def build_servo_path(robot: Robot, config: Config) -> ServoPath:
-    """The smoothing -> safety-filter path configured by ``[smoothing]`` and ``[safety]``."""
-    return ServoPath.for_robot(robot, control=config.control, smoothing=config.smoothing,
-                               safety=config.safety)
 
 
 def run_episode(
@@ -114,81 +117,49 @@ def run_episode(
     robot: Robot,
     scene: SimScene,
     task: TaskSpec,
-    policy: Policy,
+    inference: Inference,
     seed: int,
     *,
-    image_size: tuple[int, int] | None = None,
     video_fps: float | None = None,
     max_steps: int | None = None,
-    prepare: Prepare | None = None,
-    camera: str = "policy",
-    wrist_size: tuple[int, int] | None = None,
+    duration_s: float | None = None,
+    stop_at_success: bool = True,
+    stop: StopRequest | None = None,
 ) -> EpisodeResult:
-    """Run one episode of ``task`` with ``policy`` (seeded), the whole stack under ``config``.
+    """Run one episode of ``task`` (seeded) through the whole stack under ``config``; the
+    policy runs on ``inference`` (reset here for this episode's seed).
 
     Args:
-        image_size: (width, height) of ``obs.image`` rendered on the planner thread; None: no
-            image (the scripted expert reads privileged state only).
         video_fps: collect snapshots for a video at this rate (simulated time).
         max_steps: action-step limit (default: the task's).
-        prepare: replaces the image renderer on the planner thread (e.g. a recording one).
-        camera: the scene camera ``obs.image`` is rendered from.
-        wrist_size: (width, height) of the wrist camera image in ``obs.extras["wrist_image"]``
-            (policies with a wrist view); None: no wrist image.
+        duration_s: clock-time limit (default: none).
+        stop_at_success: end the episode when the task succeeds (False: run to the limit,
+            e.g. for a benchmark under a constant load).
+        stop: the stop request of the command's signal handlers.
     """
     config = dataclasses.replace(config, run=dataclasses.replace(config.run, seed=seed))
     episode = sample_episode(task, seed)
     clock = build_clock(config)
     driver = MujocoDriver(scene, clock, episode=episode)
-    servo = build_servo_path(robot, config)
-    ee = EndEffectorStage.from_robot(robot)
-    ik = make_ik(robot, config.ik, tick_s=1.0 / config.control.action_hz)
-    action_stage = ArmActionStage(robot, ee, ik, servo, driver,
-                                  capacity=(max_steps or task.step_limit) + 16)
-    wd = config.watchdog
-    servo_stage = ArmServoStage(
-        robot, servo, driver,
-        feedback=FeedbackWatchdog(wd.feedback_timeout_s),
-        tracking=TrackingWatchdog(np.full(robot.n_joints, wd.tracking_error_rad),
-                                  wd.tracking_ticks),
-        capacity=int(((max_steps or task.step_limit) / config.control.action_hz + 4)
-                     * config.control.servo_hz),
-    )
+    steps_limit = max_steps or task.step_limit
+    stack = ArmStack.build(config, robot, driver, max_steps=steps_limit)
     tap = FrameTap(driver, video_fps) if video_fps else None
-    servo_stage.tap = tap
+    stack.servo_stage.tap = tap
     checker = SuccessChecker(episode)
     success_step: list[int] = []
+    action_record = stack.action_stage.record
 
     def until() -> bool:
         ok = checker.update_from(clock.now(), scene, driver.data)
         if ok and not success_step:
-            steps = action_stage.record["step"]
+            steps = action_record["step"]
             success_step.append(int(steps[-1]) + 1 if steps.size else 0)
-        return ok
+        return ok and stop_at_success
 
-    def on_start(state: JointState) -> None:
-        servo.warm_up(state.q)
-        action_stage.start(state.q)
-
-    if prepare is None and image_size is not None:
-        prepare = ImagePreparer(scene, *image_size, camera=camera, wrist_size=wrist_size)
-    rested: list[bool] = []
-
-    def _wind_down() -> None:
-        rested.append(wind_down(clock, servo_stage, config.control.servo_hz))
-
-    runner = Runner(
-        config, policy,
-        action_stage=action_stage,
-        source=SimObservationSource(driver, episode),
-        servo_stage=servo_stage,
-        driver=driver,
-        clock=clock,
-        prepare=prepare,
-        on_start=on_start,
-        wind_down=_wind_down,
-    )
-    result = runner.run(max_steps=max_steps or task.step_limit, until=until)
+    runner = Runner(config, stack, inference, source=SimObservationSource(driver, episode),
+                    driver=driver, clock=clock)
+    result = runner.run(episode={"seed": seed}, max_steps=steps_limit, duration_s=duration_s,
+                        until=until, stop=stop)
     steps = int(result.loop.action["step"][-1]) + 1 if len(result.loop.action) else 0
     return EpisodeResult(
         seed=seed,
@@ -197,12 +168,13 @@ def run_episode(
         steps=steps,
         steps_to_success=success_step[0] if success_step else None,
         run=result,
-        action_stage=action_stage.record.as_arrays(),
-        servo_stage=servo_stage.record.as_arrays(),
-        servo_counters=servo.counters(),
+        action_stage=stack.action_stage.record.as_arrays(),
+        servo_stage=stack.servo_stage.record.as_arrays(),
+        servo_counters=stack.counters(),
         frames=tap.frames if tap is not None else [],
-        rested=bool(rested and rested[0]),
-        extra={"ik_unreachable": action_stage.unreachable, "ee_clipped": action_stage.clipped},
+        rested=result.rested,
+        extra={"ik_unreachable": stack.action_stage.unreachable,
+               "ee_clipped": stack.action_stage.clipped},
     )
 
 
@@ -229,5 +201,8 @@ def write_episode(run_dir: Path, index: int, ep: EpisodeResult, config: Config) 
                     "stale_predictions_dropped": ep.run.history.stale_predictions_dropped},
         "action_jitter": loop.action_jitter(config.control.action_hz).to_dict(),
         "servo_jitter": loop.servo_jitter(config.control.servo_hz).to_dict(),
+        "cpus": ep.run.cpus.to_dict() if ep.run.cpus else None,
+        "inference": ep.run.inference,
+        "realtime": ep.run.realtime.to_dict() if ep.run.realtime else None,
     })
     return log.path

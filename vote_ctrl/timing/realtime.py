@@ -2,7 +2,8 @@
 
 - SCHED_FIFO at a chosen priority (Linux; needs root or CAP_SYS_NICE / an rtprio limit);
 - 1 ns timer slack (``prctl(PR_SET_TIMERSLACK)``) so ``time.sleep`` wakes close to its target;
-- a short interpreter switch interval so a spinning control thread hands over the GIL quickly.
+- a short interpreter switch interval so a spinning control thread hands over the GIL quickly;
+- CPU affinity: the control thread on its own CPUs, away from the policy worker's.
 
 What was refused is reported, never raised: the loop runs either way, and the report travels
 with the run (and with ``vote-ctrl bench clock``) so figures say what was in force.
@@ -35,6 +36,9 @@ class RealtimeReport:
     switch_interval_s: float | None = None
     hold_switch_interval_s: float | None = None
     spin_s: float | None = None
+    cpus: list[int] | None = None
+    """CPUs the thread may run on while the measures are in force (None: not known)."""
+    cpus_error: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -84,9 +88,18 @@ def apply_realtime(
     timer_slack_ns: int = 1,
     switch_interval_s: float | None = 1e-4,
     spin_s: float | None = None,
+    cpus: list[int] | None = None,
 ) -> RealtimeReport:
-    """Apply the measures to the calling thread (and the interpreter's switch interval)."""
+    """Apply the measures to the calling thread (and the interpreter's switch interval);
+    ``cpus`` pins the thread (Linux: this thread only)."""
     report = RealtimeReport(spin_s=spin_s)
+    if hasattr(os, "sched_setaffinity"):
+        if cpus:
+            try:
+                os.sched_setaffinity(0, cpus)
+            except OSError as exc:
+                report.cpus_error = f"sched_setaffinity({cpus}) refused: {exc.strerror}"
+        report.cpus = sorted(os.sched_getaffinity(0))
     if sched_fifo:
         report.sched_fifo, report.fifo_error = set_fifo(fifo_priority)
         report.fifo_priority = fifo_priority if report.sched_fifo else None
@@ -101,6 +114,7 @@ def apply_realtime(
 def realtime_thread(**kwargs: Any) -> Iterator[RealtimeReport]:
     """Apply :func:`apply_realtime` for the duration of a block, then undo what it changed."""
     old_interval = sys.getswitchinterval()
+    old_cpus = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     old_slack: int | None = None
     libc = _libc()
     if libc is not None and sys.platform.startswith("linux"):
@@ -114,3 +128,6 @@ def realtime_thread(**kwargs: Any) -> Iterator[RealtimeReport]:
         if old_slack is not None and report.timer_slack_ns is not None:
             set_timer_slack(old_slack)
         sys.setswitchinterval(old_interval)
+        if old_cpus is not None and kwargs.get("cpus"):
+            with contextlib.suppress(OSError):
+                os.sched_setaffinity(0, old_cpus)

@@ -37,27 +37,22 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from vote_ctrl import __version__
-from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.policy.vote.data import NormStats
+from vote_ctrl.policy.vote.meta import (
+    CONFIG_FILE,
+    FORMAT,
+    VERSION,
+    CheckpointError,
+    _read_json,
+    read_config,
+)
 from vote_ctrl.policy.vote.model import ModelConfig, VoteModel
 from vote_ctrl.policy.vote.tokenizer import Tokenizer
 
-FORMAT = "vote-ctrl-policy"
-VERSION = 1
 WEIGHTS_FILE = "model.safetensors"
-CONFIG_FILE = "config.json"
 OPTIMIZER_FILE = "optimizer.safetensors"
 TRAIN_STATE_FILE = "train_state.json"
 _RNG_KEY = "rng/torch"
-
-
-class CheckpointError(VoteCtrlError):
-    """A checkpoint directory is missing, corrupt or does not match the model it describes."""
-
-    def __init__(self, path: str | os.PathLike[str], problem: str) -> None:
-        self.path = str(path)
-        self.problem = problem
-        super().__init__(f"{path}: {problem}")
 
 
 @dataclass
@@ -156,38 +151,6 @@ def save_checkpoint(path: str | os.PathLike[str], model: VoteModel, tokenizer: T
 
 
 # -- loading -----------------------------------------------------------------------------------
-
-
-def _read_json(path: Path) -> dict[str, Any]:
-    if not path.is_file():
-        raise CheckpointError(path, "missing")
-    try:
-        d = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise CheckpointError(path, f"bad JSON: {e}") from None
-    if not isinstance(d, dict):
-        raise CheckpointError(path, "bad JSON: expected an object at the top level")
-    return d
-
-
-def read_config(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """Read and check ``<path>/config.json`` (format, version); returns the parsed dict."""
-    root = Path(path)
-    if not root.is_dir():
-        raise CheckpointError(root, "not a checkpoint directory (does not exist or is a file)")
-    cfg_path = root / CONFIG_FILE
-    if not cfg_path.is_file():
-        hints = [s for s in ("best", "last") if (root / s / CONFIG_FILE).is_file()]
-        hint = (f"; this looks like a training output directory, pass {root / hints[0]}"
-                if hints else "")
-        raise CheckpointError(cfg_path, f"missing{hint}")
-    d = _read_json(cfg_path)
-    if d.get("format") != FORMAT:
-        raise CheckpointError(cfg_path, f"not a {FORMAT} config (format={d.get('format')!r})")
-    if d.get("version") != VERSION:
-        raise CheckpointError(cfg_path, f"unsupported checkpoint version {d.get('version')!r} "
-                              f"(this build reads version {VERSION})")
-    return d
 
 
 def load_checkpoint(path: str | os.PathLike[str]) -> Checkpoint:

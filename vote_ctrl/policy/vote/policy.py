@@ -126,6 +126,13 @@ class VotePolicy:
                 return self.model.generate_actions(image, proprio, ids)[0]
             return self.model.predict_chunk(image, proprio, ids)[0]
 
+    def warm_up(self, obs: Observation, calls: int = 3) -> None:
+        """Run ``calls`` forward passes on ``obs`` and discard them: torch's first calls
+        allocate and pick kernels (the first one here takes ~10x a steady one). Stateless, so
+        later outputs are unchanged."""
+        for _ in range(calls):
+            self.predict_normalized(obs)
+
     def predict(self, obs: Observation) -> np.ndarray:
         """Chunk ``[chunk_size, 7]`` float64, unnormalized; ``actions[i]`` is for step
         ``obs.step + i``."""

@@ -1,0 +1,106 @@
+"""What a checkpoint directory says about its policy, read from ``config.json`` alone: no torch.
+
+The control process needs a checkpoint's chunk size, image sizes and camera to set up a run,
+but in process mode the model itself is loaded only in the policy worker
+(:mod:`vote_ctrl.runtime.worker`); importing torch in the control process would cost a second
+of start-up and a large heap for nothing. :func:`read_policy_info` checks the format and
+version like :func:`vote_ctrl.policy.vote.checkpoint.load_checkpoint` does (the full checks,
+weights included, run when the worker loads it).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from vote_ctrl.errors import VoteCtrlError
+
+FORMAT = "vote-ctrl-policy"
+VERSION = 1
+CONFIG_FILE = "config.json"
+
+
+class CheckpointError(VoteCtrlError):
+    """A checkpoint directory is missing, corrupt or does not match the model it describes."""
+
+    def __init__(self, path: str | os.PathLike[str], problem: str) -> None:
+        self.path = str(path)
+        self.problem = problem
+        super().__init__(f"{path}: {problem}")
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise CheckpointError(path, "missing")
+    try:
+        d = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CheckpointError(path, f"bad JSON: {e}") from None
+    if not isinstance(d, dict):
+        raise CheckpointError(path, "bad JSON: expected an object at the top level")
+    return d
+
+
+def read_config(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Read and check ``<path>/config.json`` (format, version); returns the parsed dict."""
+    root = Path(path)
+    if not root.is_dir():
+        raise CheckpointError(root, "not a checkpoint directory (does not exist or is a file)")
+    cfg_path = root / CONFIG_FILE
+    if not cfg_path.is_file():
+        hints = [s for s in ("best", "last") if (root / s / CONFIG_FILE).is_file()]
+        hint = (f"; this looks like a training output directory, pass {root / hints[0]}"
+                if hints else "")
+        raise CheckpointError(cfg_path, f"missing{hint}")
+    d = _read_json(cfg_path)
+    if d.get("format") != FORMAT:
+        raise CheckpointError(cfg_path, f"not a {FORMAT} config (format={d.get('format')!r})")
+    if d.get("version") != VERSION:
+        raise CheckpointError(cfg_path, f"unsupported checkpoint version {d.get('version')!r} "
+                              f"(this build reads version {VERSION})")
+    return d
+
+
+@dataclass(frozen=True)
+class PolicyInfo:
+    """What a run needs to know of a checkpoint before the worker loads it.
+
+    Attributes:
+        path: the checkpoint directory.
+        chunk_size: actions per call.
+        image_size: ``(height, width)`` of the camera image, px.
+        wrist_size: ``(height, width)`` of the wrist image, or None (no wrist view).
+        camera: the scene camera the training data was recorded from (None: unknown).
+        proprio_dim: length of the proprio vector the model reads (0: none).
+    """
+
+    path: Path
+    chunk_size: int
+    image_size: tuple[int, int]
+    wrist_size: tuple[int, int] | None
+    camera: str | None
+    proprio_dim: int
+
+
+def read_policy_info(path: str | os.PathLike[str]) -> PolicyInfo:
+    """The :class:`PolicyInfo` of checkpoint ``path``; CheckpointError naming what is wrong."""
+    root = Path(path)
+    d = read_config(root)
+    cfg_path = root / CONFIG_FILE
+    try:
+        model = d["model"]
+        chunk = int(model["chunk_size"])
+        size = int(model["image_size"])
+        wrist = int(model.get("wrist_patch_size", 0))
+        proprio = int(model.get("proprio_dim", 0))
+        info = (d.get("training") or {}).get("dataset_info") or {}
+        camera = info.get("camera")
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise CheckpointError(cfg_path, f"malformed entry: {e!r}") from None
+    if chunk < 1 or size < 1:
+        raise CheckpointError(cfg_path, f"chunk_size {chunk} and image_size {size} must be >= 1")
+    return PolicyInfo(root, chunk, (size, size), (size, size) if wrist else None,
+                      str(camera) if camera is not None else None, proprio)

@@ -1,0 +1,165 @@
+"""The policy host of a simulated run: the policy plus :class:`~vote_ctrl.sim.observe.SimInputs`
+(its camera images rendered from the state snapshot, with its own copy of the scene).
+
+It runs where the policy runs: in the worker process by default (built there from
+:func:`host_spec`'s JSON description by :func:`build`), or on the planner thread. Either way the
+control process sends only the snapshot. Per episode, :meth:`SimPolicyHost.reset` draws the
+episode from its seed (the same draw the control process made) and, for the scripted expert,
+builds a fresh expert seeded for it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import asdict
+from typing import Any
+
+import numpy as np
+
+from vote_ctrl.policy.base import Observation, Policy
+from vote_ctrl.robot import load_robot
+from vote_ctrl.runtime.host import HostSpec
+from vote_ctrl.sim.expert import ExpertConfig, ExpertNoise, ScriptedExpert
+from vote_ctrl.sim.observe import SimInputs
+from vote_ctrl.sim.scene import SimScene, build_scene
+from vote_ctrl.sim.tasks import TaskSpec, load_task, sample_episode
+
+SCRIPTED = "scripted"
+
+
+PolicySource = Policy | Callable[[int], Policy]
+"""A policy object (shared by every episode) or ``seed -> policy`` (a fresh one per episode)."""
+
+
+class SimPolicyHost:
+    """A :class:`~vote_ctrl.runtime.host.PolicyHost` for a simulated task: ``policy`` with
+    :class:`~vote_ctrl.sim.observe.SimInputs` on ``scene``.
+
+    Built in the process that runs it: by :func:`build` from JSON (the worker), or directly
+    with a policy object of this process (thread mode, e.g. a policy under test).
+
+    Args:
+        scene: a scene of ``task`` (its own copy: a renderer is bound to one thread).
+        task: the task (episodes are drawn from it by seed, as the control process does).
+        policy: see :data:`PolicySource`.
+        camera: the scene camera of ``obs.image``.
+        image_size: ``(width, height)`` of ``obs.image``; None: no image.
+        wrist_size: ``(width, height)`` of the wrist image; None: none.
+    """
+
+    def __init__(
+        self,
+        scene: SimScene,
+        task: TaskSpec,
+        policy: PolicySource,
+        *,
+        camera: str = "policy",
+        image_size: tuple[int, int] | None = None,
+        wrist_size: tuple[int, int] | None = None,
+    ) -> None:
+        self.scene = scene
+        self.task = task
+        self.inputs = SimInputs(scene, camera=camera, image_size=image_size,
+                                wrist_size=wrist_size)
+        self._make: Callable[[int], Policy] | None = None
+        if isinstance(policy, Policy):
+            self.policy = policy
+        else:
+            self._make = policy
+            self.policy = policy(0)
+        self.chunk_size = int(self.policy.chunk_size)
+
+    def reset(self, episode: Mapping[str, Any]) -> None:
+        """Start the episode of ``episode["seed"]`` (a fresh policy when made per seed)."""
+        seed = int(episode.get("seed", 0))
+        self.inputs.set_episode(sample_episode(self.task, seed))
+        if self._make is not None:
+            self.policy = self._make(seed)
+
+    def prepare(self, obs: Observation) -> Observation:
+        """The policy's view of ``obs`` (images rendered, privileged state added)."""
+        return self.inputs(obs)
+
+    def warm_up(self, obs: Observation) -> None:
+        """Create the renderers' GL contexts and run the model's first forward passes on
+        ``obs``; a scripted expert's state (its noise stream) is left untouched."""
+        prepared = self.inputs(obs)
+        warm = getattr(self.policy, "warm_up", None)
+        if callable(warm):
+            warm(prepared)
+
+    def infer(self, obs: Observation) -> np.ndarray:
+        return self.policy.predict(self.inputs(obs))
+
+    def close(self) -> None:
+        self.inputs.close()
+
+
+def build(
+    *,
+    robot: str,
+    task: str,
+    policy: str,
+    camera: str = "policy",
+    image_size: list[int] | None = None,
+    wrist_size: list[int] | None = None,
+    chunk: int = 8,
+    expert: Mapping[str, Any] | None = None,
+    noise: Mapping[str, Any] | None = None,
+    torch_threads: int = 1,
+) -> SimPolicyHost:
+    """The host :func:`host_spec` describes, built in this process (the worker).
+
+    ``policy``: ``"scripted"`` (a scripted expert per episode, seeded with it; ``chunk``,
+    ``expert`` (ExpertConfig fields) and ``noise`` (ExpertNoise fields) apply) or a
+    checkpoint directory (loaded once; torch limited to ``torch_threads``)."""
+    r = load_robot(robot)
+    t = load_task(task)
+    scene = build_scene(r, t)
+    source: PolicySource
+    if policy == SCRIPTED:
+        motion = ExpertConfig(**dict(expert or {}))
+        noise_model = None
+        if noise:
+            args = dict(noise)
+            if "wrong_modes" in args:
+                args["wrong_modes"] = tuple(args["wrong_modes"])
+            noise_model = ExpertNoise(**args)
+
+        def source(seed: int) -> Policy:
+            return ScriptedExpert.from_robot(t, r, chunk_size=int(chunk), config=motion,
+                                             noise=noise_model, seed=seed)
+    else:
+        from vote_ctrl.policy.vote.policy import VotePolicy
+
+        source = VotePolicy(policy, num_threads=torch_threads)
+    size = (int(image_size[0]), int(image_size[1])) if image_size else None
+    wrist = (int(wrist_size[0]), int(wrist_size[1])) if wrist_size else None
+    return SimPolicyHost(scene, t, source, camera=camera, image_size=size, wrist_size=wrist)
+
+
+def host_spec(
+    *,
+    robot: str,
+    task: str,
+    policy: str,
+    camera: str,
+    image_size: tuple[int, int] | None,
+    wrist_size: tuple[int, int] | None,
+    chunk: int,
+    expert: ExpertConfig,
+    noise: ExpertNoise | None,
+    torch_threads: int = 1,
+) -> HostSpec:
+    """The JSON description of a :class:`SimPolicyHost` (sizes are ``(width, height)``)."""
+    noise_args = None
+    if noise is not None:
+        noise_args = asdict(noise)
+        noise_args["wrong_modes"] = list(noise_args["wrong_modes"])
+    return HostSpec(f"{__name__}:build", {
+        "robot": robot, "task": task, "policy": policy, "camera": camera,
+        "image_size": list(image_size) if image_size else None,
+        "wrist_size": list(wrist_size) if wrist_size else None,
+        "chunk": chunk, "expert": asdict(expert), "noise": noise_args,
+        "torch_threads": torch_threads,
+    })
