@@ -110,6 +110,21 @@ def _cmd_bench_pipeline(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_loop(args: argparse.Namespace) -> int:
+    from vote_ctrl.bench.loop import format_table, run_loop_bench
+
+    if args.policy:
+        args.overrides = [f'sim.policy="{args.policy}"', *args.overrides]
+    res = run_loop_bench(_resolve(args), seconds=args.seconds, block_s=args.block_s,
+                         seed=args.seed, progress=lambda msg: print(msg, file=sys.stderr))
+    if args.json:
+        print(format_table(res), file=sys.stderr)
+        print(json.dumps(res))
+    else:
+        print(format_table(res))
+    return 0
+
+
 def _cmd_bench_policy(args: argparse.Namespace) -> int:
     from vote_ctrl.bench.policy import format_table, run_policy_bench
 
@@ -267,6 +282,19 @@ def build_parser() -> argparse.ArgumentParser:
     pipe.add_argument("--no-gc", action="store_true", help="disable the garbage collector")
     pipe.add_argument("--json", action="store_true", help="one JSON object last on stdout")
     pipe.set_defaults(handler=_cmd_bench_pipeline)
+    lp = bench_sub.add_parser(
+        "loop", help="the whole stack on the wall clock: policy thread vs worker process"
+    )
+    _add_config_args(lp)
+    lp.add_argument("--policy", metavar="default|scripted|CKPT",
+                    help="the policy (default: the shipped checkpoint of the robot and task)")
+    lp.add_argument("--seconds", type=_positive(float), default=60.0,
+                    help="seconds of loop per mode (60)")
+    lp.add_argument("--block-s", type=_positive(float), default=10.0, dest="block_s",
+                    help="seconds per block; the modes alternate block by block (10)")
+    lp.add_argument("--seed", type=int, default=0, help="seed of the first block's episode (0)")
+    lp.add_argument("--json", action="store_true", help="one JSON object last on stdout")
+    lp.set_defaults(handler=_cmd_bench_loop, robot="widowx")
     pol = bench_sub.add_parser(
         "policy", help="VOTE <ACT> chunk decoding vs the autoregressive baseline, same backbone"
     )

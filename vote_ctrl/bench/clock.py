@@ -90,12 +90,15 @@ def _summary(blocks: list[dict[str, Any]], hz: float) -> dict[str, Any]:
     return out
 
 
-def _wall_loop(hz: float, seconds: float, work: Work, rt: RealtimeConfig,
-               out: dict[str, Any]) -> None:
+def wall_loop(hz: float, seconds: float, work: Work, rt: RealtimeConfig,
+              out: dict[str, Any], cpus: list[int] | None = None) -> None:
+    """The WallClock scheduler alone at ``hz`` for ``seconds`` (``work`` per tick), with the
+    real-time measures of ``rt`` (and pinned to ``cpus``); fills ``out`` with ``starts``,
+    ``deadlines``, ``misses`` and the real-time report ``rt``."""
     with realtime_thread(
         sched_fifo=rt.sched_fifo, fifo_priority=rt.fifo_priority,
         timer_slack_ns=rt.timer_slack_ns, switch_interval_s=rt.hold_switch_interval_s,
-        spin_s=rt.spin_s,
+        spin_s=rt.spin_s, cpus=cpus,
     ) as report:
         clock = WallClock.from_config(rt)
         report.switch_interval_s = rt.switch_interval_s
@@ -174,7 +177,7 @@ def run_clock_bench(
     naive_blocks: list[dict[str, Any]] = []
     with BackgroundLoad(load):
         for _ in range(n_blocks):
-            wall_blocks.append(_in_thread(_wall_loop, hz, per_block, work, rt))
+            wall_blocks.append(_in_thread(wall_loop, hz, per_block, work, rt))
             naive_blocks.append(_in_thread(_naive_loop, hz, per_block, work))
     result: dict[str, Any] = {
         "hz": hz,
