@@ -205,5 +205,5 @@ def start(mode: str, policy: str, **kwargs: object) -> ThreadInference | Process
     if mode == "thread":
         return ThreadInference(spec(policy, **kwargs)).start()
     path = os.pathsep.join(p for p in (TESTS_DIR, os.environ.get("PYTHONPATH", "")) if p)
-    return ProcessInference(spec(policy, **kwargs), env={"PYTHONPATH": path},
+    return ProcessInference(spec(policy, **kwargs), cpus=None, env={"PYTHONPATH": path},
                             start_timeout_s=60.0, timeout_s=30.0).start()

@@ -161,6 +161,22 @@ def test_policy_output_contract(tmp_path: Path) -> None:
     assert np.array_equal(pol.predict(_obs()), out)
 
 
+def test_warm_up_runs_forward_passes_and_changes_nothing(tmp_path: Path) -> None:
+    path, _ = _save(tmp_path)
+    pol = VotePolicy(path, num_threads=None)
+    calls: list[int] = []
+    hook = pol.model.head.register_forward_hook(lambda *a: calls.append(1))  # type: ignore[union-attr]
+    pol.warm_up(_obs(), calls=3)
+    assert len(calls) == 3  # the first forward passes are paid here, not in the loop
+    hook.remove()
+    fresh = VotePolicy(path, num_threads=None)
+    np.testing.assert_array_equal(pol.predict(_obs()), fresh.predict(_obs()))
+    import dataclasses
+
+    with pytest.raises(PolicyInputError):  # a bad observation fails at warm-up already
+        pol.warm_up(dataclasses.replace(_obs(), image=np.zeros((3, 3, 3), dtype=np.uint8)))
+
+
 def test_policy_rejects_bad_observations(tmp_path: Path) -> None:
     path, _ = _save(tmp_path)
     pol = VotePolicy(path, num_threads=None)

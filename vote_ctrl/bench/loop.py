@@ -12,7 +12,8 @@ block; each block's statistics start at its first tick and nothing after it is l
 Figures per mode (servo and action ticks): lateness ``t_start - t_deadline`` p50 / p99 /
 p99.9 / max (us), misses (slots that passed before their tick ran), achieved rate; stalls:
 servo ticks that started more than 5 ms late; chunk latency (observation to ready, the primed
-chunk excluded); chunks. ``ratio_p99`` = thread servo p99 / process servo p99.
+chunk excluded); chunks. ``ratio_p99`` = thread servo p99 / process servo p99 (and
+``ratio_p999``, ``ratio_max`` the same for the tail).
 
 ``floor``: the machine's own floor, measured in the same alternation: the WallClock
 scheduler alone at the servo rate, with the same real-time measures and CPU, doing nothing
@@ -160,8 +161,9 @@ def run_loop_bench(
                                       int(sum(b["misses"] for b in floor))),
                     "stalls_over_5ms": int(sum(np.sum(b["starts"] - b["deadlines"] > STALL_S)
                                                for b in floor))}
-    t, pr = out["thread"]["servo"]["p99_us"], out["process"]["servo"]["p99_us"]
-    out["ratio_p99"] = round(t / pr, 2) if pr > 0 else None
+    ts, ps = out["thread"]["servo"], out["process"]["servo"]
+    for key, name in (("p99_us", "ratio_p99"), ("p999_us", "ratio_p999"), ("max_us", "ratio_max")):
+        out[name] = round(ts[key] / ps[key], 2) if ps[key] > 0 else None
     proc = out["process"]
     ticks = max(proc["servo"]["ticks"], 1)
     out["targets"] = {
@@ -209,6 +211,6 @@ def format_table(res: dict[str, Any]) -> str:
                  f"{f['p999_us']:>9.1f} {f['max_us']:>9.1f} {f['misses']:>7d} "
                  f"{f['achieved_hz']:>9.2f} {res['floor']['stalls_over_5ms']:>7d}   (the "
                  "scheduler alone, same CPU and measures)")
-    lines.append(f"ratio_p99 (thread / process servo p99) = {res['ratio_p99']}; targets met: "
-                 f"{res['targets']}")
+    lines.append(f"thread / process servo lateness: p99 {res['ratio_p99']}x, p99.9 "
+                 f"{res['ratio_p999']}x, max {res['ratio_max']}x; targets met: {res['targets']}")
     return "\n".join(lines)

@@ -85,10 +85,13 @@ class ServoPath:
         robot: joint limits (breach check) and joint count.
         smoother: the Ruckig stage.
         safety: the QP filter; its ``dt_s`` must equal the smoother's.
-        base: what the command is integrated from, "measured" or "commanded".
-        resync_error_rad: anti-wind-up threshold (rad); None disables it.
+        base: what the command is integrated from, "measured" or "commanded"
+            (``safety.base``).
+        resync_error_rad: anti-wind-up threshold (rad; ``smoothing.resync_error_rad``); None
+            disables it.
         breach_tolerance_rad: measured joints beyond the limits by more than this raise a
-            ControlFault (rad); None disables the check.
+            ControlFault (rad; ``safety.breach_tolerance_rad``); None disables the check.
+        :meth:`for_robot` builds it from the configuration sections.
         tracking_error_rad: measured joints farther than this from the previous command raise
             a ControlFault (rad); None (default) disables the check.
     """
@@ -99,9 +102,9 @@ class ServoPath:
         smoother: JointSmoother,
         safety: SafetyFilter,
         *,
-        base: Base = "measured",
-        resync_error_rad: float | None = 0.05,
-        breach_tolerance_rad: float | None = 0.02,
+        base: Base,
+        resync_error_rad: float | None,
+        breach_tolerance_rad: float | None,
         tracking_error_rad: float | None = None,
     ) -> None:
         if not math.isclose(smoother.dt_s, safety.dt_s, rel_tol=1e-12):

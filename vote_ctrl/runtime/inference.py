@@ -99,13 +99,14 @@ class ThreadInference:
     Args:
         host: a built host, or a spec built on the thread.
         cpus: pin the thread to these CPUs (None: leave it).
-        timeout_s: how long ``start``/``reset``/``warm_up`` wait for the thread.
+        timeout_s: how long ``start``/``reset``/``warm_up`` wait for the thread (None: as
+            long as it takes; :func:`start_inference` passes ``planner.start_timeout_s``).
     """
 
     mode: Mode = "thread"
 
     def __init__(self, host: PolicyHost | HostSpec, *, cpus: list[int] | None = None,
-                 timeout_s: float = 120.0) -> None:
+                 timeout_s: float | None = None) -> None:
         self._source = host
         self.host: PolicyHost | None = None
         self.cpus = cpus
@@ -137,7 +138,7 @@ class ThreadInference:
             self._commands.append(("close",))
             self._cv.notify_all()
         if self._thread is not None and not self._broken:
-            self._thread.join(self.timeout_s)
+            self._thread.join(self.timeout_s if self.timeout_s is not None else 30.0)
         self._thread = None
 
     @property
@@ -154,7 +155,7 @@ class ThreadInference:
                 "broken": self._broken or None}
 
     # control-thread calls -------------------------------------------------------------------
-    def _call(self, what: str, *args: Any, timeout_s: float) -> None:
+    def _call(self, what: str, *args: Any, timeout_s: float | None) -> None:
         if self._broken:
             raise PolicyStartError(f"the policy thread is unusable: {self._broken}")
         done = threading.Event()
@@ -163,7 +164,7 @@ class ThreadInference:
             self._commands.append((what, done, box, *args))
             self._cv.notify_all()
         if not done.wait(timeout_s):
-            self._broken = f"{what} did not finish within {timeout_s:g} s"
+            self._broken = f"{what} did not finish within {timeout_s} s"
             raise PolicyStartError(f"the policy thread: {self._broken}")
         if box and box[0]:
             raise PolicyStartError(f"policy {what} failed: {box[0]}")
@@ -275,9 +276,8 @@ class ProcessInference:
 
     mode: Mode = "process"
 
-    def __init__(self, spec: HostSpec, *, cpus: list[int] | None = None,
-                 start_timeout_s: float = 120.0, timeout_s: float = 120.0,
-                 env: Mapping[str, str] | None = None) -> None:
+    def __init__(self, spec: HostSpec, *, cpus: list[int] | None, start_timeout_s: float,
+                 timeout_s: float, env: Mapping[str, str] | None = None) -> None:
         self.spec = spec
         self.cpus = cpus
         self.start_timeout_s = start_timeout_s

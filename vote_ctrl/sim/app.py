@@ -292,8 +292,10 @@ def _summary_text(sm: dict[str, Any]) -> str:
            if sm["latency_p50_ms"] is not None else "no chunks")
     steps = (f"{sm['steps_to_success_mean']:.1f}" if sm["steps_to_success_mean"] is not None
              else "-")
+    stopped = (f" ({sm['interrupted_episodes']} interrupted by {sm['stopped_by']}, not counted)"
+               if sm.get("interrupted_episodes") else "")
     return (
-        f"success {sm['success_rate'] * 100:.1f}% of {sm['episodes']}; steps to success "
+        f"success {sm['success_rate'] * 100:.1f}% of {sm['episodes']}{stopped}; steps to success "
         f"{steps}; {sm['action_ticks']} action ticks; {sm['deadline_misses']} deadline misses; "
         f"{sm['safety_interventions']} safety-filter interventions; {sm['stale_dropped']} "
         f"stale predictions dropped; {lat}\nrun: {sm['run_dir']}"

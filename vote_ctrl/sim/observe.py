@@ -12,7 +12,9 @@ images and the privileged state made from it where the policy runs.
   expert reads. Both modes therefore see the same pixels and the same numbers.
 
 Frames and units: base frame (= the MuJoCo world), m, rad; quaternions (w, x, y, z).
-Keys of ``extras`` (fixed shapes; n = number of task bodies, cubes first then the bowl):
+Keys of ``extras`` (fixed shapes; n = number of task bodies, cubes first then the bowl). The
+control side sends only the ``sim/...`` snapshot keys; :class:`SimInputs` adds the others and
+``wrist_image`` where the policy runs:
 
 ===================  ========  =================================================================
 key                  shape     meaning

@@ -67,11 +67,15 @@ class WallClock:
 
     def __init__(
         self,
-        spin_s: float = 0.0004,
+        spin_s: float | None = None,
         *,
         wake_switch_interval_s: float | None = None,
         hold_switch_interval_s: float | None = None,
     ) -> None:
+        if spin_s is None:  # the default of [realtime] (one place)
+            from vote_ctrl.config import RealtimeConfig
+
+            spin_s = RealtimeConfig().spin_s
         if not (math.isfinite(spin_s) and spin_s >= 0):
             raise ValueError(f"spin_s must be finite and >= 0, got {spin_s}")
         if (wake_switch_interval_s is None) != (hold_switch_interval_s is None):
@@ -106,7 +110,7 @@ class WallClock:
         hold = getattr(rt, "hold_switch_interval_s", None)
         if wake is None or hold is None:
             wake = hold = None
-        return cls(getattr(rt, "spin_s", 0.0004), wake_switch_interval_s=wake,
+        return cls(getattr(rt, "spin_s", None), wake_switch_interval_s=wake,
                    hold_switch_interval_s=hold)
 
 
