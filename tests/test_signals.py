@@ -80,18 +80,25 @@ def test_sigterm_to_a_wall_clock_sim_rests_the_arm_and_exits_143(tmp_path: Path)
     assert gone(worker), "the policy worker outlived the command"
 
 
-def test_sigint_stops_collect_and_leaves_a_loadable_dataset(tmp_path: Path) -> None:
-    out_dir = tmp_path / "demos"
+def interrupt_collect(cwd: Path, out_dir: Path, written: str, *args: str) -> str:
+    """Start a long collect, SIGINT it once an episode file matching ``written`` exists;
+    returns stderr after asserting the exit code 130."""
     proc = launch("collect", "--episodes", "200", "--out", str(out_dir), "--image-size", "16",
-                  "16", cwd=tmp_path)
+                  "16", *args, cwd=cwd)
     t_end = time.monotonic() + 120
-    while not list(out_dir.glob("episode_*.npz")) and time.monotonic() < t_end:
+    while not list(out_dir.glob(written)) and time.monotonic() < t_end:
         assert proc.poll() is None, proc.communicate()
         time.sleep(0.1)
     time.sleep(1.0)
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    _, err = proc.communicate(timeout=90)
     assert proc.returncode == 130, err
+    return err
+
+
+def test_sigint_stops_collect_and_leaves_a_loadable_dataset(tmp_path: Path) -> None:
+    out_dir = tmp_path / "demos"
+    err = interrupt_collect(tmp_path, out_dir, "episode_*.npz")
     assert "stopped by SIGINT" in err and "interrupted episode was dropped" in err
     data = DemoDataset(out_dir)
     n = len(data.meta.episodes)
@@ -105,16 +112,7 @@ def test_sigint_stops_collect_and_leaves_a_loadable_dataset(tmp_path: Path) -> N
 
 def test_sigint_stops_a_parallel_collect_and_merges_what_was_kept(tmp_path: Path) -> None:
     out_dir = tmp_path / "demos"
-    proc = launch("collect", "--episodes", "200", "--out", str(out_dir), "--image-size", "16",
-                  "16", "--workers", "2", cwd=tmp_path)
-    t_end = time.monotonic() + 120
-    while not list(out_dir.glob(".shard_*/episode_*.npz")) and time.monotonic() < t_end:
-        assert proc.poll() is None, proc.communicate()
-        time.sleep(0.1)
-    time.sleep(1.0)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=90)
-    assert proc.returncode == 130, err
+    interrupt_collect(tmp_path, out_dir, ".shard_*/episode_*.npz", "--workers", "2")
     data = DemoDataset(out_dir)
     assert 1 <= len(data.meta.episodes) < 200
     assert not list(out_dir.glob(".shard_*"))  # merged

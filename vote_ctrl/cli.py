@@ -82,18 +82,23 @@ def _positive(kind: type) -> Callable[[str], float]:
     return parse
 
 
+def _print_bench(res: dict, table: Callable[[dict], str], *, as_json: bool) -> int:  # type: ignore[type-arg]
+    """The human table (to stderr with --json) and the one JSON object last on stdout."""
+    if as_json:
+        print(table(res), file=sys.stderr)
+        print(json.dumps(res))
+    else:
+        print(table(res))
+    return 0
+
+
 def _cmd_bench_clock(args: argparse.Namespace) -> int:
     from vote_ctrl.bench.clock import format_table, run_clock_bench
 
     resolved = _resolve(args)
     res = run_clock_bench(args.hz, args.seconds, load=args.load, work_us=args.work_us,
                           realtime=resolved.config.realtime)
-    if args.json:
-        print(format_table(res), file=sys.stderr)
-        print(json.dumps(res))
-    else:
-        print(format_table(res))
-    return 0
+    return _print_bench(res, format_table, as_json=args.json)
 
 
 def _cmd_bench_pipeline(args: argparse.Namespace) -> int:
@@ -102,12 +107,7 @@ def _cmd_bench_pipeline(args: argparse.Namespace) -> int:
     res = run_pipeline_bench(robot_name=args.robot or "widowx", episodes=args.episodes,
                              repeats=args.repeats, disable_gc=args.no_gc,
                              progress=lambda msg: print(msg, file=sys.stderr))
-    if args.json:
-        print(format_table(res), file=sys.stderr)
-        print(json.dumps(res))
-    else:
-        print(format_table(res))
-    return 0
+    return _print_bench(res, format_table, as_json=args.json)
 
 
 def _cmd_bench_loop(args: argparse.Namespace) -> int:
@@ -117,12 +117,7 @@ def _cmd_bench_loop(args: argparse.Namespace) -> int:
         args.overrides = [f'sim.policy="{args.policy}"', *args.overrides]
     res = run_loop_bench(_resolve(args), seconds=args.seconds, block_s=args.block_s,
                          seed=args.seed, progress=lambda msg: print(msg, file=sys.stderr))
-    if args.json:
-        print(format_table(res), file=sys.stderr)
-        print(json.dumps(res))
-    else:
-        print(format_table(res))
-    return 0
+    return _print_bench(res, format_table, as_json=args.json)
 
 
 def _cmd_bench_policy(args: argparse.Namespace) -> int:
@@ -134,12 +129,7 @@ def _cmd_bench_policy(args: argparse.Namespace) -> int:
         memory=not args.no_memory, train_steps=args.train_steps,
         progress=lambda msg: print(msg, file=sys.stderr),
     )
-    if args.json:
-        print(format_table(res), file=sys.stderr)
-        print(json.dumps(res))
-    else:
-        print(format_table(res))
-    return 0
+    return _print_bench(res, format_table, as_json=args.json)
 
 
 # -- simulation --------------------------------------------------------------------------------

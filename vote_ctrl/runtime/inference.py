@@ -423,30 +423,27 @@ class ProcessInference:
             self.restarts += 1
         self.start()
 
+    def _request(self, frame: bytes, reply: str, what: str) -> None:
+        """Send ``frame``, wait for ``reply``; PolicyStartError if the worker is gone or the
+        host's call failed."""
+        assert self._channel is not None
+        try:
+            self._channel.send(frame)
+        except ChannelClosed:
+            self._note_exit()
+            raise PolicyStartError(f"policy worker exited ({self._dead})") from None
+        err = self._await(reply, self.timeout_s, what=what).fields.get("error")
+        if err:
+            raise PolicyStartError(f"policy {what} failed: {err}")
+
     def reset(self, episode: Mapping[str, Any]) -> None:
         """Start an episode; a worker that died (or was killed) is replaced first."""
         self._ensure()
-        assert self._channel is not None
         self._results.clear()
-        try:
-            self._channel.send(encode("reset", {"episode": dict(episode)}))
-        except ChannelClosed:
-            self._note_exit()
-            raise PolicyStartError(f"policy worker exited ({self._dead})") from None
-        err = self._await("reset_done", self.timeout_s, what="reset").fields.get("error")
-        if err:
-            raise PolicyStartError(f"policy reset failed: {err}")
+        self._request(encode("reset", {"episode": dict(episode)}), "reset_done", "reset")
 
     def warm_up(self, obs: Observation) -> None:
-        assert self._channel is not None
-        try:
-            self._channel.send(observation_message(-1, obs, kind="warm"))
-        except ChannelClosed:
-            self._note_exit()
-            raise PolicyStartError(f"policy worker exited ({self._dead})") from None
-        err = self._await("warm_done", self.timeout_s, what="warm-up").fields.get("error")
-        if err:
-            raise PolicyStartError(f"policy warm-up failed: {err}")
+        self._request(observation_message(-1, obs, kind="warm"), "warm_done", "warm-up")
 
     def submit(self, request_id: int, obs: Observation) -> None:
         if self._channel is None or self._dead:
