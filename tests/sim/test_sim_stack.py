@@ -20,6 +20,7 @@ from vote_ctrl.policy.base import Observation
 from vote_ctrl.robot import Robot, load_robot
 from vote_ctrl.runlog import read_arrays
 from vote_ctrl.runtime.inference import start_inference
+from vote_ctrl.sim.app import expert_noise
 from vote_ctrl.sim.expert import ExpertConfig, ScriptedExpert
 from vote_ctrl.sim.host import SimPolicyHost, host_spec
 from vote_ctrl.sim.scene import SimScene, build_scene
@@ -102,6 +103,33 @@ def test_a_sim_clock_run_is_bit_for_bit_repeatable(robot: Robot, worlds, mode: s
     for name in ("q_cmd_rad", "q_measured_rad", "qd_cmd_rad_s", "filter_delta_rad_s"):
         np.testing.assert_array_equal(a.servo_stage[name], b.servo_stage[name], name)
     assert a.success == b.success and a.steps == b.steps
+
+
+def test_thread_and_process_runs_are_the_same_run(robot: Robot, worlds) -> None:  # type: ignore[no-untyped-def]
+    # Under the SimClock the planner computes each request in order whatever runs it, so the
+    # whole episode (noisy expert: its seeded noise stream lives where the policy runs) is
+    # identical in both modes.
+    noisy = ("sim.noise_translation_m=0.004", "sim.noise_rotation_rad=0.02",
+             "sim.wrong_mode_prob=0.2")
+    runs = []
+    for mode in ("thread", "process"):
+        task, scene = worlds["pick_cube"]
+        cfg = config("pick_cube", f"planner.mode={mode}", *noisy)
+        host = host_spec(robot=robot.name, task=task.name, policy="scripted", camera="policy",
+                         image_size=None, wrist_size=None, chunk=8, expert=ExpertConfig(),
+                         noise=expert_noise(cfg))
+        inference = start_inference(cfg, host)
+        try:
+            runs.append(run_episode(cfg, robot, scene, task, inference, 9))
+        finally:
+            inference.close()
+    a, b = runs
+    assert a.run.inference["mode"] == "thread" and b.run.inference["mode"] == "process"
+    for name in ("step", "committee", "action", "newest_chunk"):
+        np.testing.assert_array_equal(a.run.loop.action[name], b.run.loop.action[name], name)
+    for name in ("q_cmd_rad", "q_measured_rad"):
+        np.testing.assert_array_equal(a.servo_stage[name], b.servo_stage[name], name)
+    assert a.steps == b.steps and a.success == b.success
 
 
 def test_300_ms_latency_chunk_16_succeeds_and_executes_nothing_stale(robot: Robot, worlds) -> None:  # type: ignore[no-untyped-def]
