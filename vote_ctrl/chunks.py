@@ -18,6 +18,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+ACTION_DIM = 7
+"""Numbers per action in the Bridge convention: ``[dx, dy, dz, droll, dpitch, dyaw, gripper]``
+(metres and radians in the base frame, gripper 1 = open). The one definition."""
+
 REJECT_REASONS = ("not_array", "shape", "nonfinite", "out_of_range", "stale")
 """Why a chunk can be refused. ``stale``: every one of its steps was already past on arrival."""
 
@@ -280,8 +284,3 @@ class ChunkHistory:
         """Whether any visible chunk covers step ``k``."""
         with self._lock:
             return any(c.covers(k) for c in self._chunks)
-
-    def newest_end_step(self) -> int | None:
-        """One past the last step of the newest visible chunk (None when empty)."""
-        with self._lock:
-            return max((c.end_step for c in self._chunks), default=None)

@@ -14,8 +14,11 @@ and :meth:`Ensemble.combine` returns ``weights @ committee``. Definitions follow
 - ``average``: uniform mean.
 - ``temporal`` (ACT): ``w_i = exp(-m i)``, i = 0 the oldest, normalized.
 - ``adaptive`` (CogACT): ``w_j = exp(alpha cos(a_j, r))``, normalized.
-- ``blend`` (LeRobot async): pairwise as chunks arrive, ``new = (1 - w_new) old + w_new new``,
-  i.e. a fold over the committee from oldest to newest.
+- ``blend`` (after LeRobot async): ``value = (1 - w_new) value + w_new a`` folded over the
+  committee in its order, i.e. by chunk start step (ties: arrival order), oldest first, so
+  the newest chunk's prediction is folded in last. LeRobot folds each chunk in when it
+  ARRIVES; the two orders differ only when a chunk from a later observation arrives before
+  one from an earlier observation.
 
 With one prediction every rule returns it. Zero vectors never produce NaN (guarded cosine).
 The gripper dimension is combined like the others; binarization happens downstream (EE stage).
@@ -24,7 +27,7 @@ The gripper dimension is combined like the others; binarization happens downstre
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any, ClassVar, Literal, Protocol, runtime_checkable
+from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -144,14 +147,14 @@ class AdaptiveEnsemble(_Base):
 
 
 class BlendEnsemble(_Base):
-    """LeRobot async aggregation: each newer prediction blends into the running value,
-    ``value = (1 - w_new) value + w_new new``. Variants: latest_only (w_new = 1), average
-    (0.5), weighted_average (0.7, LeRobot's default), conservative (0.3)."""
+    """Pairwise blend after LeRobot's async aggregation: ``value = (1 - w_new) value +
+    w_new a``, folded over the committee rows in order (by chunk start step, ties in arrival
+    order; oldest first). LeRobot folds in ARRIVAL order instead (each chunk as it comes);
+    the results differ only when a later observation's chunk arrives first. LeRobot's
+    settings: latest_only (w_new = 1), average (0.5), weighted_average (0.7, its default),
+    conservative (0.3)."""
 
     name = "blend"
-    VARIANTS: ClassVar[dict[str, float]] = {
-        "latest_only": 1.0, "weighted_average": 0.7, "average": 0.5, "conservative": 0.3,
-    }
 
     def __init__(self, w_new: float = 0.7) -> None:
         if not 0.0 <= w_new <= 1.0:

@@ -33,6 +33,7 @@ from vote_ctrl.control.ee import EndEffectorStage
 from vote_ctrl.control.ik import make_ik
 from vote_ctrl.control.safety import Backend
 from vote_ctrl.control.servo import ServoPath
+from vote_ctrl.control.watchdog import FeedbackWatchdog, TrackingWatchdog
 from vote_ctrl.robot import Robot, load_robot
 
 SERVO_HZ = 500.0
@@ -276,11 +277,12 @@ def test_hypothesis_streams_never_break_the_guarantees(
 def test_mujoco_physics_plant(robot: Robot) -> None:
     """A short run on MuJoCo physics (position actuators plus gravity feed-forward), the
     command integrated from the previous command (base="commanded"): the command keeps every
-    guarantee, and the simulated arm follows it into neither the table nor the joint limits."""
+    guarantee, the simulated arm never lags it by more than 0.5 rad (tracking watchdog), and it
+    follows it into neither the table nor the joint limits."""
     import mujoco
 
-    path = ServoPath.for_robot(robot, safety=SafetyConfig(backend="daqp", base="commanded"),
-                               tracking_error_rad=0.5)
+    path = ServoPath.for_robot(robot, safety=SafetyConfig(backend="daqp", base="commanded"))
+    tracking = TrackingWatchdog(np.full(robot.n_joints, 0.5), ticks=1)
     path.warm_up(robot.home_q)
     m = robot.mj_model
     d = mujoco.MjData(m)
@@ -302,6 +304,7 @@ def test_mujoco_physics_plant(robot: Robot) -> None:
         for _ in range(TICKS):
             q_meas = d.qpos[qadr].copy()
             measured[i] = q_meas
+            assert tracking.check(q_meas, path.q_cmd) is None
             q_cmd, qd_cmd = path.tick(q_meas)
             rec.q_cmd[i], rec.qd_cmd[i] = q_cmd, qd_cmd
             st_ = path.safety.stats
@@ -361,11 +364,28 @@ def test_servo_path_faults_on_bad_feedback(robot: Robot) -> None:
         path.tick(q)
     with pytest.raises(ValueError, match="tick before reset"):
         ServoPath.for_robot(robot, safety=SafetyConfig(backend="daqp")).tick(np.array(robot.home_q))
-    tracked = ServoPath.for_robot(robot, safety=SafetyConfig(backend="daqp"),
-                                  tracking_error_rad=0.1)
-    tracked.reset(robot.home_q)
-    tracked.tick(robot.home_q)
-    q = np.array(robot.home_q)
-    q[4] += 0.15  # the arm is not where it was told to be
-    with pytest.raises(ControlFault, match=r"tracking_error: wrist_angle is 0\.15"):
-        tracked.tick(q)
+
+
+def test_servo_stage_faults_when_the_arm_lags_its_command(robot: Robot) -> None:
+    """The tracking watchdog, checked by the servo stage before each servo-path tick: a joint
+    farther than tracking_error_rad from the previous command is a tracking_error e-stop."""
+    from doubles import RecordingDriver
+
+    from vote_ctrl.control.arm import ArmServoStage
+    from vote_ctrl.control.faults import ControlFault
+
+    path = ServoPath.for_robot(robot, safety=SafetyConfig(backend="daqp"))
+    driver = RecordingDriver(robot.n_joints)
+    driver.q = np.array(robot.home_q)
+    stage = ArmServoStage(robot, path, driver, feedback=FeedbackWatchdog(1.0),
+                          tracking=TrackingWatchdog(np.full(robot.n_joints, 0.1), ticks=1))
+    path.reset(robot.home_q)
+    stage.servo(0, 0.0)
+    driver.q = path.q_cmd.copy()
+    driver.q[4] += 0.09  # within the threshold
+    stage.servo(1, 0.0)
+    driver.q = path.q_cmd.copy()
+    driver.q[4] += 0.15  # the arm is not where it was told to be
+    with pytest.raises(ControlFault, match=r"tracking_error: joint 4 is 0\.150 rad") as exc:
+        stage.servo(2, 0.0)
+    assert exc.value.estop

@@ -6,11 +6,12 @@ import dataclasses
 import math
 
 import numpy as np
+import pinocchio as pin
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from vote_ctrl.control.ee import EndEffectorStage, rpy_matrix
+from vote_ctrl.control.ee import EndEffectorStage
 from vote_ctrl.robot import Robot, load_robot
 
 OPEN_M = 0.037
@@ -80,7 +81,10 @@ def test_composition_order_is_rz_ry_rx(stage: EndEffectorStage, start: np.ndarra
     np.testing.assert_allclose(out.pose[:3, :3], expected, atol=1e-12)
     other_order = rx(roll) @ ry(pitch) @ rz(yaw) @ start[:3, :3]
     assert not np.allclose(out.pose[:3, :3], other_order, atol=1e-3)
-    np.testing.assert_allclose(rpy_matrix(roll, pitch, yaw), rz(yaw) @ ry(pitch) @ rx(roll))
+    # The stage (and the scripted expert) build R with Pinocchio: same convention.
+    np.testing.assert_allclose(
+        pin.rpy.rpyToMatrix(roll, pitch, yaw), rz(yaw) @ ry(pitch) @ rx(roll)
+    )
 
 
 def test_matches_the_bridge_homogeneous_formula(stage: EndEffectorStage, start: np.ndarray) -> None:

@@ -18,8 +18,9 @@ gripper]``:
   ``closed_m + open_fraction * (open_m - closed_m)``.
 
 Non-finite or wrongly shaped input raises ValueError and leaves the stage unchanged. The stage
-reuses preallocated buffers; :meth:`EndEffectorStage.apply` returns the stage's own
-:class:`EETarget`, valid until the next call (use ``.copy()`` to keep one).
+reuses preallocated buffers (only Pinocchio's ``rpyToMatrix`` returns a new 3x3 per call);
+:meth:`EndEffectorStage.apply` returns the stage's own :class:`EETarget`, valid until the next
+call (use ``.copy()`` to keep one).
 """
 
 from __future__ import annotations
@@ -29,12 +30,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
+import pinocchio as pin
 
+from vote_ctrl.chunks import ACTION_DIM
 from vote_ctrl.robot.description import ActionSpec, Box, GripperSpec, StepClip
 from vote_ctrl.robot.model import Robot
 
 FloatArray = npt.NDArray[np.float64]
-ACTION_DIM = 7
 _ORTHONORMAL_TOLERANCE = 1e-6
 
 
@@ -82,24 +84,6 @@ class EETarget:
             rotation_clipped=self.rotation_clipped,
             workspace_clamped=self.workspace_clamped,
         )
-
-
-def rpy_matrix(roll: float, pitch: float, yaw: float, out: FloatArray | None = None) -> FloatArray:
-    """``Rz(yaw) @ Ry(pitch) @ Rx(roll)`` (3, 3), written into ``out`` when given."""
-    r = np.empty((3, 3)) if out is None else out
-    cr, sr = math.cos(roll), math.sin(roll)
-    cp, sp = math.cos(pitch), math.sin(pitch)
-    cy, sy = math.cos(yaw), math.sin(yaw)
-    r[0, 0] = cy * cp
-    r[0, 1] = cy * sp * sr - sy * cr
-    r[0, 2] = cy * sp * cr + sy * sr
-    r[1, 0] = sy * cp
-    r[1, 1] = sy * sp * sr + cy * cr
-    r[1, 2] = sy * sp * cr - cy * sr
-    r[2, 0] = -sp
-    r[2, 1] = cp * sr
-    r[2, 2] = cp * cr
-    return r
 
 
 def _clip(vec: FloatArray, limit: float, mode: StepClip) -> bool:
@@ -153,7 +137,6 @@ class EndEffectorStage:
         self._has_target = False
         self._d = np.zeros(3)
         self._rpy = np.zeros(3)
-        self._r = np.eye(3)
         self._r_next = np.eye(3)
         self._p = np.zeros(3)
         self._out = EETarget()
@@ -222,8 +205,10 @@ class EndEffectorStage:
         out.rotation_clipped = _clip(rpy, self.max_step_rad, self.step_clip)
 
         # Rotation about the target point in base axes: the position only translates.
-        rpy_matrix(float(rpy[0]), float(rpy[1]), float(rpy[2]), out=self._r)
-        np.matmul(self._r, self._target[:3, :3], out=self._r_next)
+        # pin.rpy.rpyToMatrix(r, p, y) = Rz(y) Ry(p) Rx(r); it allocates one 3x3 but is faster
+        # than writing the nine entries into a preallocated matrix from Python.
+        r = pin.rpy.rpyToMatrix(float(rpy[0]), float(rpy[1]), float(rpy[2]))
+        np.matmul(r, self._target[:3, :3], out=self._r_next)
         np.add(self._target[:3, 3], d, out=p)
         np.clip(p, self.lo_m, self.hi_m, out=self._target[:3, 3])
         out.workspace_clamped = bool((self._target[:3, 3] != p).any())

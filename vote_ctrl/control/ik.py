@@ -29,10 +29,9 @@ in a row failed: joint limits, the edge of the workspace, a local minimum); ``q`
 best feasible configuration found. ``q`` always lies inside the joint limits minus the margin.
 Deterministic (no randomness; same inputs, same q bit for bit).
 
-Cost (2-core x86 machine, warm-started along a Bridge-like 5 Hz trajectory, 2 iterations per
-solve): mink + daqp p50 ~250 us / p99 ~470 us; mink + osqp p50 ~1.5 ms / p99 ~2.8 ms (qpsolvers
-rebuilds OSQP every call: not for the real-time loop); Pinocchio DLS p50 ~100 us / p99 ~240 us.
-Worst case (max_iterations = 6 used): mink + daqp p99 ~0.9 ms, Pinocchio ~0.4 ms.
+Cost: measured by ``vote-ctrl bench pipeline`` (stages ``ik-mink`` and ``ik-pinocchio``).
+mink + osqp is several times slower than mink + daqp (qpsolvers rebuilds OSQP every call): not
+for the real-time loop.
 
 Units: m, rad. Targets are TCP poses (4x4) in the base frame.
 """
@@ -40,7 +39,6 @@ Units: m, rad. Targets are TCP poses (4x4) in the base frame.
 from __future__ import annotations
 
 import math
-import time
 import warnings
 from dataclasses import dataclass
 from typing import Literal, Protocol
@@ -52,6 +50,7 @@ import pinocchio as pin
 from qpsolvers.warnings import SparseConversionWarning
 
 from vote_ctrl.config import IKConfig
+from vote_ctrl.control.vectors import joint_vector
 from vote_ctrl.robot.model import Robot
 
 FloatArray = npt.NDArray[np.float64]
@@ -107,13 +106,9 @@ class IKSolver(Protocol):
 
 
 def rotation_angle(r_a: FloatArray, r_b: FloatArray) -> float:
-    """Angle (rad) of the relative rotation ``r_a^T r_b``, accurate near 0 and near pi."""
-    m = r_a.T @ r_b
-    s = 0.5 * math.sqrt(
-        (m[2, 1] - m[1, 2]) ** 2 + (m[0, 2] - m[2, 0]) ** 2 + (m[1, 0] - m[0, 1]) ** 2
-    )
-    c = 0.5 * (m[0, 0] + m[1, 1] + m[2, 2] - 1.0)
-    return math.atan2(s, c)
+    """Angle (rad, in [0, pi]) of the relative rotation ``r_a^T r_b``: ``|log3(r_a^T r_b)|``."""
+    w = pin.log3(r_a.T @ r_b)
+    return math.sqrt(float(w @ w))
 
 
 def _check_target(target: npt.ArrayLike) -> FloatArray:
@@ -169,12 +164,7 @@ class _IKBase:
 
     def reset(self, q: npt.ArrayLike) -> None:
         """Set the commanded configuration, clamped into the joint limits minus the margin."""
-        arr = np.asarray(q, dtype=np.float64)
-        if arr.shape != (self.n,):
-            raise ValueError(f"q must have shape ({self.n},), got {arr.shape}")
-        if not np.isfinite(arr).all():
-            raise ValueError("q contains NaN or inf")
-        np.clip(arr, self.lower, self.upper, out=self._q)
+        np.clip(joint_vector("q", q, self.n), self.lower, self.upper, out=self._q)
 
     # Bounds ------------------------------------------------------------------------------------
 
@@ -405,12 +395,15 @@ class PinocchioIK(_IKBase):
 
     Step: ``dq = Jw^T (Jw Jw^T + lambda I)^-1 ew`` with the weighted LOCAL_WORLD_ALIGNED
     Jacobian ``Jw`` and error ``ew = W [p* - p; log3(R* R^T)]``, and
-    ``lambda = damping + lm_damping * |ew|^2``.
+    ``lambda = damping + lm_damping * |ew|^2``; the scaled step is applied with
+    ``pin.integrate`` (``q + dq`` for the arm's revolute joints, so the per-joint bounds on
+    ``dq`` are bounds on the new ``q``).
     """
 
     def __init__(self, robot: Robot, config: IKConfig, tick_s: float) -> None:
         super().__init__(robot, config, tick_s)
         self.kinematics = robot.new_kinematics()
+        self._model = self.kinematics.model
         self._frame = self.kinematics.tcp_frame_id
         w = self.config.orientation_weight
         self._w = np.array([1.0, 1.0, 1.0, w, w, w])
@@ -456,8 +449,7 @@ class PinocchioIK(_IKBase):
                 scale = min(scale, hi[i] / dq[i])
             elif dq[i] < lo[i]:
                 scale = min(scale, lo[i] / dq[i])
-        q += dq * max(scale, 0.0)
-        np.clip(q, self._lo, self._hi, out=q)
+        np.clip(pin.integrate(self._model, q, dq * max(scale, 0.0)), self._lo, self._hi, out=q)
         self._sync()
         return True
 
@@ -471,20 +463,3 @@ def make_ik(robot: Robot, config: IKConfig, *, tick_s: float) -> IKSolver:
         return PinocchioIK(robot, config, tick_s)
     raise ValueError(f"unknown IK backend {config.backend!r}; expected 'mink' or 'pinocchio'")
 
-
-def measure_solve_cost(
-    solver: IKSolver, targets: list[FloatArray], q_start: npt.ArrayLike
-) -> tuple[FloatArray, list[IKResult]]:
-    """Wall time (s) of ``solver.solve`` for each target in sequence, and the results.
-
-    Starts from ``q_start``; each target is solved warm-started from the previous solution,
-    as in the control loop.
-    """
-    solver.reset(q_start)
-    times = np.empty(len(targets))
-    results: list[IKResult] = []
-    for i, t in enumerate(targets):
-        t0 = time.perf_counter()
-        results.append(solver.solve(t))
-        times[i] = time.perf_counter() - t0
-    return times, results

@@ -15,8 +15,9 @@ that became ready, (3) asks the chunk history for the committee of step k, (4) c
 the ensemble and hands the action to the action stage, or holds when nothing covers k
 (stale-policy watchdog). When both fall due at once (every servo_hz / action_hz ticks) the
 servo tick runs first: its deadline is the hard one, and the action tick's work (observation,
-EE, IK: a few hundred microseconds) then delays nothing until the next servo deadline. The new
-joint target reaches the smoother one servo tick later (2 ms at 500 Hz).
+EE, IK; its cost is measured by ``vote-ctrl bench pipeline``, ``action_tick``) then delays
+nothing until the next servo deadline. The new joint target reaches the smoother one servo
+tick later (2 ms at 500 Hz).
 
 Stopping: ``stop()`` (e.g. a signal handler's request) is polled at every tick, so a request
 ends the loop within one servo period; the reason it returns becomes ``stopped_by``.
@@ -210,24 +211,10 @@ class ControlLoop:
         t0 = clock.now() if t0_s is None else t0_s
         t_end = t0 + duration_s if duration_s is not None else float("inf")
         self.watchdog.reset(t0)
-        # Records sized for the whole run, so they never grow (reallocate) inside it.
-        span_s = duration_s if duration_s is not None and np.isfinite(duration_s) else None
-        if max_steps is not None:
-            span_s = min(span_s, max_steps / a_hz) if span_s is not None else max_steps / a_hz
-        span_s = 60.0 if span_s is None else min(span_s, 3600.0)
-        result = LoopResult(
-            t0_s=t0,
-            action=TickRecord(action_columns(self._action_dim), int(span_s * a_hz) + 2),
-            servo=TickRecord(SERVO_COLUMNS, int(span_s * s_hz) + 2
-                             if self.servo_stage is not None else 1),
-        )
+        result = self._new_result(t0, duration_s, max_steps)
         self.result = result
-        rec = result.action
-        col = rec.col  # re-fetched per write: the record may grow (reallocate) at next_row()
-        k_next, j_next = 0, 0
+        k_next, j_next = 0, 0  # the next action step and servo tick due
         servo = self.servo_stage
-        observer = self.observer
-        perf = time.perf_counter
         try:
             while True:
                 t_a = step_time(k_next, t0, a_hz)
@@ -237,61 +224,120 @@ class ControlLoop:
                     result.stopped_by = "duration"
                     break
                 clock.sleep_until(t_next)
-                if stop is not None:
-                    reason = stop()
-                    if reason:
-                        result.stopped_by = reason
-                        result.interrupted = True
-                        break
+                if self._stop_requested(stop, result):
+                    break
                 now = clock.now()
+                # Servo tick first when both are due (its deadline is the hard one).
                 if servo is not None and now >= t_s:
-                    c0 = perf()
-                    j = max(step_at(now, t0, s_hz), j_next)
-                    srec = result.servo
-                    si = srec.next_row()
-                    srec.col("t_deadline_s")[si] = t_s
-                    srec.col("t_start_s")[si] = now
-                    srec.col("tick")[si] = j
-                    srec.col("missed")[si] = j - j_next
-                    result.servo_misses += j - j_next
-                    j_next = j + 1
-                    try:
-                        servo.servo(j, now)
-                    except ControlFault as exc:
-                        self._fault(result, now, k_next - 1, exc)
+                    j = self._servo_tick(result, t_s, now, j_next, k_next)
+                    if j is None:  # a fault ended the run
                         break
-                    if observer is not None:
-                        observer.poll(now)
-                    srec.col("compute_s")[si] = perf() - c0
+                    j_next = j + 1
                     if now >= t_a:
                         now = clock.now()
                 if now >= t_a:
-                    c0 = perf()
-                    k = step_at(now, t0, a_hz)
-                    if k < k_next:  # float edge: a wake-up a hair before the boundary
-                        k = k_next
-                    i = rec.next_row()
-                    col("t_deadline_s")[i] = t_a
-                    col("t_start_s")[i] = now
-                    col("step")[i] = k
-                    col("missed")[i] = k - k_next
-                    result.action_misses += k - k_next
+                    k, end = self._timed_action_tick(result, t_a, now, k_next)
                     k_next = k + 1
-                    end = self._action_tick(k, now, i, result)
-                    col("compute_s")[i] = perf() - c0
-                    if end:
-                        break
-                    if max_steps is not None and len(rec) >= max_steps:
-                        result.stopped_by = "max_steps"
-                        break
-                    if until is not None and until():
-                        result.stopped_by = "until"
+                    if end or self._reached_end(result, max_steps, until):
                         break
         except KeyboardInterrupt:
             result.interrupted = True
             result.stopped_by = "SIGINT"
         result.held_steps = self.watchdog.held_steps
         return result
+
+    # Steps of the run --------------------------------------------------------------------------
+
+    def _new_result(
+        self, t0: float, duration_s: float | None, max_steps: int | None
+    ) -> LoopResult:
+        """An empty result whose records are sized for the whole run (at most an hour; 60 s
+        when the run has no length), so they never grow (reallocate) inside it."""
+        a_hz, s_hz = self.control.action_hz, self.control.servo_hz
+        span_s = duration_s if duration_s is not None and np.isfinite(duration_s) else None
+        if max_steps is not None:
+            span_s = min(span_s, max_steps / a_hz) if span_s is not None else max_steps / a_hz
+        span_s = 60.0 if span_s is None else min(span_s, 3600.0)
+        return LoopResult(
+            t0_s=t0,
+            action=TickRecord(action_columns(self._action_dim), int(span_s * a_hz) + 2),
+            servo=TickRecord(SERVO_COLUMNS, int(span_s * s_hz) + 2
+                             if self.servo_stage is not None else 1),
+        )
+
+    @staticmethod
+    def _stop_requested(stop: Callable[[], str | None] | None, result: LoopResult) -> bool:
+        """Poll the stop request (every tick); True (reason recorded) when it asks to end."""
+        if stop is None:
+            return False
+        reason = stop()
+        if not reason:
+            return False
+        result.stopped_by = reason
+        result.interrupted = True
+        return True
+
+    def _servo_tick(
+        self, result: LoopResult, t_s: float, now: float, j_next: int, k_next: int
+    ) -> int | None:
+        """Servo tick due at ``t_s`` (woken at ``now``): record it, run the servo stage, let
+        the observer take in answers. Returns the tick index run, None when a stage fault
+        ended the run (recorded against the last action step, ``k_next - 1``)."""
+        servo = self.servo_stage
+        assert servo is not None
+        c0 = time.perf_counter()
+        j = max(step_at(now, result.t0_s, self.control.servo_hz), j_next)
+        srec = result.servo
+        si = srec.next_row()
+        srec.col("t_deadline_s")[si] = t_s
+        srec.col("t_start_s")[si] = now
+        srec.col("tick")[si] = j
+        srec.col("missed")[si] = j - j_next
+        result.servo_misses += j - j_next
+        try:
+            servo.servo(j, now)
+        except ControlFault as exc:
+            self._fault(result, now, k_next - 1, exc)
+            return None
+        if self.observer is not None:
+            self.observer.poll(now)
+        srec.col("compute_s")[si] = time.perf_counter() - c0
+        return j
+
+    def _timed_action_tick(
+        self, result: LoopResult, t_a: float, now: float, k_next: int
+    ) -> tuple[int, bool]:
+        """Action tick due at ``t_a`` (woken at ``now``): the step is the one of ``now``
+        (skipped steps count as missed), recorded and timed around :meth:`_action_tick`.
+        Returns the step run and whether the run must end."""
+        c0 = time.perf_counter()
+        k = step_at(now, result.t0_s, self.control.action_hz)
+        if k < k_next:  # float edge: a wake-up a hair before the boundary
+            k = k_next
+        rec = result.action
+        col = rec.col  # re-fetched per write: the record may grow (reallocate) at next_row()
+        i = rec.next_row()
+        col("t_deadline_s")[i] = t_a
+        col("t_start_s")[i] = now
+        col("step")[i] = k
+        col("missed")[i] = k - k_next
+        result.action_misses += k - k_next
+        end = self._action_tick(k, now, i, result)
+        col("compute_s")[i] = time.perf_counter() - c0
+        return k, end
+
+    @staticmethod
+    def _reached_end(
+        result: LoopResult, max_steps: int | None, until: Callable[[], bool] | None
+    ) -> bool:
+        """After an action tick: True (reason recorded) at ``max_steps`` or when ``until()``."""
+        if max_steps is not None and len(result.action) >= max_steps:
+            result.stopped_by = "max_steps"
+            return True
+        if until is not None and until():
+            result.stopped_by = "until"
+            return True
+        return False
 
     def _fault(self, result: LoopResult, now: float, k: int, exc: ControlFault) -> None:
         result.faults.append(Fault(now, k, exc.kind, str(exc), exc.estop))

@@ -83,11 +83,10 @@ arrays, valid until the next call, and records what it did in :attr:`SafetyFilte
 last call: status, ``|v - v_ref|``, acceleration override, slack), :attr:`SafetyFilter.active`
 (which rows bound it, derived on first access) and :attr:`SafetyFilter.counters`.
 
-Cost per call on a 2-core x86 machine shared with other work (6 joints, 12 variables, 6
-workspace rows; hostile stream with the QP on 94 % of ticks): DAQP p50 ~37 us / p99 ~75 us,
-OSQP p50 ~60 us / p99 ~120 us (warm-started ADMM, p99 ~175 iterations); fast path (no QP)
-~28 us. Of that, Python-side assembly is ~25 us (Pinocchio FK + two Jacobians ~3 us, the
-barrier bounds ~10 us), the DAQP update + solve ~3-4 us.
+Cost per call (6 joints, 12 variables, 6 workspace rows): measured by ``vote-ctrl bench
+pipeline`` (stages ``safety-osqp`` and ``safety-daqp``). Most of it is the Python-side
+assembly (kinematics and barrier bounds), not the solve. The back ends live in
+:mod:`vote_ctrl.control.qp`.
 
 Units: rad, rad/s, rad/s^2, m, m/s, s. Frame: the base frame.
 """
@@ -100,12 +99,12 @@ from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
-import osqp
 import pinocchio as pin
-from scipy import sparse
 
 from vote_ctrl.config import SafetyConfig
 from vote_ctrl.control.faults import ControlFault
+from vote_ctrl.control.qp import INF, DaqpBackend, OsqpBackend, QPBackend
+from vote_ctrl.control.vectors import BrakingBound, joint_vector
 from vote_ctrl.robot.model import Robot
 
 FloatArray = npt.NDArray[np.float64]
@@ -114,17 +113,16 @@ Backend = Literal["osqp", "daqp"]
 Status = Literal["idle", "pass", "solved", "relaxed", "brake_solver", "brake_input"]
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-_INF = 1e30  # "no bound" for both solvers (OSQP_INFTY and DAQP's infinity are 1e30)
 _N_CART = 6  # TCP x, y, z and wrist x, y, z
 _ACCEL_EXCESS_TOLERANCE = 1e-12  # rad/s: rounding of v_prev +- a dt
-_LAST_TICK_FACTOR = 8.0 / 9.0  # see the barrier set-up in SafetyFilter.__init__
+_LAST_TICK_FACTOR = 8.0 / 9.0  # see SafetyFilter._init_barriers
 # SafetyFilter.active: nothing bound (not cleared yet / cleared), flags to compute, computed.
 _ACTIVE_NONE, _ACTIVE_CLEARED, _ACTIVE_PENDING, _ACTIVE_DONE = range(4)
 
 
 def _clip(x: FloatArray, lo: FloatArray | float, hi: FloatArray | float, out: FloatArray) -> None:
-    """``out = min(max(x, lo), hi)`` with two ufunc calls (np.clip's Python wrapper costs
-    ~1 us more per call, a lot at 500 Hz)."""
+    """``out = min(max(x, lo), hi)`` with two ufunc calls (np.clip's Python wrapper adds a
+    per-call overhead that counts at 500 Hz)."""
     np.maximum(x, lo, out=out)
     np.minimum(out, hi, out=out)
 
@@ -228,163 +226,40 @@ class ActiveConstraints:
             arr[:] = False
 
 
-# -- back ends ---------------------------------------------------------------------------------
-
-
-class _QPBackend:
-    """Solves ``min 1/2 x'Hx + f'x`` s.t. ``lo <= [x; G x] <= up`` with a constant diagonal H
-    and a fixed pattern of G (only its Jacobian block changes)."""
-
-    name: str
-
-    def solve(
-        self, f: FloatArray, lo: FloatArray, up: FloatArray, g: FloatArray
-    ) -> tuple[FloatArray | None, int]:
-        """Returns (x, status code); x is None when the solve failed or is not optimal."""
-        raise NotImplementedError
-
-
-class _DaqpBackend(_QPBackend):
-    name = "daqp"
-
-    def __init__(
-        self,
-        h_diag: FloatArray,
-        f: FloatArray,
-        lo: FloatArray,
-        up: FloatArray,
-        g: FloatArray,
-        iter_limit: int,
-    ) -> None:
-        try:
-            import daqp
-        except ImportError as exc:  # pragma: no cover - daqp ships with mink
-            raise ImportError(
-                "safety filter backend 'daqp' needs the daqp package (pip install daqp); "
-                "or use backend='osqp'"
-            ) from exc
-        self._model = daqp.Model()
-        flag, _ = self._model.setup(np.diag(h_diag), f, g, up, lo)
-        if flag < 0:
-            raise RuntimeError(f"daqp setup of the safety-filter QP failed (exitflag {flag})")
-        self._model.settings = {"iter_limit": iter_limit}
-
-    def solve(
-        self, f: FloatArray, lo: FloatArray, up: FloatArray, g: FloatArray
-    ) -> tuple[FloatArray | None, int]:
-        model = self._model
-        flag = model.update(f=f, A=g, bupper=up, blower=lo)
-        if flag < 0:
-            return None, int(flag)
-        x, _, exitflag, _ = model.solve()
-        if exitflag != 1:  # 1 = optimal (2 would mean DAQP-native soft rows: none here)
-            return None, int(exitflag)
-        return x, 1
-
-
-class _OsqpBackend(_QPBackend):
-    """OSQP with ``A = [I; G]`` in CSC built from a fixed mask: the Jacobian block is always
-    structurally present (never built from a dense matrix, whose zeros would be dropped and
-    break ``update(Ax=)`` the day an entry passes through 0)."""
-
-    name = "osqp"
-
-    def __init__(
-        self,
-        h_diag: FloatArray,
-        f: FloatArray,
-        lo: FloatArray,
-        up: FloatArray,
-        g: FloatArray,
-        jac_block: tuple[int, int, int],
-        eps: float,
-        max_iter: int,
-    ) -> None:
-        n_x = h_diag.size
-        m = n_x + g.shape[0]
-        g0, g1, n_v = jac_block  # Jacobian rows g0:g1 of G, columns 0:n_v
-        r0, r1 = n_x + g0, n_x + g1
-        mask = np.zeros((m, n_x), dtype=bool)
-        mask[np.arange(n_x), np.arange(n_x)] = True
-        mask[n_x:, :] = g != 0.0
-        mask[r0:r1, :n_v] = True
-        a_full = np.vstack([np.eye(n_x), g])
-        indptr = np.zeros(n_x + 1, dtype=np.int64)
-        indices: list[int] = []
-        data: list[float] = []
-        jac_pos: list[int] = []
-        jac_g_rows: list[int] = []
-        jac_cols: list[int] = []
-        for col in range(n_x):
-            for row in np.flatnonzero(mask[:, col]):
-                if r0 <= row < r1:
-                    jac_pos.append(len(indices))
-                    jac_g_rows.append(int(row) - n_x)
-                    jac_cols.append(col)
-                indices.append(int(row))
-                data.append(float(a_full[row, col]))
-            indptr[col + 1] = len(indices)
-        self.nnz = len(indices)
-        self._ax = np.array(data)
-        self._jac_pos = np.array(jac_pos, dtype=np.int64)
-        self._jac_src = (np.array(jac_g_rows, dtype=np.int64), np.array(jac_cols, dtype=np.int64))
-        a_csc = sparse.csc_matrix(
-            (self._ax.copy(), np.array(indices, dtype=np.int64), indptr), shape=(m, n_x)
-        )
-        if a_csc.nnz != self.nnz:
-            raise RuntimeError("OSQP constraint matrix lost structural entries at set-up")
-        p_csc = sparse.csc_matrix(
-            (h_diag.copy(), np.arange(n_x, dtype=np.int64), np.arange(n_x + 1, dtype=np.int64)),
-            shape=(n_x, n_x),
-        )
-        self._solver = osqp.OSQP()
-        self._solver.setup(
-            p_csc,
-            f.copy(),
-            a_csc,
-            lo.copy(),
-            up.copy(),
-            verbose=False,
-            polishing=False,
-            warm_starting=True,
-            eps_abs=eps,
-            eps_rel=eps,
-            max_iter=max_iter,
-            adaptive_rho_interval=25,  # fixed (0 = time-based: not deterministic)
-        )
-        self._solved = int(osqp.SolverStatus.OSQP_SOLVED)
-        # osqp 1.x's Python wrapper costs ~15 us per tick on top of the solve (it re-clips
-        # l/u, caches data for derivatives and builds an info namespace of every field). Call
-        # the extension object it wraps when it has the expected methods, else the wrapper.
-        ext = getattr(self._solver, "_solver", None)
-        needed = ("update_data_vec", "update_data_mat", "solve", "info", "solution")
-        self._ext = ext if ext is not None and all(hasattr(ext, a) for a in needed) else None
-
-    def solve(
-        self, f: FloatArray, lo: FloatArray, up: FloatArray, g: FloatArray
-    ) -> tuple[FloatArray | None, int]:
-        ax = self._ax
-        ax[self._jac_pos] = g[self._jac_src]
-        ext = self._ext
-        if ext is not None:
-            # lo/up hold +-1e30 = OSQP_INFTY for "no bound": no clipping needed.
-            ext.update_data_vec(q=f, l=lo, u=up)
-            ext.update_data_mat(P_x=None, P_i=None, A_x=ax, A_i=None)
-            ext.solve()
-            status = int(ext.info.status_val)
-            x = ext.solution.x
-        else:
-            solver = self._solver
-            solver.update(q=f, l=lo, u=up, Ax=ax)
-            res = solver.solve(raise_error=False)
-            status = int(res.info.status_val)
-            x = res.x
-        if status != self._solved:
-            return None, status
-        return x, status
-
-
 # -- the filter --------------------------------------------------------------------------------
+
+
+def _check_arguments(dt_s: float, config: SafetyConfig) -> None:
+    """ValueError for a servo period or a configuration the filter cannot work with."""
+    if not (math.isfinite(dt_s) and dt_s > 0.0):
+        raise ValueError(f"dt_s must be a finite number > 0, got {dt_s}")
+    if config.backend not in ("osqp", "daqp"):
+        raise ValueError(
+            f"unknown safety filter backend {config.backend!r}; expected 'osqp' or 'daqp'"
+        )
+    if config.kp_1_s * dt_s > 1.0:
+        raise ValueError(
+            f"safety.kp_1_s * dt_s must be <= 1 (1/dt is deadbeat), got "
+            f"{config.kp_1_s} * {dt_s}"
+        )
+
+
+def _workspace_boxes(robot: Robot, margin: float) -> tuple[FloatArray, FloatArray]:
+    """The boxes the filter keeps, (6,) lower and upper corners (TCP xyz, wrist xyz): the
+    robot's boxes shrunk by ``margin`` (m), each floor raised to the table plane first."""
+    ws = robot.workspace
+    lo6 = np.concatenate([ws.tcp.lo_m, ws.wrist.lo_m]).astype(np.float64)
+    hi6 = np.concatenate([ws.tcp.hi_m, ws.wrist.hi_m]).astype(np.float64)
+    lo6[2] = max(lo6[2], ws.table_z_m)
+    lo6[5] = max(lo6[5], ws.table_z_m)
+    lo6 += margin
+    hi6 -= margin
+    if np.any(lo6 >= hi6):
+        raise ValueError(
+            f"safety.workspace_margin_m = {margin} m leaves an empty workspace box "
+            f"(lo {lo6.tolist()}, hi {hi6.tolist()})"
+        )
+    return lo6, hi6
 
 
 class SafetyFilter:
@@ -399,24 +274,31 @@ class SafetyFilter:
     """
 
     def __init__(self, robot: Robot, dt_s: float, config: SafetyConfig) -> None:
-        if not (math.isfinite(dt_s) and dt_s > 0.0):
-            raise ValueError(f"dt_s must be a finite number > 0, got {dt_s}")
-        backend = config.backend
-        if backend not in ("osqp", "daqp"):
-            raise ValueError(
-                f"unknown safety filter backend {backend!r}; expected 'osqp' or 'daqp'"
-            )
-        cfg = config
-        if cfg.kp_1_s * dt_s > 1.0:
-            raise ValueError(
-                f"safety.kp_1_s * dt_s must be <= 1 (1/dt is deadbeat), got "
-                f"{cfg.kp_1_s} * {dt_s}"
-            )
-        self.config = cfg
-        self.backend_name: Backend = backend
+        _check_arguments(dt_s, config)
+        self.config = config
+        self.backend_name: Backend = config.backend
         self.dt_s = float(dt_s)
-        n = robot.n_joints
-        self.n = n
+        self.n = robot.n_joints
+        self._init_limits(robot)
+        self._init_kinematics(robot)
+        lo6, hi6 = _workspace_boxes(robot, config.workspace_margin_m)
+        self.box_lo_m = lo6
+        """Lower corners the filter keeps, (6,) = TCP xyz, wrist xyz (margin, table applied)."""
+        self.box_hi_m = hi6
+        """Upper corners the filter keeps, (6,) = TCP xyz, wrist xyz (margin applied)."""
+        self._init_barriers(robot.margin_rad)
+        self._init_qp_layout()
+        self._init_tick_state()
+        # The back end is set up on a real problem: the rows at the home configuration.
+        home = np.array(robot.home_q, dtype=np.float64)
+        self._set_kinematics(home)
+        self._bounds(home)
+        self._backend = self._make_backend()
+
+    # Set-up ------------------------------------------------------------------------------------
+
+    def _init_limits(self, robot: Robot) -> None:
+        """Joint limits (rad, rad/s, rad/s^2) and the per-tick acceleration step."""
         self.lower_rad = np.array(robot.lower_rad, dtype=np.float64)
         self.upper_rad = np.array(robot.upper_rad, dtype=np.float64)
         self.lower_safe_rad = np.array(robot.lower_safe_rad, dtype=np.float64)
@@ -426,31 +308,20 @@ class SafetyFilter:
         self._adt = self.acceleration_rad_s2 * self.dt_s
         self._neg_vmax = -self.velocity_rad_s
 
+    def _init_kinematics(self, robot: Robot) -> None:
+        """The filter's own Pinocchio data and the TCP and wrist frames."""
         kin = robot.new_kinematics()
         self._model = kin.model
         self._data = kin.data
         self._tcp_id = kin.tcp_frame_id
         self._wrist_id = kin.wrist_frame_id
+        self._p = np.zeros(_N_CART)  # TCP and wrist positions at q (m)
 
-        ws = robot.workspace
-        margin = cfg.workspace_margin_m
-        lo6 = np.concatenate([ws.tcp.lo_m, ws.wrist.lo_m]).astype(np.float64)
-        hi6 = np.concatenate([ws.tcp.hi_m, ws.wrist.hi_m]).astype(np.float64)
-        lo6[2] = max(lo6[2], ws.table_z_m)
-        lo6[5] = max(lo6[5], ws.table_z_m)
-        lo6 += margin
-        hi6 -= margin
-        if np.any(lo6 >= hi6):
-            raise ValueError(
-                f"safety.workspace_margin_m = {margin} m leaves an empty workspace box "
-                f"(lo {lo6.tolist()}, hi {hi6.tolist()})"
-            )
-        self.box_lo_m = lo6
-        """Lower corners the filter keeps, (6,) = TCP xyz, wrist xyz (margin, table applied)."""
-        self.box_hi_m = hi6
-        """Upper corners the filter keeps, (6,) = TCP xyz, wrist xyz (margin applied)."""
-
-        # Barrier elements: [joint upper (n), joint lower (n), box upper (6), box lower (6)].
+    def _init_barriers(self, margin_rad: float) -> None:
+        """Constants of the braking barriers (see :meth:`_bounds`), one element per wall:
+        [joint upper (n), joint lower (n), box upper (6), box lower (6)]."""
+        cfg = self.config
+        n = self.n
         nb = 2 * n + 2 * _N_CART
         # The smooth bound b is exact between ticks (b(d - b dt) = b - A dt) but the last tick,
         # where min(b, d/dt) switches to d/dt, can ask for up to 9/8 A: scale A by 8/9 so the
@@ -461,25 +332,26 @@ class SafetyFilter:
                 np.full(2 * _N_CART, cfg.workspace_decel_m_s2),
             ]
         )
-        half = decel * self.dt_s / 2.0
-        self._b_c = half
-        self._b_c2 = half * half
-        self._b_2a = 2.0 * decel
-        cap = np.concatenate([np.tile(self.velocity_rad_s, 2), np.full(12, _INF)])
+        # b(h) = -c + sqrt(c^2 + 2 A h) with c = A dt / 2: the smoother's stopping bound with
+        # a per-tick instead of a jerk-limited stopping distance (see BrakingBound).
+        self._brake_bound = BrakingBound(decel, decel * self.dt_s / 2.0)
+        cap = np.concatenate([np.tile(self.velocity_rad_s, 2), np.full(12, INF)])
         self._h_cap = cap * cap / (2.0 * decel) + cap * self.dt_s / 2.0  # b(h_cap) = cap
         self._extra = np.concatenate(
-            [np.full(2 * n, robot.margin_rad / self.dt_s), np.zeros(2 * _N_CART)]
+            [np.full(2 * n, margin_rad / self.dt_s), np.zeros(2 * _N_CART)]
         )
         self._floor = np.concatenate(
             [np.tile(-self.velocity_rad_s, 2), np.full(12, -cfg.workspace_recover_m_s)]
         )
-        self._p = np.zeros(_N_CART)  # TCP and wrist positions at q (m)
         self._h = np.zeros(nb)
         self._hd = np.zeros(nb)
         self._lim = np.zeros(nb)
         self._tmp = np.zeros(nb)
 
-        # QP layout: x = [v (n), s (6)]; rows = [x bounds; G x], G = [J_p, -I] (workspace).
+    def _init_qp_layout(self) -> None:
+        """QP arrays: x = [v (n), s (6)]; rows = [x bounds; G x], G = [J_p, -I] (workspace).
+        The named boxes are views into the row bounds ``_lo`` / ``_up``."""
+        n = self.n
         n_x = n + _N_CART
         n_g = _N_CART
         self._n_x = n_x
@@ -487,8 +359,8 @@ class SafetyFilter:
         g[:, n:] = -np.eye(_N_CART)
         self._g = g
         self._g_jac = g[:, 0:n]
-        self._lo = np.full(n_x + n_g, -_INF)
-        self._up = np.full(n_x + n_g, _INF)
+        self._lo = np.full(n_x + n_g, -INF)
+        self._up = np.full(n_x + n_g, INF)
         self._lo_v = self._lo[0:n]  # the stage's box on v
         self._up_v = self._up[0:n]
         self._lo_box = self._lo[n_x:]
@@ -498,13 +370,14 @@ class SafetyFilter:
         self._lo_acc = np.zeros(n)  # acceleration window (widened to touch the joint box)
         self._up_acc = np.zeros(n)
         self._f = np.zeros(n_x)
-        h_diag = np.concatenate([np.ones(n), np.full(_N_CART, cfg.workspace_weight)])
         self._vals = np.zeros(n_x + n_g)  # [x; G x] of a candidate v with zero slack
         self._vals_g = self._vals[n_x:]
         self._hit_lo = _bools(n_x + n_g)
         self._hit_up = _bools(n_x + n_g)
 
-        # Per-tick state and results.
+    def _init_tick_state(self) -> None:
+        """Per-tick state, scratch arrays and results."""
+        n = self.n
         self._v_prev = np.zeros(n)
         self._v_raw = np.zeros(n)
         self._v_ref = np.zeros(n)
@@ -520,25 +393,22 @@ class SafetyFilter:
         self.stats = FilterStats()
         self.counters = FilterCounters()
 
-        home = np.array(robot.home_q, dtype=np.float64)
-        self._set_kinematics(home)
-        self._bounds(home)
-        self._backend: _QPBackend
-        if backend == "daqp":
-            self._backend = _DaqpBackend(
-                h_diag, self._f, self._lo, self._up, g, cfg.daqp_iter_limit
-            )
-        else:
-            self._backend = _OsqpBackend(
-                h_diag,
-                self._f,
-                self._lo,
-                self._up,
-                g,
-                (0, n_g, n),
-                cfg.osqp_eps,
-                cfg.osqp_max_iter,
-            )
+    def _make_backend(self) -> QPBackend:
+        """The configured QP back end, set up on the current rows."""
+        cfg = self.config
+        h_diag = np.concatenate([np.ones(self.n), np.full(_N_CART, cfg.workspace_weight)])
+        if self.backend_name == "daqp":
+            return DaqpBackend(h_diag, self._f, self._lo, self._up, self._g, cfg.daqp_iter_limit)
+        return OsqpBackend(
+            h_diag,
+            self._f,
+            self._lo,
+            self._up,
+            self._g,
+            (0, _N_CART, self.n),
+            cfg.osqp_eps,
+            cfg.osqp_max_iter,
+        )
 
     # State -------------------------------------------------------------------------------------
 
@@ -557,13 +427,8 @@ class SafetyFilter:
         Raises:
             ValueError: wrong shape or NaN/inf, naming the argument.
         """
-        q_arr = np.asarray(q, dtype=np.float64)
-        qd_arr = np.zeros(self.n) if qd is None else np.asarray(qd, dtype=np.float64)
-        for name, arr in (("q", q_arr), ("qd", qd_arr)):
-            if arr.shape != (self.n,):
-                raise ValueError(f"{name} must have shape ({self.n},), got {arr.shape}")
-            if not np.isfinite(arr).all():
-                raise ValueError(f"{name} contains NaN or inf: {arr.tolist()}")
+        q_arr = joint_vector("q", q, self.n)
+        qd_arr = np.zeros(self.n) if qd is None else joint_vector("qd", qd, self.n)
         self._v_prev[:] = qd_arr
         self._v[:] = qd_arr
         self._q_cmd[:] = q_arr
@@ -696,10 +561,7 @@ class SafetyFilter:
         # Inside: min(h/dt, b(h), cap) = min(h/dt, b(clip(h, 0, h_cap))) with
         # b(h) = -c + sqrt(c^2 + 2 A h) increasing and b(h_cap) = cap.
         _clip(h, 0.0, self._h_cap, lim)
-        lim *= self._b_2a
-        lim += self._b_c2
-        np.sqrt(lim, out=lim)
-        lim -= self._b_c
+        self._brake_bound.speed(lim, out=lim)
         np.minimum(lim, hd, out=lim)
         outside = float(np.minimum.reduce(h)) < 0.0
         if outside:

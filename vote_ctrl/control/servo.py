@@ -13,8 +13,10 @@ libfranka does), for position-servoed arms whose measured position lags the comm
 MuJoCo WidowX (position actuators, kp 50 with damping) a command only ``v dt`` ahead of the
 measured joints barely moves the arm (a move to bridge_neutral ended 0.74 rad short after 2 s,
 gravity fed forward), while ``"commanded"`` reaches it (0.002 rad). The filter's guarantees hold
-on ``q_cmd`` either way; with ``"commanded"`` the joint limits hold always, and
-``tracking_error_rad`` bounds how far the measured joints may lag the command.
+on ``q_cmd`` either way; with ``"commanded"`` the joint limits hold always, and the tracking
+watchdog (:class:`~vote_ctrl.control.watchdog.TrackingWatchdog`, ``[watchdog]
+tracking_error_rad``, run by the arm's servo stage before each tick) bounds how far the
+measured joints may lag the command.
 
 Anti wind-up: when the filter holds the arm back (a wall, a joint barrier), the smoother's
 reference runs ahead. When ``|q_ref - q_cmd|`` exceeds ``resync_error_rad`` on any joint, the
@@ -22,9 +24,8 @@ smoother is re-synced to the commanded state, so it re-plans jerk-limited from w
 is instead of pulling it through the filter's feedback later (counted).
 
 Faults (:class:`~vote_ctrl.control.loop.ControlFault`, e-stop): measured joints that are not
-finite (``invalid_feedback``), beyond ``[lower, upper]`` by more than ``breach_tolerance_rad``
-(``joint_limit_breach``), or farther than ``tracking_error_rad`` from the previous command
-(``tracking_error``; off by default).
+finite (``invalid_feedback``) or beyond ``[lower, upper]`` by more than
+``breach_tolerance_rad`` (``joint_limit_breach``).
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ from vote_ctrl.config import ControlConfig, SafetyConfig, SmoothingConfig
 from vote_ctrl.control.faults import ControlFault
 from vote_ctrl.control.safety import SafetyFilter
 from vote_ctrl.control.smoothing import JointSmoother
+from vote_ctrl.control.vectors import joint_vector
 from vote_ctrl.robot.model import Robot
 
 FloatArray = npt.NDArray[np.float64]
@@ -92,8 +94,6 @@ class ServoPath:
         breach_tolerance_rad: measured joints beyond the limits by more than this raise a
             ControlFault (rad; ``safety.breach_tolerance_rad``); None disables the check.
         :meth:`for_robot` builds it from the configuration sections.
-        tracking_error_rad: measured joints farther than this from the previous command raise
-            a ControlFault (rad); None (default) disables the check.
     """
 
     def __init__(
@@ -105,7 +105,6 @@ class ServoPath:
         base: Base,
         resync_error_rad: float | None,
         breach_tolerance_rad: float | None,
-        tracking_error_rad: float | None = None,
     ) -> None:
         if not math.isclose(smoother.dt_s, safety.dt_s, rel_tol=1e-12):
             raise ValueError(
@@ -116,7 +115,6 @@ class ServoPath:
         for name, value in (
             ("resync_error_rad", resync_error_rad),
             ("breach_tolerance_rad", breach_tolerance_rad),
-            ("tracking_error_rad", tracking_error_rad),
         ):
             if value is not None and not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"{name} must be None or a finite number > 0, got {value}")
@@ -124,7 +122,6 @@ class ServoPath:
         self.safety = safety
         self.base: Base = base
         self.resync_error_rad = resync_error_rad
-        self.tracking_error_rad = tracking_error_rad
         self.dt_s = safety.dt_s
         self.joint_names = robot.joint_names
         n = robot.n_joints
@@ -149,7 +146,6 @@ class ServoPath:
         control: ControlConfig | None = None,
         smoothing: SmoothingConfig | None = None,
         safety: SafetyConfig | None = None,
-        tracking_error_rad: float | None = None,
     ) -> ServoPath:
         """The smoother -> filter path for ``robot`` configured by ``[control]`` (rates),
         ``[smoothing]`` (pass-through, anti wind-up) and ``[safety]`` (back end, base, gains,
@@ -166,7 +162,6 @@ class ServoPath:
             base=safety.base,
             resync_error_rad=smoothing.resync_error_rad,
             breach_tolerance_rad=safety.breach_tolerance_rad,
-            tracking_error_rad=tracking_error_rad,
         )
 
     # Commands ----------------------------------------------------------------------------------
@@ -216,33 +211,18 @@ class ServoPath:
         ``(q_cmd, qd_cmd)`` (rad, rad/s), the path's own arrays (valid until the next tick).
 
         Raises:
-            ControlFault: ``invalid_feedback`` (non-finite joints), ``joint_limit_breach`` or
-                ``tracking_error``.
+            ControlFault: ``invalid_feedback`` (non-finite joints) or ``joint_limit_breach``.
             ValueError: called before :meth:`reset`, or a wrong shape.
         """
         if not self._started:
             raise ValueError("tick before reset: call reset(q_measured) first")
-        q_measured = np.asarray(q_measured, dtype=np.float64)  # no copy for float64 arrays
-        if q_measured.shape != (self.n,):
-            raise ValueError(f"q_measured must have shape ({self.n},), got {q_measured.shape}")
-        # (NaN compares False here; the filter raises invalid_feedback for it.)
+        # No copy for a float64 array. NaN/inf pass: the filter raises invalid_feedback (and
+        # NaN compares False in the breach check).
+        q_measured = joint_vector("q_measured", q_measured, self.n, finite=False)
         if self._check_breach and (
             (q_measured < self._breach_lo).any() or (q_measured > self._breach_hi).any()
         ):
             raise ControlFault("joint_limit_breach", self._breach_message(q_measured))
-        track = self.tracking_error_rad
-        if track is not None:
-            err = self._err
-            np.subtract(q_measured, self._q_cmd, out=err)
-            np.abs(err, out=err)
-            worst = float(err.max())
-            if worst > track:
-                i = int(err.argmax())
-                raise ControlFault(
-                    "tracking_error",
-                    f"{self.joint_names[i]} is {worst:.4f} rad from its command "
-                    f"(limit {track} rad)",
-                )
         self._ticks += 1
         q_ref, qd_ref, _ = self.smoother.update()
         base = q_measured if self.base == "measured" else self._q_cmd

@@ -53,9 +53,9 @@ Real-time use: one :meth:`~JointSmoother.update` per servo tick. Input/output ob
 result arrays are allocated once; ``update`` returns views of the smoother's own arrays, valid
 until the next call (the Python binding hands out three 6-float lists per tick; nothing larger
 is allocated). Warm up (:meth:`~JointSmoother.warm_up`) before the loop starts: the first
-Ruckig calculation of a process can cost ~200 us. Cost on a 2-core x86 machine (shared with other
-work): ``update`` ~2 us while following (p99 ~4 us), ~11 us (p99 ~25 us) on a tick that
-recalculates the trajectory; ``set_target`` (action rate) ~30 us.
+Ruckig calculation of a process costs many times a later one. Cost: measured by ``vote-ctrl
+bench pipeline`` (stage ``ruckig``); a tick that recalculates the trajectory costs several
+times one that follows it.
 
 Units: rad, rad/s, rad/s^2, rad/s^3; joint vectors in robot.toml order.
 """
@@ -72,6 +72,7 @@ import numpy.typing as npt
 import ruckig
 
 from vote_ctrl.config import SmoothingConfig
+from vote_ctrl.control.vectors import BrakingBound, joint_vector
 from vote_ctrl.robot.model import Robot
 
 FloatArray = npt.NDArray[np.float64]
@@ -115,13 +116,6 @@ class SmootherCounters:
             setattr(self, f.name, 0)
 
 
-def _vector(name: str, value: npt.ArrayLike, n: int) -> FloatArray:
-    arr = np.asarray(value, dtype=np.float64)
-    if arr.shape != (n,):
-        raise ValueError(f"{name} must have shape ({n},), got {arr.shape}")
-    return arr
-
-
 class JointSmoother:
     """Ruckig at servo rate between action-rate joint targets (see the module docstring).
 
@@ -161,10 +155,9 @@ class JointSmoother:
         self.acceleration_rad_s2 = np.array(robot.acceleration_rad_s2, dtype=np.float64)
         self.jerk_rad_s3 = np.array(robot.jerk_rad_s3, dtype=np.float64)
         a, j = self.acceleration_rad_s2, self.jerk_rad_s3
-        # v_max(d) = -c + sqrt(c^2 + 2 a d), c = a^2 / (2 j): jerk-limited stopping bound.
-        self._stop_c = a * a / (2.0 * j)
-        self._stop_c2 = self._stop_c * self._stop_c
-        self._stop_2a = 2.0 * a
+        # v_max(d) = -c + sqrt(c^2 + 2 a d), c = a^2 / (2 j): jerk-limited stopping bound (the
+        # safety filter's barrier is the same bound with c = A dt / 2, see BrakingBound).
+        self._stop = BrakingBound(a, a * a / (2.0 * j))
 
         self._otg = ruckig.Ruckig(n, self.dt_s)
         self._inp = ruckig.InputParameter(n)
@@ -247,12 +240,9 @@ class JointSmoother:
             ValueError: wrong shape or NaN/inf, naming the argument.
         """
         n = self.n
-        q_arr = _vector("q", q, n)
-        qd_arr = np.zeros(n) if qd is None else _vector("qd", qd, n)
-        qdd_arr = np.zeros(n) if qdd is None else _vector("qdd", qdd, n)
-        for name, arr in (("q", q_arr), ("qd", qd_arr), ("qdd", qdd_arr)):
-            if not np.isfinite(arr).all():
-                raise ValueError(f"{name} contains NaN or inf: {arr.tolist()}")
+        q_arr = joint_vector("q", q, n)
+        qd_arr = np.zeros(n) if qd is None else joint_vector("qd", qd, n)
+        qdd_arr = np.zeros(n) if qdd is None else joint_vector("qdd", qdd, n)
         self._q[:] = q_arr
         self._qd[:] = qd_arr
         self._qdd[:] = qdd_arr
@@ -281,10 +271,10 @@ class JointSmoother:
 
     def warm_up(self, q: npt.ArrayLike, moves: int = 8) -> float:
         """Run a few trajectory calculations (position and velocity control) so the first real
-        one does not pay the ~200 us first-call cost, then :meth:`reset` to ``q`` at rest and
-        clear the counters. Returns the seconds spent."""
+        one does not pay the first-call cost, then :meth:`reset` to ``q`` at rest and clear
+        the counters. Returns the seconds spent."""
         t0 = time.perf_counter()
-        q_arr = _vector("q", q, self.n)
+        q_arr = joint_vector("q", q, self.n)
         mid = 0.5 * (self.lower_safe_rad + self.upper_safe_rad)
         span = 0.5 * (self.upper_safe_rad - self.lower_safe_rad)
         self.reset(q_arr)
@@ -312,7 +302,7 @@ class JointSmoother:
         Raises:
             ValueError: wrong shape, or :meth:`reset` was never called.
         """
-        raw = _vector("q_target", q_target, self.n)
+        raw = joint_vector("q_target", q_target, self.n, finite=False)  # NaN/inf: a brake
         if not self._initialized:
             raise ValueError("set_target before reset: call reset(q_measured) first")
         c = self.counters
@@ -343,10 +333,7 @@ class JointSmoother:
             np.subtract(self.upper_safe_rad, tgt, out=d)
             np.copyto(d, tgt - self.lower_safe_rad, where=v < 0.0)
             np.maximum(d, 0.0, out=d)
-            d *= self._stop_2a
-            d += self._stop_c2
-            np.sqrt(d, out=d)
-            d -= self._stop_c
+            self._stop.speed(d, out=d)
             np.clip(v, -d, d, out=v)
         else:
             v[:] = 0.0

@@ -54,10 +54,6 @@ class StalePolicyWatchdog:
         self.fault_time_s: float | None = None
         self.last_limit_s = self.first_chunk_timeout_s
 
-    @property
-    def in_fault(self) -> bool:
-        return self._faulted
-
     def uncovered_for(self, now_s: float) -> float:
         """Seconds since the last covered step (or since start), s."""
         since = self._last_covered if self._last_covered is not None else self._t0

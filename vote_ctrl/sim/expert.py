@@ -40,13 +40,14 @@ from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
+import pinocchio as pin
 
-from vote_ctrl.control.ee import ACTION_DIM, rpy_matrix
+from vote_ctrl.chunks import ACTION_DIM
 from vote_ctrl.policy.base import Observation
 from vote_ctrl.robot.description import ActionSpec, Workspace
 from vote_ctrl.robot.model import Robot
 from vote_ctrl.sim import observe as keys
-from vote_ctrl.sim.tasks import TaskSpec
+from vote_ctrl.sim.tasks import TaskSpec, in_bowl
 
 FloatArray = npt.NDArray[np.float64]
 WrongMode = Literal["object", "gripper"]
@@ -224,52 +225,10 @@ def cube_yaw(quat: npt.ArrayLike) -> float:
     its faces gives the yaw of its side faces (meaningful modulo pi/2).
     """
     w, x, y, z = (float(v) for v in np.asarray(quat, dtype=np.float64))
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    w, x, y, z = w / n, x / n, y / n, z / n
-    axes = np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    # pin.Quaternion takes (w, x, y, z) (its coeffs() are (x, y, z, w)).
+    axes = pin.Quaternion(w, x, y, z).normalized().toRotationMatrix()
     j = 1 if int(np.argmax(np.abs(axes[2]))) == 0 else 0
     return math.atan2(axes[1, j], axes[0, j])
-
-
-def rpy_of(r: npt.ArrayLike) -> FloatArray:
-    """(roll, pitch, yaw) (rad) with ``r = Rz(yaw) Ry(pitch) Rx(roll)``."""
-    m = np.asarray(r, dtype=np.float64)
-    pitch = math.asin(max(-1.0, min(1.0, -m[2, 0])))
-    return np.array([math.atan2(m[2, 1], m[2, 2]), pitch, math.atan2(m[1, 0], m[0, 0])])
-
-
-def rotation_log(r: npt.ArrayLike) -> FloatArray:
-    """Rotation vector (3,) (axis * angle, rad, angle in [0, pi]) of a rotation matrix."""
-    m = np.asarray(r, dtype=np.float64)
-    cos = max(-1.0, min(1.0, 0.5 * (float(np.trace(m)) - 1.0)))
-    angle = math.acos(cos)
-    if angle < 1e-9:
-        return np.zeros(3)
-    axis = np.array([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]])
-    norm = float(np.linalg.norm(axis))
-    if norm < 1e-6:  # angle ~ pi: R = 2 a a^T - I
-        sym = 0.5 * (m + np.eye(3))
-        k = int(np.argmax(np.diag(sym)))
-        axis = sym[:, k] / math.sqrt(max(sym[k, k], 1e-12))
-        norm = float(np.linalg.norm(axis))
-    return axis / norm * angle
-
-
-def rotation_exp(w: npt.ArrayLike) -> FloatArray:
-    """Rotation matrix of a rotation vector (3,) (Rodrigues)."""
-    v = np.asarray(w, dtype=np.float64)
-    angle = float(np.linalg.norm(v))
-    if angle < 1e-12:
-        return np.eye(3)
-    a = v / angle
-    k = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-    return np.eye(3) + math.sin(angle) * k + (1.0 - math.cos(angle)) * (k @ k)
 
 
 class ScriptedExpert:
@@ -416,12 +375,6 @@ class ScriptedExpert:
             and abs(c[2] - s.p[2]) < cfg.grasp_z_m
         )
 
-    def _in_bowl(self, c: FloatArray, bowl: FloatArray) -> bool:
-        b = self.task.bowl
-        assert b is not None
-        radial = math.hypot(c[0] - bowl[0], c[1] - bowl[1])
-        return radial < b.inner_radius_m and c[2] - bowl[2] < b.height_m
-
     def _goal_yaw(self, s: _State, i: int) -> float:
         """The yaw aligning the fingers with the cube's side faces nearest the current yaw."""
         current = gripper_yaw(s.r)
@@ -483,7 +436,8 @@ class ScriptedExpert:
         p = s.p
         z_carry = bowl[2] + b.height_m + cfg.carry_clearance_m + self.half_m
         if not held:
-            if self._in_bowl(c, bowl):
+            # The success test's geometry only (a prediction has no speed and no contacts).
+            if in_bowl(c, 0.0, bowl, b, rest_speed_m_s=math.inf):
                 return _Decision("retreat", _xyz(p[0], p[1], max(p[2], z_carry)), _OPEN,
                                  cfg.speed_m)
             return None
@@ -519,8 +473,8 @@ class ScriptedExpert:
         wp = np.clip(d.waypoint, self.lo_m, self.hi_m)
         delta = wp - s.p
         yaw = gripper_yaw(s.r) if d.yaw_rad is None else d.yaw_rad
-        goal = rpy_matrix(0.0, 0.0, yaw) @ POINT_DOWN
-        w = rotation_log(goal @ s.r.T)  # base-frame rotation vector from s.r to goal
+        goal = pin.rpy.rpyToMatrix(0.0, 0.0, yaw) @ POINT_DOWN
+        w = pin.log3(goal @ s.r.T)  # base-frame rotation vector from s.r to goal
         steps = max(
             math.ceil(float(np.linalg.norm(delta)) / d.speed_m - 1e-9),
             math.ceil(float(np.linalg.norm(w)) / cfg.turn_rad - 1e-9),
@@ -531,7 +485,7 @@ class ScriptedExpert:
             waypoint=wp,
             steps_left=steps,
             step_m=delta / steps,
-            step_rpy=rpy_of(rotation_exp(w / steps)),
+            step_rpy=pin.rpy.matrixToRpy(pin.exp3(w / steps)),
         )
 
     def _act(self, s: _State, i: int, seg: _Segment, out: FloatArray) -> None:
@@ -549,7 +503,7 @@ class ScriptedExpert:
         held_before = s.g < self.config.closed_fraction and self._between(s, i)
         between = self._between(s, i)
         s.p = s.p + out[0:3]
-        s.r = rpy_matrix(float(out[3]), float(out[4]), float(out[5])) @ s.r
+        s.r = pin.rpy.rpyToMatrix(float(out[3]), float(out[4]), float(out[5])) @ s.r
         if grip == _OPEN:
             if held_before:
                 self._drop(s, i)

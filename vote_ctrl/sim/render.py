@@ -80,11 +80,6 @@ class SnapshotRenderer:
         self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
         self._rect = mujoco.MjrRect(0, 0, width, height)
 
-    @property
-    def owner_thread(self) -> int | None:
-        """``threading.get_ident()`` of the thread that renders (None before the first image)."""
-        return self._owner
-
     def _ensure(self) -> Any:
         me = threading.get_ident()
         if self._gl is None:
