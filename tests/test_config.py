@@ -10,13 +10,14 @@ import pytest
 from vote_ctrl.config import (
     SECTIONS,
     Config,
+    documented_defaults,
     file_layer,
     load_config,
     merge_layers,
     override_layer,
+    schema_doc,
 )
 from vote_ctrl.errors import ConfigError
-from vote_ctrl.resources import data_dir
 
 
 def write(path: Path, text: str) -> Path:
@@ -24,13 +25,16 @@ def write(path: Path, text: str) -> Path:
     return path
 
 
-def test_default_toml_sets_every_key_to_the_schema_default() -> None:
-    layer = file_layer(data_dir("config") / "default.toml")
+def test_the_documented_defaults_are_the_schema_and_read_back_unchanged(tmp_path: Path) -> None:
+    # A default lives in one place (its field); the documentation is generated from it.
+    text = documented_defaults()
     for name, cls in SECTIONS.items():
-        keys = {f.name for f in dataclasses.fields(cls)}
-        assert set(layer.tables[name]) == keys, name
-    config, _ = merge_layers([layer])
+        for f in dataclasses.fields(cls):
+            assert f"{f.name} = " in text, f"{name}.{f.name}"
+    path = write(tmp_path / "defaults.toml", text)
+    config, _ = merge_layers([file_layer(path)])
     assert config == Config()
+    assert "action ticks per second" in schema_doc()  # the field's description
 
 
 def test_precedence_default_preset_robot_file_set(tmp_path: Path) -> None:
@@ -46,14 +50,14 @@ def test_precedence_default_preset_robot_file_set(tmp_path: Path) -> None:
     assert c.run.robot == "widowx"
     assert r.origin["ensemble.tau"] == "--set ensemble.tau=0.3"
     assert r.origin["control.action_hz"].endswith("robots/widowx/robot.toml")
-    assert r.layers[0].endswith("default.toml")
+    assert r.layers[0] == "defaults"
 
 
 def test_task_layer_skips_the_task_description(tmp_path: Path) -> None:
     task = write(tmp_path / "t.toml", '[task]\nname = "pick"\nobjects = 3\n[control]\n'
                                       "action_hz = 8.0\n")
     layer = file_layer(task, description_table="task")
-    config, _ = merge_layers([file_layer(data_dir("config") / "default.toml"), layer])
+    config, _ = merge_layers([layer])
     assert config.control.action_hz == 8.0 and "task" not in layer.tables
     with pytest.raises(ConfigError, match=r"a \[task\] table belongs in task files"):
         file_layer(task)  # a task table in a plain config file
@@ -81,8 +85,8 @@ def test_set_values_are_parsed_as_toml_with_bare_strings() -> None:
         ("[control]\nmax_committee = 2.5\n", "control.max_committee", "expected an integer"),
         ("[control]\nmax_committee = true\n", "control.max_committee", "expected an integer"),
         ("[realtime]\nsched_fifo = 1\n", "realtime.sched_fifo", "expected true or false"),
-        ("[ensemble]\ndims = []\n", "ensemble.dims", "not empty"),
-        ("[ensemble]\ndims = [0, 0]\n", "ensemble.dims", "without repeats"),
+        ("[ensemble]\ndims = []\n", "ensemble.dims", "non-empty list"),
+        ("[ensemble]\ndims = [0, 0]\n", "ensemble.dims", "no repeated values"),
         ("[ensemble]\ndims = [0, 9]\n", "ensemble.dims", "dims < chunks.action_dim = 7"),
         ("[chunks]\nmax_abs = [1.0, 2.0]\n", "chunks.max_abs", "expected 7 numbers"),
         ("[control]\nrate = 5\n", "control.rate", "unknown key; [control] has: action_hz"),

@@ -16,7 +16,7 @@ ROOT = Path(vote_ctrl.__file__).parent
 
 # Lower numbers are lower layers; a module may import its own package or a lower layer.
 LAYERS: dict[str, int] = {
-    "__init__": 0, "errors": 0, "resources": 0, "strict_toml": 0, "config": 0, "timing": 0,
+    "__init__": 0, "errors": 0, "resources": 0, "schema": 0, "config": 0, "timing": 0,
     "chunks": 0, "ensemble": 0, "progress": 0,
     "robot": 1,
     "control": 2, "policy": 2, "drivers": 2,

@@ -11,6 +11,7 @@ import json
 import os
 import sys
 from collections.abc import Callable, Sequence
+from typing import Any, Literal
 
 from vote_ctrl import __version__
 from vote_ctrl.errors import VoteCtrlError
@@ -185,37 +186,84 @@ def _cmd_collect(args: argparse.Namespace) -> int:
 # -- train -------------------------------------------------------------------------------------
 
 
+# Flags of `train` with names of their own (the field names otherwise, dashed).
+_TRAIN_FLAG_NAMES = {"chunk_size": "--chunk", "num_layers": "--layers", "num_heads": "--heads",
+                     "wrist_patch_size": "--wrist-patch", "aux_key": "--aux-keys",
+                     "num_threads": "--threads"}
+_TRAIN_SKIP = {"dataset", "out_dir", "model", "use_proprio"}
+
+
+def _train_fields() -> list[tuple[str, Any]]:
+    """(name, pydantic field) of every TrainConfig and ModelConfig setting a flag may set."""
+    from vote_ctrl.policy.vote.settings import DATA_FIELDS, ModelConfig, TrainConfig
+
+    model = [(n, f) for n, f in ModelConfig.__pydantic_fields__.items()  # type: ignore[attr-defined]
+             if n not in DATA_FIELDS]
+    run = [(n, f) for n, f in TrainConfig.__pydantic_fields__.items()  # type: ignore[attr-defined]
+           if n not in _TRAIN_SKIP]
+    return model + run
+
+
+def _add_train_args(tr: argparse.ArgumentParser) -> None:
+    """One flag per setting, generated from the fields: type, choices, help and default
+    (shown from the field; the flag's own default None means "the field's")."""
+    import typing
+
+    from vote_ctrl.schema import expected
+
+    for name, info in _train_fields():
+        tp = info.annotation
+        while typing.get_origin(tp) is typing.Annotated:
+            tp = typing.get_args(tp)[0]
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if typing.get_origin(tp) in (typing.Union, __import__("types").UnionType):
+            tp = args[0]
+        default = info.get_default(call_default_factory=True)
+        what = expected(info.annotation, info.metadata)
+        kw: dict[str, Any] = {"dest": name, "default": None,
+                              "help": f"{info.description} ({what}; default {default})"}
+        if typing.get_origin(tp) is Literal:
+            kw["choices"] = typing.get_args(tp)
+        elif tp in (int, float, str):
+            kw["type"] = tp
+        else:  # pragma: no cover - a field type the CLI cannot read
+            continue
+        flag = _TRAIN_FLAG_NAMES.get(name, "--" + name.replace("_", "-"))
+        tr.add_argument(flag, **kw)
+    tr.add_argument("--no-proprio", action="store_true",
+                    help="image and instruction only, as in the paper (no proprio token)")
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     import shlex
 
     from vote_ctrl.policy.vote.train import TextProgress, TrainConfig, resume_config, train
 
     command = "vote-ctrl " + shlex.join(sys.argv[1:])
+    given = {name: getattr(args, name) for name, _ in _train_fields()
+             if getattr(args, name) is not None}
     if args.resume:
         cfg = resume_config(args.out)
+        changeable = {"steps", "precision", "num_threads", "val_every", "save_every",
+                      "log_every"}
+        refused = sorted(set(given) - changeable)
+        if refused or args.data or args.no_proprio:
+            raise VoteCtrlError(f"train --resume continues the recorded run; only "
+                                f"{', '.join(sorted(changeable))} may change (got "
+                                f"{', '.join(refused) or '--data/--no-proprio'})")
         import dataclasses
 
-        if args.steps is not None:
-            cfg = dataclasses.replace(cfg, steps=args.steps)
-        if args.precision is not None:
-            cfg = dataclasses.replace(cfg, precision=args.precision)
+        cfg = dataclasses.replace(cfg, **given)
         result = train(cfg, progress=TextProgress(), resume=True, command=command)
     else:
         if args.data is None:
             raise VoteCtrlError("train: --data DIR is required (or --resume)")
-        fields = {
-            "dataset": args.data, "out_dir": args.out, "head": args.head,
-            "chunk_size": args.chunk, "seed": args.seed,
-        }
-        for name in ("steps", "batch_size", "lr", "hidden_size", "num_layers", "num_heads",
-                     "head_blocks", "stem_layers", "val_every", "save_every", "num_threads",
-                     "aux_weight", "aux_key", "keypoints", "precision", "wrist_patch_size"):
-            value = getattr(args, name)
-            if value is not None:
-                fields[name] = value
-        if args.no_proprio:
-            fields["use_proprio"] = False
-        result = train(TrainConfig(**fields), progress=TextProgress(), command=command)
+        try:
+            cfg = TrainConfig.from_flat(dataset=args.data, out_dir=args.out, **given,
+                                        **({"use_proprio": False} if args.no_proprio else {}))
+        except ValueError as exc:
+            raise VoteCtrlError(f"train: {exc}") from None
+        result = train(cfg, progress=TextProgress(), command=command)
     best = f", best val L1 {result.best_val_l1:.4f}" if result.best_val_l1 is not None else ""
     print(f"trained {result.step} steps{best}; checkpoint: {result.best} (resume: {result.last})")
     return 0
@@ -360,38 +408,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--data", metavar="DIR", help="dataset written by `vote-ctrl collect`")
     tr.add_argument("--out", metavar="DIR", required=True,
                     help="training directory (checkpoints in DIR/best and DIR/last)")
-    tr.add_argument("--head", choices=("bottleneck", "isotropic", "ar"), default="bottleneck")
-    tr.add_argument("--chunk", type=int, default=8, help="actions per chunk (8)")
-    tr.add_argument("--steps", type=int, help="optimizer steps (3000)")
-    tr.add_argument("--batch-size", type=int, dest="batch_size", help="batch size (32)")
-    tr.add_argument("--lr", type=float, help="AdamW learning rate (3e-4)")
-    tr.add_argument("--hidden-size", type=int, dest="hidden_size", help="decoder width H (256)")
-    tr.add_argument("--layers", type=int, dest="num_layers", help="decoder layers (4)")
-    tr.add_argument("--heads", type=int, dest="num_heads", help="attention heads (4)")
-    tr.add_argument("--head-blocks", type=int, dest="head_blocks",
-                    help="residual blocks of the action head (4)")
-    tr.add_argument("--stem-layers", type=int, dest="stem_layers",
-                    help="stride-2 conv layers (CoordConv) before the patchify (0)")
-    tr.add_argument("--keypoints", type=int,
-                    help="spatial soft-argmax keypoints as one extra visual token (0)")
-    tr.add_argument("--wrist-patch", type=int, dest="wrist_patch_size",
-                    help="add the wrist camera as a second view with patches of this many px "
-                         "(0 = none; the dataset needs `collect --wrist`)")
-    tr.add_argument("--aux-weight", type=float, dest="aux_weight",
-                    help="weight of the auxiliary cube-localization probe (0 = off; see "
-                         "vote_ctrl/policy/vote/train.py)")
-    tr.add_argument("--aux-keys", dest="aux_key",
-                    help="dataset extra_<key> arrays the probe predicts, comma-separated "
-                         "(target,cubes)")
-    tr.add_argument("--val-every", type=int, dest="val_every", help="steps between validations")
-    tr.add_argument("--save-every", type=int, dest="save_every", help="steps between saves")
-    tr.add_argument("--threads", type=int, dest="num_threads", help="torch threads (all)")
-    tr.add_argument("--precision", choices=("fp32", "bf16"),
-                    help="forward-pass precision (fp32); bf16 autocast is ~1.35x faster on a "
-                         "CPU with AMX, slower on one without")
-    tr.add_argument("--no-proprio", action="store_true",
-                    help="image and instruction only, as in the paper (no proprio token)")
-    tr.add_argument("--seed", type=int, default=0)
+    _add_train_args(tr)
     tr.add_argument("--resume", action="store_true", help="continue DIR/last where it stopped")
     tr.set_defaults(handler=_cmd_train)
 

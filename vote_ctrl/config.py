@@ -1,341 +1,628 @@
-"""Typed configuration: schema, TOML layers merged by precedence, ``--set`` overrides.
+"""Typed configuration: one schema, TOML layers merged by precedence, ``--set`` overrides.
 
 Precedence (DESIGN.md section 6), lowest first::
 
-    config/default.toml < preset < robots/<name>/robot.toml < sim/tasks/<task>.toml
+    the schema's defaults < preset < robots/<name>/robot.toml < sim/tasks/<task>.toml
         < --config FILE < --set section.key=value
 
-Every layer is validated as it is merged, so an error names the layer that introduced the bad
-value: the file (or the ``--set`` flag), the dotted key and what was expected.
+Each section is a frozen pydantic dataclass (:func:`vote_ctrl.schema.section`) and THE
+configuration type of its component (the IK takes an IKConfig, the filter a SafetyConfig,
+...): a key's default, range and meaning live in its field here and nowhere else;
+``vote-ctrl config keys`` and ``config show`` are generated from them. Every layer is validated
+as it is merged, so an error names the layer that introduced the bad value: the file (or the
+``--set`` flag), the dotted key and what was expected (:mod:`vote_ctrl.schema`).
 
 ``robot.toml`` and task files also describe the robot or the task: their ``[robot]`` and
 ``[task]`` tables belong to the robot and task loaders and are skipped here; every other table
-in them is a configuration override with the same schema as ``config/default.toml``.
+in them is a configuration override with the same schema.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 import tomllib
-import typing
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
+from pydantic import Field
+from pydantic.fields import FieldInfo
+
+from vote_ctrl.chunks import ACTION_DIM
 from vote_ctrl.errors import ConfigError
-from vote_ctrl.resources import data_dir, preset_file, robot_dir, task_file
+from vote_ctrl.resources import preset_file, robot_dir, task_file
+from vote_ctrl.schema import (
+    Unique,
+    build,
+    display_path,
+    dump_toml,
+    expected,
+    read_toml,
+    section,
+)
 
-# ----------------------------------------------------------------------------------------------
-# Field helpers. Each constraint lives in the field's metadata; `_check_value` enforces it.
+DEFAULTS = "defaults"
+"""The source name of the schema's defaults (the lowest layer)."""
 
-
-def _num(
-    default: float,
-    doc: str,
-    *,
-    lo: float | None = None,
-    hi: float | None = None,
-    lo_open: bool = False,
-) -> Any:
-    return field(default=default, metadata={"doc": doc, "lo": lo, "hi": hi, "lo_open": lo_open})
-
-
-def _opt(default: Any, doc: str, **meta: Any) -> Any:
-    if isinstance(default, list):
-        return field(default_factory=lambda: list(default), metadata={"doc": doc, **meta})
-    return field(default=default, metadata={"doc": doc, **meta})
-
-
-# ----------------------------------------------------------------------------------------------
-# Schema. Sections are frozen dataclasses; names carry units where they matter. Each section is
-# THE configuration type of its component (the IK takes an IKConfig, the filter a SafetyConfig,
-# ...): a default lives in the field here and nowhere else.
-
-
-class _Section:
-    """Validates every field against its metadata when built directly (tests, Python API):
-    ValueError naming ``section.key``. Merged layers were checked before, with the source."""
-
-    def __post_init__(self) -> None:
-        name = _SECTION_NAMES.get(type(self).__name__, type(self).__name__)
-        hints = _section_hints(type(self))
-        for f in dataclasses.fields(self):  # type: ignore[arg-type]
-            value = getattr(self, f.name)
-            checked = _check_value(hints[f.name], value, f.metadata)
-            if checked is None:
-                raise ValueError(f"{name}.{f.name}: expected "
-                                 f"{_describe(hints[f.name], f.metadata)}, got {value!r}")
-            if checked is not value:
-                object.__setattr__(self, f.name, checked)
 
 EnsembleKind = Literal["vote", "none", "temporal", "adaptive", "average", "blend"]
 LatenessModel = Literal["none", "constant", "normal", "exponential"]
 LatencyModel = Literal["constant", "normal", "lognormal", "trace"]
 
+# ----------------------------------------------------------------------------------------------
+# Schema. Sections are frozen dataclasses; names carry units where they matter.
 
-@dataclass(frozen=True)
-class RunConfig(_Section):
+
+@section("run")
+class RunConfig:
     """What a run is: robot, task, seed, clock and where its record goes."""
 
-    robot: str = _opt("", "robot name (robots/<name>/); set by --robot")
-    task: str = _opt("", "task name (sim/tasks/<name>.toml); set by --task")
-    seed: int = _opt(0, "seed of every random stream of the run", lo=0)
-    clock: Literal["sim", "wall"] = _opt("sim", "sim = virtual time, wall = real time")
-    runs_dir: str = _opt("runs", "folder that receives one directory per run")
+    robot: Annotated[str, Field(description="robot name (robots/<name>/); set by --robot")] = ""
+    task: Annotated[str, Field(description="task name (sim/tasks/<name>.toml); set by --task")] = ""
+    seed: Annotated[int, Field(ge=0, description="seed of every random stream of the run")] = 0
+    clock: Annotated[
+        Literal["sim", "wall"], Field(description="sim = virtual time, wall = real time")
+    ] = "sim"
+    runs_dir: Annotated[str, Field(description="folder that receives one directory per run")] = (
+        "runs"
+    )
 
 
-@dataclass(frozen=True)
-class ControlConfig(_Section):
+@section("control")
+class ControlConfig:
     """Rates and the step grid of the control loop (DESIGN.md section 3)."""
 
-    action_hz: float = _num(5.0, "action ticks per second (one ensemble vote each)", lo=0.0,
-                            hi=10_000.0, lo_open=True)
-    servo_hz: float = _num(500.0, "servo ticks per second (smoothing, safety, driver)", lo=0.0,
-                           hi=20_000.0, lo_open=True)
-    max_committee: int = _opt(8, "K+1: predictions per step drawn from the newest chunks",
-                              lo=1, hi=256)
-    step_offset: int = _opt(0, "chunk action i is for step k_obs + i + step_offset", lo=0,
-                            hi=64)
+    action_hz: Annotated[
+        float,
+        Field(gt=0.0, le=10000.0, description="action ticks per second (one ensemble vote each)"),
+    ] = 5.0
+    servo_hz: Annotated[
+        float,
+        Field(gt=0.0, le=20000.0, description="servo ticks per second (smoothing, safety, driver)"),
+    ] = 500.0
+    max_committee: Annotated[
+        int,
+        Field(ge=1, le=256, description="K+1: predictions per step drawn from the newest chunks"),
+    ] = 8
+    step_offset: Annotated[
+        int, Field(ge=0, le=64, description="chunk action i is for step k_obs + i + step_offset")
+    ] = 0
 
 
-@dataclass(frozen=True)
-class EnsembleConfig(_Section):
+@section("ensemble")
+class EnsembleConfig:
     """How the committee of predictions for one step becomes one action (vote-method.md 6-7)."""
 
-    kind: EnsembleKind = _opt("vote", "vote | none | temporal | adaptive | average | blend")
-    tau: float = _num(0.5, "vote: cosine threshold of the agreeing set", lo=-1.0, hi=1.0)
-    tie: Literal["upstream", "paper"] = _opt(
-        "upstream", "vote: upstream = M wins if |M| >= floor(n/2); paper = M wins if |M| > |N|"
-    )
-    dims: list[int] = _opt([0, 1, 2, 3, 4, 5, 6], "action dims used by cosine similarities",
-                           lo=0, hi=63, nonempty=True, unique=True)
-    temporal_m: float = _num(0.01, "temporal: w_i = exp(-m i), i = 0 the oldest", lo=-100.0,
-                             hi=100.0)
-    adaptive_alpha: float = _num(0.1, "adaptive: w_j = exp(alpha cos(a_j, newest))",
-                                 lo=-100.0, hi=100.0)
-    blend_w_new: float = _num(0.7, "blend: weight of the newer prediction, pairwise", lo=0.0,
-                              hi=1.0)
+    kind: Annotated[
+        EnsembleKind, Field(description="vote | none | temporal | adaptive | average | blend")
+    ] = "vote"
+    tau: Annotated[
+        float, Field(ge=-1.0, le=1.0, description="vote: cosine threshold of the agreeing set")
+    ] = 0.5
+    tie: Annotated[
+        Literal["upstream", "paper"],
+        Field(
+            description="vote: upstream = M wins if |M| >= floor(n/2); paper = M wins if |M| > |N|"
+        ),
+    ] = "upstream"
+    dims: Annotated[
+        list[Annotated[int, Field(ge=0, le=63)]],
+        Field(min_length=1, description="action dims used by cosine similarities"),
+        Unique,
+    ] = dataclasses.field(default_factory=lambda: [0, 1, 2, 3, 4, 5, 6])
+    temporal_m: Annotated[
+        float, Field(ge=-100.0, le=100.0, description="temporal: w_i = exp(-m i), i = 0 the oldest")
+    ] = 0.01
+    adaptive_alpha: Annotated[
+        float, Field(ge=-100.0, le=100.0, description="adaptive: w_j = exp(alpha cos(a_j, newest))")
+    ] = 0.1
+    blend_w_new: Annotated[
+        float, Field(ge=0.0, le=1.0, description="blend: weight of the newer prediction, pairwise")
+    ] = 0.7
 
 
-@dataclass(frozen=True)
-class ChunksConfig(_Section):
+@section("chunks")
+class ChunksConfig:
     """Admission of chunks into the history (safety layer 1: reject)."""
 
-    action_dim: int = _opt(7, "numbers per action", lo=1, hi=64)
-    capacity: int = _opt(64, "chunks kept in the history", lo=1, hi=4096)
-    max_abs: list[float] = _opt(
-        [1.0, 1.0, 1.0, 3.2, 3.2, 3.2, 1.0],
-        "per-dim |value| above which a chunk is rejected as far outside the action statistics",
-        lo=0.0, lo_open=True, nonempty=True,
-    )
+    action_dim: Annotated[int, Field(ge=1, le=64, description="numbers per action")] = ACTION_DIM
+    capacity: Annotated[int, Field(ge=1, le=4096, description="chunks kept in the history")] = 64
+    max_abs: Annotated[
+        list[Annotated[float, Field(gt=0.0)]],
+        Field(
+            min_length=1,
+            description=(
+                "per-dim |value| above which a chunk is rejected as far outside the action "
+                "statistics"
+            ),
+        ),
+    ] = dataclasses.field(default_factory=lambda: [1.0, 1.0, 1.0, 3.2, 3.2, 3.2, 1.0])
 
 
-@dataclass(frozen=True)
-class PlannerConfig(_Section):
+@section("planner")
+class PlannerConfig:
     """Where the policy runs and when it is asked for a new chunk (``vote_ctrl.runtime``)."""
 
-    mode: Literal["process", "thread"] = _opt(
-        "process", "process = the policy (and, in simulation, its camera rendering) runs in a "
-        "worker process; thread = on a thread of the control process (shares the GIL)")
-    trigger: Literal["idle", "every"] = _opt(
-        "idle", "idle = as soon as the previous chunk is done; every = every `every_steps` steps"
-    )
-    every_steps: int = _opt(4, "trigger = every: action steps between observations", lo=1,
-                            hi=10_000)
-    worker_cpus: list[int] = _opt([], "CPUs the policy worker runs on (empty = auto: the last "
-                                  "CPU on a machine with 2 or more)", lo=0, hi=4095,
-                                  unique=True)
-    start_timeout_s: float = _num(120.0, "the worker must start and load the policy within "
-                                  "this, s", lo=0.0, hi=3600.0, lo_open=True)
-    stop_timeout_s: float = _num(5.0, "how long stop() waits for a running predict() before "
-                                 "the worker is killed, s", lo=0.0, hi=600.0, lo_open=True)
-    virtual_timeout_s: float = _num(120.0, "SimClock: real seconds to wait for one chunk before "
-                                    "the policy counts as hung", lo=0.0, hi=3600.0,
-                                    lo_open=True)
+    mode: Annotated[
+        Literal["process", "thread"],
+        Field(
+            description=(
+                "process = the policy (and, in simulation, its camera rendering) runs in a worker "
+                "process; thread = on a thread of the control process (shares the GIL)"
+            )
+        ),
+    ] = "process"
+    trigger: Annotated[
+        Literal["idle", "every"],
+        Field(
+            description=(
+                "idle = as soon as the previous chunk is done; every = every `every_steps` steps"
+            )
+        ),
+    ] = "idle"
+    every_steps: Annotated[
+        int, Field(ge=1, le=10000, description="trigger = every: action steps between observations")
+    ] = 4
+    worker_cpus: Annotated[
+        list[Annotated[int, Field(ge=0, le=4095)]],
+        Field(
+            description=(
+                "CPUs the policy worker runs on (empty = auto: the last CPU on a machine with 2 or"
+                " more)"
+            )
+        ),
+        Unique,
+    ] = dataclasses.field(default_factory=lambda: [])
+    start_timeout_s: Annotated[
+        float,
+        Field(
+            gt=0.0,
+            le=3600.0,
+            description="the worker must start and load the policy within this, s",
+        ),
+    ] = 120.0
+    stop_timeout_s: Annotated[
+        float,
+        Field(
+            gt=0.0,
+            le=600.0,
+            description=(
+                "how long stop() waits for a running predict() before the worker is killed, s"
+            ),
+        ),
+    ] = 5.0
+    virtual_timeout_s: Annotated[
+        float,
+        Field(
+            gt=0.0,
+            le=3600.0,
+            description=(
+                "SimClock: real seconds to wait for one chunk before the policy counts as hung"
+            ),
+        ),
+    ] = 120.0
 
 
-@dataclass(frozen=True)
-class LatencyConfig(_Section):
+@section("latency")
+class LatencyConfig:
     """Policy latency model served by the SimClock (the planner releases chunks at
     ``t_obs + latency``). Ignored under the wall clock, where latency is real."""
 
-    model: LatencyModel = _opt("constant", "constant | normal | lognormal | trace")
-    constant_s: float = _num(0.05, "constant: latency, s", lo=0.0, hi=3600.0)
-    mean_s: float = _num(0.05, "normal: mean latency, s", lo=0.0, hi=3600.0)
-    std_s: float = _num(0.01, "normal: standard deviation, s", lo=0.0, hi=3600.0)
-    median_s: float = _num(0.05, "lognormal: median latency, s", lo=0.0, hi=3600.0,
-                           lo_open=True)
-    sigma: float = _num(0.25, "lognormal: sigma of log(latency)", lo=0.0, hi=10.0)
-    trace_path: str = _opt("", "trace: text/CSV/JSON file of recorded latencies, s")
-    min_s: float = _num(0.0, "lower bound applied to every draw, s", lo=0.0, hi=3600.0)
+    model: Annotated[LatencyModel, Field(description="constant | normal | lognormal | trace")] = (
+        "constant"
+    )
+    constant_s: Annotated[float, Field(ge=0.0, le=3600.0, description="constant: latency, s")] = (
+        0.05
+    )
+    mean_s: Annotated[float, Field(ge=0.0, le=3600.0, description="normal: mean latency, s")] = 0.05
+    std_s: Annotated[
+        float, Field(ge=0.0, le=3600.0, description="normal: standard deviation, s")
+    ] = 0.01
+    median_s: Annotated[
+        float, Field(gt=0.0, le=3600.0, description="lognormal: median latency, s")
+    ] = 0.05
+    sigma: Annotated[
+        float, Field(ge=0.0, le=10.0, description="lognormal: sigma of log(latency)")
+    ] = 0.25
+    trace_path: Annotated[
+        str, Field(description="trace: text/CSV/JSON file of recorded latencies, s")
+    ] = ""
+    min_s: Annotated[
+        float, Field(ge=0.0, le=3600.0, description="lower bound applied to every draw, s")
+    ] = 0.0
 
 
-@dataclass(frozen=True)
-class LatenessConfig(_Section):
+@section("lateness")
+class LatenessConfig:
     """Per-tick wake-up lateness injected by the SimClock (jitter tests)."""
 
-    model: LatenessModel = _opt("none", "none | constant | normal | exponential")
-    constant_s: float = _num(0.0, "constant: lateness, s", lo=0.0, hi=60.0)
-    mean_s: float = _num(0.0, "normal: mean, s (draws below 0 become 0)", lo=0.0, hi=60.0)
-    std_s: float = _num(0.002, "normal: standard deviation, s", lo=0.0, hi=60.0)
-    exp_mean_s: float = _num(0.001, "exponential: mean, s", lo=0.0, hi=60.0, lo_open=True)
+    model: Annotated[LatenessModel, Field(description="none | constant | normal | exponential")] = (
+        "none"
+    )
+    constant_s: Annotated[float, Field(ge=0.0, le=60.0, description="constant: lateness, s")] = 0.0
+    mean_s: Annotated[
+        float, Field(ge=0.0, le=60.0, description="normal: mean, s (draws below 0 become 0)")
+    ] = 0.0
+    std_s: Annotated[float, Field(ge=0.0, le=60.0, description="normal: standard deviation, s")] = (
+        0.002
+    )
+    exp_mean_s: Annotated[float, Field(gt=0.0, le=60.0, description="exponential: mean, s")] = 0.001
 
 
-@dataclass(frozen=True)
-class WatchdogConfig(_Section):
+@section("watchdog")
+class WatchdogConfig:
     """Stale-policy watchdog: hold while nothing covers the current step; fault after a while."""
 
-    stale_timeout_s: float = _num(1.0, "no prediction for this long -> stale-policy fault",
-                                  lo=0.0, hi=3600.0, lo_open=True)
-    first_chunk_timeout_s: float = _num(
-        30.0, "allowance for the first chunk (policy warm-up) before the fault", lo=0.0,
-        hi=3600.0, lo_open=True,
-    )
-    on_fault: Literal["hold", "stop"] = _opt("stop", "after a stale-policy fault: keep holding "
-                                             "or end the run")
-    feedback_timeout_s: float = _num(0.05, "joint feedback older than this -> e-stop, s",
-                                     lo=0.0, hi=10.0, lo_open=True)
-    tracking_error_rad: float = _num(0.5, "a joint this far from its command ...", lo=0.0,
-                                     hi=10.0, lo_open=True)
-    tracking_ticks: int = _opt(50, "... for this many servo ticks -> e-stop", lo=1,
-                               hi=1_000_000)
+    stale_timeout_s: Annotated[
+        float,
+        Field(gt=0.0, le=3600.0, description="no prediction for this long -> stale-policy fault"),
+    ] = 1.0
+    first_chunk_timeout_s: Annotated[
+        float,
+        Field(
+            gt=0.0,
+            le=3600.0,
+            description="allowance for the first chunk (policy warm-up) before the fault",
+        ),
+    ] = 30.0
+    on_fault: Annotated[
+        Literal["hold", "stop"],
+        Field(description="after a stale-policy fault: keep holding or end the run"),
+    ] = "stop"
+    feedback_timeout_s: Annotated[
+        float, Field(gt=0.0, le=10.0, description="joint feedback older than this -> e-stop, s")
+    ] = 0.05
+    tracking_error_rad: Annotated[
+        float, Field(gt=0.0, le=10.0, description="a joint this far from its command ...")
+    ] = 0.5
+    tracking_ticks: Annotated[
+        int, Field(ge=1, le=1000000, description="... for this many servo ticks -> e-stop")
+    ] = 50
 
 
-@dataclass(frozen=True)
-class RealtimeConfig(_Section):
+@section("realtime")
+class RealtimeConfig:
     """How the wall clock meets deadlines (WallClock scheduler, the control thread)."""
 
-    spin_s: float = _num(0.0004, "spin this long before each deadline after a coarse sleep, s",
-                         lo=0.0, hi=0.1)
-    sched_fifo: bool = _opt(True, "try SCHED_FIFO on the control thread (falls back cleanly)")
-    fifo_priority: int = _opt(80, "SCHED_FIFO priority of the control thread", lo=1, hi=99)
-    timer_slack_ns: int = _opt(1, "timer slack of the control thread, ns", lo=1,
-                               hi=100_000_000)
-    switch_interval_s: float = _num(5e-3, "switch interval while the loop sleeps (shorter: the "
-                                    "GIL comes back sooner from a Python-heavy thread), s",
-                                    lo=1e-6, hi=1.0)
-    hold_switch_interval_s: float = _num(5e-3, "switch interval while the loop spins and works "
-                                         "(the GIL stays with the control thread), s",
-                                         lo=1e-6, hi=1.0)
-    control_cpus: list[int] = _opt([], "CPUs the control thread runs on (empty = auto: every "
-                                   "CPU but the worker's)", lo=0, hi=4095, unique=True)
-    pin_cpus: bool = _opt(True, "pin the control thread and the policy worker to different CPUs "
-                          "(on a machine with 2 or more)")
-    gc_freeze: bool = _opt(True, "collect and freeze the heap before the loop and pause "
-                           "automatic garbage collection until it ends (no collector pauses in "
-                           "the loop)")
-    start_lead_s: float = _num(0.002, "the first tick's deadline is this far after the loop "
-                               "starts (so tick 0 is not late), s", lo=0.0, hi=1.0)
+    spin_s: Annotated[
+        float,
+        Field(
+            ge=0.0,
+            le=0.1,
+            description="spin this long before each deadline after a coarse sleep, s",
+        ),
+    ] = 0.0004
+    sched_fifo: Annotated[
+        bool, Field(description="try SCHED_FIFO on the control thread (falls back cleanly)")
+    ] = True
+    fifo_priority: Annotated[
+        int, Field(ge=1, le=99, description="SCHED_FIFO priority of the control thread")
+    ] = 80
+    timer_slack_ns: Annotated[
+        int, Field(ge=1, le=100000000, description="timer slack of the control thread, ns")
+    ] = 1
+    switch_interval_s: Annotated[
+        float,
+        Field(
+            ge=1e-06,
+            le=1.0,
+            description=(
+                "switch interval while the loop sleeps (shorter: the GIL comes back sooner from a "
+                "Python-heavy thread), s"
+            ),
+        ),
+    ] = 5e-3
+    hold_switch_interval_s: Annotated[
+        float,
+        Field(
+            ge=1e-06,
+            le=1.0,
+            description=(
+                "switch interval while the loop spins and works (the GIL stays with the control "
+                "thread), s"
+            ),
+        ),
+    ] = 5e-3
+    control_cpus: Annotated[
+        list[Annotated[int, Field(ge=0, le=4095)]],
+        Field(
+            description="CPUs the control thread runs on (empty = auto: every CPU but the worker's)"
+        ),
+        Unique,
+    ] = dataclasses.field(default_factory=lambda: [])
+    pin_cpus: Annotated[
+        bool,
+        Field(
+            description=(
+                "pin the control thread and the policy worker to different CPUs (on a machine with"
+                " 2 or more)"
+            )
+        ),
+    ] = True
+    gc_freeze: Annotated[
+        bool,
+        Field(
+            description=(
+                "collect and freeze the heap before the loop and pause automatic garbage "
+                "collection until it ends (no collector pauses in the loop)"
+            )
+        ),
+    ] = True
+    start_lead_s: Annotated[
+        float,
+        Field(
+            ge=0.0,
+            le=1.0,
+            description=(
+                "the first tick's deadline is this far after the loop starts (so tick 0 is not "
+                "late), s"
+            ),
+        ),
+    ] = 0.002
 
 
-@dataclass(frozen=True)
-class IKConfig(_Section):
+@section("ik")
+class IKConfig:
     """Inverse kinematics at action ticks (``vote_ctrl.control.ik``).
 
     The defaults keep one solve inside the 1 ms action-tick budget: a warm-started solve for
     one Bridge step needs ~2 iterations (mink + daqp ~110 us each, osqp ~6x more; Pinocchio
     DLS ~45 us each), and 6 iterations bound the worst case (mink + daqp p99 ~0.9 ms). Each
-    solve moves a joint at most velocity limit / action_hz (the motion budget of one step).
-    """
+    solve moves a joint at most velocity limit / action_hz (the motion budget of one step)."""
 
-    backend: Literal["mink", "pinocchio"] = _opt("pinocchio", "pinocchio (damped least "
-                                                 "squares) or mink (QP on the MuJoCo model)")
-    solver: Literal["daqp", "osqp"] = _opt("daqp", "mink's QP solver")
-    max_iterations: int = _opt(6, "iterations per solve (bounds the action-tick cost)", lo=1,
-                               hi=100)
-    position_tolerance_m: float = _num(1e-4, "converged below this position error, m", lo=0.0,
-                                       hi=0.1, lo_open=True)
-    rotation_tolerance_rad: float = _num(1e-3, "converged below this rotation error, rad",
-                                         lo=0.0, hi=1.0, lo_open=True)
-    orientation_weight: float = _num(0.5, "weight of 1 rad of orientation error against 1 m of "
-                                     "position error", lo=0.0, hi=100.0, lo_open=True)
-    posture_cost: float = _num(1e-3, "mink: cost of the posture task toward home, per rad (a "
-                               "regulariser: it biases the converged pose, keep it small)",
-                               lo=0.0, hi=10.0)
-    lm_damping: float = _num(1.0, "Levenberg-Marquardt damping scale on the squared weighted "
-                             "task error", lo=0.0, hi=100.0)
-    damping: float = _num(1e-9, "constant diagonal damping (mink global damping; DLS minimum)",
-                          lo=0.0, hi=1.0)
+    backend: Annotated[
+        Literal["mink", "pinocchio"],
+        Field(description="pinocchio (damped least squares) or mink (QP on the MuJoCo model)"),
+    ] = "pinocchio"
+    solver: Annotated[Literal["daqp", "osqp"], Field(description="mink's QP solver")] = "daqp"
+    max_iterations: Annotated[
+        int, Field(ge=1, le=100, description="iterations per solve (bounds the action-tick cost)")
+    ] = 6
+    position_tolerance_m: Annotated[
+        float, Field(gt=0.0, le=0.1, description="converged below this position error, m")
+    ] = 1e-4
+    rotation_tolerance_rad: Annotated[
+        float, Field(gt=0.0, le=1.0, description="converged below this rotation error, rad")
+    ] = 1e-3
+    orientation_weight: Annotated[
+        float,
+        Field(
+            gt=0.0,
+            le=100.0,
+            description="weight of 1 rad of orientation error against 1 m of position error",
+        ),
+    ] = 0.5
+    posture_cost: Annotated[
+        float,
+        Field(
+            ge=0.0,
+            le=10.0,
+            description=(
+                "mink: cost of the posture task toward home, per rad (a regulariser: it biases the"
+                " converged pose, keep it small)"
+            ),
+        ),
+    ] = 1e-3
+    lm_damping: Annotated[
+        float,
+        Field(
+            ge=0.0,
+            le=100.0,
+            description="Levenberg-Marquardt damping scale on the squared weighted task error",
+        ),
+    ] = 1.0
+    damping: Annotated[
+        float,
+        Field(
+            ge=0.0,
+            le=1.0,
+            description="constant diagonal damping (mink global damping; DLS minimum)",
+        ),
+    ] = 1e-9
 
 
-@dataclass(frozen=True)
-class SmoothingConfig(_Section):
+@section("smoothing")
+class SmoothingConfig:
     """Ruckig smoothing at servo ticks (``vote_ctrl.control.smoothing``)."""
 
-    pass_through: bool = _opt(True, "pass consecutive targets through with a target velocity "
-                              "(false: stop at every target)")
-    resync_error_rad: float = _num(0.05, "re-plan from the command when the filter held the "
-                                   "reference back by more than this, rad", lo=0.0, hi=10.0,
-                                   lo_open=True)
+    pass_through: Annotated[
+        bool,
+        Field(
+            description=(
+                "pass consecutive targets through with a target velocity (false: stop at every "
+                "target)"
+            )
+        ),
+    ] = True
+    resync_error_rad: Annotated[
+        float,
+        Field(
+            gt=0.0,
+            le=10.0,
+            description=(
+                "re-plan from the command when the filter held the reference back by more than "
+                "this, rad"
+            ),
+        ),
+    ] = 0.05
 
 
-@dataclass(frozen=True)
-class SafetyConfig(_Section):
+@section("safety")
+class SafetyConfig:
     """The QP safety filter at servo ticks (``vote_ctrl.control.safety``)."""
 
-    backend: Literal["osqp", "daqp"] = _opt("osqp", "QP solver of the filter")
-    base: Literal["measured", "commanded"] = _opt(
-        "measured", "integrate commands from the measured joints or from the previous command "
-        "(position-servoed arms)")
-    kp_1_s: float = _num(20.0, "position feedback gain of the reference velocity, 1/s (at most "
-                         "control.servo_hz)", lo=0.0, hi=10_000.0, lo_open=True)
-    breach_tolerance_rad: float = _num(0.02, "measured joints this far past a limit -> e-stop, "
-                                       "rad", lo=0.0, hi=1.0, lo_open=True)
-    workspace_margin_m: float = _num(0.001, "the workspace boxes shrink by this for the filter "
-                                     "(linearization; plus the arm's tracking lag), m",
-                                     lo=0.0, hi=0.05)
-    workspace_decel_m_s2: float = _num(2.0, "deceleration the workspace barrier assumes toward "
-                                       "a wall, m/s^2", lo=0.0, hi=100.0, lo_open=True)
-    brake_fraction: float = _num(0.9, "fraction of the acceleration limit the joint braking "
-                                 "barrier assumes", lo=0.0, hi=1.0, lo_open=True)
-    workspace_recover_m_s: float = _num(0.02, "speed at which a point outside its box is pushed "
-                                        "back in, m/s", lo=0.0, hi=10.0, lo_open=True)
-    workspace_weight: float = _num(1e4, "QP weight per (m/s)^2 of workspace slack (tracking: 1 "
-                                   "per (rad/s)^2)", lo=0.0, hi=1e9, lo_open=True)
-    workspace_slack_tolerance_m_s: float = _num(
-        0.05, "workspace slack above this drops the acceleration window and counts as a slack "
-        "use, m/s", lo=0.0, hi=10.0, lo_open=True)
-    intervention_tolerance_rad_s: float = _num(1e-4, "|v - v_ref| above this counts as an "
-                                               "intervention, rad/s", lo=0.0, hi=10.0,
-                                               lo_open=True)
-    active_tolerance: float = _num(1e-6, "a row within this of its bound counts as active "
-                                   "(rad/s or m/s)", lo=0.0, hi=1.0, lo_open=True)
-    skip_qp_when_feasible: bool = _opt(True, "skip the QP when the reference satisfies every row")
-    osqp_eps: float = _num(1e-5, "OSQP absolute and relative tolerance", lo=0.0, hi=1.0,
-                           lo_open=True)
-    osqp_max_iter: int = _opt(4000, "OSQP iteration limit (a run that hits it brakes)", lo=1,
-                              hi=1_000_000)
-    daqp_iter_limit: int = _opt(1000, "DAQP iteration limit (a run that hits it brakes)", lo=1,
-                                hi=1_000_000)
+    backend: Annotated[Literal["osqp", "daqp"], Field(description="QP solver of the filter")] = (
+        "osqp"
+    )
+    base: Annotated[
+        Literal["measured", "commanded"],
+        Field(
+            description=(
+                "integrate commands from the measured joints or from the previous command "
+                "(position-servoed arms)"
+            )
+        ),
+    ] = "measured"
+    kp_1_s: Annotated[
+        float,
+        Field(
+            gt=0.0,
+            le=10000.0,
+            description=(
+                "position feedback gain of the reference velocity, 1/s (at most control.servo_hz)"
+            ),
+        ),
+    ] = 20.0
+    breach_tolerance_rad: Annotated[
+        float,
+        Field(gt=0.0, le=1.0, description="measured joints this far past a limit -> e-stop, rad"),
+    ] = 0.02
+    workspace_margin_m: Annotated[
+        float,
+        Field(
+            ge=0.0,
+            le=0.05,
+            description=(
+                "the workspace boxes shrink by this for the filter (linearization; plus the arm's "
+                "tracking lag), m"
+            ),
+        ),
+    ] = 0.001
+    workspace_decel_m_s2: Annotated[
+        float,
+        Field(
+            gt=0.0,
+            le=100.0,
+            description="deceleration the workspace barrier assumes toward a wall, m/s^2",
+        ),
+    ] = 2.0
+    brake_fraction: Annotated[
+        float,
+        Field(
+            gt=0.0,
+            le=1.0,
+            description="fraction of the acceleration limit the joint braking barrier assumes",
+        ),
+    ] = 0.9
+    workspace_recover_m_s: Annotated[
+        float,
+        Field(
+            gt=0.0,
+            le=10.0,
+            description="speed at which a point outside its box is pushed back in, m/s",
+        ),
+    ] = 0.02
+    workspace_weight: Annotated[
+        float,
+        Field(
+            gt=0.0,
+            le=1000000000.0,
+            description="QP weight per (m/s)^2 of workspace slack (tracking: 1 per (rad/s)^2)",
+        ),
+    ] = 1e4
+    workspace_slack_tolerance_m_s: Annotated[
+        float,
+        Field(
+            gt=0.0,
+            le=10.0,
+            description=(
+                "workspace slack above this drops the acceleration window and counts as a slack "
+                "use, m/s"
+            ),
+        ),
+    ] = 0.05
+    intervention_tolerance_rad_s: Annotated[
+        float,
+        Field(
+            gt=0.0, le=10.0, description="|v - v_ref| above this counts as an intervention, rad/s"
+        ),
+    ] = 1e-4
+    active_tolerance: Annotated[
+        float,
+        Field(
+            gt=0.0,
+            le=1.0,
+            description="a row within this of its bound counts as active (rad/s or m/s)",
+        ),
+    ] = 1e-6
+    skip_qp_when_feasible: Annotated[
+        bool, Field(description="skip the QP when the reference satisfies every row")
+    ] = True
+    osqp_eps: Annotated[
+        float, Field(gt=0.0, le=1.0, description="OSQP absolute and relative tolerance")
+    ] = 1e-5
+    osqp_max_iter: Annotated[
+        int, Field(ge=1, le=1000000, description="OSQP iteration limit (a run that hits it brakes)")
+    ] = 4000
+    daqp_iter_limit: Annotated[
+        int, Field(ge=1, le=1000000, description="DAQP iteration limit (a run that hits it brakes)")
+    ] = 1000
 
 
-@dataclass(frozen=True)
-class SimSection(_Section):
+@section("sim")
+class SimSection:
     """`vote-ctrl sim` / `eval` / `collect`: policy, episodes, rendering, expert noise."""
 
-    policy: str = _opt("default", "default (the shipped checkpoint of the robot and task, else "
-                       "scripted) | scripted | a checkpoint directory")
-    episodes: int = _opt(1, "episodes per run", lo=1, hi=100_000)
-    chunk: int = _opt(8, "scripted expert: actions per chunk", lo=1, hi=256)
-    camera: str = _opt("policy", "camera the policy sees (a camera of the scene: policy, "
-                       "third_person, wrist); a checkpoint trained on another camera wins")
-    image_width: int = _opt(64, "policy camera image width when the policy does not say, px",
-                            lo=8, hi=640)
-    image_height: int = _opt(64, "policy camera image height, px", lo=8, hi=480)
-    video_width: int = _opt(320, "--video frame width, px", lo=16, hi=640)
-    video_height: int = _opt(240, "--video frame height, px", lo=16, hi=480)
-    video_fps: float = _num(20.0, "--video frames per second of simulated time", lo=0.0,
-                            hi=100.0, lo_open=True)
-    noise_translation_m: float = _num(0.0, "expert noise: gaussian sigma on translation "
-                                      "deltas, m", lo=0.0, hi=0.05)
-    noise_rotation_rad: float = _num(0.0, "expert noise: gaussian sigma on rotation deltas, rad",
-                                     lo=0.0, hi=0.25)
-    wrong_mode_prob: float = _num(0.0, "expert noise: probability of a wrong-mode chunk (wrong "
-                                  "cube or gripper)", lo=0.0, hi=1.0)
-    expert_square_up: bool = _opt(True, "scripted expert: turn the fingers square to the cube "
-                                  "before descending (false: keep the yaw)")
+    policy: Annotated[
+        str,
+        Field(
+            description=(
+                "default (the shipped checkpoint of the robot and task, else scripted) | scripted "
+                "| a checkpoint directory"
+            )
+        ),
+    ] = "default"
+    episodes: Annotated[int, Field(ge=1, le=100000, description="episodes per run")] = 1
+    chunk: Annotated[int, Field(ge=1, le=256, description="scripted expert: actions per chunk")] = 8
+    camera: Annotated[
+        str,
+        Field(
+            description=(
+                "camera the policy sees (a camera of the scene: policy, third_person, wrist); a "
+                "checkpoint trained on another camera wins"
+            )
+        ),
+    ] = "policy"
+    image_width: Annotated[
+        int,
+        Field(
+            ge=8, le=640, description="policy camera image width when the policy does not say, px"
+        ),
+    ] = 64
+    image_height: Annotated[
+        int, Field(ge=8, le=480, description="policy camera image height, px")
+    ] = 64
+    video_width: Annotated[int, Field(ge=16, le=640, description="--video frame width, px")] = 320
+    video_height: Annotated[int, Field(ge=16, le=480, description="--video frame height, px")] = 240
+    video_fps: Annotated[
+        float, Field(gt=0.0, le=100.0, description="--video frames per second of simulated time")
+    ] = 20.0
+    noise_translation_m: Annotated[
+        float,
+        Field(ge=0.0, le=0.05, description="expert noise: gaussian sigma on translation deltas, m"),
+    ] = 0.0
+    noise_rotation_rad: Annotated[
+        float,
+        Field(ge=0.0, le=0.25, description="expert noise: gaussian sigma on rotation deltas, rad"),
+    ] = 0.0
+    wrong_mode_prob: Annotated[
+        float,
+        Field(
+            ge=0.0,
+            le=1.0,
+            description="expert noise: probability of a wrong-mode chunk (wrong cube or gripper)",
+        ),
+    ] = 0.0
+    expert_square_up: Annotated[
+        bool,
+        Field(
+            description=(
+                "scripted expert: turn the fingers square to the cube before descending (false: "
+                "keep the yaw)"
+            )
+        ),
+    ] = True
 
 
 @dataclass(frozen=True)
@@ -357,125 +644,20 @@ class Config:
     sim: SimSection = field(default_factory=SimSection)
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
-        """Plain nested dict (section -> key -> value), e.g. for JSON."""
+        """Plain nested dict (section -> key -> value), e.g. for JSON or TOML."""
         return {f.name: dataclasses.asdict(getattr(self, f.name)) for f in dataclasses.fields(self)}
 
 
 SECTIONS: dict[str, type] = {f.name: f.default_factory for f in dataclasses.fields(Config)}  # type: ignore[misc]
 """Section name -> section dataclass."""
 
-_SECTION_NAMES: dict[str, str] = {cls.__name__: name for name, cls in SECTIONS.items()}
-
 DESCRIPTION_TABLES: dict[str, str] = {"robot": "robot.toml", "task": "task"}
 """Tables that describe a robot or a task (not configuration); allowed only in their files."""
 
 
-# ----------------------------------------------------------------------------------------------
-# Validation
-
-
-def _describe(tp: Any, meta: Mapping[str, Any]) -> str:
-    """Human wording of what a field expects."""
-    origin = typing.get_origin(tp)
-    if origin is Literal:
-        return "one of " + ", ".join(repr(a) for a in typing.get_args(tp))
-    if tp is bool:
-        return "true or false"
-    if tp is str:
-        return "a string"
-    if origin is list:
-        (inner,) = typing.get_args(tp)
-        return "a list of " + _describe(inner, meta).replace("a number", "numbers").replace(
-            "an integer", "integers"
-        )
-    kind = "an integer" if tp is int else "a number"
-    lo, hi = meta.get("lo"), meta.get("hi")
-    if lo is not None and hi is not None:
-        left = "(" if meta.get("lo_open") else "["
-        return f"{kind} in {left}{lo:g}, {hi:g}]"
-    if lo is not None:
-        return f"{kind} {'>' if meta.get('lo_open') else '>='} {lo:g}"
-    return kind
-
-
-def _check_scalar(tp: Any, value: Any, meta: Mapping[str, Any]) -> Any | None:
-    """Return the value coerced to ``tp`` or None when it does not fit."""
-    origin = typing.get_origin(tp)
-    if origin is Literal:
-        return value if isinstance(value, str) and value in typing.get_args(tp) else None
-    if tp is bool:
-        return value if isinstance(value, bool) else None
-    if tp is str:
-        return value if isinstance(value, str) else None
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            return None
-        number: float = value
-    elif tp is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            return None
-        number = float(value)
-        if not math.isfinite(number):
-            return None
-    else:  # pragma: no cover - schema error, not user error
-        raise TypeError(f"unsupported schema type {tp!r}")
-    lo, hi = meta.get("lo"), meta.get("hi")
-    if lo is not None and (number < lo or (meta.get("lo_open") and number == lo)):
-        return None
-    if hi is not None and number > hi:
-        return None
-    return number if tp is float else value
-
-
-def _check_value(tp: Any, value: Any, meta: Mapping[str, Any]) -> Any | None:
-    if typing.get_origin(tp) is list:
-        (inner,) = typing.get_args(tp)
-        if not isinstance(value, list):
-            return None
-        items = [_check_scalar(inner, v, meta) for v in value]
-        if any(i is None for i in items):
-            return None
-        if meta.get("nonempty") and not items:
-            return None
-        if meta.get("unique") and len(set(items)) != len(items):
-            return None
-        return items
-    return _check_scalar(tp, value, meta)
-
-
-def _section_hints(section_cls: type) -> dict[str, Any]:
-    return typing.get_type_hints(section_cls)
-
-
-def _validate_section(
-    name: str, raw: Any, source: str, base: Any
-) -> Any:
-    """Merge ``raw`` (a table from one layer) over the section instance ``base``."""
-    section_cls = SECTIONS[name]
-    if not isinstance(raw, dict):
-        raise ConfigError(source, name, f"expected a table [{name}], got {type(raw).__name__}")
-    hints = _section_hints(section_cls)
-    fields = {f.name: f for f in dataclasses.fields(section_cls)}
-    updates: dict[str, Any] = {}
-    for key, value in raw.items():
-        if key not in fields:
-            known = ", ".join(sorted(fields))
-            raise ConfigError(source, f"{name}.{key}", f"unknown key; [{name}] has: {known}")
-        meta = fields[key].metadata
-        checked = _check_value(hints[key], value, meta)
-        if checked is None:
-            extra = ""
-            if meta.get("nonempty"):
-                extra += ", not empty"
-            if meta.get("unique"):
-                extra += ", without repeats"
-            raise ConfigError(
-                source,
-                f"{name}.{key}",
-                f"expected {_describe(hints[key], meta)}{extra}, got {value!r}",
-            )
-        updates[key] = checked
-    return dataclasses.replace(base, **updates)
+def section_fields(name: str) -> dict[str, FieldInfo]:
+    """The pydantic fields of section ``name`` (type, constraints, description, default)."""
+    return dict(SECTIONS[name].__pydantic_fields__)  # type: ignore[attr-defined]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -490,30 +672,9 @@ class Layer:
     tables: dict[str, Any]
 
 
-def display_path(path: Path) -> str:
-    """A path as the user would type it: relative to the working directory when inside it."""
-    try:
-        return str(path.resolve().relative_to(Path.cwd().resolve()))
-    except ValueError:
-        return str(path)
-
-
-def read_toml(path: Path) -> dict[str, Any]:
-    """Parse a TOML file; a syntax error names the file and the line."""
-    try:
-        with path.open("rb") as fh:
-            return tomllib.load(fh)
-    except FileNotFoundError:
-        raise ConfigError(display_path(path), "", "file not found") from None
-    except IsADirectoryError:
-        raise ConfigError(display_path(path), "", "is a directory, expected a TOML file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(display_path(path), "", f"invalid TOML: {exc}") from None
-
-
 def file_layer(path: Path, *, description_table: str | None = None) -> Layer:
     """A layer from a TOML file. ``description_table`` ('robot' or 'task') is skipped."""
-    tables = read_toml(path)
+    tables = read_toml(path, ConfigError)
     source = display_path(path)
     result: dict[str, Any] = {}
     for name, value in tables.items():
@@ -521,7 +682,8 @@ def file_layer(path: Path, *, description_table: str | None = None) -> Layer:
             continue
         if name in DESCRIPTION_TABLES:
             raise ConfigError(
-                source, name,
+                source,
+                name,
                 f"a [{name}] table belongs in {DESCRIPTION_TABLES[name]} files, not here",
             )
         if name not in SECTIONS:
@@ -546,23 +708,36 @@ def override_layer(assignments: Sequence[str]) -> list[Layer]:
         source = f"--set {item}"
         key, sep, text = item.partition("=")
         key = key.strip()
-        section, dot, name = key.partition(".")
-        if not sep or not dot or not section or not name or "." in name:
+        section_name, dot, name = key.partition(".")
+        if not sep or not dot or not section_name or not name or "." in name:
             raise ConfigError(source, key, "expected --set section.key=value")
-        if section not in SECTIONS:
+        if section_name not in SECTIONS:
             known = ", ".join(SECTIONS)
-            raise ConfigError(source, section, f"unknown section; sections are: {known}")
-        layers.append(Layer(source, {section: {name: _parse_override_value(text.strip())}}))
+            raise ConfigError(source, section_name, f"unknown section; sections are: {known}")
+        layers.append(Layer(source, {section_name: {name: _parse_override_value(text.strip())}}))
     return layers
 
 
+def _merge_section(name: str, raw: Any, source: str, base: Any) -> Any:
+    """Merge ``raw`` (a table from one layer) over the section instance ``base``."""
+    if not isinstance(raw, dict):
+        raise ConfigError(source, name, f"expected a table [{name}], got {type(raw).__name__}")
+    return build(
+        SECTIONS[name],
+        dataclasses.asdict(base) | raw,
+        source=source,
+        error=ConfigError,
+    )
+
+
 def merge_layers(layers: Sequence[Layer]) -> tuple[Config, dict[str, str]]:
-    """Merge layers in order (later wins). Returns the config and key -> source of its value."""
+    """Merge layers over the defaults in order (later wins). Returns the config and
+    key -> source of its value (keys left at their default have none)."""
     sections = {name: cls() for name, cls in SECTIONS.items()}
     origin: dict[str, str] = {}
     for layer in layers:
         for name, raw in layer.tables.items():
-            sections[name] = _validate_section(name, raw, layer.source, sections[name])
+            sections[name] = _merge_section(name, raw, layer.source, sections[name])
             for key in raw:
                 origin[f"{name}.{key}"] = layer.source
     config = Config(**sections)
@@ -575,31 +750,42 @@ def _cross_check(config: Config, origin: Mapping[str, str]) -> None:
     c = config.control
     if c.action_hz > c.servo_hz:
         key = "control.action_hz"
-        raise ConfigError(origin.get(key, origin.get("control.servo_hz", "config/default.toml")),
-                          key, f"expected at most control.servo_hz = {c.servo_hz:g}, got "
-                          f"{c.action_hz:g} (one servo tick at least per action)")
+        raise ConfigError(
+            origin.get(key, origin.get("control.servo_hz", DEFAULTS)),
+            key,
+            f"expected at most control.servo_hz = {c.servo_hz:g}, got "
+            f"{c.action_hz:g} (one servo tick at least per action)",
+        )
     if config.safety.kp_1_s > c.servo_hz:
         key = "safety.kp_1_s"
-        raise ConfigError(origin.get(key, origin.get("control.servo_hz", "config/default.toml")),
-                          key, f"expected at most control.servo_hz = {c.servo_hz:g} (1/dt is "
-                          f"deadbeat), got {config.safety.kp_1_s:g}")
+        raise ConfigError(
+            origin.get(key, origin.get("control.servo_hz", DEFAULTS)),
+            key,
+            f"expected at most control.servo_hz = {c.servo_hz:g} (1/dt is "
+            f"deadbeat), got {config.safety.kp_1_s:g}",
+        )
     both = set(config.planner.worker_cpus) & set(config.realtime.control_cpus)
     if both:
         key = "planner.worker_cpus"
-        raise ConfigError(origin.get(key, "config/default.toml"), key,
-                          f"CPUs {sorted(both)} are also in realtime.control_cpus: the worker and "
-                          "the control thread must not share a CPU")
+        raise ConfigError(
+            origin.get(key, DEFAULTS),
+            key,
+            f"CPUs {sorted(both)} are also in realtime.control_cpus: the worker and "
+            "the control thread must not share a CPU",
+        )
     dims = config.ensemble.dims
     if max(dims) >= config.chunks.action_dim:
         key = "ensemble.dims"
         raise ConfigError(
-            origin.get(key, "config/default.toml"), key,
+            origin.get(key, DEFAULTS),
+            key,
             f"expected dims < chunks.action_dim = {config.chunks.action_dim}, got {dims}",
         )
     if len(config.chunks.max_abs) != config.chunks.action_dim:
         key = "chunks.max_abs"
         raise ConfigError(
-            origin.get(key, "config/default.toml"), key,
+            origin.get(key, DEFAULTS),
+            key,
             f"expected {config.chunks.action_dim} numbers (chunks.action_dim), "
             f"got {len(config.chunks.max_abs)}",
         )
@@ -614,8 +800,14 @@ class ResolvedConfig:
     layers: tuple[str, ...]
 
     def to_toml(self, *, with_origin: bool = True) -> str:
-        """The resolved configuration as TOML (comments name the layer of each non-default)."""
-        return dump_toml(self.config, self.origin if with_origin else None)
+        """The resolved configuration as TOML (comments name the layer of each non-default),
+        read back unchanged by ``--config``."""
+        notes = (
+            {k: f"from {v}" for k, v in self.origin.items() if v != DEFAULTS}
+            if with_origin
+            else None
+        )
+        return dump_toml(self.config.to_dict(), notes)
 
 
 def load_config(
@@ -625,10 +817,9 @@ def load_config(
     preset: str | None = None,
     config_file: str | Path | None = None,
     overrides: Sequence[str] = (),
-    default_file: Path | None = None,
 ) -> ResolvedConfig:
     """Resolve the configuration from its layers (see the module docstring for precedence)."""
-    layers: list[Layer] = [file_layer(default_file or data_dir("config") / "default.toml")]
+    layers: list[Layer] = []
     if preset:
         layers.append(file_layer(preset_file(preset)))
     if robot:
@@ -641,60 +832,46 @@ def load_config(
         layers.append(file_layer(Path(config_file)))
     layers.extend(override_layer(overrides))
     config, origin = merge_layers(layers)
-    return ResolvedConfig(config, origin, tuple(layer.source for layer in layers))
+    return ResolvedConfig(config, origin, (DEFAULTS, *(layer.source for layer in layers)))
 
 
 # ----------------------------------------------------------------------------------------------
-# Output
-
-
-def _toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, str):
-        escaped = value.replace("\\", "\\\\").replace('"', '\\"')
-        return f'"{escaped}"'
-    if isinstance(value, float):
-        return repr(value)
-    if isinstance(value, list | tuple):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    return str(value)
-
-
-def dump_toml(config: Config, origin: Mapping[str, str] | None = None) -> str:
-    """Serialize a configuration as TOML that :func:`load_config` reads back unchanged."""
-    lines: list[str] = []
-    for section_field in dataclasses.fields(config):
-        name = section_field.name
-        section = getattr(config, name)
-        lines.append(f"[{name}]")
-        for f in dataclasses.fields(section):
-            text = f"{f.name} = {_toml_value(getattr(section, f.name))}"
-            src = origin.get(f"{name}.{f.name}") if origin else None
-            if src and not src.endswith("default.toml"):
-                text += f"  # from {src}"
-            lines.append(text)
-        lines.append("")
-    return "\n".join(lines)
+# Documentation, generated from the schema
 
 
 def schema_doc() -> str:
-    """Every key with its type, default and meaning (used to check default.toml is complete)."""
+    """Every key with what it expects, its default and its meaning (``vote-ctrl config
+    keys``)."""
     out = []
-    for name, cls in SECTIONS.items():
-        hints = _section_hints(cls)
-        for f in dataclasses.fields(cls):
-            out.append(f"{name}.{f.name}: {_describe(hints[f.name], f.metadata)} -- "
-                       f"{f.metadata.get('doc', '')}")
+    for name in SECTIONS:
+        default = dataclasses.asdict(SECTIONS[name]())
+        for key, info in section_fields(name).items():
+            out.append(
+                f"{name}.{key}: {expected(info.annotation, info.metadata)}; default "
+                f"{default[key]!r} -- {info.description or ''}"
+            )
     return "\n".join(out)
 
 
+def documented_defaults() -> str:
+    """The defaults as TOML with each key's meaning as a comment (``vote-ctrl config show``
+    with no layers says the same, without the comments)."""
+    notes = {
+        f"{name}.{key}": info.description or ""
+        for name in SECTIONS
+        for key, info in section_fields(name).items()
+    }
+    return dump_toml(Config().to_dict(), notes)
+
+
 __all__ = [
+    "DEFAULTS",
     "SECTIONS",
     "ChunksConfig",
     "Config",
     "ControlConfig",
     "EnsembleConfig",
+    "IKConfig",
     "LatencyConfig",
     "LatenessConfig",
     "Layer",
@@ -702,8 +879,11 @@ __all__ = [
     "RealtimeConfig",
     "ResolvedConfig",
     "RunConfig",
+    "SafetyConfig",
+    "SimSection",
+    "SmoothingConfig",
     "WatchdogConfig",
-    "dump_toml",
+    "documented_defaults",
     "load_config",
     "merge_layers",
     "override_layer",

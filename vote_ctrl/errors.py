@@ -7,12 +7,14 @@ class VoteCtrlError(Exception):
     """Base class of every error caused by user input (files, flags, payloads, frames)."""
 
 
-class ConfigError(VoteCtrlError):
-    """A configuration file or override is invalid.
+class ResourceError(VoteCtrlError):
+    """A named robot, preset or task does not exist in any data folder."""
 
-    The message names the source (file path or ``--set`` flag), the dotted key and what was
-    expected, e.g. ``config/default.toml: ensemble.tau: expected a number in [-1, 1], got 2.0``.
-    """
+
+class FileError(VoteCtrlError):
+    """A file (or a flag, or a record) holds a bad value: the message names the source, the
+    dotted key and the problem, ``source: key: problem``. Subclasses only say what kind of
+    file it was."""
 
     def __init__(self, source: str, key: str, problem: str) -> None:
         self.source = source
@@ -22,5 +24,6 @@ class ConfigError(VoteCtrlError):
         super().__init__(f"{where}: {problem}")
 
 
-class ResourceError(VoteCtrlError):
-    """A named robot, preset or task does not exist in any data folder."""
+class ConfigError(FileError):
+    """A configuration file or override is invalid, e.g. ``config.toml: ensemble.tau:
+    expected a number in [-1, 1], got 2.0`` (the source may be a ``--set`` flag)."""

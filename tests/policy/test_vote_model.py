@@ -274,7 +274,7 @@ def test_parameter_counts_and_config_validation() -> None:
         ModelConfig(vocab_size=300, head="ar", chunk_size=8)
     with pytest.raises(ValueError, match="multiple of patch"):
         ModelConfig(vocab_size=300, image_size=60)
-    with pytest.raises(ValueError, match="unknown model config keys"):
+    with pytest.raises(ValueError, match=r"model\.bogus: unknown key"):
         ModelConfig.from_dict({"vocab_size": 300, "bogus": 1})
     cfg = tiny_config()
     assert ModelConfig.from_dict(cfg.to_dict()) == cfg

@@ -38,7 +38,7 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def _cfg(dataset: Path, out: Path, **kw: Any) -> TrainConfig:
     base: dict[str, Any] = {"chunk_size": 4, "steps": 6, "batch_size": 8, "lr": 2e-3,
                             "warmup_steps": 2, "val_every": 3, "save_every": 3, **TINY_ARCH}
-    return TrainConfig(dataset=str(dataset), out_dir=str(out), **{**base, **kw})
+    return TrainConfig.from_flat(dataset=str(dataset), out_dir=str(out), **{**base, **kw})
 
 
 def _weights(path: Path) -> dict[str, torch.Tensor]:
@@ -70,7 +70,7 @@ def test_losses_decrease(dataset: Path, tmp_path: Path, head: str, precision: st
 
 
 def test_unknown_precision_is_refused(dataset: Path, tmp_path: Path) -> None:
-    with pytest.raises(TrainError, match="precision must be 'fp32' or 'bf16'"):
+    with pytest.raises(ValueError, match=r"train\.precision: expected one of 'fp32', 'bf16'"):
         _cfg(dataset, tmp_path / "out", precision="fp16")
 
 
@@ -134,7 +134,7 @@ def test_schedule_and_sampler() -> None:
     epoch = np.concatenate([batch_indices(s, 12, 4, seed=0) for s in range(3)])
     assert sorted(epoch.tolist()) == list(range(12))
     assert np.array_equal(batch_indices(5, 12, 5, 0), batch_indices(5, 12, 5, 0))
-    with pytest.raises(TrainError, match="val_fraction"):
+    with pytest.raises(ValueError, match=r"train\.val_fraction: expected a number in \[0, 1\)"):
         TrainConfig(dataset="", out_dir="", val_fraction=1.5)
 
 
@@ -189,5 +189,5 @@ def test_aux_weight_needs_the_targets(dataset: Path, tmp_path: Path) -> None:
     with pytest.raises(TrainError, match="extra_wrist"):
         train(_cfg(_aux_dataset(tmp_path / "aux2"), tmp_path / "out3", aux_weight=0.5,
                    aux_key="target,wrist"))
-    with pytest.raises(TrainError, match="aux_weight"):
+    with pytest.raises(ValueError, match=r"train\.aux_weight: expected a number >= 0"):
         _cfg(dataset, tmp_path, aux_weight=-1.0)

@@ -28,7 +28,7 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     p = run_cli("collect", "--robot", "widowx", "--episodes", "2", "--out", "demos",
                 "--image-size", "16", "16", cwd=root)
     assert p.returncode == 0, p.stderr
-    cfg = TrainConfig(dataset=str(root / "demos"), out_dir=str(root / "train"), steps=4,
+    cfg = TrainConfig.from_flat(dataset=str(root / "demos"), out_dir=str(root / "train"), steps=4,
                       batch_size=4, val_every=2, save_every=2, log_every=1, num_threads=1,
                       **{k: v for k, v in TINY_ARCH.items() if k != "max_text_len"})
     result = train(cfg)
@@ -85,7 +85,7 @@ def test_parallel_wrist_collection_merges_shards_in_seed_order(wrist_demos: Path
 
 
 def test_sim_runs_a_wrist_view_checkpoint(wrist_demos: Path, tmp_path: Path) -> None:
-    cfg = TrainConfig(dataset=str(wrist_demos), out_dir=str(tmp_path / "train"), steps=2,
+    cfg = TrainConfig.from_flat(dataset=str(wrist_demos), out_dir=str(tmp_path / "train"), steps=2,
                       batch_size=4, val_every=2, save_every=2, log_every=1, num_threads=1,
                       wrist_patch_size=8,
                       **{k: v for k, v in TINY_ARCH.items() if k != "max_text_len"})
@@ -103,7 +103,7 @@ def test_wrist_training_needs_wrist_images(checkpoint: Path, tmp_path: Path) -> 
     from vote_ctrl.policy.vote.train import TrainError
 
     demos = checkpoint.parent.parent / "demos"
-    cfg = TrainConfig(dataset=str(demos), out_dir=str(tmp_path / "t"), steps=1,
+    cfg = TrainConfig.from_flat(dataset=str(demos), out_dir=str(tmp_path / "t"), steps=1,
                       wrist_patch_size=8,
                       **{k: v for k, v in TINY_ARCH.items() if k != "max_text_len"})
     with pytest.raises(TrainError, match="collect --wrist"):

@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from vote_ctrl.chunks import ACTION_DIM
 from vote_ctrl.config import Config, load_config
 from vote_ctrl.control.ee import EndEffectorStage
 from vote_ctrl.control.ik import make_ik
@@ -133,7 +134,7 @@ def run_pipeline_bench(
                 q_state = {b: q.copy() for b in stage_paths}
                 for a in actions:
                     # A committee of 8 as overlapping chunks would give: the action, perturbed.
-                    committee = a + rng.normal(0.0, 0.002, (8, 7))
+                    committee = a + rng.normal(0.0, 0.002, (8, ACTION_DIM))
                     committee[:, 6] = a[6]
                     t0 = ns()
                     act = ensemble.combine(committee)

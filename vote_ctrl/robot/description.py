@@ -1,5 +1,9 @@
 """Parse and strictly validate the ``[robot]`` table of a robot.toml into frozen dataclasses.
 
+The table's shape, types and ranges are its schema (:class:`_RobotTable`, validated by
+:mod:`vote_ctrl.schema`); the checks across keys (lengths equal to the joint count, lower <
+upper, poses inside the limits) follow in the functions that build the description.
+
 Only the ``[robot]`` table (and its sub-tables) is read here; every other top-level table of
 robot.toml is a configuration override that the config loader merges. Units: metres, radians,
 seconds; positions are in the robot's base frame (x forward, z up). Checks that need the MJCF
@@ -9,23 +13,34 @@ compiled (names exist, limits inside the MJCF ranges, home inside the workspace)
 
 from __future__ import annotations
 
-import tomllib
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 import numpy.typing as npt
+from pydantic import Field
 
 from vote_ctrl.robot.errors import RobotDescriptionError
-from vote_ctrl.strict_toml import StrictTable
+from vote_ctrl.schema import (
+    Fraction,
+    Names,
+    NonEmptyStr,
+    NonNegative,
+    Positive,
+    Schema,
+    numbers,
+    read_toml,
+    validate,
+)
 
 FloatArray = npt.NDArray[np.float64]
 StepClip = Literal["per_axis", "norm"]
 REQUIRED_POSES = ("home", "sleep")
 _POSE_TOLERANCE_RAD = 1e-9
+_Err = Callable[[str, str], RobotDescriptionError]
 
 
 def _frozen(values: Sequence[float]) -> FloatArray:
@@ -166,127 +181,151 @@ class RobotDescription:
             raise ValueError(f"unknown pose {name!r}; known poses: {known}") from None
 
 
-def _parse_joints(table: StrictTable) -> JointSpec:
-    names = table.names("names")
+# -- the file schema (the [robot] table as written) -------------------------------------------
+
+
+class _JointsTable(Schema):
+    names: Names
+    actuators: Names
+    lower_rad: list[float]
+    upper_rad: list[float]
+    margin_rad: NonNegative
+    velocity_rad_s: list[Positive]
+    acceleration_rad_s2: list[Positive]
+    jerk_rad_s3: list[Positive]
+    effort_nm: list[Positive]
+
+
+class _GripperTable(Schema):
+    joints: Annotated[Names, Field(min_length=2, max_length=2)]
+    actuator: NonEmptyStr
+    closed_m: float
+    open_m: float
+    velocity_m_s: Positive
+
+
+class _BoxTable(Schema):
+    lo_m: numbers(3)  # type: ignore[valid-type]
+    hi_m: numbers(3)  # type: ignore[valid-type]
+
+
+class _WorkspaceTable(Schema):
+    tcp: _BoxTable
+    wrist: _BoxTable
+    table_z_m: float
+
+
+class _ActionTable(Schema):
+    convention: Literal["bridge"]
+    step_clip: StepClip
+    max_step_m: Positive
+    max_step_rad: Positive
+    binarize_gripper: bool
+    gripper_threshold: Fraction
+    gripper_open_value: Literal[0.0, 1.0]
+
+
+class _RobotTable(Schema):
+    name: NonEmptyStr
+    mjcf: NonEmptyStr
+    base_body: NonEmptyStr
+    tcp_site: NonEmptyStr
+    wrist_site: NonEmptyStr
+    camera_site: NonEmptyStr | None = None
+    wrist_camera: NonEmptyStr | None = None
+    joints: _JointsTable
+    gripper: _GripperTable
+    poses: dict[str, list[float]]
+    workspace: _WorkspaceTable
+    action: _ActionTable
+
+
+# -- from the table to the description (checks across keys) -----------------------------------
+
+
+def _joints(t: _JointsTable, err: _Err) -> JointSpec:
+    names = tuple(t.names)
     n = len(names)
-    actuators = table.names("actuators", n)
-    lower = _frozen(table.numbers("lower_rad", n))
-    upper = _frozen(table.numbers("upper_rad", n))
+    if len(t.actuators) != n:
+        raise err("robot.joints.actuators", f"expected {n} names, got {len(t.actuators)}")
+    arrays = {}
+    for key in ("lower_rad", "upper_rad", "velocity_rad_s", "acceleration_rad_s2",
+                "jerk_rad_s3", "effort_nm"):
+        values = getattr(t, key)
+        if len(values) != n:
+            raise err(f"robot.joints.{key}", f"expected {n} numbers, got {len(values)}")
+        arrays[key] = _frozen(values)
+    lower, upper = arrays["lower_rad"], arrays["upper_rad"]
     for i, joint in enumerate(names):
         if lower[i] >= upper[i]:
-            raise table.error(
-                "lower_rad",
-                f"joint {joint!r}: lower limit {lower[i]} must be < upper limit {upper[i]}",
-            )
-    margin = table.number("margin_rad", lo=0.0)
+            raise err("robot.joints.lower_rad",
+                      f"joint {joint!r}: lower limit {lower[i]} must be < upper limit {upper[i]}")
+    margin = t.margin_rad
     span = upper - lower
     narrow = int(np.argmin(span))
     if 2.0 * margin >= span[narrow]:
-        raise table.error(
-            "margin_rad",
-            f"margin {margin} leaves no range for joint {names[narrow]!r} "
-            f"(range {span[narrow]:.6g} rad)",
-        )
-    spec = JointSpec(
-        names=names,
-        actuators=actuators,
-        lower_rad=lower,
-        upper_rad=upper,
-        margin_rad=margin,
-        velocity_rad_s=_frozen(table.numbers("velocity_rad_s", n, positive=True)),
-        acceleration_rad_s2=_frozen(table.numbers("acceleration_rad_s2", n, positive=True)),
-        jerk_rad_s3=_frozen(table.numbers("jerk_rad_s3", n, positive=True)),
-        effort_nm=_frozen(table.numbers("effort_nm", n, positive=True)),
-        lower_safe_rad=_frozen(list(lower + margin)),
+        raise err("robot.joints.margin_rad",
+                  f"margin {margin} leaves no range for joint {names[narrow]!r} "
+                  f"(range {span[narrow]:.6g} rad)")
+    return JointSpec(
+        names=names, actuators=tuple(t.actuators), lower_rad=lower, upper_rad=upper,
+        margin_rad=margin, velocity_rad_s=arrays["velocity_rad_s"],
+        acceleration_rad_s2=arrays["acceleration_rad_s2"], jerk_rad_s3=arrays["jerk_rad_s3"],
+        effort_nm=arrays["effort_nm"], lower_safe_rad=_frozen(list(lower + margin)),
         upper_safe_rad=_frozen(list(upper - margin)),
     )
-    table.finish()
-    return spec
 
 
-def _parse_gripper(table: StrictTable) -> GripperSpec:
-    joints = table.names("joints", 2)
-    actuator = table.string("actuator")
-    closed = table.number("closed_m")
-    opened = table.number("open_m")
-    if closed >= opened:
-        raise table.error("closed_m", f"closed_m {closed} must be < open_m {opened}")
-    spec = GripperSpec(
-        joints=(joints[0], joints[1]),
-        actuator=actuator,
-        closed_m=closed,
-        open_m=opened,
-        velocity_m_s=table.number("velocity_m_s", positive=True),
-    )
-    table.finish()
-    return spec
+def _gripper(t: _GripperTable, err: _Err) -> GripperSpec:
+    if t.closed_m >= t.open_m:
+        raise err("robot.gripper.closed_m", f"closed_m {t.closed_m} must be < open_m {t.open_m}")
+    return GripperSpec(joints=(t.joints[0], t.joints[1]), actuator=t.actuator,
+                       closed_m=t.closed_m, open_m=t.open_m, velocity_m_s=t.velocity_m_s)
 
 
-def _parse_poses(table: StrictTable, joints: JointSpec) -> Mapping[str, FloatArray]:
+def _poses(table: Mapping[str, list[float]], joints: JointSpec, err: _Err
+           ) -> Mapping[str, FloatArray]:
     poses: dict[str, FloatArray] = {}
-    for name, _ in table.items():
-        q = _frozen(table.numbers(name, joints.count))
+    for name, values in table.items():
+        if len(values) != joints.count:
+            raise err(f"robot.poses.{name}", f"expected {joints.count} numbers, got {len(values)}")
+        q = _frozen(values)
         below = q < joints.lower_safe_rad - _POSE_TOLERANCE_RAD
         above = q > joints.upper_safe_rad + _POSE_TOLERANCE_RAD
         if below.any() or above.any():
             i = int(np.argmax(below | above))
-            raise table.error(
-                name,
-                f"joint {joints.names[i]!r} = {q[i]} rad lies outside its limits minus the "
-                f"margin [{joints.lower_safe_rad[i]:.6g}, {joints.upper_safe_rad[i]:.6g}]",
-            )
+            raise err(f"robot.poses.{name}",
+                      f"joint {joints.names[i]!r} = {q[i]} rad lies outside its limits minus the "
+                      f"margin [{joints.lower_safe_rad[i]:.6g}, {joints.upper_safe_rad[i]:.6g}]")
         poses[name] = q
     for required in REQUIRED_POSES:
         if required not in poses:
-            raise table.error(required, "missing required pose")
+            raise err(f"robot.poses.{required}", "missing required pose")
     return MappingProxyType(poses)
 
 
-def _parse_box(table: StrictTable) -> Box:
-    lo = _frozen(table.numbers("lo_m", 3))
-    hi = _frozen(table.numbers("hi_m", 3))
+def _box(t: _BoxTable, key: str, err: _Err) -> Box:
+    lo, hi = _frozen(t.lo_m), _frozen(t.hi_m)
     for i, axis in enumerate("xyz"):
         if lo[i] >= hi[i]:
-            raise table.error("lo_m", f"{axis}: lo {lo[i]} must be < hi {hi[i]}")
-    table.finish()
+            raise err(f"{key}.lo_m", f"{axis}: lo {lo[i]} must be < hi {hi[i]}")
     return Box(lo_m=lo, hi_m=hi)
 
 
-def _parse_workspace(table: StrictTable) -> Workspace:
-    tcp = _parse_box(table.table("tcp"))
-    wrist = _parse_box(table.table("wrist"))
-    table_z = table.number("table_z_m")
-    if table_z > tcp.hi_m[2]:
-        raise table.error(
-            "table_z_m", f"table plane {table_z} m lies above the TCP box top {tcp.hi_m[2]}"
-        )
-    table.finish()
-    return Workspace(tcp=tcp, wrist=wrist, table_z_m=table_z)
+def _workspace(t: _WorkspaceTable, err: _Err) -> Workspace:
+    tcp = _box(t.tcp, "robot.workspace.tcp", err)
+    wrist = _box(t.wrist, "robot.workspace.wrist", err)
+    if t.table_z_m > tcp.hi_m[2]:
+        raise err("robot.workspace.table_z_m",
+                  f"table plane {t.table_z_m} m lies above the TCP box top {tcp.hi_m[2]}")
+    return Workspace(tcp=tcp, wrist=wrist, table_z_m=t.table_z_m)
 
 
-def _parse_action(table: StrictTable) -> ActionSpec:
-    convention = table.string("convention")
-    if convention != "bridge":
-        raise table.error(
-            "convention", f"expected 'bridge' (the only one implemented), got {convention!r}"
-        )
-    step_clip = table.string("step_clip")
-    if step_clip not in ("per_axis", "norm"):
-        raise table.error("step_clip", f"expected 'per_axis' or 'norm', got {step_clip!r}")
-    open_value = table.number("gripper_open_value")
-    if open_value not in (0.0, 1.0):
-        raise table.error("gripper_open_value", f"expected 0.0 or 1.0, got {open_value}")
-    spec = ActionSpec(
-        convention=convention,
-        step_clip="per_axis" if step_clip == "per_axis" else "norm",
-        max_step_m=table.number("max_step_m", positive=True),
-        max_step_rad=table.number("max_step_rad", positive=True),
-        binarize_gripper=table.boolean("binarize_gripper"),
-        gripper_threshold=table.number("gripper_threshold", lo=0.0, hi=1.0),
-        gripper_open_value=open_value,
-    )
-    table.finish()
-    return spec
+def _action(t: _ActionTable) -> ActionSpec:
+    return ActionSpec(convention=t.convention, step_clip=t.step_clip, max_step_m=t.max_step_m,
+                      max_step_rad=t.max_step_rad, binarize_gripper=t.binarize_gripper,
+                      gripper_threshold=t.gripper_threshold,
+                      gripper_open_value=float(t.gripper_open_value))
 
 
 def robot_toml_path(path: str | Path) -> Path:
@@ -305,48 +344,31 @@ def load_description(path: str | Path) -> RobotDescription:
     """
     toml_path = robot_toml_path(path)
     source = str(toml_path)
-    try:
-        with toml_path.open("rb") as f:
-            data = tomllib.load(f)
-    except FileNotFoundError:
-        raise RobotDescriptionError(source, "", "file not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise RobotDescriptionError(source, "", f"invalid TOML: {exc}") from None
+    data = read_toml(toml_path, RobotDescriptionError, source=source)
     if "robot" not in data:
         raise RobotDescriptionError(source, "robot", "missing required table [robot]")
-    if not isinstance(data["robot"], dict):
-        raise RobotDescriptionError(source, "robot", "expected a table")
-    root = StrictTable(data["robot"], source, "robot", RobotDescriptionError)
+    t = validate(_RobotTable, data["robot"], source=source, prefix="robot",
+                 error=RobotDescriptionError)
 
-    name = root.string("name")
-    mjcf_rel = root.string("mjcf")
-    mjcf_path = (toml_path.parent / mjcf_rel).resolve()
+    def err(key: str, problem: str) -> RobotDescriptionError:
+        return RobotDescriptionError(source, key, problem)
+
+    mjcf_path = (toml_path.parent / t.mjcf).resolve()
     if not mjcf_path.is_file():
-        raise root.error("mjcf", f"MJCF file not found: {mjcf_path}")
-    base_body = root.string("base_body")
-    tcp_site = root.string("tcp_site")
-    wrist_site = root.string("wrist_site")
-    camera_site = root.optional_string("camera_site")
-    wrist_camera = root.optional_string("wrist_camera")
-    joints = _parse_joints(root.table("joints"))
-    gripper = _parse_gripper(root.table("gripper"))
-    poses = _parse_poses(root.table("poses"), joints)
-    workspace = _parse_workspace(root.table("workspace"))
-    action = _parse_action(root.table("action"))
-    root.finish()
-
+        raise err("robot.mjcf", f"MJCF file not found: {mjcf_path}")
+    joints = _joints(t.joints, err)
     return RobotDescription(
-        name=name,
+        name=t.name,
         source=toml_path,
         mjcf_path=mjcf_path,
-        base_body=base_body,
-        tcp_site=tcp_site,
-        wrist_site=wrist_site,
-        camera_site=camera_site,
-        wrist_camera=wrist_camera,
+        base_body=t.base_body,
+        tcp_site=t.tcp_site,
+        wrist_site=t.wrist_site,
+        camera_site=t.camera_site,
+        wrist_camera=t.wrist_camera,
         joints=joints,
-        gripper=gripper,
-        poses=poses,
-        workspace=workspace,
-        action=action,
+        gripper=_gripper(t.gripper, err),
+        poses=_poses(t.poses, joints, err),
+        workspace=_workspace(t.workspace, err),
+        action=_action(t.action),
     )

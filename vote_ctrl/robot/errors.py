@@ -2,19 +2,12 @@
 
 from __future__ import annotations
 
-from vote_ctrl.errors import VoteCtrlError
+from vote_ctrl.errors import FileError
 
 
-class RobotDescriptionError(VoteCtrlError):
+class RobotDescriptionError(FileError):
     """robot.toml or the robot's MJCF is invalid.
 
     The message names the file, the dotted key (or MJCF element) and the problem, e.g.
     ``robots/widowx/robot.toml: robot.joints.lower_rad: expected 6 numbers, got 5``.
     """
-
-    def __init__(self, source: str, key: str, problem: str) -> None:
-        self.source = source
-        self.key = key
-        self.problem = problem
-        where = f"{source}: {key}" if key else source
-        super().__init__(f"{where}: {problem}")

@@ -9,7 +9,8 @@ table top is the plane ``z = 0`` (the arm's base stands on it). Quaternions are 
 
 Three parts:
 
-- :func:`load_task` parses and strictly validates a task file into frozen dataclasses
+- :func:`load_task` parses and strictly validates a task file (its schema: the ``_*Table``
+  models, :mod:`vote_ctrl.schema`; then the checks across keys) into frozen dataclasses
   (:class:`TaskSpec`); an unknown key, a wrong type or a bad range raises :class:`TaskError`
   naming the file and the dotted key.
 - :func:`sample_episode` draws one episode for a seed (initial object poses, target colour,
@@ -22,23 +23,32 @@ from __future__ import annotations
 
 import math
 import string
-import tomllib
 import zlib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, Protocol
+from typing import Annotated, Any, Literal, Protocol
 
 import numpy as np
 import numpy.typing as npt
+from pydantic import ConfigDict, Field
 
-from vote_ctrl.errors import VoteCtrlError
+from vote_ctrl.errors import FileError
 from vote_ctrl.resources import task_file
-from vote_ctrl.strict_toml import StrictTable, describe
+from vote_ctrl.schema import (
+    Fraction,
+    NonEmptyStr,
+    NonNegative,
+    Positive,
+    Schema,
+    read_toml,
+    validate,
+)
 
 FloatArray = npt.NDArray[np.float64]
 TaskKind = Literal["pick", "put_in_bowl"]
 TASK_KINDS: tuple[TaskKind, ...] = ("pick", "put_in_bowl")
+_Err = Callable[[str, str], "TaskError"]
 BOWL_NAME = "bowl"
 COLOR_FIELD = "color"
 # Sampling stream id mixed into the seed, so a run seed drives the layout stream independently
@@ -46,19 +56,12 @@ COLOR_FIELD = "color"
 _LAYOUT_STREAM = zlib.crc32(b"vote_ctrl.sim.tasks.layout")
 
 
-class TaskError(VoteCtrlError):
+class TaskError(FileError):
     """A task file is invalid or cannot be sampled.
 
     The message names the file, the dotted key and the problem, e.g.
     ``sim/tasks/pick_cube.toml: task.cubes.mass_kg: expected a number > 0, got -1.0``.
     """
-
-    def __init__(self, source: str, key: str, problem: str) -> None:
-        self.source = source
-        self.key = key
-        self.problem = problem
-        where = f"{source}: {key}" if key else source
-        super().__init__(f"{where}: {problem}")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -187,108 +190,135 @@ class TaskSpec:
 
 
 # ----------------------------------------------------------------------------------------------
-# Parsing
+# The file schema (the [task] table as written), then the checks across keys
+
+Rgba = Annotated[list[Fraction], Field(min_length=4, max_length=4)]
+Interval = Annotated[list[float], Field(min_length=2, max_length=2)]
 
 
-def _parse_instructions(table: StrictTable) -> tuple[str, ...]:
-    templates = table.strings("instructions")
+class _CubesTable(Schema):
+    half_size_m: Positive
+    mass_kg: Positive
+    friction: Annotated[list[NonNegative], Field(min_length=3, max_length=3)]
+    colors: dict[str, Rgba]
+
+
+class _BowlTable(Schema):
+    inner_radius_m: Positive
+    wall_m: Positive
+    height_m: Positive
+    floor_m: Positive
+    segments: Annotated[int, Field(ge=6, le=64)]
+    rgba: Rgba
+    friction: Annotated[list[NonNegative], Field(min_length=3, max_length=3)]
+
+
+class _PlacementTable(Schema):
+    x_m: Interval
+    y_m: Interval
+    yaw_rad: Interval
+    min_gap_m: NonNegative
+    max_attempts: Annotated[int, Field(ge=1, le=1_000_000)]
+
+
+class _PickSuccess(Schema):
+    hold_s: NonNegative
+    lift_m: Positive
+
+
+class _BowlSuccess(Schema):
+    hold_s: NonNegative
+    rest_speed_m_s: Positive
+
+
+class _Kind(Schema):
+    model_config = ConfigDict(strict=True, extra="ignore", frozen=True)
+    kind: Literal["pick", "put_in_bowl"]
+
+
+class _PickTask(Schema):
+    name: NonEmptyStr
+    kind: Literal["pick"]
+    instructions: Annotated[list[NonEmptyStr], Field(min_length=1)]
+    step_limit: Annotated[int, Field(ge=1, le=1_000_000)]
+    cubes: _CubesTable
+    placement: _PlacementTable
+    success: _PickSuccess
+
+
+class _BowlTask(_PickTask):
+    kind: Literal["put_in_bowl"]  # type: ignore[assignment]
+    bowl: _BowlTable
+    success: _BowlSuccess  # type: ignore[assignment]
+
+
+def _instructions(templates: list[str], err: _Err) -> tuple[str, ...]:
     for template in templates:
         try:
             fields = [f for _, f, _, _ in string.Formatter().parse(template) if f is not None]
         except ValueError as exc:
-            raise table.error("instructions", f"bad template {template!r}: {exc}") from None
+            raise err("task.instructions", f"bad template {template!r}: {exc}") from None
         if fields != [COLOR_FIELD]:
-            raise table.error(
-                "instructions",
-                f"template {template!r} must contain the field {{{COLOR_FIELD}}} exactly once "
-                f"and no other field, found {fields}",
-            )
-    return templates
+            raise err("task.instructions",
+                      f"template {template!r} must contain the field {{{COLOR_FIELD}}} exactly "
+                      f"once and no other field, found {fields}")
+    return tuple(templates)
 
 
-def _rgba(table: StrictTable, name: str) -> tuple[float, float, float, float]:
-    r, g, b, a = table.numbers(name, 4, lo=0.0, hi=1.0)
-    return (r, g, b, a)
-
-
-def _friction(table: StrictTable) -> tuple[float, float, float]:
-    slide, torsion, roll = table.numbers("friction", 3, lo=0.0)
+def _friction(values: list[float], key: str, err: _Err) -> tuple[float, float, float]:
+    slide, torsion, roll = values
     if slide <= 0.0:
-        raise table.error("friction", f"sliding friction must be > 0, got {slide}")
+        raise err(key, f"sliding friction must be > 0, got {slide}")
     return (slide, torsion, roll)
 
 
-def _parse_cubes(table: StrictTable) -> CubeSetSpec:
-    half = table.number("half_size_m", positive=True)
-    mass = table.number("mass_kg", positive=True)
-    friction = _friction(table)
-    colors = table.table("colors")
+def _rgba(values: list[float]) -> tuple[float, float, float, float]:
+    r, g, b, a = values
+    return (r, g, b, a)
+
+
+def _cubes(t: _CubesTable, err: _Err) -> CubeSetSpec:
     cubes: list[CubeSpec] = []
-    for word, _ in colors.items():
+    for word, rgba in t.colors.items():
         if not word.isidentifier() or not word.islower():
-            raise colors.error(
-                word, "a colour word must be a lower-case identifier (it names the cube body)"
-            )
-        cubes.append(CubeSpec(color=word, rgba=_rgba(colors, word)))
+            raise err(f"task.cubes.colors.{word}",
+                      "a colour word must be a lower-case identifier (it names the cube body)")
+        cubes.append(CubeSpec(color=word, rgba=_rgba(rgba)))
     if not cubes:
-        raise table.error("colors", "expected at least one colour")
-    table.finish()
-    return CubeSetSpec(cubes=tuple(cubes), half_size_m=half, mass_kg=mass, friction=friction)
+        raise err("task.cubes.colors", "expected at least one colour")
+    return CubeSetSpec(cubes=tuple(cubes), half_size_m=t.half_size_m, mass_kg=t.mass_kg,
+                       friction=_friction(t.friction, "task.cubes.friction", err))
 
 
-def _parse_bowl(table: StrictTable, cubes: CubeSetSpec) -> BowlSpec:
-    spec = BowlSpec(
-        inner_radius_m=table.number("inner_radius_m", positive=True),
-        wall_m=table.number("wall_m", positive=True),
-        height_m=table.number("height_m", positive=True),
-        floor_m=table.number("floor_m", positive=True),
-        segments=table.integer("segments", lo=6, hi=64),
-        rgba=_rgba(table, "rgba"),
-        friction=_friction(table),
-    )
+def _bowl(t: _BowlTable, cubes: CubeSetSpec, err: _Err) -> BowlSpec:
+    spec = BowlSpec(inner_radius_m=t.inner_radius_m, wall_m=t.wall_m, height_m=t.height_m,
+                    floor_m=t.floor_m, segments=t.segments, rgba=_rgba(t.rgba),
+                    friction=_friction(t.friction, "task.bowl.friction", err))
     if spec.floor_m >= spec.height_m:
-        raise table.error(
-            "floor_m", f"floor {spec.floor_m} m must be thinner than the rim height {spec.height_m}"
-        )
+        raise err("task.bowl.floor_m",
+                  f"floor {spec.floor_m} m must be thinner than the rim height {spec.height_m}")
     if spec.inner_radius_m <= cubes.footprint_radius_m:
-        raise table.error(
-            "inner_radius_m",
-            f"inner radius {spec.inner_radius_m} m leaves no room for a cube (footprint radius "
-            f"{cubes.footprint_radius_m:.4f} m)",
-        )
+        raise err("task.bowl.inner_radius_m",
+                  f"inner radius {spec.inner_radius_m} m leaves no room for a cube (footprint "
+                  f"radius {cubes.footprint_radius_m:.4f} m)")
     if spec.floor_m + cubes.half_size_m >= spec.height_m:
-        raise table.error(
-            "height_m",
-            f"rim height {spec.height_m} m: a cube resting on the floor has its centre at "
-            f"{spec.floor_m + cubes.half_size_m:.4f} m, not below the rim",
-        )
-    table.finish()
+        raise err("task.bowl.height_m",
+                  f"rim height {spec.height_m} m: a cube resting on the floor has its centre at "
+                  f"{spec.floor_m + cubes.half_size_m:.4f} m, not below the rim")
     return spec
 
 
-def _parse_placement(table: StrictTable) -> PlacementSpec:
-    spec = PlacementSpec(
-        x_m=table.interval("x_m"),
-        y_m=table.interval("y_m"),
-        yaw_rad=table.interval("yaw_rad"),
-        min_gap_m=table.number("min_gap_m", lo=0.0),
-        max_attempts=table.integer("max_attempts", lo=1, hi=1_000_000),
-    )
-    if abs(spec.yaw_rad[0]) > math.pi or abs(spec.yaw_rad[1]) > math.pi:
-        raise table.error("yaw_rad", f"expected values in [-pi, pi], got {list(spec.yaw_rad)}")
-    table.finish()
-    return spec
-
-
-def _parse_success(table: StrictTable, kind: TaskKind) -> SuccessSpec:
-    hold = table.number("hold_s", lo=0.0)
-    if kind == "pick":
-        spec = SuccessSpec(hold_s=hold, lift_m=table.number("lift_m", positive=True))
-    else:
-        rest = table.number("rest_speed_m_s", positive=True)
-        spec = SuccessSpec(hold_s=hold, rest_speed_m_s=rest)
-    table.finish()
-    return spec
+def _placement(t: _PlacementTable, err: _Err) -> PlacementSpec:
+    for key in ("x_m", "y_m", "yaw_rad"):
+        lo, hi = getattr(t, key)
+        if lo > hi:
+            raise err(f"task.placement.{key}",
+                      f"expected [lo, hi] with lo <= hi, got [{lo}, {hi}]")
+    if abs(t.yaw_rad[0]) > math.pi or abs(t.yaw_rad[1]) > math.pi:
+        raise err("task.placement.yaw_rad", f"expected values in [-pi, pi], got {t.yaw_rad}")
+    return PlacementSpec(x_m=(t.x_m[0], t.x_m[1]), y_m=(t.y_m[0], t.y_m[1]),
+                         yaw_rad=(t.yaw_rad[0], t.yaw_rad[1]), min_gap_m=t.min_gap_m,
+                         max_attempts=t.max_attempts)
 
 
 def parse_task(data: Mapping[str, Any], source: str | Path) -> TaskSpec:
@@ -302,36 +332,34 @@ def parse_task(data: Mapping[str, Any], source: str | Path) -> TaskSpec:
         TaskError: naming the file, the dotted key and the problem.
     """
     src = str(source)
+
+    def err(key: str, problem: str) -> TaskError:
+        return TaskError(src, key, problem)
+
     if "task" not in data:
         raise TaskError(src, "task", "missing required table [task]")
-    if not isinstance(data["task"], dict):
-        raise TaskError(src, "task", f"expected a table, got {describe(data['task'])}")
-    root = StrictTable(data["task"], src, "task", TaskError)
-    name = root.string("name")
-    kind_text = root.string("kind")
-    if kind_text not in TASK_KINDS:
-        raise root.error("kind", f"expected one of {', '.join(TASK_KINDS)}, got {kind_text!r}")
-    kind: TaskKind = "pick" if kind_text == "pick" else "put_in_bowl"
-    instructions = _parse_instructions(root)
-    step_limit = root.integer("step_limit", lo=1, hi=1_000_000)
-    cubes = _parse_cubes(root.table("cubes"))
-    bowl: BowlSpec | None = None
-    if kind == "put_in_bowl":
-        bowl = _parse_bowl(root.table("bowl"), cubes)
-    elif root.has("bowl"):
-        raise root.error("bowl", f"a bowl belongs to put_in_bowl tasks, not to kind {kind!r}")
-    placement = _parse_placement(root.table("placement"))
-    success = _parse_success(root.table("success"), kind)
-    root.finish()
+    table = data["task"]
+    kind = validate(_Kind, table, source=src, prefix="task", error=TaskError).kind
+    if kind == "pick" and isinstance(table, dict) and "bowl" in table:
+        raise err("task.bowl", f"a bowl belongs to put_in_bowl tasks, not to kind {kind!r}")
+    t = validate(_PickTask if kind == "pick" else _BowlTask, table, source=src, prefix="task",
+                 error=TaskError)
+    cubes = _cubes(t.cubes, err)
+    if isinstance(t, _BowlTask):
+        bowl: BowlSpec | None = _bowl(t.bowl, cubes, err)
+        success = SuccessSpec(hold_s=t.success.hold_s, rest_speed_m_s=t.success.rest_speed_m_s)
+    else:
+        bowl = None
+        success = SuccessSpec(hold_s=t.success.hold_s, lift_m=t.success.lift_m)
     return TaskSpec(
-        name=name,
+        name=t.name,
         source=Path(source),
         kind=kind,
-        instructions=instructions,
-        step_limit=step_limit,
+        instructions=_instructions(t.instructions, err),
+        step_limit=t.step_limit,
         cubes=cubes,
         bowl=bowl,
-        placement=placement,
+        placement=_placement(t.placement, err),
         success=success,
     )
 
@@ -350,14 +378,7 @@ def load_task(name_or_path: str | Path) -> TaskSpec:
         path = Path(name_or_path)
     else:
         path = task_file(name_or_path)
-    try:
-        with path.open("rb") as fh:
-            data = tomllib.load(fh)
-    except FileNotFoundError:
-        raise TaskError(str(path), "", "file not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise TaskError(str(path), "", f"invalid TOML: {exc}") from None
-    return parse_task(data, path)
+    return parse_task(read_toml(path, TaskError, source=str(path)), path)
 
 
 def check_reachable(task: TaskSpec, lo_m: npt.ArrayLike, hi_m: npt.ArrayLike) -> None:

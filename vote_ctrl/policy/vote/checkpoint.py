@@ -162,10 +162,9 @@ def load_checkpoint(path: str | os.PathLike[str]) -> Checkpoint:
         cfg = ModelConfig.from_dict(d["model"])
         tokenizer = Tokenizer.from_dict(d["tokenizer"])
         stats = NormStats.from_dict(d["normalization"])
-        weights = d["weights"]
-        expected_sha = str(weights["sha256"])
-    except (KeyError, TypeError, ValueError) as e:
-        raise CheckpointError(cfg_path, f"malformed entry: {e!r}") from None
+    except ValueError as e:  # the schema passed (read_config): what is left is consistency
+        raise CheckpointError(cfg_path, str(e)) from None
+    expected_sha = str(d["weights"]["sha256"])
     if tokenizer.size > cfg.text_vocab_limit:
         raise CheckpointError(cfg_path, f"tokenizer has {tokenizer.size} tokens but the model's "
                               f"text vocabulary holds {cfg.text_vocab_limit}")

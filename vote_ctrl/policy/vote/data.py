@@ -57,30 +57,36 @@ import json
 import os
 import tempfile
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import torch
+from pydantic import Field
 
-from vote_ctrl.errors import VoteCtrlError
+from vote_ctrl.chunks import ACTION_DIM
+from vote_ctrl.errors import FileError
+from vote_ctrl.policy.vote.settings import PadMode
 from vote_ctrl.policy.vote.tokenizer import PAD_ID, Tokenizer
+from vote_ctrl.schema import NonEmptyStr, Positive, Schema, numbers, validate
 
 FORMAT = "vote-ctrl-demos"
 VERSION = 1
-ACTION_DIM = 7
 # dims normalized by bounds_q99: translation and rotation yes, gripper no
 NORMALIZE_MASK = np.array([True] * 6 + [False])
-PadMode = Literal["mask", "repeat"]
 
 
-class DatasetError(VoteCtrlError):
+class DatasetError(FileError):
     """A dataset directory or episode file is missing, malformed or inconsistent."""
 
-    def __init__(self, path: str | os.PathLike[str], problem: str) -> None:
+    def __init__(self, path: str | os.PathLike[str], problem: str, key: str = "") -> None:
         self.path = str(path)
-        super().__init__(f"{path}: {problem}")
+        super().__init__(str(path), key, problem)
+
+
+def _meta_error(source: str, key: str, problem: str) -> DatasetError:
+    return DatasetError(source, problem, key)
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
@@ -93,12 +99,11 @@ def _atomic_write_text(path: Path, text: str) -> None:
 # -- episodes and metadata ---------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class EpisodeInfo:
-    """Index entry of one episode in ``meta.json``."""
+class EpisodeInfo(Schema):
+    """Index entry of one episode in ``meta.json`` (validated: the file's schema)."""
 
-    file: str
-    length: int
+    file: NonEmptyStr
+    length: Annotated[int, Field(ge=1)]
     task: str
     instruction: str
     seed: int
@@ -151,7 +156,7 @@ class DatasetMeta:
             "control_hz": self.control_hz,
             "num_episodes": len(self.episodes), "num_steps": self.num_steps,
             "info": self.info,
-            "episodes": [asdict(e) for e in self.episodes],
+            "episodes": [e.model_dump() for e in self.episodes],
         }
 
 
@@ -278,7 +283,7 @@ class DatasetWriter:
         index = len(self.episodes)
         name = f"episode_{index:05d}.npz"
         os.replace(src, self.root / name)
-        self.episodes.append(replace(info, file=name))
+        self.episodes.append(info.model_copy(update={"file": name}))
         self._write_meta()
         return index
 
@@ -308,17 +313,32 @@ def read_meta(root: str | os.PathLike[str]) -> DatasetMeta:
     if d.get("version") != VERSION:
         raise DatasetError(path, f"unsupported version {d.get('version')!r} "
                            f"(this build reads {VERSION})")
-    try:
-        episodes = tuple(EpisodeInfo(**e) for e in d["episodes"])
-        wrist = d.get("wrist_image_size")
-        return DatasetMeta(image_size=(int(d["image_size"][0]), int(d["image_size"][1])),
-                           wrist_image_size=(None if wrist is None
-                                             else (int(wrist[0]), int(wrist[1]))),
-                           proprio_dim=int(d["proprio_dim"]), control_hz=d.get("control_hz"),
-                           episodes=episodes, info=dict(d.get("info") or {}),
-                           action_dim=int(d.get("action_dim", ACTION_DIM)))
-    except (KeyError, TypeError, ValueError, IndexError) as e:
-        raise DatasetError(path, f"malformed entry: {e!r}") from None
+    m = validate(_MetaFile, d, source=str(path), prefix="", error=_meta_error)
+    if m.num_episodes != len(m.episodes):
+        raise DatasetError(path, f"num_episodes {m.num_episodes} does not match the "
+                           f"{len(m.episodes)} episodes listed (truncated?)", "num_episodes")
+    wrist = m.wrist_image_size
+    return DatasetMeta(image_size=(m.image_size[0], m.image_size[1]),
+                       wrist_image_size=None if wrist is None else (wrist[0], wrist[1]),
+                       proprio_dim=m.proprio_dim, control_hz=m.control_hz,
+                       episodes=tuple(m.episodes), info=dict(m.info), action_dim=m.action_dim)
+
+
+class _MetaFile(Schema):
+    """The schema of ``meta.json`` (what :meth:`DatasetMeta.to_dict` writes)."""
+
+    format: Literal["vote-ctrl-demos"]
+    version: Literal[1]
+    image_size: numbers(2, Annotated[int, Field(ge=1)])  # type: ignore[valid-type]
+    wrist_image_size: numbers(2, Annotated[int, Field(ge=1)]) | None = None  # type: ignore[valid-type]
+    proprio_dim: Annotated[int, Field(ge=0)]
+    action_dim: Annotated[int, Field(ge=1)] = ACTION_DIM
+    action_convention: str = "bridge"
+    control_hz: Positive | None = None
+    num_episodes: Annotated[int, Field(ge=0)]
+    num_steps: Annotated[int, Field(ge=0)]
+    info: dict[str, Any] = Field(default_factory=dict)
+    episodes: list[EpisodeInfo]
 
 
 class DemoDataset:

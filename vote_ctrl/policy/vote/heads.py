@@ -23,8 +23,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-ACTION_DIM = 7
-NUM_BINS = 256
+from vote_ctrl.chunks import ACTION_DIM
+from vote_ctrl.policy.vote.settings import NUM_BINS
 
 
 class ResidualBlock(nn.Module):

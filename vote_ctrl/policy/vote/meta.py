@@ -14,9 +14,12 @@ import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
+
+from pydantic import Field
 
 from vote_ctrl.errors import VoteCtrlError
+from vote_ctrl.schema import NonEmptyStr, Schema, numbers, validate
 
 FORMAT = "vote-ctrl-policy"
 VERSION = 1
@@ -44,8 +47,59 @@ def _read_json(path: Path) -> dict[str, Any]:
     return d
 
 
+class _Tokenizer(Schema):
+    type: Literal["word"]
+    vocab: list[str]
+    max_len: Annotated[int, Field(ge=3)]
+
+
+class _Normalization(Schema):
+    method: Literal["bounds_q99"] = "bounds_q99"
+    q01: numbers(7)  # type: ignore[valid-type]
+    q99: numbers(7)  # type: ignore[valid-type]
+    mean: numbers(7)  # type: ignore[valid-type]
+    std: numbers(7)  # type: ignore[valid-type]
+    min: numbers(7)  # type: ignore[valid-type]
+    max: numbers(7)  # type: ignore[valid-type]
+    mask: numbers(7, bool)  # type: ignore[valid-type]
+    proprio_mean: list[float]
+    proprio_std: list[float]
+
+
+class _Weights(Schema):
+    file: NonEmptyStr
+    sha256: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
+    num_params: Annotated[int, Field(ge=1)]
+
+
+class CheckpointFile(Schema):
+    """The schema of a checkpoint's ``config.json`` (what ``save_checkpoint`` writes). The
+    ``model`` table is the model's own section (``ModelConfig``), validated where torch is."""
+
+    format: Literal["vote-ctrl-policy"]
+    version: Literal[1]
+    vote_ctrl_version: str
+    model: dict[str, Any]
+    head: str
+    chunk_size: Annotated[int, Field(ge=1)]
+    image_size: numbers(2, Annotated[int, Field(ge=1)])  # type: ignore[valid-type]
+    proprio_dim: Annotated[int, Field(ge=0)]
+    action_dim: Annotated[int, Field(ge=1)]
+    action_convention: str
+    act_position: str
+    tokenizer: _Tokenizer
+    normalization: _Normalization
+    training: dict[str, Any] = Field(default_factory=dict)
+    weights: _Weights
+
+
+def _config_error(source: str, key: str, problem: str) -> CheckpointError:
+    return CheckpointError(source, f"{key}: {problem}" if key else problem)
+
+
 def read_config(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """Read and check ``<path>/config.json`` (format, version); returns the parsed dict."""
+    """Read and check ``<path>/config.json`` (format, version, then its schema,
+    :class:`CheckpointFile`); returns the parsed dict."""
     root = Path(path)
     if not root.is_dir():
         raise CheckpointError(root, "not a checkpoint directory (does not exist or is a file)")
@@ -61,6 +115,7 @@ def read_config(path: str | os.PathLike[str]) -> dict[str, Any]:
     if d.get("version") != VERSION:
         raise CheckpointError(cfg_path, f"unsupported checkpoint version {d.get('version')!r} "
                               f"(this build reads version {VERSION})")
+    validate(CheckpointFile, d, source=str(cfg_path), prefix="", error=_config_error)
     return d
 
 

@@ -38,8 +38,7 @@ low-resolution simulator the joint angles tell the policy what a 64x64 image bar
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
-from typing import Any, Literal
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -49,162 +48,15 @@ from vote_ctrl.policy.vote.decoder import Decoder, KVCache
 from vote_ctrl.policy.vote.encoder import PatchEncoder
 from vote_ctrl.policy.vote.heads import (
     ACTION_DIM,
-    NUM_BINS,
     actions_to_bins,
     bins_to_actions,
     bottleneck_head,
     isotropic_head,
 )
+from vote_ctrl.policy.vote.settings import AR_STEPS, HEAD_TYPES, HeadType, ModelConfig
 from vote_ctrl.policy.vote.tokenizer import ACT_ID, PAD_ID
 
-HeadType = Literal["bottleneck", "isotropic", "ar"]
-HEAD_TYPES: tuple[str, ...] = ("bottleneck", "isotropic", "ar")
-AR_STEPS = ACTION_DIM  # forward passes per action of the autoregressive baseline
 IGNORE = -100  # cross-entropy ignore index
-
-
-@dataclass(frozen=True)
-class ModelConfig:
-    """Architecture of a :class:`VoteModel` (stored in the checkpoint's ``config.json``).
-
-    Attributes:
-        vocab_size: total embedding/output rows: text ids, optional unused padding ids, and the
-            ``num_action_bins`` action tokens at the very end.
-        head: ``bottleneck`` (paper), ``isotropic`` (ablation) or ``ar`` (OpenVLA baseline).
-        chunk_size: N actions per prediction (must be 1 for ``ar``).
-        hidden_size: H.  num_layers / num_heads: decoder depth and heads.
-        mlp_inner: SwiGLU width; 0 = LLaMA's rule ``8H/3`` rounded up to a multiple of 32.
-        image_size: side of the square RGB input, px.  patch_size: px per patch side.
-        stem_channels: channels of the encoder's 3x3 stem.
-        stem_layers: stride-2 conv layers (with coordinate channels) before the patchify.
-        keypoints: spatial soft-argmax keypoints summarized in one extra visual token (0 = none).
-        proprio_dim: length of the proprio vector (one extra token); 0 = not used.
-        wrist_patch_size: px per patch of the wrist view's encoder; 0 = no wrist view.
-        max_text_len: longest prompt in tokens (``<bos>``, words, ``<ACT>``).
-        num_action_bins: action-bin tokens at the end of the vocabulary (256, OpenVLA).
-        head_blocks: residual blocks of a VOTE head.  head_dropout: their dropout.
-        rope_theta: rotary base.  norm_eps: RMSNorm epsilon.
-        aux_dim: outputs of the auxiliary probe, a linear layer on the ``<ACT>`` hidden state
-            trained to predict privileged simulator targets (e.g. where the instructed cube
-            is); 0 = no probe. With keypoints a second probe reads the keypoint token (a
-            short path into the encoder). Training only: inference never runs them.
-    """
-
-    vocab_size: int
-    head: HeadType = "bottleneck"
-    chunk_size: int = 8
-    hidden_size: int = 256
-    num_layers: int = 4
-    num_heads: int = 4
-    mlp_inner: int = 0
-    image_size: int = 64
-    patch_size: int = 8
-    stem_channels: int = 32
-    stem_layers: int = 0
-    keypoints: int = 0
-    proprio_dim: int = 7
-    max_text_len: int = 32
-    num_action_bins: int = NUM_BINS
-    head_blocks: int = 4
-    head_dropout: float = 0.1
-    rope_theta: float = 10000.0
-    norm_eps: float = 1e-5
-    aux_dim: int = 0
-    wrist_patch_size: int = 0
-
-    def __post_init__(self) -> None:
-        if self.head not in HEAD_TYPES:
-            raise ValueError(f"head must be one of {HEAD_TYPES}, got {self.head!r}")
-        if self.head == "ar" and self.chunk_size != 1:
-            raise ValueError("the autoregressive baseline predicts one action: chunk_size = 1")
-        if self.chunk_size < 1:
-            raise ValueError(f"chunk_size must be >= 1, got {self.chunk_size}")
-        if self.hidden_size % self.num_heads or (self.hidden_size // self.num_heads) % 2:
-            raise ValueError(f"hidden_size {self.hidden_size} must split into "
-                             f"{self.num_heads} heads of even width")
-        if self.hidden_size % 4:
-            raise ValueError(f"hidden_size must be divisible by 4, got {self.hidden_size}")
-        if self.image_size % self.patch_size:
-            raise ValueError(f"image_size {self.image_size} is not a multiple of patch_size "
-                             f"{self.patch_size}")
-        if self.head == "ar" and self.num_action_bins != NUM_BINS:
-            raise ValueError(f"the autoregressive head needs {NUM_BINS} action bins")
-        if self.vocab_size < 4 + self.num_action_bins:
-            raise ValueError(f"vocab_size {self.vocab_size} leaves no room for the 4 special "
-                             f"tokens and {self.num_action_bins} action bins")
-        if self.max_text_len < 3:
-            raise ValueError("max_text_len must be >= 3")
-        if self.aux_dim < 0:
-            raise ValueError(f"aux_dim must be >= 0, got {self.aux_dim}")
-        if self.wrist_patch_size < 0 or (self.wrist_patch_size
-                                         and self.image_size % self.wrist_patch_size):
-            raise ValueError(f"wrist_patch_size {self.wrist_patch_size} must be 0 (no wrist "
-                             f"view) or divide image_size {self.image_size}")
-
-    @property
-    def mlp_width(self) -> int:
-        """SwiGLU inner width actually used."""
-        if self.mlp_inner > 0:
-            return self.mlp_inner
-        return 32 * math.ceil(8 * self.hidden_size / 3 / 32)
-
-    @property
-    def num_views(self) -> int:
-        """Camera images per observation: 1, or 2 with a wrist view."""
-        return 2 if self.wrist_patch_size else 1
-
-    @property
-    def num_main_tokens(self) -> int:
-        """Tokens of the policy camera: patches (+1 keypoint token, the last of them)."""
-        return (self.image_size // self.patch_size) ** 2 + (1 if self.keypoints else 0)
-
-    @property
-    def num_wrist_tokens(self) -> int:
-        """Tokens of the wrist view (0 without one)."""
-        if not self.wrist_patch_size:
-            return 0
-        return (self.image_size // self.wrist_patch_size) ** 2 + (1 if self.keypoints else 0)
-
-    @property
-    def num_visual_tokens(self) -> int:
-        """Visual tokens of every view."""
-        return self.num_main_tokens + self.num_wrist_tokens
-
-    @property
-    def prefix_len(self) -> int:
-        """Tokens before the prompt: visual tokens and the proprio token."""
-        return self.num_visual_tokens + (1 if self.proprio_dim > 0 else 0)
-
-    @property
-    def max_seq_len(self) -> int:
-        """Longest sequence: prefix, prompt and (AR) 6 fed-back action tokens."""
-        return self.prefix_len + self.max_text_len + AR_STEPS - 1
-
-    @property
-    def text_vocab_limit(self) -> int:
-        """Ids below this are text ids (the tokenizer's vocabulary must fit)."""
-        return self.vocab_size - self.num_action_bins
-
-    @property
-    def action_token_start(self) -> int:
-        """Id of action bin 0 (bins occupy the last ``num_action_bins`` ids)."""
-        return self.vocab_size - self.num_action_bins
-
-    @property
-    def is_ar(self) -> bool:
-        return self.head == "ar"
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
-        """Inverse of :meth:`to_dict`; unknown keys are an error (``ValueError``)."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"unknown model config keys {unknown}")
-        return cls(**d)
 
 
 @dataclass(frozen=True)
@@ -235,6 +87,9 @@ class VoteModel(nn.Module):
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
+        if cfg.vocab_size == 0:
+            raise ValueError("model.vocab_size is 0: set it from the tokenizer (text ids + "
+                             f"{cfg.num_action_bins} action bins) before building a model")
         self.cfg = cfg
         h = cfg.hidden_size
         self.encoder = PatchEncoder(cfg.image_size, cfg.patch_size, h, cfg.stem_channels,

@@ -36,19 +36,19 @@ continues bit for bit as if it had never stopped (same thread count, same machin
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import shlex
 import sys
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal, TextIO
 
 import numpy as np
 import torch
 
-from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.policy.vote.checkpoint import (
     CheckpointError,
     load_checkpoint,
@@ -60,17 +60,20 @@ from vote_ctrl.policy.vote.data import (
     ChunkDataset,
     DatasetError,
     DemoDataset,
-    PadMode,
     aux_targets,
     dataset_stats,
     split_episodes,
 )
-from vote_ctrl.policy.vote.heads import NUM_BINS
-from vote_ctrl.policy.vote.model import HeadType, ModelConfig, VoteModel, build_model
+from vote_ctrl.policy.vote.model import VoteModel, build_model
+from vote_ctrl.policy.vote.settings import (
+    DATA_FIELDS,
+    ModelConfig,
+    Precision,
+    TrainConfig,
+    TrainError,
+)
 from vote_ctrl.policy.vote.tokenizer import Tokenizer
 from vote_ctrl.progress import RateMeter, TextProgressBar
-
-Precision = Literal["fp32", "bf16"]
 
 
 def autocast(precision: Precision) -> contextlib.AbstractContextManager[Any]:
@@ -81,98 +84,6 @@ def autocast(precision: Precision) -> contextlib.AbstractContextManager[Any]:
     if precision == "bf16":
         return torch.autocast("cpu", dtype=torch.bfloat16)
     return contextlib.nullcontext()
-
-
-class TrainError(VoteCtrlError):
-    """A training run cannot start or resume (bad arguments, mismatched checkpoint)."""
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Everything a training run depends on (stored in the checkpoint's ``training.args``).
-
-    Architecture fields mirror :class:`ModelConfig`; the image size and proprio length come
-    from the dataset. ``text_vocab_size`` pads the text vocabulary (0 = the tokenizer's size).
-    """
-
-    dataset: str
-    out_dir: str
-    head: HeadType = "bottleneck"
-    chunk_size: int = 8
-    steps: int = 3000
-    batch_size: int = 32
-    lr: float = 3e-4
-    weight_decay: float = 0.01
-    warmup_steps: int = 100
-    min_lr_fraction: float = 0.1
-    grad_clip: float = 10.0
-    lambda_token: float = 0.01
-    lambda_action: float = 0.99
-    val_fraction: float = 0.1
-    val_every: int = 250
-    val_max_samples: int = 1024
-    save_every: int = 500
-    log_every: int = 10
-    seed: int = 0
-    pad: PadMode = "mask"
-    use_proprio: bool = True
-    num_threads: int | None = None
-    hidden_size: int = 256
-    num_layers: int = 4
-    num_heads: int = 4
-    mlp_inner: int = 0
-    patch_size: int = 8
-    stem_channels: int = 32
-    stem_layers: int = 0
-    keypoints: int = 0
-    head_blocks: int = 4
-    head_dropout: float = 0.1
-    max_text_len: int = 32
-    text_vocab_size: int = 0
-    aux_weight: float = 0.0
-    aux_key: str = "target,cubes"
-    precision: Precision = "fp32"
-    wrist_patch_size: int = 0
-
-    def __post_init__(self) -> None:
-        checks = [
-            (self.steps >= 1, "steps must be >= 1"),
-            (self.batch_size >= 1, "batch_size must be >= 1"),
-            (self.lr > 0, "lr must be > 0"),
-            (0 <= self.val_fraction < 1, "val_fraction must be in [0, 1)"),
-            (self.val_every >= 1 and self.save_every >= 1 and self.log_every >= 1,
-             "val_every, save_every and log_every must be >= 1"),
-            (self.grad_clip > 0, "grad_clip must be > 0"),
-            (self.pad in ("mask", "repeat"), "pad must be 'mask' or 'repeat'"),
-            (self.aux_weight >= 0, "aux_weight must be >= 0"),
-            (self.precision in ("fp32", "bf16"), "precision must be 'fp32' or 'bf16'"),
-        ]
-        for ok, msg in checks:
-            if not ok:
-                raise TrainError(f"train config: {msg}")
-
-    @property
-    def effective_chunk(self) -> int:
-        """The model's chunk size (1 for the autoregressive baseline)."""
-        return 1 if self.head == "ar" else self.chunk_size
-
-    def model_config(self, tokenizer: Tokenizer, image_size: int, proprio_dim: int,
-                     aux_dim: int = 0) -> ModelConfig:
-        text = max(tokenizer.size, self.text_vocab_size)
-        try:
-            return ModelConfig(
-                vocab_size=text + NUM_BINS, head=self.head, chunk_size=self.effective_chunk,
-                hidden_size=self.hidden_size, num_layers=self.num_layers,
-                num_heads=self.num_heads, mlp_inner=self.mlp_inner, image_size=image_size,
-                patch_size=self.patch_size, stem_channels=self.stem_channels,
-                stem_layers=self.stem_layers, keypoints=self.keypoints,
-                proprio_dim=proprio_dim if self.use_proprio else 0,
-                max_text_len=self.max_text_len, head_blocks=self.head_blocks,
-                head_dropout=self.head_dropout,
-                aux_dim=aux_dim if self.aux_weight > 0 else 0,
-                wrist_patch_size=self.wrist_patch_size)
-        except ValueError as e:
-            raise TrainError(f"train config: {e}") from None
 
 
 @dataclass(frozen=True)
@@ -345,7 +256,7 @@ def train(cfg: TrainConfig, *, progress: TrainCallback | None = None, resume: bo
     h, w = demos.meta.image_size
     if h != w:
         raise TrainError(f"{cfg.dataset}: images are {h}x{w}; the model needs square images")
-    wrist = cfg.wrist_patch_size > 0
+    wrist = cfg.model.wrist_patch_size > 0
     if wrist and demos.meta.wrist_image_size != demos.meta.image_size:
         raise TrainError(f"{cfg.dataset}: --wrist-patch needs wrist images of the camera's size "
                          f"{demos.meta.image_size} (record with `vote-ctrl collect --wrist`); "
@@ -356,7 +267,7 @@ def train(cfg: TrainConfig, *, progress: TrainCallback | None = None, resume: bo
     aux_norm: tuple[np.ndarray, np.ndarray] | None = None
     aux_dim = 0
     if cfg.aux_weight > 0:
-        if cfg.head == "ar":
+        if cfg.model.head == "ar":
             raise TrainError("train config: the auxiliary probe is for the VOTE heads "
                              "(aux_weight must be 0 with head 'ar')")
         aux_key = cfg.aux_key
@@ -377,7 +288,7 @@ def train(cfg: TrainConfig, *, progress: TrainCallback | None = None, resume: bo
         _check_resume(ckpt.config, mcfg, last_dir)
         model = ckpt.model
     else:
-        tokenizer = Tokenizer.from_texts(demos.instructions, max_len=cfg.max_text_len)
+        tokenizer = Tokenizer.from_texts(demos.instructions, max_len=cfg.model.max_text_len)
         stats = dataset_stats(episodes)
         mcfg = cfg.model_config(tokenizer, h, demos.meta.proprio_dim, aux_dim)
         model = build_model(mcfg, seed=cfg.seed)
@@ -407,7 +318,8 @@ def train(cfg: TrainConfig, *, progress: TrainCallback | None = None, resume: bo
         log_path.unlink(missing_ok=True)
     argv = command if command is not None else shlex.join(sys.argv)
     provenance = {
-        "command": argv, "args": asdict(cfg), "dataset": str(Path(cfg.dataset).resolve()),
+        "command": argv, "args": asdict(dataclasses.replace(cfg, model=mcfg)),
+        "dataset": str(Path(cfg.dataset).resolve()),
         "dataset_episodes": len(demos), "train_episodes": train_eps, "val_episodes": val_eps,
         "train_samples": len(train_ds),
         "dataset_info": demos.meta.info,
@@ -511,7 +423,10 @@ def resume_config(out_dir: str | Path) -> TrainConfig:
     ckpt_args = load_checkpoint(path).training.get("args")
     if not isinstance(ckpt_args, dict):
         raise CheckpointError(path / "config.json", "no training args recorded")
+    args = dict(ckpt_args)
+    if isinstance(args.get("model"), dict):  # the data's sizes are derived again on resume
+        args["model"] = {k: v for k, v in args["model"].items() if k not in DATA_FIELDS}
     try:
-        return replace(TrainConfig(dataset="", out_dir=""), **ckpt_args)
-    except TypeError as e:
+        return TrainConfig.from_flat(**args)  # nested (now) or flat (older runs)
+    except (TypeError, ValueError) as e:
         raise CheckpointError(path / "config.json", f"bad training args: {e}") from None
