@@ -10,10 +10,14 @@ import argparse
 import json
 import os
 import sys
+import typing
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any, Literal
 
 from vote_ctrl import __version__
+from vote_ctrl.config import DEFAULT_ROBOT, DEFAULT_TASK, ClockKind
+from vote_ctrl.ensemble import ENSEMBLES
 from vote_ctrl.errors import VoteCtrlError
 
 # Headless rendering: MuJoCo picks its GL back end at import time (GLFW needs a display).
@@ -105,7 +109,7 @@ def _cmd_bench_clock(args: argparse.Namespace) -> int:
 def _cmd_bench_pipeline(args: argparse.Namespace) -> int:
     from vote_ctrl.bench.pipeline import format_table, run_pipeline_bench
 
-    res = run_pipeline_bench(robot_name=args.robot or "widowx", episodes=args.episodes,
+    res = run_pipeline_bench(robot_name=args.robot, episodes=args.episodes,
                              repeats=args.repeats, disable_gc=args.no_gc,
                              progress=lambda msg: print(msg, file=sys.stderr))
     return _print_bench(res, format_table, as_json=args.json)
@@ -157,30 +161,39 @@ def _sim_overrides(args: argparse.Namespace) -> list[str]:
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
-    from vote_ctrl.sim.app import sim_command
+    from vote_ctrl.sim.app import SimOptions, sim_command
 
     args.overrides = [*_sim_overrides(args), *args.overrides]
-    return sim_command(_resolve(args), args)
+    opts = SimOptions(video=Path(args.video) if args.video else None, json=args.json,
+                      quiet=args.quiet)
+    return sim_command(_resolve(args), opts)
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from vote_ctrl.sim.evaluate import eval_command
+    from vote_ctrl.sim.evaluate import EvalOptions, eval_command
 
     args.overrides = [*_sim_overrides(args), *args.overrides]
-    return eval_command(_resolve(args), args)
+    opts = EvalOptions(ensembles=[e.strip() for e in args.ensembles.split(",") if e.strip()],
+                       episodes=args.episodes, noise=args.noise,
+                       out=Path(args.out) if args.out else None, json=args.json,
+                       quiet=args.quiet)
+    return eval_command(_resolve(args), opts)
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
     from vote_ctrl.report import report_command
 
-    return report_command(args)
+    return report_command(Path(args.run_dir), episode=args.episode)
 
 
 def _cmd_collect(args: argparse.Namespace) -> int:
-    from vote_ctrl.sim.app import collect_command
+    from vote_ctrl.sim.app import CollectOptions, collect_command
 
     args.overrides = [*_sim_overrides(args), *args.overrides]
-    return collect_command(_resolve(args), args)
+    opts = CollectOptions(out=Path(args.out), episodes=args.episodes,
+                          image_size=(int(args.image_size[0]), int(args.image_size[1])),
+                          wrist=args.wrist, workers=args.workers, overwrite=args.overwrite)
+    return collect_command(_resolve(args), opts)
 
 
 # -- train -------------------------------------------------------------------------------------
@@ -272,22 +285,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
 # -- parser ------------------------------------------------------------------------------------
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="vote-ctrl",
-        description=(
-            "Real-time execution stack for action-chunking VLA policies: asynchronous planner, "
-            "VOTE ensemble voting per control tick, IK, Ruckig smoothing and an OSQP safety "
-            "filter, on MuJoCo or a CAN-bus arm."
-        ),
-    )
-    parser.add_argument("--version", action="version", version=f"vote-ctrl {__version__}")
-    parser.add_argument("-v", "--verbose", action="store_true", help="log progress details")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-
+def _config_parsers(sub: Any) -> None:
     cfg = sub.add_parser("config", help="show the resolved configuration")
     cfg_sub = cfg.add_subparsers(dest="config_command", metavar="ACTION")
-    show = cfg_sub.add_parser("show", help="print the configuration after merging every layer")
+    show = cfg_sub.add_parser("show", help="print the configuration after merging every layer "
+                                           "(with no layer: the documented defaults)")
     _add_config_args(show)
     show.add_argument("--json", action="store_true", help="print JSON instead of TOML")
     show.set_defaults(handler=_cmd_config_show)
@@ -295,6 +297,12 @@ def build_parser() -> argparse.ArgumentParser:
     keys.set_defaults(handler=_cmd_config_keys)
     cfg.set_defaults(handler=lambda a: _usage(cfg))
 
+
+def _json_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--json", action="store_true", help="one JSON object last on stdout")
+
+
+def _bench_parsers(sub: Any) -> None:
     bench = sub.add_parser("bench", help="benchmarks printing JSON (ratios side by side)")
     bench_sub = bench.add_subparsers(dest="bench_command", metavar="WHAT")
     clock = bench_sub.add_parser(
@@ -307,18 +315,18 @@ def build_parser() -> argparse.ArgumentParser:
                        help="busy torch-matmul load beside the loop (thread)")
     clock.add_argument("--work-us", type=_positive(float), default=100.0,
                        help="numpy work per tick, us (100)")
-    clock.add_argument("--json", action="store_true", help="one JSON object last on stdout")
+    _json_flag(clock)
     _add_config_args(clock)
     clock.set_defaults(handler=_cmd_bench_clock)
     pipe = bench_sub.add_parser(
         "pipeline", help="per-stage cost: EE, IK (mink, Pinocchio), Ruckig, filter (OSQP, daqp)"
     )
-    pipe.add_argument("--robot", default="widowx", help="robot (widowx)")
+    pipe.add_argument("--robot", default=DEFAULT_ROBOT, help=f"robot ({DEFAULT_ROBOT})")
     pipe.add_argument("--episodes", type=int, default=6,
                       help="expert episodes recorded as the trajectory (6)")
     pipe.add_argument("--repeats", type=int, default=3, help="replays of the trajectory (3)")
     pipe.add_argument("--no-gc", action="store_true", help="disable the garbage collector")
-    pipe.add_argument("--json", action="store_true", help="one JSON object last on stdout")
+    _json_flag(pipe)
     pipe.set_defaults(handler=_cmd_bench_pipeline)
     lp = bench_sub.add_parser(
         "loop", help="the whole stack on the wall clock: policy thread vs worker process"
@@ -331,8 +339,8 @@ def build_parser() -> argparse.ArgumentParser:
     lp.add_argument("--block-s", type=_positive(float), default=10.0, dest="block_s",
                     help="seconds per block; the modes alternate block by block (10)")
     lp.add_argument("--seed", type=int, default=0, help="seed of the first block's episode (0)")
-    lp.add_argument("--json", action="store_true", help="one JSON object last on stdout")
-    lp.set_defaults(handler=_cmd_bench_loop, robot="widowx")
+    _json_flag(lp)
+    lp.set_defaults(handler=_cmd_bench_loop, robot=DEFAULT_ROBOT)
     pol = bench_sub.add_parser(
         "policy", help="VOTE <ACT> chunk decoding vs the autoregressive baseline, same backbone"
     )
@@ -344,66 +352,70 @@ def build_parser() -> argparse.ArgumentParser:
     pol.add_argument("--train-steps", type=int, default=10,
                      help="training steps timed per head (0 = skip)")
     pol.add_argument("--no-memory", action="store_true", help="skip the peak-memory subprocesses")
-    pol.add_argument("--json", action="store_true", help="one JSON object last on stdout")
+    _json_flag(pol)
     pol.set_defaults(handler=_cmd_bench_policy)
     bench.set_defaults(handler=lambda a: _usage(bench))
 
-    ens = ("vote", "none", "temporal", "adaptive", "average", "blend")
+
+def _episode_args(p: argparse.ArgumentParser, *, policy_help: str) -> None:
+    """The shortcuts sim and eval share (each a --set of its key)."""
+    _add_config_args(p)
+    p.add_argument("--policy", metavar="scripted|PATH", help=policy_help)
+    p.add_argument("--seed", type=int, help="seed of the first episode (run.seed)")
+    p.add_argument("--latency-ms", type=float, dest="latency_ms",
+                   help="constant policy latency on the sim clock, ms (latency.constant_s)")
+    p.add_argument("--chunk", type=int, help="scripted expert chunk size (sim.chunk)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _json_flag(p)
+
+
+def _sim_parser(sub: Any) -> None:
     sim = sub.add_parser("sim", help="run the whole stack on a MuJoCo tabletop task")
-    _add_config_args(sim)
-    sim.add_argument("--policy", metavar="scripted|PATH",
-                     help="scripted expert or a checkpoint directory (default: the shipped "
-                          "checkpoint of the robot and task when present, else scripted)")
-    sim.add_argument("--ensemble", choices=ens, help="ensemble (vote)")
-    sim.add_argument("--episodes", type=int, help="episodes (1)")
-    sim.add_argument("--seed", type=int, help="seed of the first episode (0)")
-    sim.add_argument("--clock", choices=("sim", "wall"), help="virtual or real time (sim)")
-    sim.add_argument("--latency-ms", type=float, dest="latency_ms",
-                     help="constant policy latency on the sim clock, ms (50)")
-    sim.add_argument("--chunk", type=int, help="scripted expert chunk size (8)")
+    _episode_args(sim, policy_help="scripted expert or a checkpoint directory (default: the "
+                                   "shipped checkpoint of the robot and task, else scripted)")
+    sim.add_argument("--ensemble", choices=tuple(ENSEMBLES),
+                     help=f"ensemble ({', '.join(ENSEMBLES)}; ensemble.kind)")
+    sim.add_argument("--episodes", type=int, help="episodes (sim.episodes)")
+    sim.add_argument("--clock", choices=typing.get_args(ClockKind),
+                     help="virtual or real time (run.clock)")
     sim.add_argument("--video", metavar="FILE.mp4", help="write an MP4 of the first episode")
-    sim.add_argument("--json", action="store_true", help="one JSON summary last on stdout")
-    sim.add_argument("--quiet", action="store_true", help="no progress bar")
     sim.set_defaults(handler=_cmd_sim)
 
+
+def _eval_parser(sub: Any) -> None:
     ev = sub.add_parser("eval", help="compare ensembles on the same seeds (success table)")
-    _add_config_args(ev)
-    ev.add_argument("--policy", metavar="scripted|PATH", help="as for sim")
-    ev.add_argument("--ensembles", default="none,temporal,adaptive,average,vote",
-                    help="comma-separated ensembles (none,temporal,adaptive,average,vote)")
+    _episode_args(ev, policy_help="as for sim; several, comma-separated, make several rows")
+    default = "none,temporal,adaptive,average,vote"
+    ev.add_argument("--ensembles", default=default,
+                    help=f"comma-separated, from {', '.join(ENSEMBLES)} ({default}); "
+                         "vote:paper / vote:upstream pick the tie rule, :6d / :7d the dims")
     ev.add_argument("--episodes", type=int, default=20, help="episodes per ensemble (20)")
-    ev.add_argument("--seed", type=int, help="first seed (0)")
-    ev.add_argument("--latency-ms", type=float, dest="latency_ms", help="policy latency, ms")
-    ev.add_argument("--chunk", type=int, help="scripted expert chunk size (8)")
     ev.add_argument("--noise", metavar="MODEL",
                     help="expert noise: none | gaussian[:SIGMA_M] | wrong_mode[:P] | "
                          "mixed[:SIGMA_M:P]")
     ev.add_argument("--out", metavar="DIR", help="where to save table.md/table.json "
                                                  "(default: the run directory)")
-    ev.add_argument("--json", action="store_true", help="one JSON object last on stdout")
-    ev.add_argument("--quiet", action="store_true", help="no progress bars")
     ev.set_defaults(handler=_cmd_eval)
 
-    rep = sub.add_parser("report", help="write PNG plots of a run directory")
-    rep.add_argument("run_dir", metavar="RUN_DIR", help="a directory under runs/")
-    rep.add_argument("--episode", type=int, default=0, help="episode to plot (0)")
-    rep.set_defaults(handler=_cmd_report)
 
+def _collect_parser(sub: Any) -> None:
     col = sub.add_parser("collect", help="record scripted-expert demonstrations in simulation")
     _add_config_args(col)
     col.add_argument("--episodes", type=int, default=100, help="successful episodes to keep")
     col.add_argument("--out", metavar="DIR", required=True, help="dataset directory")
     col.add_argument("--seed", type=int, default=None, help="first episode seed (run.seed)")
     col.add_argument("--chunk", type=int, default=None, help="expert chunk size (sim.chunk)")
-    col.add_argument("--image-size", type=int, nargs=2, metavar=("W", "H"), default=(64, 64),
-                     help="camera image size of the dataset (64 64)")
+    col.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), default=(64, 64),
+                     help="camera image size of the dataset, height width (64 64)")
     col.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     col.add_argument("--wrist", action="store_true",
                      help="also record the wrist camera (same size) for wrist-view policies")
     col.add_argument("--workers", type=int, default=1,
                      help="parallel collector processes (1); seeds interleave, merged in order")
-    col.set_defaults(handler=_cmd_collect, robot="widowx", task="pick_cube")
+    col.set_defaults(handler=_cmd_collect, robot=DEFAULT_ROBOT, task=DEFAULT_TASK)
 
+
+def _train_parser(sub: Any) -> None:
     tr = sub.add_parser("train", help="train a VOTE policy on recorded demonstrations")
     tr.add_argument("--data", metavar="DIR", help="dataset written by `vote-ctrl collect`")
     tr.add_argument("--out", metavar="DIR", required=True,
@@ -412,6 +424,29 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--resume", action="store_true", help="continue DIR/last where it stopped")
     tr.set_defaults(handler=_cmd_train)
 
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="vote-ctrl",
+        description=(
+            "Real-time execution stack for action-chunking VLA policies: asynchronous planner, "
+            "VOTE ensemble voting per control tick, IK, Ruckig smoothing and an OSQP safety "
+            "filter, on MuJoCo or a CAN-bus arm."
+        ),
+    )
+    parser.add_argument("--version", action="version", version=f"vote-ctrl {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log progress details")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    _config_parsers(sub)
+    _bench_parsers(sub)
+    _sim_parser(sub)
+    _eval_parser(sub)
+    rep = sub.add_parser("report", help="write PNG plots of a run directory")
+    rep.add_argument("run_dir", metavar="RUN_DIR", help="a directory under runs/")
+    rep.add_argument("--episode", type=int, default=0, help="episode to plot (0)")
+    rep.set_defaults(handler=_cmd_report)
+    _collect_parser(sub)
+    _train_parser(sub)
     parser.set_defaults(handler=lambda a: _usage(parser))
     return parser
 

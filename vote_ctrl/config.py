@@ -44,8 +44,13 @@ from vote_ctrl.schema import (
 
 DEFAULTS = "defaults"
 """The source name of the schema's defaults (the lowest layer)."""
+DEFAULT_ROBOT = "widowx"
+"""The robot of commands that need one and were given none (collect, bench)."""
+DEFAULT_TASK = "pick_cube"
+"""The task of a run that names none (``run.task`` empty)."""
 
 
+ClockKind = Literal["sim", "wall"]
 EnsembleKind = Literal["vote", "none", "temporal", "adaptive", "average", "blend"]
 LatenessModel = Literal["none", "constant", "normal", "exponential"]
 LatencyModel = Literal["constant", "normal", "lognormal", "trace"]
@@ -61,9 +66,7 @@ class RunConfig:
     robot: Annotated[str, Field(description="robot name (robots/<name>/); set by --robot")] = ""
     task: Annotated[str, Field(description="task name (sim/tasks/<name>.toml); set by --task")] = ""
     seed: Annotated[int, Field(ge=0, description="seed of every random stream of the run")] = 0
-    clock: Annotated[
-        Literal["sim", "wall"], Field(description="sim = virtual time, wall = real time")
-    ] = "sim"
+    clock: Annotated[ClockKind, Field(description="sim = virtual time, wall = real time")] = "sim"
     runs_dir: Annotated[str, Field(description="folder that receives one directory per run")] = (
         "runs"
     )

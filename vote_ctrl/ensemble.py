@@ -26,10 +26,13 @@ The gripper dimension is combined like the others; binarization happens downstre
 
 from __future__ import annotations
 
+import typing
 from collections.abc import Sequence
 from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
+
+from vote_ctrl.config import EnsembleKind
 
 COSINE_EPS = 1e-7
 """Guard of the cosine similarity's denominator (upstream value)."""
@@ -212,8 +215,7 @@ class VoteEnsemble(_Base):
         return chosen / chosen.sum()
 
 
-EnsembleName = Literal["vote", "none", "temporal", "adaptive", "average", "blend"]
-ENSEMBLES: dict[str, type[_Base]] = {
+ENSEMBLES: dict[EnsembleKind, type[_Base]] = {
     "vote": VoteEnsemble,
     "none": NoEnsemble,
     "temporal": TemporalEnsemble,
@@ -221,6 +223,10 @@ ENSEMBLES: dict[str, type[_Base]] = {
     "average": AverageEnsemble,
     "blend": BlendEnsemble,
 }
+"""The registry: name -> ensemble (``ensemble.kind``, ``--ensemble`` and ``eval --ensembles``
+choices are these keys, in this order)."""
+if tuple(ENSEMBLES) != typing.get_args(EnsembleKind):  # pragma: no cover - a schema bug
+    raise RuntimeError("the ensemble registry and ensemble.kind's choices differ")
 
 
 def make_ensemble(kind: str, **params: Any) -> Ensemble:

@@ -12,7 +12,6 @@ Plots (written next to the episode's arrays):
 
 from __future__ import annotations
 
-import argparse
 import tomllib
 from pathlib import Path
 
@@ -160,8 +159,9 @@ def _save(fig: object, path: Path) -> Path:
     return path
 
 
-def report_command(args: argparse.Namespace) -> int:
-    paths = make_plots(Path(args.run_dir), args.episode)
+def report_command(run_dir: Path, *, episode: int = 0) -> int:
+    """``vote-ctrl report RUN_DIR``: write the plots of one episode and print their paths."""
+    paths = make_plots(run_dir, episode)
     for p in paths:
         print(p)
     return 0

@@ -380,7 +380,7 @@ def test_render_off_thread(scene: SimScene, episode: Episode) -> None:
     driver.enable()
     source = SimObservationSource(driver, episode)
     obs = source.observe(0, clock.now())
-    prepare = SimInputs(scene, image_size=(64, 48), wrist_size=(32, 32))
+    prepare = SimInputs(scene, image_size=(48, 64), wrist_size=(32, 32))  # (height, width)
     prepare.set_episode(episode)
     out: dict[str, Observation] = {}
     errors: list[BaseException] = []

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from vote_ctrl.chunks import ACTION_DIM
-from vote_ctrl.config import Config, load_config
+from vote_ctrl.config import DEFAULT_ROBOT, DEFAULT_TASK, Config, load_config
 from vote_ctrl.control.ee import EndEffectorStage
 from vote_ctrl.control.ik import make_ik
 from vote_ctrl.control.watchdog import LimitWatchdog
@@ -58,7 +58,7 @@ def record_trajectory(config: Config, robot: Robot, episodes: int) -> list[np.nd
     from vote_ctrl.sim.session import run_episode
     from vote_ctrl.sim.tasks import load_task
 
-    task = load_task("pick_cube")
+    task = load_task(DEFAULT_TASK)
     scene = build_scene(robot, task)
     config = dataclasses.replace(config, planner=dataclasses.replace(config.planner,
                                                                      mode="thread"))
@@ -79,7 +79,7 @@ def record_trajectory(config: Config, robot: Robot, episodes: int) -> list[np.nd
 
 def run_pipeline_bench(
     *,
-    robot_name: str = "widowx",
+    robot_name: str = DEFAULT_ROBOT,
     episodes: int = 6,
     repeats: int = 3,
     disable_gc: bool = False,
@@ -87,7 +87,7 @@ def run_pipeline_bench(
 ) -> dict[str, Any]:
     """Measure every stage; ``repeats`` replays of the ``episodes`` recorded streams."""
     tell = progress or (lambda _m: None)
-    config = load_config(robot=robot_name, task="pick_cube").config
+    config = load_config(robot=robot_name, task=DEFAULT_TASK).config
     robot = load_robot(robot_name)
     tell(f"recording {episodes} expert episodes through the whole stack")
     streams = record_trajectory(config, robot, episodes)

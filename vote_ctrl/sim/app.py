@@ -6,7 +6,6 @@ run them, print progress and tables, and leave a run directory (DESIGN.md sectio
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import sys
@@ -18,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from vote_ctrl.config import Config, ResolvedConfig
+from vote_ctrl.config import DEFAULT_ROBOT, DEFAULT_TASK, Config, ResolvedConfig
 from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.policy.vote.meta import read_policy_info
 from vote_ctrl.progress import TextProgressBar
@@ -34,8 +33,6 @@ from vote_ctrl.sim.render import check_image_size
 from vote_ctrl.sim.scene import SimScene, build_scene
 from vote_ctrl.sim.session import EpisodeResult, chunk_latencies_s, run_episode, write_episode
 from vote_ctrl.sim.tasks import TaskSpec, load_task
-
-DEFAULT_TASK = "pick_cube"
 
 
 class PolicyChoiceError(VoteCtrlError):
@@ -53,11 +50,11 @@ class SimSetup:
     policy_name: str
     """``scripted`` or the checkpoint directory."""
     image_size: tuple[int, int] | None
-    """(width, height) the policy sees; None for the scripted expert."""
+    """(height, width) the policy sees; None for the scripted expert."""
     camera: str = "policy"
     """The scene camera the policy sees."""
     wrist_size: tuple[int, int] | None = None
-    """(width, height) of the wrist image the policy also sees; None: no wrist view."""
+    """(height, width) of the wrist image the policy also sees; None: no wrist view."""
     host: HostSpec | None = None
     """How the policy side is built (in the worker, or on the planner thread)."""
     chunk_size: int = 0
@@ -116,10 +113,8 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
     chunk = config.sim.chunk
     if policy_name != "scripted":
         info = read_policy_info(policy_name)
-        h, w = info.image_size
-        image_size = (w, h)
-        if info.wrist_size is not None:
-            wrist_size = (info.wrist_size[1], info.wrist_size[0])
+        image_size = info.image_size
+        wrist_size = info.wrist_size
         camera = info.camera or camera  # the camera the checkpoint was trained on wins
         chunk = info.chunk_size
     try:
@@ -128,7 +123,7 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
         raise VoteCtrlError(f"sim.camera: {exc}") from None
     if image_size is not None:
         try:
-            check_image_size(scene, *image_size)
+            check_image_size(scene, width=image_size[1], height=image_size[0])
         except ValueError as exc:
             raise VoteCtrlError(f"{policy_name}: {exc}") from None
     host = host_spec(robot=robot.name, task=task.name, policy=policy_name, camera=camera,
@@ -248,7 +243,32 @@ def policy_inference(s: SimSetup) -> Iterator[Inference]:
         inference.close()
 
 
-def sim_command(resolved: ResolvedConfig, args: argparse.Namespace) -> int:
+@dataclass(frozen=True)
+class SimOptions:
+    """What ``vote-ctrl sim`` was asked for besides the configuration."""
+
+    video: Path | None = None
+    """Write an MP4 of the first episode here."""
+    json: bool = False
+    """One JSON summary last on stdout (the table goes to stderr)."""
+    quiet: bool = False
+    """No progress bar."""
+
+
+@dataclass(frozen=True)
+class CollectOptions:
+    """What ``vote-ctrl collect`` was asked for besides the configuration."""
+
+    out: Path
+    episodes: int = 100
+    image_size: tuple[int, int] = (64, 64)
+    """(height, width) of the dataset's images (and of the wrist camera's)."""
+    wrist: bool = False
+    workers: int = 1
+    overwrite: bool = False
+
+
+def sim_command(resolved: ResolvedConfig, args: SimOptions) -> int:
     s = setup(resolved)
     cfg = s.config
     log = RunLog.create(cfg.run.runs_dir, "sim")
@@ -277,7 +297,7 @@ def sim_command(resolved: ResolvedConfig, args: argparse.Namespace) -> int:
         if args.video and results and not stop.requested:
             from vote_ctrl.sim.video import write_video
 
-            video = write_video(Path(args.video), s, results[0], cfg)
+            video = write_video(args.video, s, results[0], cfg)
             summary["video"] = str(video)
         log.write_json("summary", summary | {"per_episode": rows})
         print(episode_table(rows), file=out)
@@ -305,11 +325,11 @@ def _summary_text(sm: dict[str, Any]) -> str:
 # -- collect -----------------------------------------------------------------------------------
 
 
-def collect_command(resolved: ResolvedConfig, args: argparse.Namespace) -> int:
+def collect_command(resolved: ResolvedConfig, args: CollectOptions) -> int:
     from vote_ctrl.sim.collect import CollectJob, collect_parallel
 
     cfg = resolved.config
-    robot = load_robot(cfg.run.robot or "widowx")
+    robot = load_robot(cfg.run.robot or DEFAULT_ROBOT)
     task = load_task(cfg.run.task or DEFAULT_TASK)
     scene = build_scene(robot, task)
     bar = TextProgressBar(args.episodes, label=f"collect {task.name}", stream=sys.stderr)
@@ -322,13 +342,13 @@ def collect_command(resolved: ResolvedConfig, args: argparse.Namespace) -> int:
         scene.camera_id(cfg.sim.camera)
     except ValueError as exc:
         raise VoteCtrlError(f"sim.camera: {exc}") from None
-    size = (int(args.image_size[0]), int(args.image_size[1]))
     job = CollectJob(config=cfg, robot=robot.name, task=task.name, episodes=args.episodes,
-                     seed0=cfg.run.seed, seed_step=1, image_size=size, chunk=cfg.sim.chunk,
+                     seed0=cfg.run.seed, seed_step=1, image_size=args.image_size,
+                     chunk=cfg.sim.chunk,
                      noise=expert_noise(cfg), motion=expert_config(cfg), camera=cfg.sim.camera,
                      wrist=args.wrist)
     with stop_signals() as stop:
-        st = collect_parallel(job, Path(args.out), workers=args.workers,
+        st = collect_parallel(job, args.out, workers=args.workers,
                               overwrite=args.overwrite, progress=progress, stop=stop)
         bar.close()
         print(f"collected {st.kept} episodes ({st.steps} steps, {st.failed} failed and dropped) "

@@ -191,12 +191,12 @@ def collect(
     stop: StopRequest | None = None,
 ) -> CollectStats:
     """Record ``episodes`` successful expert episodes (seeds ``seed0``, ``seed0 + seed_step``,
-    ..., skipping failures) into the dataset directory ``out``. ``image_size`` is (width,
+    ..., skipping failures) into the dataset directory ``out``. ``image_size`` is (height,
     height) of the policy camera (and of the wrist camera with ``wrist``); ``motion``: the
     expert's motion parameters (default ExpertConfig()). ``stop``: a signal ends the series;
     the episodes written so far stay a consistent, loadable dataset."""
     cfg = collection_config(config)
-    width, height = image_size
+    height, width = image_size
     stats = CollectStats()
     info = {
         "simulator": "mujoco", "robot": robot.name, "task": task.name,

@@ -7,22 +7,21 @@ Markdown and JSON: rows are policies, columns ensembles, cells success % over th
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from vote_ctrl.config import Config, ResolvedConfig
+from vote_ctrl.ensemble import ENSEMBLES
 from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.runlog import RunLog
 from vote_ctrl.runtime.signals import StopRequest, stop_signals
 from vote_ctrl.sim.app import policy_inference, run_episodes, setup, summarize
 from vote_ctrl.sim.session import write_episode
-
-ENSEMBLES = ("vote", "none", "temporal", "adaptive", "average", "blend")
 
 
 def parse_noise(text: str | None) -> dict[str, float]:
@@ -111,8 +110,21 @@ def markdown_table(table: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def eval_command(resolved: ResolvedConfig, args: argparse.Namespace) -> int:
-    ensembles = [e.strip() for e in args.ensembles.split(",") if e.strip()]
+@dataclass(frozen=True)
+class EvalOptions:
+    """What ``vote-ctrl eval`` was asked for besides the configuration."""
+
+    ensembles: list[str]
+    """``--ensembles`` entries (a name from the registry, with optional :modifiers)."""
+    episodes: int = 20
+    noise: str | None = None
+    out: Path | None = None
+    json: bool = False
+    quiet: bool = False
+
+
+def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
+    ensembles = list(args.ensembles)
     bad = [e for e in ensembles if _ensemble_settings(e) is None]
     if bad or not ensembles:
         raise VoteCtrlError(f"--ensembles: unknown {bad}; choose from {', '.join(ENSEMBLES)} "
@@ -178,7 +190,7 @@ def eval_command(resolved: ResolvedConfig, args: argparse.Namespace) -> int:
         "run_dir": str(log.path),
     }
     md = markdown_table(table)
-    dest = Path(args.out) if args.out else log.path
+    dest = args.out or log.path
     dest.mkdir(parents=True, exist_ok=True)
     (dest / "table.md").write_text(md + "\n")
     (dest / "table.json").write_text(json.dumps(table, indent=2) + "\n")

@@ -43,8 +43,8 @@ class SimPolicyHost:
         task: the task (episodes are drawn from it by seed, as the control process does).
         policy: see :data:`PolicySource`.
         camera: the scene camera of ``obs.image``.
-        image_size: ``(width, height)`` of ``obs.image``; None: no image.
-        wrist_size: ``(width, height)`` of the wrist image; None: none.
+        image_size: ``(height, width)`` of ``obs.image``; None: no image.
+        wrist_size: ``(height, width)`` of the wrist image; None: none.
     """
 
     def __init__(
@@ -151,7 +151,7 @@ def host_spec(
     noise: ExpertNoise | None,
     torch_threads: int = 1,
 ) -> HostSpec:
-    """The JSON description of a :class:`SimPolicyHost` (sizes are ``(width, height)``)."""
+    """The JSON description of a :class:`SimPolicyHost` (sizes are ``(height, width)``)."""
     noise_args = None
     if noise is not None:
         noise_args = asdict(noise)

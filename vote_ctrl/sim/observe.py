@@ -136,11 +136,11 @@ class SimInputs:
 
     Args:
         scene: a scene of the episode's task (this object's own copy: a worker builds it).
-        image_size: ``(width, height)`` of ``obs.image`` (pixels); None: no image (the scripted
+        image_size: ``(height, width)`` of ``obs.image`` (pixels); None: no image (the scripted
             expert reads privileged state only).
         camera: camera of ``obs.image``.
         wrist_size: also render the wrist camera into ``extras["wrist_image"]`` at this
-            ``(width, height)``; None: no wrist image.
+            ``(height, width)``; None: no wrist image.
     """
 
     def __init__(
@@ -156,11 +156,13 @@ class SimInputs:
         self.scene = scene
         self.renderer: SnapshotRenderer | None = None
         if image_size is not None:
-            check_image_size(scene, *image_size)
-            self.renderer = SnapshotRenderer(scene, *image_size, camera=camera)
+            h, w = image_size
+            check_image_size(scene, width=w, height=h)
+            self.renderer = SnapshotRenderer(scene, width=w, height=h, camera=camera)
         self.wrist_renderer: SnapshotRenderer | None = None
         if wrist_size is not None:
-            self.wrist_renderer = SnapshotRenderer(scene, *wrist_size, camera="wrist")
+            self.wrist_renderer = SnapshotRenderer(scene, width=wrist_size[1],
+                                                   height=wrist_size[0], camera="wrist")
         self._kinematics = scene.robot.new_kinematics()
         self._arm = np.asarray(scene.arm_qpos_adr)
         self._finger = int(scene.finger_qpos_adr[0])

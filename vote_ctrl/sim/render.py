@@ -34,7 +34,7 @@ _MAX_GEOM = 2000  # the tabletop scene with a robot and a bowl has < 100 geoms
 _FONT_SCALE = mujoco.mjtFontScale.mjFONTSCALE_100
 
 
-def check_image_size(scene: SimScene, width: int, height: int) -> None:
+def check_image_size(scene: SimScene, width: int, height: int) -> None:  # (named: no order)
     """ValueError unless 1 <= width <= offwidth and 1 <= height <= offheight of the model."""
     vis = scene.model.vis.global_
     if not (isinstance(width, int) and isinstance(height, int)) or width < 1 or height < 1:

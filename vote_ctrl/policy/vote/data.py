@@ -111,8 +111,9 @@ class EpisodeInfo(Schema):
 
 
 @dataclass(frozen=True)
-class Episode:
-    """One demonstration: arrays of length T (see the module docstring for units)."""
+class Demonstration:
+    """One demonstration (an episode of a dataset): arrays of length T (units: see the
+    module docstring)."""
 
     images: np.ndarray  # uint8 [T, H, W, 3]
     proprio: np.ndarray  # float64 [T, P]
@@ -355,7 +356,7 @@ class DemoDataset:
     def instructions(self) -> list[str]:
         return [e.instruction for e in self.meta.episodes]
 
-    def episode(self, i: int) -> Episode:
+    def episode(self, i: int) -> Demonstration:
         """Load episode ``i`` (``np.load(allow_pickle=False)``), checked against meta.json."""
         info = self.meta.episodes[i]
         path = self.root / info.file
@@ -367,7 +368,7 @@ class DemoDataset:
         missing = {"images", "proprio", "actions"} - set(arrays)
         if missing:
             raise DatasetError(path, f"missing arrays {sorted(missing)}")
-        ep = Episode(images=arrays["images"], proprio=arrays["proprio"],
+        ep = Demonstration(images=arrays["images"], proprio=arrays["proprio"],
                      actions=arrays["actions"], instruction=info.instruction, task=info.task,
                      seed=info.seed, success=info.success,
                      extras={k[6:]: v for k, v in arrays.items() if k.startswith("extra_")},
@@ -388,7 +389,7 @@ class DemoDataset:
                                f"proprio {ep.proprio.shape}, actions {ep.actions.shape}")
         return ep
 
-    def episodes(self, indices: Sequence[int] | None = None) -> list[Episode]:
+    def episodes(self, indices: Sequence[int] | None = None) -> list[Demonstration]:
         return [self.episode(i) for i in (range(len(self)) if indices is None else indices)]
 
 
@@ -445,7 +446,7 @@ def compute_stats(actions: np.ndarray, proprio: np.ndarray) -> NormStats:
     )
 
 
-def dataset_stats(episodes: Sequence[Episode]) -> NormStats:
+def dataset_stats(episodes: Sequence[Demonstration]) -> NormStats:
     """:func:`compute_stats` over every step of ``episodes``."""
     return compute_stats(np.concatenate([e.actions for e in episodes]),
                          np.concatenate([e.proprio for e in episodes]))
@@ -514,7 +515,7 @@ class ChunkDataset(torch.utils.data.Dataset):
     ``wrist=True`` stacks each step's camera and wrist images: images ``[2, H, W, 3]``.
     """
 
-    def __init__(self, episodes: Sequence[Episode], tokenizer: Tokenizer, stats: NormStats,
+    def __init__(self, episodes: Sequence[Demonstration], tokenizer: Tokenizer, stats: NormStats,
                  chunk_size: int, *, pad: PadMode = "mask", aux_key: str | None = None,
                  aux_norm: tuple[np.ndarray, np.ndarray] | None = None,
                  wrist: bool = False) -> None:
@@ -573,7 +574,7 @@ class ChunkDataset(torch.utils.data.Dataset):
                      aux=None if self.aux is None else self.aux[idx], **pad_prompts(prompts))
 
 
-def aux_targets(episodes: Sequence[Episode], keys: str) -> np.ndarray:
+def aux_targets(episodes: Sequence[Demonstration], keys: str) -> np.ndarray:
     """The episodes' ``extra_<key>`` arrays for the comma-separated ``keys``, side by side,
     stacked to float64 ``[M, D]`` (M = all steps, D = the sum of their widths).
 
