@@ -53,6 +53,9 @@ class StepTaggedPolicy:
             raise RuntimeError("policy died")
         return np.stack([step_action(obs.step + i) for i in range(self.chunk_size)])
 
+    def reset(self, seed: int = 0) -> None:
+        """Nothing per episode."""
+
 
 class BlockingPolicy:
     """Blocks in predict until released; records the observations it was given."""
@@ -69,6 +72,9 @@ class BlockingPolicy:
         self.release.wait(10.0)
         self.entered.clear()
         return np.tile(step_action(obs.step), (self.chunk_size, 1))
+
+    def reset(self, seed: int = 0) -> None:
+        """Nothing per episode."""
 
 
 class StepSource:
@@ -146,6 +152,9 @@ class FlakyPolicy:
         if self.calls == 4:
             return [[0.0] * 7] * n  # type: ignore[return-value]
         return np.tile(step_action(o.step), (n, 1))
+
+    def reset(self, seed: int = 0) -> None:
+        """Nothing per episode."""
 
 
 class SleepyPolicy(StepTaggedPolicy):

@@ -8,12 +8,13 @@ from collections.abc import Iterator
 
 import numpy as np
 import pytest
-from doubles import start, step_action
+from doubles import StepTaggedPolicy, start, step_action
 
 from vote_ctrl.chunks import ChunkHistory
 from vote_ctrl.config import PlannerConfig
 from vote_ctrl.policy.base import Observation
-from vote_ctrl.runtime.inference import Inference, PolicyStartError
+from vote_ctrl.runtime.host import PolicyAsHost
+from vote_ctrl.runtime.inference import Inference, PolicyStartError, ThreadInference
 from vote_ctrl.runtime.planner import Planner
 from vote_ctrl.timing import Constant, SimClock, WallClock
 
@@ -194,6 +195,8 @@ def test_a_failing_first_chunk_is_a_start_error(running: list[Inference]) -> Non
 def test_bad_planner_arguments(running: list[Inference]) -> None:
     with pytest.raises(ValueError, match=r"planner\.trigger"):
         PlannerConfig(trigger="sometimes")  # type: ignore[arg-type]
-    inf = make(running, "thread", "step_tagged", chunk_size=0)
-    with pytest.raises(ValueError, match="chunk_size"):
-        Planner(inf, ChunkHistory(7, 16), SimClock(), PlannerConfig())
+    with pytest.raises(PolicyStartError, match="chunk_size must be a positive int, got 0"):
+        make(running, "thread", "step_tagged", chunk_size=0)  # refused when the host is built
+    unstarted = ThreadInference(PolicyAsHost(StepTaggedPolicy(4)))  # chunk size not known yet
+    with pytest.raises(ValueError, match="chunk_size must be >= 1, got 0"):
+        Planner(unstarted, ChunkHistory(7, 16), SimClock(), PlannerConfig())

@@ -12,7 +12,7 @@ from safetensors.torch import save_file
 from vote_fixtures import IMAGE, PROPRIO, tiny_config, tiny_tokenizer
 
 from vote_ctrl.errors import VoteCtrlError
-from vote_ctrl.policy.base import Observation, Policy
+from vote_ctrl.policy.base import MAIN_CAMERA, WRIST_CAMERA, Observation, Policy
 from vote_ctrl.policy.vote.checkpoint import (
     CheckpointError,
     load_checkpoint,
@@ -28,22 +28,39 @@ Q99 = np.array([0.03, 0.04, 0.04, 0.08, 0.08, 0.2, 1.0])
 
 
 def _stats() -> NormStats:
-    return NormStats(q01=Q01, q99=Q99, mean=np.zeros(7), std=np.ones(7), min=Q01, max=Q99,
-                     mask=np.array([True] * 6 + [False]),
-                     proprio_mean=np.full(PROPRIO, 0.1), proprio_std=np.full(PROPRIO, 2.0))
+    return NormStats(
+        q01=Q01,
+        q99=Q99,
+        mean=np.zeros(7),
+        std=np.ones(7),
+        min=Q01,
+        max=Q99,
+        mask=np.array([True] * 6 + [False]),
+        proprio_mean=np.full(PROPRIO, 0.1),
+        proprio_std=np.full(PROPRIO, 2.0),
+    )
 
 
 def _obs(seed: int = 0, instruction: str = "pick up the red cube") -> Observation:
     rng = np.random.default_rng(seed)
-    return Observation(step=3, t_obs_s=0.6, instruction=instruction,
-                       image=rng.integers(0, 256, (IMAGE, IMAGE, 3), dtype=np.uint8),
-                       proprio=rng.standard_normal(PROPRIO))
+    return Observation(
+        step=3,
+        t_obs_s=0.6,
+        instruction=instruction,
+        images={MAIN_CAMERA: rng.integers(0, 256, (IMAGE, IMAGE, 3), dtype=np.uint8)},
+        proprio=rng.standard_normal(PROPRIO),
+    )
 
 
 def _save(tmp_path: Path, head: str = "bottleneck") -> tuple[Path, VotePolicy]:
     model = build_model(tiny_config(head), seed=1)
-    path = save_checkpoint(tmp_path / f"ckpt_{head}", model, tiny_tokenizer(), _stats(),
-                           training={"command": "test", "step": 0})
+    path = save_checkpoint(
+        tmp_path / f"ckpt_{head}",
+        model,
+        tiny_tokenizer(),
+        _stats(),
+        training={"command": "test", "step": 0},
+    )
     return path, VotePolicy.from_model(model, tiny_tokenizer(), _stats())
 
 
@@ -68,8 +85,17 @@ def test_round_trip_is_bitwise_exact(tmp_path: Path, head: str) -> None:
     assert ck.tokenizer == tiny_tokenizer() and ck.config == original.model.cfg
     assert np.array_equal(ck.stats.proprio_std, _stats().proprio_std)
     cfg = json.loads((path / "config.json").read_text())
-    for key in ("model", "tokenizer", "normalization", "chunk_size", "image_size", "head",
-                "training", "version", "weights"):
+    for key in (
+        "model",
+        "tokenizer",
+        "normalization",
+        "chunk_size",
+        "image_size",
+        "head",
+        "training",
+        "version",
+        "weights",
+    ):
         assert key in cfg
     assert cfg["weights"]["sha256"] == sha256_file(path / "model.safetensors")
 
@@ -174,7 +200,9 @@ def test_warm_up_runs_forward_passes_and_changes_nothing(tmp_path: Path) -> None
     import dataclasses
 
     with pytest.raises(PolicyInputError):  # a bad observation fails at warm-up already
-        pol.warm_up(dataclasses.replace(_obs(), image=np.zeros((3, 3, 3), dtype=np.uint8)))
+        pol.warm_up(
+            dataclasses.replace(_obs(), images={MAIN_CAMERA: np.zeros((3, 3, 3), dtype=np.uint8)})
+        )
 
 
 def test_policy_rejects_bad_observations(tmp_path: Path) -> None:
@@ -184,33 +212,64 @@ def test_policy_rejects_bad_observations(tmp_path: Path) -> None:
     with pytest.raises(PolicyInputError, match="no camera image"):
         pol.predict(Observation(step=0, t_obs_s=0, instruction="x", proprio=good.proprio))
     with pytest.raises(PolicyInputError, match=rf"uint8 \[{IMAGE}, {IMAGE}, 3\]"):
-        pol.predict(Observation(step=0, t_obs_s=0, image=np.zeros((32, 32, 3), np.uint8),
-                                proprio=good.proprio))
+        pol.predict(
+            Observation(
+                step=0,
+                t_obs_s=0,
+                images={MAIN_CAMERA: np.zeros((32, 32, 3), np.uint8)},
+                proprio=good.proprio,
+            )
+        )
     with pytest.raises(PolicyInputError, match="uint8"):
-        pol.predict(Observation(step=0, t_obs_s=0, image=good.image.astype(np.float32),
-                                proprio=good.proprio))
+        pol.predict(
+            Observation(
+                step=0,
+                t_obs_s=0,
+                images={MAIN_CAMERA: good.images[MAIN_CAMERA].astype(np.float32)},
+                proprio=good.proprio,
+            )
+        )
     with pytest.raises(PolicyInputError, match="proprio must be 7"):
-        pol.predict(Observation(step=0, t_obs_s=0, image=good.image, proprio=np.zeros(3)))
+        pol.predict(Observation(step=0, t_obs_s=0, images=good.images, proprio=np.zeros(3)))
     assert issubclass(PolicyInputError, VoteCtrlError)
 
 
 def test_wrist_view_policy_needs_the_wrist_image(tmp_path: Path) -> None:
     model = build_model(tiny_config("bottleneck", wrist_patch_size=8), seed=1)
-    path = save_checkpoint(tmp_path / "ckpt_wrist", model, tiny_tokenizer(), _stats(),
-                           training={"command": "test", "step": 0})
+    path = save_checkpoint(
+        tmp_path / "ckpt_wrist",
+        model,
+        tiny_tokenizer(),
+        _stats(),
+        training={"command": "test", "step": 0},
+    )
     pol = VotePolicy(path, num_threads=None)
     assert pol.wrist_size == (IMAGE, IMAGE)
     good = _obs()
     with pytest.raises(PolicyInputError, match="no wrist image"):
         pol.predict(good)
     with pytest.raises(PolicyInputError, match=r"wrist image .* must be uint8"):
-        pol.predict(Observation(step=0, t_obs_s=0, image=good.image, proprio=good.proprio,
-                                extras={"wrist_image": np.zeros((8, 8, 3), np.uint8)}))
+        pol.predict(
+            Observation(
+                step=0,
+                t_obs_s=0,
+                proprio=good.proprio,
+                images={**good.images, WRIST_CAMERA: np.zeros((8, 8, 3), np.uint8)},
+            )
+        )
     rng = np.random.default_rng(5)
-    with_wrist = [Observation(step=0, t_obs_s=0, image=good.image, proprio=good.proprio,
-                              extras={"wrist_image": rng.integers(0, 256, (IMAGE, IMAGE, 3),
-                                                                  dtype=np.uint8)})
-                  for _ in range(2)]
+    with_wrist = [
+        Observation(
+            step=0,
+            t_obs_s=0,
+            proprio=good.proprio,
+            images={
+                **good.images,
+                WRIST_CAMERA: rng.integers(0, 256, (IMAGE, IMAGE, 3), dtype=np.uint8),
+            },
+        )
+        for _ in range(2)
+    ]
     a, b = (pol.predict(o) for o in with_wrist)
     assert a.shape == (4, 7) and not np.allclose(a, b)  # the wrist image is an input
 

@@ -126,18 +126,25 @@ def test_malformed_frames_name_what_is_wrong() -> None:
 
 
 def test_observations_and_results_cross_unchanged() -> None:
+    rng = np.random.default_rng(0)
     obs = Observation(step=12, t_obs_s=3.25, instruction="lift the green cube",
-                      image=np.random.default_rng(0).integers(0, 255, (8, 8, 3), dtype=np.uint8),
+                      images={"main": rng.integers(0, 255, (8, 8, 3), dtype=np.uint8),
+                              "wrist": rng.integers(0, 255, (4, 6, 3), dtype=np.uint8)},
                       proprio=np.linspace(0, 1, 7),
-                      extras={"sim/qpos": np.arange(29.0), "sim/t_s": np.array(3.25),
-                              "target_index": np.array(2, dtype=np.int32)})
+                      state={"sim/qpos": np.arange(29.0), "sim/t_s": np.array(3.25),
+                             "target_index": np.array(2, dtype=np.int32)},
+                      privileged=object())
     rid, back = observation_from(one(observation_message(7, obs)))
     assert rid == 7 and back.step == 12 and back.t_obs_s == 3.25
     assert back.instruction == obs.instruction
-    np.testing.assert_array_equal(back.image, obs.image)
+    assert sorted(back.images) == ["main", "wrist"] and sorted(back.state) == sorted(obs.state)
+    for cam in obs.images:
+        np.testing.assert_array_equal(back.images[cam], obs.images[cam])
     np.testing.assert_array_equal(back.proprio, obs.proprio)
-    assert back.extras["sim/t_s"].shape == () and float(back.extras["sim/t_s"]) == 3.25
-    assert back.extras["target_index"].dtype == np.int64  # integers travel as int64
+    np.testing.assert_array_equal(back.state["sim/qpos"], obs.state["sim/qpos"])
+    assert back.state["sim/t_s"].shape == () and float(back.state["sim/t_s"]) == 3.25
+    assert back.state["target_index"].dtype == np.int64  # integers travel as int64
+    assert back.privileged is None  # ground truth never crosses: the worker makes its own
     actions = np.random.default_rng(1).normal(size=(8, 7))
     res = result_from(one(result_message(Result(7, "ok", actions, "", 1.0, 1.5, 0.5))))
     np.testing.assert_array_equal(res.actions, actions)
@@ -145,8 +152,6 @@ def test_observations_and_results_cross_unchanged() -> None:
     bad = output_result(3, [[0.0] * 7], 0.0, 1.0)
     assert bad.status == "invalid" and bad.reason == "not_array" and "list" in bad.detail
     assert output_result(3, np.zeros((2, 7), dtype=complex), 0.0, 1.0).status == "invalid"
-    with pytest.raises(WireError, match="reserved"):
-        observation_message(1, Observation(step=0, t_obs_s=0.0, extras={"image": np.zeros(1)}))
     with pytest.raises(WireError, match="lacks"):
         observation_from(one(encode("obs", {"id": 1}, {})))
     with pytest.raises(WireError, match="without actions"):

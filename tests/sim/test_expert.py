@@ -30,7 +30,6 @@ from vote_ctrl.runtime.host import PolicyAsHost
 from vote_ctrl.runtime.inference import ThreadInference
 from vote_ctrl.runtime.runner import Runner
 from vote_ctrl.runtime.stack import BareStack
-from vote_ctrl.sim import observe as keys
 from vote_ctrl.sim.driver import MujocoDriver
 from vote_ctrl.sim.expert import (
     POINT_DOWN,
@@ -40,7 +39,7 @@ from vote_ctrl.sim.expert import (
     cube_yaw,
     gripper_yaw,
 )
-from vote_ctrl.sim.observe import SimInputs, SimObservationSource
+from vote_ctrl.sim.observe import SimInputs, SimObservationSource, SimState
 from vote_ctrl.sim.scene import SimScene, build_scene
 from vote_ctrl.sim.tasks import SuccessChecker, TaskSpec, load_task, sample_episode, yaw_quat
 from vote_ctrl.timing.clock import SimClock
@@ -313,19 +312,17 @@ def make_obs(
     c, s = np.cos(tcp_yaw), np.sin(tcp_yaw)
     pose[:3, :3] = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ POINT_DOWN
     pose[:3, 3] = tcp_xyz
-    extras = {
-        keys.TCP_POSE: pose,
-        keys.GRIPPER: np.array(gripper),
-        keys.OBJECT_POS: pos,
-        keys.OBJECT_QUAT: quat,
-        keys.TARGET_INDEX: np.array(target),
-        keys.TARGET_POS: pos[target],
-    }
+    start = pos[target].copy()
+    start[2] -= lift_z
+    bowl = None
     if task.bowl is not None:
-        extras[keys.BOWL_POS] = np.array([0.3, 0.15, 0.0])
-        extras[keys.OBJECT_POS] = np.vstack([pos, extras[keys.BOWL_POS]])
-        extras[keys.OBJECT_QUAT] = np.vstack([quat, [1.0, 0.0, 0.0, 0.0]])
-    return Observation(step=0, t_obs_s=0.0, instruction="", extras=extras)
+        bowl = np.array([0.3, 0.15, 0.0])
+        pos = np.vstack([pos, bowl])
+        quat = np.vstack([quat, [1.0, 0.0, 0.0, 0.0]])
+    state = SimState(tcp_pose=pose, gripper=gripper, object_names=task.object_names,
+                     object_pos=pos, object_quat=quat, target_index=target,
+                     target_start_pos=start, bowl_pos=bowl)
+    return Observation(step=0, t_obs_s=0.0, instruction="", privileged=state)
 
 
 def check_chunk(actions: np.ndarray, robot: Robot, chunk_size: int) -> None:
@@ -401,7 +398,7 @@ def test_chunk_is_a_continuation(robot: Robot) -> None:
     start = make_obs(task, robot, tcp_xyz=(0.12, -0.14, 0.2), cube_xy=xy)
     first = expert.predict(start)
     assert set(expert.last.phases) == {"approach"}
-    moved = start.extras[keys.TCP_POSE][:3, 3] + first[:2, :3].sum(axis=0)
+    moved = start.privileged.tcp_pose[:3, 3] + first[:2, :3].sum(axis=0)
     second = expert.predict(make_obs(task, robot, tcp_xyz=tuple(moved), cube_xy=xy))
     np.testing.assert_allclose(second[:6], first[2:], atol=1e-12)
     # Near it the remaining move is spread over min_segment_steps equal steps (never finished
@@ -459,7 +456,7 @@ def test_config_and_input_errors(robot: Robot) -> None:
         ExpertNoise(wrong_mode_prob=1.5)
     with pytest.raises(ValueError, match="chunk_size"):
         ScriptedExpert.from_robot(task, robot, chunk_size=0)
-    with pytest.raises(KeyError, match="privileged simulator state"):
+    with pytest.raises(KeyError, match="privileged state"):
         ScriptedExpert.from_robot(task, robot).predict(Observation(step=0, t_obs_s=0.0))
 
 

@@ -13,11 +13,10 @@ import pytest
 from vote_ctrl.config import IKConfig
 from vote_ctrl.control.ik import PinocchioIK
 from vote_ctrl.drivers.base import Driver
-from vote_ctrl.policy.base import Observation
+from vote_ctrl.policy.base import WRIST_CAMERA, Observation
 from vote_ctrl.robot import Robot, load_robot
-from vote_ctrl.sim import observe as keys
 from vote_ctrl.sim.driver import DriverStateError, MujocoDriver
-from vote_ctrl.sim.observe import SimInputs, SimObservationSource, snapshot_from_extras
+from vote_ctrl.sim.observe import SimInputs, SimObservationSource, SimState, snapshot_from_state
 from vote_ctrl.sim.render import SnapshotRenderer, render_snapshot
 from vote_ctrl.sim.scene import (
     ROBOT_PREFIX,
@@ -84,8 +83,9 @@ def test_table_top_is_the_base_plane(scene: SimScene, robot: Robot) -> None:
     table = scene.model.geom("table")
     top = data.geom_xpos[table.id][2] + table.size[2]
     assert top == pytest.approx(robot.workspace.table_z_m, abs=1e-12)
-    np.testing.assert_allclose(data.site_xpos[scene.tcp_site_id], tcp(robot, robot.home_q),
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        data.site_xpos[scene.tcp_site_id], tcp(robot, robot.home_q), atol=1e-9
+    )
 
 
 def test_workspace_in_the_third_person_view(scene: SimScene, robot: Robot) -> None:
@@ -109,9 +109,7 @@ def test_scene_errors(robot: Robot, tmp_path: Path) -> None:
     with pytest.raises(SceneError, match="no such scene"):
         scene_file("kitchen")
     bare = tmp_path / "bare.xml"
-    bare.write_text(
-        '<mujoco><worldbody><camera name="third_person"/></worldbody></mujoco>'
-    )
+    bare.write_text('<mujoco><worldbody><camera name="third_person"/></worldbody></mujoco>')
     with pytest.raises(SceneError, match="integrator must be implicitfast"):
         build_scene(robot, scene=bare)
     with pytest.raises(SceneError, match="not found"):
@@ -349,27 +347,32 @@ def test_observe_is_a_snapshot(scene: SimScene, episode: Episode, robot: Robot) 
     assert obs.proprio.shape == (7,)
     np.testing.assert_allclose(obs.proprio[:6], driver.data.qpos[scene.arm_qpos_adr])
     # The control side sends the snapshot only: nothing privileged, nothing rendered.
-    assert sorted(obs.extras) == sorted(["sim/t_s", "sim/physics_time", "sim/qpos", "sim/qvel",
-                                         "sim/mocap_pos", "sim/mocap_quat"])
-    snap = snapshot_from_extras(obs.extras)
+    assert sorted(obs.state) == sorted(
+        ["sim/t_s", "sim/physics_time", "sim/qpos", "sim/qvel", "sim/mocap_pos", "sim/mocap_quat"]
+    )
+    assert obs.privileged is None and not obs.images
+    snap = snapshot_from_state(dict(obs.state))
     assert snap.t_s == pytest.approx(0.2)
     np.testing.assert_array_equal(snap.qpos, driver.data.qpos)
-    assert all(isinstance(v, np.ndarray) for v in obs.extras.values())
+    assert all(isinstance(v, np.ndarray) for v in obs.state.values())
     with pytest.raises(KeyError, match="sim/qpos"):
-        snapshot_from_extras({})
+        snapshot_from_state({})
     # Where the policy runs, SimInputs makes the privileged state from that snapshot.
     inputs = SimInputs(scene)
     inputs.set_episode(episode)
-    ex = inputs(obs).extras
-    assert ex[keys.TCP_POSE].shape == (4, 4)
-    np.testing.assert_allclose(ex[keys.TCP_POSE], robot.tcp_pose(obs.proprio[:6]))
-    assert float(ex[keys.GRIPPER]) == obs.proprio[6]
-    assert ex[keys.OBJECT_POS].shape == (4, 3) and ex[keys.OBJECT_QUAT].shape == (4, 4)
-    assert int(ex[keys.TARGET_INDEX]) == episode.target_index
+    st = inputs(obs).privileged
+    assert isinstance(st, SimState) and st.tcp_pose.shape == (4, 4)
+    np.testing.assert_allclose(st.tcp_pose, robot.tcp_pose(obs.proprio[:6]))
+    assert st.gripper == obs.proprio[6]
+    assert st.object_pos.shape == (4, 3) and st.object_quat.shape == (4, 4)
+    assert st.target_index == episode.target_index
     np.testing.assert_allclose(
-        ex[keys.TARGET_POS], scene.object_position(driver.data, episode.target_name)
+        st.target_pos, scene.object_position(driver.data, episode.target_name)
     )
-    np.testing.assert_allclose(ex["bowl/pos"], ex[keys.BOWL_POS])
+    np.testing.assert_allclose(st.target_start_pos, episode.objects[episode.target_index].pos_m)
+    assert st.bowl_pos is not None
+    np.testing.assert_allclose(st.pos("bowl"), st.bowl_pos)
+    np.testing.assert_allclose(st.bowl_pos, scene.object_position(driver.data, "bowl"))
     assert inputs(obs).image is None  # no image size: nothing rendered
 
 
@@ -402,7 +405,7 @@ def test_render_off_thread(scene: SimScene, episode: Episode) -> None:
     assert image is not None and image.shape == (48, 64, 3) and image.dtype == np.uint8
     assert image.std() > 5.0  # not a blank frame
     np.testing.assert_array_equal(image, out["again"].image)  # same snapshot, same image
-    wrist = out["obs"].extras[keys.WRIST_IMAGE]
+    wrist = out["obs"].images[WRIST_CAMERA]
     assert wrist.shape == (32, 32, 3) and wrist.std() > 1.0
     assert obs.image is None  # the input observation is untouched
 

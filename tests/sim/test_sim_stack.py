@@ -170,6 +170,10 @@ class HostilePolicy:
         a[:, 6] = self.rng.integers(0, 2, self.chunk_size)
         return a
 
+    def reset(self, seed: int = 0) -> None:
+        self.rng = np.random.default_rng(seed)
+        self.calls = 0
+
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_a_hostile_policy_cannot_leave_the_box_or_go_below_the_table(robot: Robot, worlds,  # type: ignore[no-untyped-def]
@@ -219,6 +223,9 @@ class DyingPolicy:
         if self.calls >= self.die_at:
             raise RuntimeError("CUDA error: device lost (simulated)")
         return self.inner.predict(obs)
+
+    def reset(self, seed: int = 0) -> None:
+        self.inner.reset(seed)
 
 
 def test_a_policy_that_raises_leaves_the_arm_held_and_the_run_recorded(  # type: ignore[no-untyped-def]

@@ -51,7 +51,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from vote_ctrl.policy.base import Observation
+from vote_ctrl.policy.base import MAIN_CAMERA, Observation
 from vote_ctrl.policy.vote.data import NormStats
 from vote_ctrl.policy.vote.model import AR_STEPS, ModelConfig, VoteModel, build_model
 from vote_ctrl.policy.vote.policy import VotePolicy
@@ -118,7 +118,7 @@ def _observation(cfg: ModelConfig, seed: int) -> Observation:
     rng = np.random.default_rng(seed)
     s = cfg.image_size
     return Observation(step=0, t_obs_s=0.0, instruction=INSTRUCTION,
-                       image=rng.integers(0, 256, (s, s, 3), dtype=np.uint8),
+                       images={MAIN_CAMERA: rng.integers(0, 256, (s, s, 3), dtype=np.uint8)},
                        proprio=rng.standard_normal(cfg.proprio_dim) * 0.3)
 
 

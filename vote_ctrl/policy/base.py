@@ -5,10 +5,17 @@ The policy package never imports the simulator: an observation is plain data.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
+
+MAIN_CAMERA = "main"
+"""Key of the policy's main camera in :attr:`Observation.images` (which scene camera or device
+it is, is the host's business)."""
+WRIST_CAMERA = "wrist"
+"""Key of the wrist camera in :attr:`Observation.images`."""
 
 
 @dataclass(frozen=True)
@@ -19,18 +26,28 @@ class Observation:
         step: action-step index k_obs on the control grid when the observation was taken.
         t_obs_s: clock time of the observation, s.
         instruction: natural-language task instruction.
-        image: camera image ``[H, W, 3]`` uint8 (None until rendered; see ``Planner.prepare``).
-        proprio: proprioception (e.g. joint positions, rad, and gripper opening), float64.
-        extras: named fixed-shape arrays a policy may use (e.g. a wrist image, privileged
-            simulator state for a scripted expert).
+        images: camera images by role (:data:`MAIN_CAMERA`, :data:`WRIST_CAMERA`), uint8
+            ``[H, W, 3]``; empty until the host has made them (rendered or read).
+        proprio: proprioception (joint positions, rad, and gripper opening), float64.
+        state: the raw robot state the host prepares the inputs from (in simulation the
+            simulator snapshot, ``sim/...`` keys); this is what crosses to the policy worker.
+            Not a policy input.
+        privileged: ground truth only a simulator knows (``vote_ctrl.sim.observe.SimState``),
+            for the scripted expert; None otherwise. A learned policy never reads it.
     """
 
     step: int
     t_obs_s: float
     instruction: str = ""
-    image: np.ndarray | None = None
+    images: Mapping[str, np.ndarray] = field(default_factory=dict)
     proprio: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    extras: dict[str, np.ndarray] = field(default_factory=dict)
+    state: Mapping[str, np.ndarray] = field(default_factory=dict)
+    privileged: Any = None
+
+    @property
+    def image(self) -> np.ndarray | None:
+        """The main camera's image (None when there is none yet)."""
+        return self.images.get(MAIN_CAMERA)
 
 
 @runtime_checkable
@@ -47,3 +64,22 @@ class Policy(Protocol):
     def predict(self, obs: Observation) -> np.ndarray:
         """One chunk for the observation (may take tens to hundreds of ms)."""
         ...
+
+    def reset(self, seed: int = 0) -> None:
+        """Start an episode (``seed``: for a policy with randomness of its own)."""
+        ...
+
+
+def check_policy(policy: object) -> Policy:
+    """``policy`` if it implements :class:`Policy` (``chunk_size``, ``predict``, ``reset``);
+    TypeError naming what it lacks otherwise (before anything runs, not at the first episode).
+    """
+    missing = [n for n in ("chunk_size", "predict", "reset") if not hasattr(policy, n)]
+    if missing:
+        raise TypeError(f"{type(policy).__name__} is not a Policy: it lacks "
+                        f"{', '.join(missing)} (see vote_ctrl.policy.base.Policy)")
+    size = policy.chunk_size  # type: ignore[attr-defined]
+    if isinstance(size, bool) or not isinstance(size, int) or size < 1:
+        raise TypeError(f"{type(policy).__name__}.chunk_size must be a positive int, "
+                        f"got {size!r}")
+    return policy  # type: ignore[return-value]

@@ -21,7 +21,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from vote_ctrl.errors import VoteCtrlError
-from vote_ctrl.policy.base import Observation, Policy
+from vote_ctrl.policy.base import Observation, Policy, check_policy
 
 
 class HostError(VoteCtrlError):
@@ -91,14 +91,12 @@ class PolicyAsHost:
 
     def __init__(self, policy: Policy,
                  prepare: Callable[[Observation], Observation] | None = None) -> None:
-        self.policy = policy
+        self.policy = check_policy(policy)
         self.prepare = prepare
-        self.chunk_size = int(policy.chunk_size)
+        self.chunk_size = policy.chunk_size
 
     def reset(self, episode: Mapping[str, Any]) -> None:
-        reset = getattr(self.policy, "reset", None)
-        if callable(reset):
-            reset(episode)
+        self.policy.reset(int(episode.get("seed", 0)))
 
     def warm_up(self, obs: Observation) -> None:
         prepared = self.prepare(obs) if self.prepare is not None else obs

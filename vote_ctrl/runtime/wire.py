@@ -16,8 +16,8 @@ limits before it allocates anything; a malformed frame raises :class:`WireError`
 was wrong, and the stream is not trusted after that.
 
 :func:`observation_message` / :func:`observation_from` carry an
-:class:`~vote_ctrl.policy.base.Observation` (step, time, instruction in the header; image,
-proprio and every extras array in the payload); :class:`Result` is one answer of the policy.
+:class:`~vote_ctrl.policy.base.Observation` (step, time, instruction in the header; proprio,
+images and state arrays in the payload); :class:`Result` is one answer of the policy.
 """
 
 from __future__ import annotations
@@ -46,7 +46,8 @@ DTYPES: dict[str, np.dtype[Any]] = {
     "<f8": np.dtype("<f8"), "<f4": np.dtype("<f4"), "<i8": np.dtype("<i8"),
     "|u1": np.dtype("|u1"), "|b1": np.dtype("|b1"),
 }
-IMAGE = "image"
+IMAGE = "image/"
+STATE = "state/"
 PROPRIO = "proprio"
 
 
@@ -174,15 +175,14 @@ class FrameReader:
 
 def observation_message(request_id: int, obs: Observation, *, kind: str = "obs") -> bytes:
     """An ``obs`` message (or another ``kind`` carrying an observation, e.g. ``warm``):
-    request id, step, time and instruction in the header; the image (when present), proprio
-    and every extras array in the payload."""
+    request id, step, time and instruction in the header; proprio, the images
+    (``image/<camera>``) and the state arrays (``state/<name>``) in the payload. The
+    privileged state never crosses: the worker makes it from the state."""
     arrays: dict[str, np.ndarray] = {PROPRIO: np.asarray(obs.proprio, dtype=np.float64)}
-    if obs.image is not None:
-        arrays[IMAGE] = obs.image
-    for name, value in obs.extras.items():
-        if name in (IMAGE, PROPRIO):
-            raise WireError(f"observation extras key {name!r} is reserved")
-        arrays[name] = value
+    for name, value in obs.images.items():
+        arrays[IMAGE + name] = value
+    for name, value in obs.state.items():
+        arrays[STATE + name] = value
     return encode(kind, {"id": request_id, "step": int(obs.step), "t_obs_s": float(obs.t_obs_s),
                          "instruction": obs.instruction}, arrays)
 
@@ -200,9 +200,10 @@ def observation_from(msg: Message) -> tuple[int, Observation]:
             and isinstance(text, str)):
         raise WireError("obs message: id and step must be integers, t_obs_s a number, "
                         "instruction a string")
-    extras = {k: v for k, v in msg.arrays.items() if k not in (IMAGE, PROPRIO)}
-    return rid, Observation(step=step, t_obs_s=float(t_obs), instruction=text,
-                            image=msg.arrays.get(IMAGE), proprio=proprio, extras=extras)
+    images = {k[len(IMAGE):]: v for k, v in msg.arrays.items() if k.startswith(IMAGE)}
+    state = {k[len(STATE):]: v for k, v in msg.arrays.items() if k.startswith(STATE)}
+    return rid, Observation(step=step, t_obs_s=float(t_obs), instruction=text, images=images,
+                            proprio=proprio, state=state)
 
 
 @dataclass(frozen=True)

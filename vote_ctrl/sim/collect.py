@@ -50,12 +50,11 @@ import numpy as np
 
 from vote_ctrl.config import Config
 from vote_ctrl.errors import VoteCtrlError
-from vote_ctrl.policy.base import Observation
+from vote_ctrl.policy.base import WRIST_CAMERA, Observation
 from vote_ctrl.policy.vote.data import DatasetWriter, DemoDataset
 from vote_ctrl.robot.model import Robot
 from vote_ctrl.runtime.inference import ThreadInference
 from vote_ctrl.runtime.signals import StopRequest, stop_signals
-from vote_ctrl.sim import observe as keys
 from vote_ctrl.sim.expert import (
     ExpertConfig,
     ExpertNoise,
@@ -64,27 +63,24 @@ from vote_ctrl.sim.expert import (
     gripper_yaw,
     square_up_offset,
 )
-from vote_ctrl.sim.observe import SimInputs
+from vote_ctrl.sim.observe import SimInputs, SimState
 from vote_ctrl.sim.scene import SimScene
 from vote_ctrl.sim.session import EpisodeResult, run_episode
 from vote_ctrl.sim.tasks import TaskSpec, sample_episode
 
 
-def target_features(extras: dict[str, np.ndarray]) -> np.ndarray:
+def target_features(state: SimState) -> np.ndarray:
     """``[dx, dy, dz, dyaw]`` of the instructed cube relative to the TCP (m, base frame; rad,
     wrapped to [-pi/4, pi/4] since a cube repeats every quarter turn) from an observation's
-    privileged extras (see :mod:`vote_ctrl.sim.observe`)."""
-    pose = np.asarray(extras[keys.TCP_POSE], dtype=np.float64)
-    i = int(extras[keys.TARGET_INDEX])
-    cube = np.asarray(extras[keys.OBJECT_POS], dtype=np.float64)[i]
-    yaw = cube_yaw(np.asarray(extras[keys.OBJECT_QUAT], dtype=np.float64)[i])
-    off = square_up_offset(yaw, gripper_yaw(pose[:3, :3]))
-    return np.array([*(cube - pose[:3, 3]), off])
+    privileged state."""
+    pose = state.tcp_pose
+    off = square_up_offset(cube_yaw(state.target_quat), gripper_yaw(pose[:3, :3]))
+    return np.array([*(state.target_pos - pose[:3, 3]), off])
 
 
-def cube_positions(extras: dict[str, np.ndarray], n_cubes: int) -> np.ndarray:
+def cube_positions(state: SimState, n_cubes: int) -> np.ndarray:
     """Every cube centre, flattened ``[3 * n_cubes]`` (m, base frame)."""
-    return np.asarray(extras[keys.OBJECT_POS], dtype=np.float64)[:n_cubes].ravel().copy()
+    return np.asarray(state.object_pos, dtype=np.float64)[:n_cubes].ravel().copy()
 
 
 class RecordingHost:
@@ -101,8 +97,8 @@ class RecordingHost:
         self.n_cubes = len(task.cubes.cubes)
         self.chunk, self.noise, self.motion = chunk, noise, motion
         self.chunk_size = chunk
-        self.expert = self._expert(0, noise)
-        self.labeller: ScriptedExpert | None = None
+        self.expert = self._expert(noise)
+        self.labeller = self._expert(None) if noise is not None else None
         self._clear()
 
     def _clear(self) -> None:
@@ -112,15 +108,16 @@ class RecordingHost:
         self.targets: dict[int, np.ndarray] = {}
         self.cubes: dict[int, np.ndarray] = {}
 
-    def _expert(self, seed: int, noise: ExpertNoise | None) -> ScriptedExpert:
+    def _expert(self, noise: ExpertNoise | None) -> ScriptedExpert:
         return ScriptedExpert.from_robot(self.task, self.robot, chunk_size=self.chunk,
-                                         config=self.motion, noise=noise, seed=seed)
+                                         config=self.motion, noise=noise)
 
     def reset(self, episode: Mapping[str, Any]) -> None:
         seed = int(episode["seed"])
         self.inputs.set_episode(sample_episode(self.task, seed))
-        self.expert = self._expert(seed, self.noise)
-        self.labeller = self._expert(seed, None) if self.noise is not None else None
+        self.expert.reset(seed)
+        if self.labeller is not None:
+            self.labeller.reset(seed)
         self._clear()
 
     def warm_up(self, obs: Observation) -> None:
@@ -128,12 +125,12 @@ class RecordingHost:
 
     def infer(self, obs: Observation) -> np.ndarray:
         out = self.inputs(obs)
-        assert out.image is not None
+        assert out.image is not None and isinstance(out.privileged, SimState)
         self.by_step[obs.step] = (out.image.copy(), np.array(obs.proprio, dtype=np.float64))
-        if keys.WRIST_IMAGE in out.extras:
-            self.wrist[obs.step] = np.array(out.extras[keys.WRIST_IMAGE])
-        self.targets[obs.step] = target_features(out.extras)
-        self.cubes[obs.step] = cube_positions(out.extras, self.n_cubes)
+        if WRIST_CAMERA in out.images:
+            self.wrist[obs.step] = np.array(out.images[WRIST_CAMERA])
+        self.targets[obs.step] = target_features(out.privileged)
+        self.cubes[obs.step] = cube_positions(out.privileged, self.n_cubes)
         if self.labeller is not None:
             self.labels[obs.step] = self.labeller.predict(out)[0].copy()
         return self.expert.predict(out)
@@ -192,7 +189,7 @@ def collect(
 ) -> CollectStats:
     """Record ``episodes`` successful expert episodes (seeds ``seed0``, ``seed0 + seed_step``,
     ..., skipping failures) into the dataset directory ``out``. ``image_size`` is (height,
-    height) of the policy camera (and of the wrist camera with ``wrist``); ``motion``: the
+    width) of the policy camera (and of the wrist camera with ``wrist``); ``motion``: the
     expert's motion parameters (default ExpertConfig()). ``stop``: a signal ends the series;
     the episodes written so far stay a consistent, loadable dataset."""
     cfg = collection_config(config)

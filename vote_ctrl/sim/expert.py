@@ -1,7 +1,8 @@
 """A scripted expert Policy that solves the simulated tasks from privileged object state.
 
-It reads ``obs.extras`` (:mod:`vote_ctrl.sim.observe`: TCP pose, gripper opening, cube and bowl
-poses, the target index), so it lives in the sim package, not in ``vote_ctrl.policy``.
+It reads ``obs.privileged`` (a :class:`vote_ctrl.sim.observe.SimState`: TCP pose, gripper
+opening, cube and bowl poses, the target index), so it lives in the sim package, not in
+``vote_ctrl.policy``.
 
 Actions follow the BridgeData V2 convention of :mod:`vote_ctrl.control.ee`: per-step deltas
 ``[dx, dy, dz]`` (m, base axes) and ``[droll, dpitch, dyaw]`` (rad, ``R = Rz Ry Rx`` about the
@@ -46,7 +47,7 @@ from vote_ctrl.chunks import ACTION_DIM
 from vote_ctrl.policy.base import Observation
 from vote_ctrl.robot.description import ActionSpec, Workspace
 from vote_ctrl.robot.model import Robot
-from vote_ctrl.sim import observe as keys
+from vote_ctrl.sim.observe import SimState
 from vote_ctrl.sim.tasks import TaskSpec, in_bowl
 
 FloatArray = npt.NDArray[np.float64]
@@ -281,6 +282,11 @@ class ScriptedExpert:
             raise ValueError(
                 f"turn_rad {cfg.turn_rad} exceeds the per-step clip {self.max_step_rad} rad"
             )
+        self.reset(seed)
+
+    def reset(self, seed: int = 0) -> None:
+        """Start an episode: the noise stream restarts from ``seed`` (the expert keeps no
+        other memory: every chunk is planned from the observed state)."""
         self._rng = np.random.default_rng(seed)
         self.last = ChunkInfo()
 
@@ -339,19 +345,19 @@ class ScriptedExpert:
     # Observation -> state --------------------------------------------------------------------
 
     def _observed(self, obs: Observation) -> tuple[_State, int]:
-        ex = obs.extras
-        try:
-            pose = np.asarray(ex[keys.TCP_POSE], dtype=np.float64)
-            g = float(ex[keys.GRIPPER])
-            pos = np.asarray(ex[keys.OBJECT_POS], dtype=np.float64)
-            quat = np.asarray(ex[keys.OBJECT_QUAT], dtype=np.float64)
-            target = int(ex[keys.TARGET_INDEX])
-            bowl = np.array(ex[keys.BOWL_POS], dtype=np.float64) if self.task.bowl else None
-        except KeyError as exc:
-            raise KeyError(
-                "ScriptedExpert needs the privileged simulator state in obs.extras (see "
-                f"vote_ctrl.sim.observe); missing {exc}"
-            ) from None
+        st = obs.privileged
+        if not isinstance(st, SimState):
+            raise KeyError("ScriptedExpert needs the simulator's privileged state "
+                           "(Observation.privileged, a SimState made by "
+                           "vote_ctrl.sim.observe.SimInputs)")
+        if self.task.bowl is not None and st.bowl_pos is None:
+            raise KeyError("ScriptedExpert: the task has a bowl but the state has no bowl_pos")
+        pose = np.asarray(st.tcp_pose, dtype=np.float64)
+        g = float(st.gripper)
+        pos = np.asarray(st.object_pos, dtype=np.float64)
+        quat = np.asarray(st.object_quat, dtype=np.float64)
+        target = int(st.target_index)
+        bowl = np.array(st.bowl_pos, dtype=np.float64) if self.task.bowl else None
         if not 0 <= target < self.n_cubes:
             raise ValueError(f"target_index {target} out of range for {self.n_cubes} cubes")
         state = _State(

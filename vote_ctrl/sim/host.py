@@ -10,13 +10,13 @@ builds a fresh expert seeded for it.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import asdict
 from typing import Any
 
 import numpy as np
 
-from vote_ctrl.policy.base import Observation, Policy
+from vote_ctrl.policy.base import Observation, Policy, check_policy
 from vote_ctrl.robot import load_robot
 from vote_ctrl.runtime.host import HostSpec
 from vote_ctrl.sim.expert import ExpertConfig, ExpertNoise, ScriptedExpert
@@ -25,10 +25,6 @@ from vote_ctrl.sim.scene import SimScene, build_scene
 from vote_ctrl.sim.tasks import TaskSpec, load_task, sample_episode
 
 SCRIPTED = "scripted"
-
-
-PolicySource = Policy | Callable[[int], Policy]
-"""A policy object (shared by every episode) or ``seed -> policy`` (a fresh one per episode)."""
 
 
 class SimPolicyHost:
@@ -41,7 +37,7 @@ class SimPolicyHost:
     Args:
         scene: a scene of ``task`` (its own copy: a renderer is bound to one thread).
         task: the task (episodes are drawn from it by seed, as the control process does).
-        policy: see :data:`PolicySource`.
+        policy: the policy (``reset`` with each episode's seed).
         camera: the scene camera of ``obs.image``.
         image_size: ``(height, width)`` of ``obs.image``; None: no image.
         wrist_size: ``(height, width)`` of the wrist image; None: none.
@@ -51,7 +47,7 @@ class SimPolicyHost:
         self,
         scene: SimScene,
         task: TaskSpec,
-        policy: PolicySource,
+        policy: Policy,
         *,
         camera: str = "policy",
         image_size: tuple[int, int] | None = None,
@@ -61,20 +57,15 @@ class SimPolicyHost:
         self.task = task
         self.inputs = SimInputs(scene, camera=camera, image_size=image_size,
                                 wrist_size=wrist_size)
-        self._make: Callable[[int], Policy] | None = None
-        if isinstance(policy, Policy):
-            self.policy = policy
-        else:
-            self._make = policy
-            self.policy = policy(0)
-        self.chunk_size = int(self.policy.chunk_size)
+        self.policy = check_policy(policy)
+        self.chunk_size = policy.chunk_size
 
     def reset(self, episode: Mapping[str, Any]) -> None:
-        """Start the episode of ``episode["seed"]`` (a fresh policy when made per seed)."""
+        """Start the episode of ``episode["seed"]`` (drawn as the control process drew it; the
+        policy resets with the seed)."""
         seed = int(episode.get("seed", 0))
         self.inputs.set_episode(sample_episode(self.task, seed))
-        if self._make is not None:
-            self.policy = self._make(seed)
+        self.policy.reset(seed)
 
     def prepare(self, obs: Observation) -> Observation:
         """The policy's view of ``obs`` (images rendered, privileged state added)."""
@@ -110,13 +101,13 @@ def build(
 ) -> SimPolicyHost:
     """The host :func:`host_spec` describes, built in this process (the worker).
 
-    ``policy``: ``"scripted"`` (a scripted expert per episode, seeded with it; ``chunk``,
+    ``policy``: ``"scripted"`` (the scripted expert, reseeded per episode; ``chunk``,
     ``expert`` (ExpertConfig fields) and ``noise`` (ExpertNoise fields) apply) or a
     checkpoint directory (loaded once; torch limited to ``torch_threads``)."""
     r = load_robot(robot)
     t = load_task(task)
     scene = build_scene(r, t)
-    source: PolicySource
+    source: Policy
     if policy == SCRIPTED:
         motion = ExpertConfig(**dict(expert or {}))
         noise_model = None
@@ -126,9 +117,8 @@ def build(
                 args["wrong_modes"] = tuple(args["wrong_modes"])
             noise_model = ExpertNoise(**args)
 
-        def source(seed: int) -> Policy:
-            return ScriptedExpert.from_robot(t, r, chunk_size=int(chunk), config=motion,
-                                             noise=noise_model, seed=seed)
+        source = ScriptedExpert.from_robot(t, r, chunk_size=int(chunk), config=motion,
+                                           noise=noise_model)
     else:
         from vote_ctrl.policy.vote.policy import VotePolicy
 

@@ -3,62 +3,36 @@ images and the privileged state made from it where the policy runs.
 
 - :class:`SimObservationSource` implements the control loop's ``ObservationSource``:
   ``observe(k, now_s)`` reads the driver (stepping the physics to now) and copies the simulator
-  state: proprio, instruction and the raw snapshot arrays in ``extras`` (``sim/...`` keys, a
-  few hundred bytes). No rendering, nothing privileged: this is all that crosses to the policy
-  worker.
+  state: proprio, instruction and the raw snapshot in ``Observation.state`` (``sim/...`` keys,
+  a few hundred bytes). No rendering, nothing privileged: this is all that crosses to the
+  policy worker.
 - :class:`SimInputs` runs where the policy runs (the worker process, or the planner thread):
-  from the snapshot in ``obs.extras`` and the episode it renders ``obs.image`` (and optionally
-  a wrist image) with its own copy of the scene, and adds the privileged state the scripted
-  expert reads. Both modes therefore see the same pixels and the same numbers.
+  from the snapshot and the episode it renders ``Observation.images`` (the main camera and
+  optionally the wrist camera) with its own copy of the scene, and makes the privileged
+  :class:`SimState` the scripted expert reads. Both modes therefore see the same pixels and
+  the same numbers.
 
 Frames and units: base frame (= the MuJoCo world), m, rad; quaternions (w, x, y, z).
-Keys of ``extras`` (fixed shapes; n = number of task bodies, cubes first then the bowl). The
-control side sends only the ``sim/...`` snapshot keys; :class:`SimInputs` adds the others and
-``wrist_image`` where the policy runs:
-
-===================  ========  =================================================================
-key                  shape     meaning
-===================  ========  =================================================================
-``tcp_pose``         (4, 4)    measured TCP pose
-``gripper``          ()        measured gripper open fraction, 1 = open
-``object_pos``       (n, 3)    task body centres (the bowl: its base centre on the table)
-``object_quat``      (n, 4)    task body orientations
-``<name>/pos``       (3,)      the same per body name (``red_cube/pos``, ``bowl/pos``)
-``<name>/quat``      (4,)
-``target_index``     ()        index of the target cube in ``object_pos`` (int64)
-``target_pos``       (3,)      the target cube's centre
-``target_quat``      (4,)
-``target_start_pos`` (3,)      the target cube's centre at the episode start
-``bowl_pos``         (3,)      put_in_bowl only: the bowl's base centre
-``sim/t_s``          ()        clock time of the snapshot
-``sim/physics_time`` ()        MjData.time of the snapshot
-``sim/qpos`` etc.              the raw snapshot: ``sim/qpos`` (nq,), ``sim/qvel`` (nv,),
-                               ``sim/mocap_pos`` (nmocap, 3), ``sim/mocap_quat`` (nmocap, 4)
-===================  ========  =================================================================
+State keys (``Observation.state``): ``sim/t_s`` (clock time of the snapshot), ``sim/physics_time``
+(``MjData.time``), ``sim/qpos`` (nq,), ``sim/qvel`` (nv,), ``sim/mocap_pos`` (nmocap, 3),
+``sim/mocap_quat`` (nmocap, 4).
 """
 
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
-from vote_ctrl.policy.base import Observation
+from vote_ctrl.policy.base import MAIN_CAMERA, WRIST_CAMERA, Observation
 from vote_ctrl.sim.driver import MujocoDriver
 from vote_ctrl.sim.render import SnapshotRenderer, check_image_size
 from vote_ctrl.sim.scene import THIRD_PERSON_CAMERA, SimScene, SimSnapshot
 from vote_ctrl.sim.tasks import BOWL_NAME, Episode
 
-TCP_POSE = "tcp_pose"
-GRIPPER = "gripper"
-OBJECT_POS = "object_pos"
-OBJECT_QUAT = "object_quat"
-TARGET_INDEX = "target_index"
-TARGET_POS = "target_pos"
-TARGET_QUAT = "target_quat"
-TARGET_START_POS = "target_start_pos"
-BOWL_POS = "bowl_pos"
-WRIST_IMAGE = "wrist_image"
+FloatArray = npt.NDArray[np.float64]
 SIM_T = "sim/t_s"
 SIM_PHYSICS_TIME = "sim/physics_time"
 SIM_QPOS = "sim/qpos"
@@ -67,8 +41,45 @@ SIM_MOCAP_POS = "sim/mocap_pos"
 SIM_MOCAP_QUAT = "sim/mocap_quat"
 
 
-def snapshot_extras(snap: SimSnapshot) -> dict[str, np.ndarray]:
-    """The raw snapshot as ``extras`` entries (the arrays are shared, read-only)."""
+@dataclass(frozen=True, eq=False)
+class SimState:
+    """What only the simulator knows, at one snapshot (the scripted expert's inputs).
+
+    Attributes:
+        tcp_pose: (4, 4) measured TCP pose.
+        gripper: measured open fraction, 1 = open.
+        object_names: task bodies, cubes first then the bowl.
+        object_pos: (n, 3) their centres (the bowl: its base centre on the table).
+        object_quat: (n, 4) their orientations.
+        target_index: index of the instructed cube in ``object_names``.
+        target_start_pos: (3,) the instructed cube's centre at the episode start.
+        bowl_pos: (3,) the bowl's base centre (put_in_bowl), else None.
+    """
+
+    tcp_pose: FloatArray
+    gripper: float
+    object_names: tuple[str, ...]
+    object_pos: FloatArray
+    object_quat: FloatArray
+    target_index: int
+    target_start_pos: FloatArray
+    bowl_pos: FloatArray | None = None
+
+    @property
+    def target_pos(self) -> FloatArray:
+        return self.object_pos[self.target_index]
+
+    @property
+    def target_quat(self) -> FloatArray:
+        return self.object_quat[self.target_index]
+
+    def pos(self, name: str) -> FloatArray:
+        """Centre of the body ``name`` (``red_cube``, ``bowl``)."""
+        return self.object_pos[self.object_names.index(name)]
+
+
+def snapshot_state(snap: SimSnapshot) -> dict[str, np.ndarray]:
+    """The raw snapshot as ``Observation.state`` entries (the arrays are shared, read-only)."""
     return {
         SIM_T: np.array(snap.t_s),
         SIM_PHYSICS_TIME: np.array(snap.physics_time_s),
@@ -79,19 +90,19 @@ def snapshot_extras(snap: SimSnapshot) -> dict[str, np.ndarray]:
     }
 
 
-def snapshot_from_extras(extras: dict[str, np.ndarray]) -> SimSnapshot:
-    """Rebuild the snapshot that :func:`snapshot_extras` stored; KeyError naming a missing key."""
+def snapshot_from_state(state: dict[str, np.ndarray]) -> SimSnapshot:
+    """Rebuild the snapshot :func:`snapshot_state` stored; KeyError naming a missing key."""
     required = (SIM_T, SIM_QPOS, SIM_QVEL, SIM_MOCAP_POS, SIM_MOCAP_QUAT)
-    missing = [k for k in required if k not in extras]
+    missing = [k for k in required if k not in state]
     if missing:
-        raise KeyError(f"observation extras lack the simulator snapshot keys {missing}")
+        raise KeyError(f"observation state lacks the simulator snapshot keys {missing}")
     return SimSnapshot(
-        t_s=float(extras[SIM_T]),
-        physics_time_s=float(extras.get(SIM_PHYSICS_TIME, extras[SIM_T])),
-        qpos=extras[SIM_QPOS],
-        qvel=extras[SIM_QVEL],
-        mocap_pos=extras[SIM_MOCAP_POS],
-        mocap_quat=extras[SIM_MOCAP_QUAT],
+        t_s=float(state[SIM_T]),
+        physics_time_s=float(state.get(SIM_PHYSICS_TIME, state[SIM_T])),
+        qpos=state[SIM_QPOS],
+        qvel=state[SIM_QVEL],
+        mocap_pos=state[SIM_MOCAP_POS],
+        mocap_quat=state[SIM_MOCAP_QUAT],
     )
 
 
@@ -99,8 +110,8 @@ class SimObservationSource:
     """``observe(k, now_s)`` for the control loop: proprio, instruction, the state snapshot.
 
     Call on the control thread only (it steps the driver's physics to the clock). Proprio is
-    ``[q (n joints, rad), gripper open fraction]``; ``extras`` holds the raw snapshot
-    (:func:`snapshot_extras`). The image stays None; :class:`SimInputs` renders it.
+    ``[q (n joints, rad), gripper open fraction]``; ``state`` holds the raw snapshot
+    (:func:`snapshot_state`). No images: :class:`SimInputs` renders them.
 
     Args:
         driver: the MuJoCo driver of the episode.
@@ -122,9 +133,8 @@ class SimObservationSource:
             step=k,
             t_obs_s=now_s,
             instruction=self.episode.instruction,
-            image=None,
             proprio=np.append(state.q, state.gripper),
-            extras=snapshot_extras(snap),
+            state=snapshot_state(snap),
         )
 
 
@@ -136,11 +146,11 @@ class SimInputs:
 
     Args:
         scene: a scene of the episode's task (this object's own copy: a worker builds it).
-        image_size: ``(height, width)`` of ``obs.image`` (pixels); None: no image (the scripted
-            expert reads privileged state only).
-        camera: camera of ``obs.image``.
-        wrist_size: also render the wrist camera into ``extras["wrist_image"]`` at this
-            ``(height, width)``; None: no wrist image.
+        image_size: ``(height, width)`` of the main camera's image (pixels); None: no image
+            (the scripted expert reads privileged state only).
+        camera: the scene camera rendered as the main camera.
+        wrist_size: also render the wrist camera at this ``(height, width)``; None: no wrist
+            image.
     """
 
     def __init__(
@@ -176,15 +186,14 @@ class SimInputs:
             raise ValueError(f"episode of task {episode.task.name!r} for a scene of another")
         self.episode = episode
 
-    def privileged(self, snap: SimSnapshot) -> dict[str, np.ndarray]:
-        """The privileged state of ``snap`` (the keys of the module docstring)."""
+    def privileged(self, snap: SimSnapshot) -> SimState:
+        """The :class:`SimState` of ``snap`` in the current episode."""
         ep = self.episode
         if ep is None:
             raise RuntimeError("SimInputs.set_episode() before the first observation")
         n = len(self._names)
         pos = np.empty((n, 3))
         quat = np.empty((n, 4))
-        extras: dict[str, np.ndarray] = {}
         for i, obj in enumerate(self.scene.objects):
             if obj.mocap_id >= 0:
                 pos[i] = snap.mocap_pos[obj.mocap_id]
@@ -192,31 +201,27 @@ class SimInputs:
             else:
                 pos[i] = snap.qpos[obj.qpos_adr : obj.qpos_adr + 3]
                 quat[i] = snap.qpos[obj.qpos_adr + 3 : obj.qpos_adr + 7]
-            extras[f"{obj.name}/pos"] = pos[i]
-            extras[f"{obj.name}/quat"] = quat[i]
-        target = ep.target_index
-        extras[TCP_POSE] = self._kinematics.tcp_pose(np.array(snap.qpos[self._arm])).copy()
-        extras[GRIPPER] = np.array(self._gripper.open_fraction(float(snap.qpos[self._finger])))
-        extras[OBJECT_POS] = pos
-        extras[OBJECT_QUAT] = quat
-        extras[TARGET_INDEX] = np.array(target, dtype=np.int64)
-        extras[TARGET_POS] = pos[target]
-        extras[TARGET_QUAT] = quat[target]
-        extras[TARGET_START_POS] = ep.objects[target].pos_m
-        if self._has_bowl:
-            extras[BOWL_POS] = pos[self._names.index(BOWL_NAME)]
-        return extras
+        return SimState(
+            tcp_pose=self._kinematics.tcp_pose(np.array(snap.qpos[self._arm])).copy(),
+            gripper=self._gripper.open_fraction(float(snap.qpos[self._finger])),
+            object_names=self._names,
+            object_pos=pos,
+            object_quat=quat,
+            target_index=ep.target_index,
+            target_start_pos=ep.objects[ep.target_index].pos_m,
+            bowl_pos=pos[self._names.index(BOWL_NAME)] if self._has_bowl else None,
+        )
 
     def __call__(self, obs: Observation) -> Observation:
-        """``obs`` with ``image`` (uint8 [H, W, 3]) rendered and the privileged state added;
-        the input is not modified."""
-        snap = snapshot_from_extras(obs.extras)
-        extras = dict(obs.extras)
-        extras.update(self.privileged(snap))
-        image = self.renderer.render(snap) if self.renderer is not None else obs.image
+        """``obs`` with its images rendered and its privileged state made; the input is not
+        modified."""
+        snap = snapshot_from_state(dict(obs.state))
+        images = dict(obs.images)
+        if self.renderer is not None:
+            images[MAIN_CAMERA] = self.renderer.render(snap)
         if self.wrist_renderer is not None:
-            extras[WRIST_IMAGE] = self.wrist_renderer.render(snap)
-        return dataclasses.replace(obs, image=image, extras=extras)
+            images[WRIST_CAMERA] = self.wrist_renderer.render(snap)
+        return dataclasses.replace(obs, images=images, privileged=self.privileged(snap))
 
     def close(self) -> None:
         """Free the GL contexts (call on the thread that rendered)."""

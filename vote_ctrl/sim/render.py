@@ -6,7 +6,7 @@ bound to that thread (another thread gets a clear RuntimeError). The context is 
 during a render, so closing (or garbage-collecting) the renderer from another thread after the
 owner is done is safe (``mujoco.Renderer`` leaves its context current on the rendering thread
 and then fails with EGL_BAD_ACCESS when freed elsewhere). The planner thread owns one through
-:class:`vote_ctrl.sim.observe.ImagePreparer`; the control thread never renders.
+:class:`vote_ctrl.sim.observe.SimInputs`; the control thread never renders.
 
 Set ``MUJOCO_GL=egl`` before ``mujoco`` is first imported (the CLI and tests/conftest.py do):
 without a display, the GLFW default fails. Costs on the project's 2-core machine (Mesa

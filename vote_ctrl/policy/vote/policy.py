@@ -6,8 +6,8 @@ error), its instruction and (if the model uses it) its proprio vector, and retur
 ``[chunk_size, 7]`` float64, unnormalized, Bridge convention ``[dx, dy, dz, droll, dpitch,
 dyaw, gripper]``: dims 0..5 clipped to [-1, 1] in normalized space, then unnormalized with the
 checkpoint's bounds_q99 statistics; the gripper clipped to [0, 1] (1 = open). A checkpoint
-with a wrist view also needs ``obs.extras["wrist_image"]`` (uint8 ``[S, S, 3]``, the same
-instant; the simulator's ``ImagePreparer`` renders it when ``wrist_size`` is set).
+with a wrist view also needs ``obs.images["wrist"]`` (uint8 ``[S, S, 3]``, the same
+instant; the simulator's ``SimInputs`` renders it when ``wrist_size`` is set).
 
 VOTE checkpoints: one forward pass per call, ``chunk_size`` = N (8 or 16). Autoregressive
 checkpoints: ``chunk_size`` = 1, each call decodes 7 tokens with 7 forward passes.
@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from vote_ctrl.errors import VoteCtrlError
-from vote_ctrl.policy.base import Observation
+from vote_ctrl.policy.base import WRIST_CAMERA, Observation
 from vote_ctrl.policy.vote.checkpoint import load_checkpoint
 from vote_ctrl.policy.vote.data import NormStats, normalize_proprio, unnormalize_actions
 from vote_ctrl.policy.vote.model import VoteModel
@@ -105,8 +105,8 @@ class VotePolicy:
     def _inputs(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor | None]:
         img = self._image(obs.image, "camera image")
         if self.wrist_size is not None:
-            wrist = self._image(obs.extras.get("wrist_image"), "wrist image "
-                                "(extras['wrist_image'])")
+            wrist = self._image(obs.images.get(WRIST_CAMERA), "wrist image "
+                                f"(images[{WRIST_CAMERA!r}])")
             img = np.stack([img, wrist])
         image = torch.from_numpy(img)[None]
         if self.proprio_dim == 0:
@@ -125,6 +125,9 @@ class VotePolicy:
             if self.model.cfg.is_ar:
                 return self.model.generate_actions(image, proprio, ids)[0]
             return self.model.predict_chunk(image, proprio, ids)[0]
+
+    def reset(self, seed: int = 0) -> None:
+        """Nothing to reset: a call depends on its observation only."""
 
     def warm_up(self, obs: Observation, calls: int = 3) -> None:
         """Run ``calls`` forward passes on ``obs`` and discard them: torch's first calls
