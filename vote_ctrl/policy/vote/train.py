@@ -60,6 +60,8 @@ from vote_ctrl.policy.vote.data import (
     ChunkDataset,
     DatasetError,
     DemoDataset,
+    Demonstration,
+    NormStats,
     aux_targets,
     dataset_stats,
     split_episodes,
@@ -237,27 +239,42 @@ def _check_resume(ckpt_cfg: ModelConfig, want: ModelConfig, path: Path) -> None:
                          f"(checkpoint vs now: {diff})")
 
 
-def train(cfg: TrainConfig, *, progress: TrainCallback | None = None, resume: bool = False,
-          command: str | None = None) -> TrainResult:
-    """Train per ``cfg``; ``resume=True`` continues from ``<out_dir>/last`` if it exists.
+@dataclass(frozen=True)
+class _Data:
+    """The dataset as the run uses it: its episodes, the seeded split and the auxiliary
+    targets' key and standardization (None without the probe)."""
 
-    ``progress`` receives :class:`TrainEvent` values (``TextProgress()`` draws a bar on
-    stderr). ``command`` is recorded in the checkpoint (default: this process's argv).
-    Returns a :class:`TrainResult`; raises :class:`TrainError`, ``DatasetError`` or
-    ``CheckpointError`` for user mistakes.
-    """
-    if cfg.num_threads:
-        torch.set_num_threads(cfg.num_threads)
-    out = Path(cfg.out_dir)
-    last_dir, best_dir = out / "last", out / "best"
+    demos: DemoDataset
+    episodes: list[Demonstration]
+    train_eps: list[int]
+    val_eps: list[int]
+    aux_key: str | None
+    aux_norm: tuple[np.ndarray, np.ndarray] | None
+
+    @property
+    def image_side(self) -> int:
+        return self.demos.meta.image_size[0]
+
+    @property
+    def aux_dim(self) -> int:
+        return 0 if self.aux_norm is None else int(self.aux_norm[0].shape[0])
+
+    def chunks(self, which: list[int], tokenizer: Tokenizer, stats: NormStats, chunk: int,
+               cfg: TrainConfig) -> ChunkDataset:
+        return ChunkDataset([self.episodes[i] for i in which], tokenizer, stats, chunk,
+                            pad=cfg.pad, aux_key=self.aux_key, aux_norm=self.aux_norm,
+                            wrist=cfg.model.wrist_patch_size > 0)
+
+
+def _load_data(cfg: TrainConfig) -> _Data:
+    """Open and check the dataset for ``cfg`` (TrainError naming what does not fit)."""
     demos = DemoDataset(cfg.dataset)
     if len(demos) == 0:
         raise TrainError(f"{cfg.dataset}: dataset has no episodes")
     h, w = demos.meta.image_size
     if h != w:
         raise TrainError(f"{cfg.dataset}: images are {h}x{w}; the model needs square images")
-    wrist = cfg.model.wrist_patch_size > 0
-    if wrist and demos.meta.wrist_image_size != demos.meta.image_size:
+    if cfg.model.wrist_patch_size > 0 and demos.meta.wrist_image_size != demos.meta.image_size:
         raise TrainError(f"{cfg.dataset}: --wrist-patch needs wrist images of the camera's size "
                          f"{demos.meta.image_size} (record with `vote-ctrl collect --wrist`); "
                          f"the dataset has {demos.meta.wrist_image_size or 'none'}")
@@ -265,7 +282,6 @@ def train(cfg: TrainConfig, *, progress: TrainCallback | None = None, resume: bo
     episodes = demos.episodes()
     aux_key: str | None = None
     aux_norm: tuple[np.ndarray, np.ndarray] | None = None
-    aux_dim = 0
     if cfg.aux_weight > 0:
         if cfg.model.head == "ar":
             raise TrainError("train config: the auxiliary probe is for the VOTE heads "
@@ -277,144 +293,205 @@ def train(cfg: TrainConfig, *, progress: TrainCallback | None = None, resume: bo
             raise TrainError(f"{cfg.dataset}: --aux-weight needs extra_{aux_key} in every "
                              f"episode ({aux_key!r} names extra_<key> arrays): {e}") from None
         aux_norm = (raw.mean(0), raw.std(0))
-        aux_dim = raw.shape[1]
+    return _Data(demos, episodes, train_eps, val_eps, aux_key, aux_norm)
 
-    start_step, best_l1 = 0, None
+
+@dataclass
+class _Start:
+    """The model and optimizer a run starts from: fresh, or restored from ``last/``."""
+
+    model: VoteModel
+    model_config: ModelConfig
+    tokenizer: Tokenizer
+    stats: NormStats
+    optimizer: torch.optim.Optimizer
+    step: int = 0
+    best_l1: float | None = None
+    resumed: bool = False
+
+
+def _start(cfg: TrainConfig, data: _Data, last_dir: Path, resume: bool) -> _Start:
+    """A fresh model seeded with ``cfg.seed``, or the checkpoint in ``last_dir`` with its
+    optimizer, RNG and step when ``resume`` and it exists (its architecture must match)."""
     resumed = resume and (last_dir / "config.json").is_file()
+    proprio_dim = data.demos.meta.proprio_dim
     if resumed:
         ckpt = load_checkpoint(last_dir)
         tokenizer, stats = ckpt.tokenizer, ckpt.stats
-        mcfg = cfg.model_config(tokenizer, h, demos.meta.proprio_dim, aux_dim)
+        mcfg = cfg.model_config(tokenizer, data.image_side, proprio_dim, data.aux_dim)
         _check_resume(ckpt.config, mcfg, last_dir)
         model = ckpt.model
     else:
-        tokenizer = Tokenizer.from_texts(demos.instructions, max_len=cfg.model.max_text_len)
-        stats = dataset_stats(episodes)
-        mcfg = cfg.model_config(tokenizer, h, demos.meta.proprio_dim, aux_dim)
+        tokenizer = Tokenizer.from_texts(data.demos.instructions,
+                                         max_len=cfg.model.max_text_len)
+        stats = dataset_stats(data.episodes)
+        mcfg = cfg.model_config(tokenizer, data.image_side, proprio_dim, data.aux_dim)
         model = build_model(mcfg, seed=cfg.seed)
     model.train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    start = _Start(model, mcfg, tokenizer, stats, optimizer, resumed=resumed)
     if resumed:
         ts = load_training_state(last_dir, model, optimizer)
-        start_step = int(ts["step"])
-        best_l1 = ts.get("best_val_l1")
+        start.step = int(ts["step"])
+        start.best_l1 = ts.get("best_val_l1")
     else:
-        torch.manual_seed(cfg.seed)
+        torch.manual_seed(cfg.seed)  # the dropout stream
+    return start
 
-    chunk = mcfg.chunk_size
-    train_ds = ChunkDataset([episodes[i] for i in train_eps], tokenizer, stats, chunk,
-                            pad=cfg.pad, aux_key=aux_key, aux_norm=aux_norm, wrist=wrist)
-    val_ds = (ChunkDataset([episodes[i] for i in val_eps], tokenizer, stats, chunk, pad=cfg.pad,
-                           aux_key=aux_key, aux_norm=aux_norm, wrist=wrist)
-              if val_eps else None)
-    val_idx = np.array([], dtype=np.int64)
-    if val_ds is not None:
-        perm = np.random.default_rng([cfg.seed, 1 << 20]).permutation(len(val_ds))
-        val_idx = np.sort(perm[: cfg.val_max_samples])
 
-    out.mkdir(parents=True, exist_ok=True)
-    log_path = out / "train_log.jsonl"
-    if not resumed:
-        log_path.unlink(missing_ok=True)
-    argv = command if command is not None else shlex.join(sys.argv)
-    provenance = {
-        "command": argv, "args": asdict(dataclasses.replace(cfg, model=mcfg)),
+def _provenance(cfg: TrainConfig, data: _Data, mcfg: ModelConfig, train_samples: int,
+                command: str | None) -> dict[str, Any]:
+    """What every checkpoint records about how it was trained."""
+    aux = data.aux_norm
+    return {
+        "command": command if command is not None else shlex.join(sys.argv),
+        "args": asdict(dataclasses.replace(cfg, model=mcfg)),
         "dataset": str(Path(cfg.dataset).resolve()),
-        "dataset_episodes": len(demos), "train_episodes": train_eps, "val_episodes": val_eps,
-        "train_samples": len(train_ds),
-        "dataset_info": demos.meta.info,
-        "aux": None if aux_norm is None else {
-            "key": aux_key, "weight": cfg.aux_weight, "mean": aux_norm[0].tolist(),
-            "std": aux_norm[1].tolist()},
+        "dataset_episodes": len(data.demos), "train_episodes": data.train_eps,
+        "val_episodes": data.val_eps, "train_samples": train_samples,
+        "dataset_info": data.demos.meta.info,
+        "aux": None if aux is None else {
+            "key": data.aux_key, "weight": cfg.aux_weight, "mean": aux[0].tolist(),
+            "std": aux[1].tolist()},
     }
-    history: list[dict[str, Any]] = []
 
-    def log(rec: dict[str, Any]) -> None:
-        history.append(rec)
-        with log_path.open("a", encoding="utf-8") as f:
+
+class _Run:
+    """One training run's loop state: the step, the losses, validation, the log and the
+    checkpoints. :meth:`run` does the steps; each step is :meth:`optimize` then the
+    log / validate / save that falls due."""
+
+    def __init__(self, cfg: TrainConfig, start: _Start, train_ds: ChunkDataset,
+                 val_ds: ChunkDataset | None, provenance: dict[str, Any],
+                 progress: TrainCallback | None) -> None:
+        self.cfg, self.s = cfg, start
+        self.train_ds, self.val_ds = train_ds, val_ds
+        self.provenance, self.progress = provenance, progress
+        out = Path(cfg.out_dir)
+        self.last_dir, self.best_dir = out / "last", out / "best"
+        out.mkdir(parents=True, exist_ok=True)
+        self.log_path = out / "train_log.jsonl"
+        if not start.resumed:
+            self.log_path.unlink(missing_ok=True)
+        self.val_idx = np.array([], dtype=np.int64)
+        if val_ds is not None:  # a fixed, seeded subset of the validation samples
+            perm = np.random.default_rng([cfg.seed, 1 << 20]).permutation(len(val_ds))
+            self.val_idx = np.sort(perm[: cfg.val_max_samples])
+        self.history: list[dict[str, Any]] = []
+        self.meter = RateMeter(window=20)
+        self.tok_avg: float | None = None
+        self.act_avg: float | None = None
+        self.last_terms = (0.0, 0.0, 0.0)
+        self.val: ValMetrics | None = None
+        self.lr = lr_at(start.step, cfg)
+        self.step = start.step
+
+    def log(self, rec: dict[str, Any]) -> None:
+        self.history.append(rec)
+        with self.log_path.open("a", encoding="utf-8") as f:
             f.write(json.dumps(rec) + "\n")
 
-    meter = RateMeter(window=20)
-    tok_avg = act_avg = None
-    last_terms = (0.0, 0.0, 0.0)
-    val: ValMetrics | None = None
-    lr = lr_at(start_step, cfg)
+    def emit(self, kind: Any, **kw: Any) -> None:
+        if self.progress is None:
+            return
+        cfg, rate = self.cfg, self.meter.rate
+        self.progress(TrainEvent(
+            kind=kind, step=self.step, total_steps=cfg.steps, loss_token=self.last_terms[0],
+            loss_action=self.last_terms[1], loss_total=self.last_terms[2],
+            loss_token_avg=self.tok_avg or 0.0, loss_action_avg=self.act_avg or 0.0,
+            lr=self.lr, it_per_s=rate, samples_per_s=rate * cfg.batch_size,
+            eta_s=self.meter.eta_s(self.step, cfg.steps), **kw))
 
-    def event(kind: Any, step: int, **kw: Any) -> TrainEvent:
-        rate = meter.rate
-        return TrainEvent(kind=kind, step=step, total_steps=cfg.steps,
-                          loss_token=last_terms[0], loss_action=last_terms[1],
-                          loss_total=last_terms[2], loss_token_avg=tok_avg or 0.0,
-                          loss_action_avg=act_avg or 0.0, lr=lr, it_per_s=rate,
-                          samples_per_s=rate * cfg.batch_size,
-                          eta_s=meter.eta_s(step, cfg.steps), **kw)
+    def optimize(self) -> None:
+        """One optimizer step (``self.step``, 1-based) on its seeded batch; logs it when due."""
+        cfg, model, opt = self.cfg, self.s.model, self.s.optimizer
+        self.lr = lr_at(self.step - 1, cfg)
+        for g in opt.param_groups:
+            g["lr"] = self.lr
+        batch = self.train_ds.batch(batch_indices(self.step - 1, len(self.train_ds),
+                                                  cfg.batch_size, cfg.seed))
+        with autocast(cfg.precision):
+            terms = compute_losses(model, batch, cfg)
+        opt.zero_grad(set_to_none=True)
+        terms.total.backward()
+        gnorm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip))
+        opt.step()
+        tok, act = terms.token.item(), terms.action.item()
+        self.last_terms = (tok, act, terms.total.item())
+        self.tok_avg = tok if self.tok_avg is None else 0.9 * self.tok_avg + 0.1 * tok
+        self.act_avg = act if self.act_avg is None else 0.9 * self.act_avg + 0.1 * act
+        self.meter.update(self.step)
+        if self.step % cfg.log_every == 0 or self.step == cfg.steps:
+            aux = {"loss_aux": terms.aux.item()} if self.train_ds.aux is not None else {}
+            self.log({"kind": "step", "step": self.step, "loss_token": tok, "loss_action": act,
+                      "loss_total": self.last_terms[2], **aux, "lr": self.lr,
+                      "grad_norm": gnorm, "it_per_s": self.meter.rate})
+        self.emit("step")
 
-    def save(step: int, best: bool) -> None:
-        nonlocal best_l1
-        training = {**provenance, "step": step,
-                    "val": asdict(val) if val is not None else None}
-        state = {"step": step, "best_val_l1": best_l1}
-        save_checkpoint(last_dir, model, tokenizer, stats, training=training,
-                        optimizer=optimizer, train_state=state)
-        if progress:
-            progress(event("save", step, path=str(last_dir)))
-        if best:
-            save_checkpoint(best_dir, model, tokenizer, stats, training=training)
-
-    def run_val(step: int) -> bool:
+    def validate(self) -> bool:
         """Validate; True if this is the best so far (always True without a val split)."""
-        nonlocal val, best_l1
-        if val_ds is None:
+        if self.val_ds is None:
             return True
-        val = validate(model, val_ds, cfg, val_idx)
-        log({"kind": "val", "step": step, **asdict(val)})
-        if progress:
-            progress(event("val", step, val=val))
-        if best_l1 is None or val.l1 < best_l1:
-            best_l1 = val.l1
+        self.val = validate(self.s.model, self.val_ds, self.cfg, self.val_idx)
+        self.log({"kind": "val", "step": self.step, **asdict(self.val)})
+        self.emit("val", val=self.val)
+        if self.s.best_l1 is None or self.val.l1 < self.s.best_l1:
+            self.s.best_l1 = self.val.l1
             return True
         return False
 
-    meter.update(start_step)
-    step = start_step
-    for step in range(start_step + 1, cfg.steps + 1):
-        lr = lr_at(step - 1, cfg)
-        for g in optimizer.param_groups:
-            g["lr"] = lr
-        batch = train_ds.batch(batch_indices(step - 1, len(train_ds), cfg.batch_size,
-                                             cfg.seed))
-        with autocast(cfg.precision):
-            terms = compute_losses(model, batch, cfg)
-        optimizer.zero_grad(set_to_none=True)
-        terms.total.backward()
-        gnorm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip))
-        optimizer.step()
-        last_terms = (terms.token.item(), terms.action.item(), terms.total.item())
-        last_aux = terms.aux.item()
-        tok_avg = last_terms[0] if tok_avg is None else 0.9 * tok_avg + 0.1 * last_terms[0]
-        act_avg = last_terms[1] if act_avg is None else 0.9 * act_avg + 0.1 * last_terms[1]
-        meter.update(step)
-        if step % cfg.log_every == 0 or step == cfg.steps:
-            log({"kind": "step", "step": step, "loss_token": last_terms[0],
-                 "loss_action": last_terms[1], "loss_total": last_terms[2],
-                 **({"loss_aux": last_aux} if aux_key is not None else {}), "lr": lr,
-                 "grad_norm": gnorm, "it_per_s": meter.rate})
-        if progress:
-            progress(event("step", step))
-        is_best = None
-        if step % cfg.val_every == 0 or step == cfg.steps:
-            is_best = run_val(step)
-        if step % cfg.save_every == 0 or step == cfg.steps or is_best:
-            save(step, bool(is_best))
+    def save(self, best: bool) -> None:
+        """``last/`` (resumable) and, when ``best``, ``best/``."""
+        s = self.s
+        training = {**self.provenance, "step": self.step,
+                    "val": asdict(self.val) if self.val is not None else None}
+        save_checkpoint(self.last_dir, s.model, s.tokenizer, s.stats, training=training,
+                        optimizer=s.optimizer,
+                        train_state={"step": self.step, "best_val_l1": s.best_l1})
+        self.emit("save", path=str(self.last_dir))
+        if best:
+            save_checkpoint(self.best_dir, s.model, s.tokenizer, s.stats, training=training)
 
-    if not best_dir.is_dir() and last_dir.is_dir():
-        # resumed at the very end, or never validated: best = last
-        ckpt_training = load_checkpoint(last_dir).training
-        save_checkpoint(best_dir, model, tokenizer, stats, training=ckpt_training)
-    if progress:
-        progress(event("done", step, val=val))
-    return TrainResult(out_dir=out, last=last_dir, best=best_dir, step=step, val=val,
-                       best_val_l1=best_l1, model_config=mcfg, history=history)
+    def run(self) -> TrainResult:
+        cfg, s = self.cfg, self.s
+        self.meter.update(self.step)
+        for step in range(s.step + 1, cfg.steps + 1):
+            self.step = step
+            self.optimize()
+            is_best = None
+            if step % cfg.val_every == 0 or step == cfg.steps:
+                is_best = self.validate()
+            if step % cfg.save_every == 0 or step == cfg.steps or is_best:
+                self.save(bool(is_best))
+        if not self.best_dir.is_dir() and self.last_dir.is_dir():
+            # resumed at the very end, or never validated: best = last
+            training = load_checkpoint(self.last_dir).training
+            save_checkpoint(self.best_dir, s.model, s.tokenizer, s.stats, training=training)
+        self.emit("done", val=self.val)
+        return TrainResult(out_dir=Path(cfg.out_dir), last=self.last_dir, best=self.best_dir,
+                           step=self.step, val=self.val, best_val_l1=s.best_l1,
+                           model_config=s.model_config, history=self.history)
+
+
+def train(cfg: TrainConfig, *, progress: TrainCallback | None = None, resume: bool = False,
+          command: str | None = None) -> TrainResult:
+    """Train per ``cfg``; ``resume=True`` continues from ``<out_dir>/last`` if it exists.
+
+    ``progress`` receives :class:`TrainEvent` values (``TextProgress()`` draws a bar on
+    stderr). ``command`` is recorded in the checkpoint (default: this process's argv).
+    Returns a :class:`TrainResult`; raises :class:`TrainError`, ``DatasetError`` or
+    ``CheckpointError`` for user mistakes.
+    """
+    if cfg.num_threads:
+        torch.set_num_threads(cfg.num_threads)
+    data = _load_data(cfg)
+    start = _start(cfg, data, Path(cfg.out_dir) / "last", resume)
+    chunk = start.model_config.chunk_size
+    train_ds = data.chunks(data.train_eps, start.tokenizer, start.stats, chunk, cfg)
+    val_ds = (data.chunks(data.val_eps, start.tokenizer, start.stats, chunk, cfg)
+              if data.val_eps else None)
+    provenance = _provenance(cfg, data, start.model_config, len(train_ds), command)
+    return _Run(cfg, start, train_ds, val_ds, provenance, progress).run()
 
 
 def resume_config(out_dir: str | Path) -> TrainConfig:
