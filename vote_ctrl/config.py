@@ -370,8 +370,8 @@ class IKConfig:
     """Inverse kinematics at action ticks (``vote_ctrl.control.ik``).
 
     The defaults keep one solve inside the 1 ms action-tick budget: a warm-started solve for
-    one Bridge step needs ~2 iterations (mink + daqp ~110 us each, osqp ~6x more; Pinocchio
-    DLS ~45 us each), and 6 iterations bound the worst case (mink + daqp p99 ~0.9 ms). Each
+    one Bridge step needs about 2 iterations, and 6 bound the worst case (each back end's cost
+    per solve: ``vote-ctrl bench pipeline``, stages ``ik-mink`` / ``ik-pinocchio``). Each
     solve moves a joint at most velocity limit / action_hz (the motion budget of one step)."""
 
     backend: Annotated[

@@ -9,11 +9,11 @@ and then fails with EGL_BAD_ACCESS when freed elsewhere). The planner thread own
 :class:`vote_ctrl.sim.observe.SimInputs`; the control thread never renders.
 
 Set ``MUJOCO_GL=egl`` before ``mujoco`` is first imported (the CLI and tests/conftest.py do):
-without a display, the GLFW default fails. Costs on the project's 2-core machine (Mesa
-llvmpipe, software rendering, tabletop scene without shadows): ~6.5 ms at 224 x 224, ~5 ms
-at 64 x 64 (most of it is per-frame overhead, not pixels), plus ~0.2 s once for the GL context
-on the first image of a renderer. Mesa's llvmpipe renders with several threads: on 2 cores they
-compete with the control thread (LP_NUM_THREADS limits them).
+without a display, the GLFW default fails. Without a GPU, Mesa's llvmpipe renders in
+software, mostly per-frame overhead rather than pixels, plus a one-off cost for the GL context
+on the first image of a renderer (``vote-ctrl bench loop`` runs it under the real load).
+llvmpipe renders with several threads: on 2 cores they compete with the control thread
+(LP_NUM_THREADS limits them).
 Images larger than the model's offscreen buffer (``<visual><global offwidth offheight>``,
 1024 x 1024 in sim/scenes/tabletop.xml) are refused.
 """

@@ -49,8 +49,8 @@ class Clock(Protocol):
 class WallClock:
     """Real time. ``sleep_until`` sleeps coarsely, then spins the last ``spin_s`` seconds.
 
-    ``time.sleep`` oversleeps by tens of microseconds (timer slack, VM and scheduler wake-up;
-    up to ~0.5 ms seen on the project's 2-core VMs), so the final stretch before each deadline
+    ``time.sleep`` oversleeps (timer slack, VM and scheduler wake-up; ``vote-ctrl bench
+    clock`` measures by how much), so the final stretch before each deadline
     is a busy-wait on ``time.perf_counter``. Deadlines are absolute, so lateness never
     accumulates into drift.
 

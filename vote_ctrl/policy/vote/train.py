@@ -81,8 +81,8 @@ from vote_ctrl.progress import RateMeter, TextProgressBar
 def autocast(precision: Precision) -> contextlib.AbstractContextManager[Any]:
     """The forward-pass context of ``precision``: ``bf16`` runs matmuls and convolutions in
     bfloat16 on the CPU (torch autocast; weights, optimizer state and the loss reduction stay
-    float32). About 1.35x faster per step on a CPU with AMX (Sapphire Rapids), slower on one
-    without native bfloat16. ``fp32`` changes nothing."""
+    float32). Faster per step only on a CPU with native bfloat16 (AMX), slower on one without
+    (the README's training notes give the figures measured here). ``fp32`` changes nothing."""
     if precision == "bf16":
         return torch.autocast("cpu", dtype=torch.bfloat16)
     return contextlib.nullcontext()
