@@ -16,8 +16,8 @@ from vote_ctrl.schema import (
     Positive,
     Schema,
     SchemaError,
+    Vec3,
     dump_toml,
-    numbers,
     read_toml,
     section,
     validate,
@@ -25,7 +25,7 @@ from vote_ctrl.schema import (
 
 
 class Inner(Schema):
-    lo_m: numbers(3)  # type: ignore[valid-type]
+    lo_m: Vec3
     gains: list[Annotated[float, Field(ge=0.0, le=1.0)]] = Field(default_factory=list)
 
 
@@ -37,7 +37,8 @@ class Table(Schema):
     flag: bool = False
     names: Names = Field(default_factory=lambda: ["x"])
     box: Inner
-    free: dict[str, numbers(2)] = Field(default_factory=dict)  # type: ignore[valid-type]
+    free: dict[str, Annotated[list[float], Field(min_length=2, max_length=2)]] = Field(
+        default_factory=dict)
 
 
 def problem(data: dict) -> str:  # type: ignore[type-arg]

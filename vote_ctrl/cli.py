@@ -20,6 +20,9 @@ from vote_ctrl.config import DEFAULT_ROBOT, DEFAULT_TASK, ClockKind
 from vote_ctrl.ensemble import ENSEMBLES
 from vote_ctrl.errors import VoteCtrlError
 
+if typing.TYPE_CHECKING:
+    from vote_ctrl.config import ResolvedConfig
+
 # Headless rendering: MuJoCo picks its GL back end at import time (GLFW needs a display).
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -39,7 +42,7 @@ def _add_config_args(p: argparse.ArgumentParser, *, robot: bool = True) -> None:
     )
 
 
-def _resolve(args: argparse.Namespace):  # -> ResolvedConfig
+def _resolve(args: argparse.Namespace) -> ResolvedConfig:
     from vote_ctrl.config import load_config
 
     return load_config(
@@ -87,7 +90,8 @@ def _positive(kind: type) -> Callable[[str], float]:
     return parse
 
 
-def _print_bench(res: dict, table: Callable[[dict], str], *, as_json: bool) -> int:  # type: ignore[type-arg]
+def _print_bench(res: dict[str, Any], table: Callable[[dict[str, Any]], str], *,
+                 as_json: bool) -> int:
     """The human table (to stderr with --json) and the one JSON object last on stdout."""
     if as_json:
         print(table(res), file=sys.stderr)
@@ -209,11 +213,10 @@ _TRAIN_SKIP = {"dataset", "out_dir", "model", "use_proprio"}
 def _train_fields() -> list[tuple[str, Any]]:
     """(name, pydantic field) of every TrainConfig and ModelConfig setting a flag may set."""
     from vote_ctrl.policy.vote.settings import DATA_FIELDS, ModelConfig, TrainConfig
+    from vote_ctrl.schema import fields_of
 
-    model = [(n, f) for n, f in ModelConfig.__pydantic_fields__.items()  # type: ignore[attr-defined]
-             if n not in DATA_FIELDS]
-    run = [(n, f) for n, f in TrainConfig.__pydantic_fields__.items()  # type: ignore[attr-defined]
-           if n not in _TRAIN_SKIP]
+    model = [(n, f) for n, f in fields_of(ModelConfig).items() if n not in DATA_FIELDS]
+    run = [(n, f) for n, f in fields_of(TrainConfig).items() if n not in _TRAIN_SKIP]
     return model + run
 
 

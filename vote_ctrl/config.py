@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import tomllib
+import typing
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,6 +39,7 @@ from vote_ctrl.schema import (
     display_path,
     dump_toml,
     expected,
+    fields_of,
     read_toml,
     section,
 )
@@ -54,6 +56,8 @@ ClockKind = Literal["sim", "wall"]
 EnsembleKind = Literal["vote", "none", "temporal", "adaptive", "average", "blend"]
 LatenessModel = Literal["none", "constant", "normal", "exponential"]
 LatencyModel = Literal["constant", "normal", "lognormal", "trace"]
+IKBackend = Literal["mink", "pinocchio"]
+SafetyBackend = Literal["osqp", "daqp"]
 
 # ----------------------------------------------------------------------------------------------
 # Schema. Sections are frozen dataclasses; names carry units where they matter.
@@ -375,7 +379,7 @@ class IKConfig:
     solve moves a joint at most velocity limit / action_hz (the motion budget of one step)."""
 
     backend: Annotated[
-        Literal["mink", "pinocchio"],
+        IKBackend,
         Field(description="pinocchio (damped least squares) or mink (QP on the MuJoCo model)"),
     ] = "pinocchio"
     solver: Annotated[Literal["daqp", "osqp"], Field(description="mink's QP solver")] = "daqp"
@@ -455,9 +459,7 @@ class SmoothingConfig:
 class SafetyConfig:
     """The QP safety filter at servo ticks (``vote_ctrl.control.safety``)."""
 
-    backend: Annotated[Literal["osqp", "daqp"], Field(description="QP solver of the filter")] = (
-        "osqp"
-    )
+    backend: Annotated[SafetyBackend, Field(description="QP solver of the filter")] = "osqp"
     base: Annotated[
         Literal["measured", "commanded"],
         Field(
@@ -651,7 +653,7 @@ class Config:
         return {f.name: dataclasses.asdict(getattr(self, f.name)) for f in dataclasses.fields(self)}
 
 
-SECTIONS: dict[str, type] = {f.name: f.default_factory for f in dataclasses.fields(Config)}  # type: ignore[misc]
+SECTIONS: dict[str, type] = typing.get_type_hints(Config)
 """Section name -> section dataclass."""
 
 DESCRIPTION_TABLES: dict[str, str] = {"robot": "robot.toml", "task": "task"}
@@ -660,7 +662,7 @@ DESCRIPTION_TABLES: dict[str, str] = {"robot": "robot.toml", "task": "task"}
 
 def section_fields(name: str) -> dict[str, FieldInfo]:
     """The pydantic fields of section ``name`` (type, constraints, description, default)."""
-    return dict(SECTIONS[name].__pydantic_fields__)  # type: ignore[attr-defined]
+    return fields_of(SECTIONS[name])
 
 
 # ----------------------------------------------------------------------------------------------

@@ -215,7 +215,7 @@ class VoteEnsemble(_Base):
         return chosen / chosen.sum()
 
 
-ENSEMBLES: dict[EnsembleKind, type[_Base]] = {
+ENSEMBLES: dict[str, type[_Base]] = {
     "vote": VoteEnsemble,
     "none": NoEnsemble,
     "temporal": TemporalEnsemble,
@@ -242,7 +242,7 @@ def make_ensemble(kind: str, **params: Any) -> Ensemble:
             f"unknown ensemble {kind!r}; choose one of {', '.join(ENSEMBLES)}"
         ) from None
     try:
-        return cls(**params)  # type: ignore[return-value]
+        return cls(**params)
     except TypeError as exc:
         raise ValueError(f"ensemble {kind!r}: {exc}") from None
 

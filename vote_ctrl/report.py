@@ -12,13 +12,18 @@ Plots (written next to the episode's arrays):
 
 from __future__ import annotations
 
-import tomllib
+import typing
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.runlog import read_arrays, read_chunks
+from vote_ctrl.schema import read_toml
+
+if typing.TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 
 class ReportError(VoteCtrlError):
@@ -37,12 +42,11 @@ def _episode_dir(run_dir: Path, episode: int) -> Path:
     return ep
 
 
-def _run_config(run_dir: Path) -> dict[str, dict[str, object]]:
+def _run_config(run_dir: Path) -> dict[str, Any]:
     path = run_dir / "config.toml"
     if not path.is_file():
         raise ReportError(f"{path}: missing (is {run_dir} a vote-ctrl run directory?)")
-    with path.open("rb") as fh:
-        return tomllib.load(fh)
+    return read_toml(path)
 
 
 def make_plots(run_dir: Path, episode: int = 0) -> list[Path]:
@@ -58,7 +62,7 @@ def make_plots(run_dir: Path, episode: int = 0) -> list[Path]:
     servo = read_arrays(ep_dir / "servo.npz")
     chunks = read_chunks(ep_dir / "chunks.csv")
     control = cfg["control"]
-    a_hz, s_hz = float(control["action_hz"]), float(control["servo_hz"])  # type: ignore[arg-type]
+    a_hz, s_hz = float(control["action_hz"]), float(control["servo_hz"])
     t0 = float(ticks["t0_s"])
     out: list[Path] = []
 
@@ -86,7 +90,8 @@ def make_plots(run_dir: Path, episode: int = 0) -> list[Path]:
     if q_cmd is not None and q_cmd.size:
         t = servo["arm_t_s"] - t0
         n = q_cmd.shape[1]
-        fig, axes = plt.subplots(n, 1, figsize=(9, 1.6 * n), sharex=True)
+        fig, grid = plt.subplots(n, 1, figsize=(9, 1.6 * n), sharex=True, squeeze=False)
+        axes = list(grid[:, 0])
         for j in range(n):
             a = axes[j]
             a.plot(t, q_cmd[:, j], lw=1.0, label="commanded")
@@ -154,8 +159,8 @@ def make_plots(run_dir: Path, episode: int = 0) -> list[Path]:
     return out
 
 
-def _save(fig: object, path: Path) -> Path:
-    fig.savefig(path, dpi=90)  # type: ignore[attr-defined]
+def _save(fig: Figure, path: Path) -> Path:
+    fig.savefig(path, dpi=90)
     return path
 
 

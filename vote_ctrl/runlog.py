@@ -98,7 +98,8 @@ class RunLog:
     def write_arrays(self, name: str, arrays: Mapping[str, np.ndarray]) -> Path:
         out = self.path / f"{name}.npz"
         buf = io.BytesIO()
-        np.savez_compressed(buf, **{k: np.asarray(v) for k, v in arrays.items()})
+        record: dict[str, Any] = {k: np.asarray(v) for k, v in arrays.items()}
+        np.savez_compressed(buf, **record)
         _atomic_write_bytes(out, buf.getvalue())
         return out
 

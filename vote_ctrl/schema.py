@@ -20,6 +20,7 @@ One TOML reader (:func:`read_toml`, stdlib ``tomllib``) and one writer (:func:`d
 from __future__ import annotations
 
 import dataclasses
+import json
 import tomllib
 import typing
 from collections.abc import Callable, Mapping, Sequence
@@ -30,14 +31,14 @@ import annotated_types as at
 import tomli_w
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError
 from pydantic.dataclasses import dataclass as pydantic_dataclass
+from pydantic.dataclasses import is_pydantic_dataclass
 from pydantic.fields import FieldInfo
 
 from vote_ctrl.errors import FileError
 
-_CHECKS = {"strict": True, "extra": "forbid", "allow_inf_nan": False}
-STRICT = ConfigDict(frozen=True, **_CHECKS)  # type: ignore[typeddict-item]
+STRICT = ConfigDict(strict=True, extra="forbid", allow_inf_nan=False, frozen=True)
 """Every schema's validation: strict types, unknown keys refused, no NaN/inf; frozen."""
-_DATACLASS = ConfigDict(**_CHECKS)  # type: ignore[typeddict-item]  # (frozen: the decorator's)
+_DATACLASS = ConfigDict(strict=True, extra="forbid", allow_inf_nan=False)  # (frozen: decorator)
 
 T = TypeVar("T")
 M = TypeVar("M", bound="Schema")
@@ -53,6 +54,7 @@ class SchemaError(ValueError):
         super().__init__(f"{key}: {problem}" if key else problem)
 
 
+@typing.dataclass_transform(frozen_default=True, field_specifiers=(Field, dataclasses.field))
 def section(prefix: str) -> Callable[[type[T]], type[T]]:
     """Make a class a frozen, strictly validated pydantic dataclass whose construction (and
     ``dataclasses.replace``) raises :class:`SchemaError` naming ``prefix.key``."""
@@ -71,9 +73,17 @@ def section(prefix: str) -> Callable[[type[T]], type[T]]:
         __init__.__doc__ = init.__doc__
         out.__init__ = __init__
         out.__schema_prefix__ = prefix
-        return out  # type: ignore[no-any-return]
+        return out
 
     return wrap
+
+
+def fields_of(cls: type) -> dict[str, FieldInfo]:
+    """The pydantic fields of a :func:`section` class (type, constraints, description,
+    default), in declaration order."""
+    if not is_pydantic_dataclass(cls):
+        raise TypeError(f"{cls.__name__} is not a schema section")
+    return dict(cls.__pydantic_fields__)
 
 
 class Schema(BaseModel):
@@ -102,9 +112,10 @@ Names = Annotated[list[NonEmptyStr], Field(min_length=1), Unique]
 """A non-empty list of unique names."""
 
 
-def numbers(n: int, item: Any = float) -> Any:
-    """A list of exactly ``n`` values of type ``item`` (e.g. ``Positive``)."""
-    return Annotated[list[item], Field(min_length=n, max_length=n)]
+Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+"""Three numbers (a point or a size, m)."""
+ImageSize = Annotated[list[Annotated[int, Field(ge=1)]], Field(min_length=2, max_length=2)]
+"""``[height, width]`` of an image, px."""
 
 
 # -- reading and writing TOML -----------------------------------------------------------------
@@ -118,7 +129,7 @@ def display_path(path: Path) -> str:
         return str(path)
 
 
-def read_toml(path: Path, error: Callable[[str, str, str], FileError] = FileError, *,
+def read_toml(path: Path, error: Callable[[str, str, str], Exception] = FileError, *,
               source: str | None = None) -> dict[str, Any]:
     """Parse a TOML file; a missing file or a syntax error names the file (and the line)."""
     where = source or display_path(path)
@@ -131,6 +142,23 @@ def read_toml(path: Path, error: Callable[[str, str, str], FileError] = FileErro
         raise error(where, "", "is a directory, expected a TOML file") from None
     except tomllib.TOMLDecodeError as exc:
         raise error(where, "", f"invalid TOML: {exc}") from None
+
+
+def read_json(path: Path, error: Callable[[str, str, str], Exception] = FileError, *,
+              missing: str = "missing") -> dict[str, Any]:
+    """Parse a JSON file whose top level is an object; a missing file (``missing`` says
+    what that means), unreadable text or another top level names the file."""
+    where = str(path)
+    if not path.is_file():
+        raise error(where, "", missing)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise error(where, "", f"invalid JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise error(where, "", f"invalid JSON: expected an object at the top level, got "
+                               f"{describe(data)}")
+    return data
 
 
 def dump_toml(tables: Mapping[str, Mapping[str, Any]],
@@ -162,23 +190,18 @@ def _bounds(meta: Sequence[Any]) -> tuple[float | None, bool, float | None, bool
     lo = hi = None
     lo_open = hi_open = False
     for m in meta:
-        if isinstance(m, at.Gt):
-            lo, lo_open = float(m.gt), True
-        elif isinstance(m, at.Ge):
-            lo, lo_open = float(m.ge), False
-        elif isinstance(m, at.Lt):
-            hi, hi_open = float(m.lt), True
-        elif isinstance(m, at.Le):
-            hi, hi_open = float(m.le), False
-        elif isinstance(m, at.Interval):
-            if m.gt is not None:
-                lo, lo_open = float(m.gt), True
-            if m.ge is not None:
-                lo, lo_open = float(m.ge), False
-            if m.lt is not None:
-                hi, hi_open = float(m.lt), True
-            if m.le is not None:
-                hi, hi_open = float(m.le), False
+        if not isinstance(m, at.Gt | at.Ge | at.Lt | at.Le | at.Interval):
+            continue
+        for name in ("gt", "ge", "lt", "le"):
+            v = getattr(m, name, None)
+            if v is None:
+                continue
+            if not isinstance(v, int | float):  # annotated-types only asks for comparable
+                raise TypeError(f"bound {name}={v!r} is not a number")
+            if name in ("gt", "ge"):
+                lo, lo_open = float(v), name == "gt"
+            else:
+                hi, hi_open = float(v), name == "lt"
     return lo, lo_open, hi, hi_open
 
 
@@ -224,8 +247,8 @@ def expected(tp: Any, meta: Sequence[Any] = ()) -> str:
     if inner is str:
         return "a non-empty string" if _length(meta)[0] else "a string"
     if origin in (list, tuple):
-        args = typing.get_args(inner)
-        plural = _plural(expected(args[0])) if args else "values"
+        items = typing.get_args(inner)
+        plural = _plural(expected(items[0])) if items else "values"
         n_lo, n_hi = _length(meta)
         if n_lo is not None and n_lo == n_hi:
             return f"a list of {n_lo} {plural}"
@@ -385,7 +408,7 @@ def _range_words(meta: Sequence[Any]) -> str:
 
 
 def validate(model: type[M], data: Any, *, source: str, prefix: str,
-             error: Callable[[str, str, str], FileError] = FileError) -> M:
+             error: Callable[[str, str, str], Exception] = FileError) -> M:
     """``model`` validated from ``data`` (a parsed table); ``error(source, key, problem)`` on
     the first problem."""
     if not isinstance(data, dict):
@@ -398,7 +421,7 @@ def validate(model: type[M], data: Any, *, source: str, prefix: str,
 
 
 def build(cls: Callable[..., T], values: Mapping[str, Any], *, source: str,
-          error: Callable[[str, str, str], FileError] = FileError) -> T:
+          error: Callable[[str, str, str], Exception] = FileError) -> T:
     """``cls(**values)`` for a :func:`section` dataclass; ``error(source, key, problem)``."""
     try:
         return cls(**values)

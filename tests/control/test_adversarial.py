@@ -28,10 +28,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from vote_ctrl.config import ControlConfig, IKConfig, SafetyConfig
+from vote_ctrl.config import ControlConfig, IKConfig, SafetyBackend, SafetyConfig
 from vote_ctrl.control.ee import EndEffectorStage
 from vote_ctrl.control.ik import make_ik
-from vote_ctrl.control.safety import Backend
 from vote_ctrl.control.servo import ServoPath
 from vote_ctrl.control.watchdog import FeedbackWatchdog, TrackingWatchdog
 from vote_ctrl.robot import Robot, load_robot
@@ -49,12 +48,14 @@ def robot() -> Robot:
 
 
 @pytest.fixture(scope="module")
-def paths(robot: Robot) -> dict[Backend, ServoPath]:
-    out: dict[Backend, ServoPath] = {}
+def paths(robot: Robot) -> dict[SafetyBackend, ServoPath]:
+    out: dict[SafetyBackend, ServoPath] = {}
     for backend in ("daqp", "osqp"):
         path = ServoPath.for_robot(
-            robot, control=ControlConfig(servo_hz=SERVO_HZ, action_hz=ACTION_HZ),
-            safety=SafetyConfig(backend=backend))
+            robot,
+            control=ControlConfig(servo_hz=SERVO_HZ, action_hz=ACTION_HZ),
+            safety=SafetyConfig(backend=backend),
+        )
         path.warm_up(robot.home_q)
         out[backend] = path
     return out
@@ -191,7 +192,7 @@ class Checker:
 
 
 def test_seeded_hostile_joint_streams_daqp_100k_ticks(
-    robot: Robot, paths: dict[Backend, ServoPath]
+    robot: Robot, paths: dict[SafetyBackend, ServoPath]
 ) -> None:
     path = paths["daqp"]
     checker = Checker(robot)
@@ -208,7 +209,9 @@ def test_seeded_hostile_joint_streams_daqp_100k_ticks(
     assert checker.override_ticks < 0.01 * checker.ticks
 
 
-def test_seeded_hostile_joint_streams_osqp(robot: Robot, paths: dict[Backend, ServoPath]) -> None:
+def test_seeded_hostile_joint_streams_osqp(
+    robot: Robot, paths: dict[SafetyBackend, ServoPath]
+) -> None:
     path = paths["osqp"]
     checker = Checker(robot)
     path.safety.clear_counters()
@@ -224,7 +227,7 @@ def test_seeded_hostile_joint_streams_osqp(robot: Robot, paths: dict[Backend, Se
 
 @pytest.mark.parametrize("backend", ["daqp", "osqp"])
 def test_hostile_ee_poses_through_the_ik(
-    robot: Robot, paths: dict[Backend, ServoPath], backend: Backend
+    robot: Robot, paths: dict[SafetyBackend, ServoPath], backend: SafetyBackend
 ) -> None:
     path = paths[backend]
     ik = make_ik(robot, IKConfig(backend="pinocchio"), tick_s=0.2)
@@ -237,7 +240,7 @@ def test_hostile_ee_poses_through_the_ik(
 
 
 def test_garbage_actions_through_the_ee_stage_and_ik(
-    robot: Robot, paths: dict[Backend, ServoPath]
+    robot: Robot, paths: dict[SafetyBackend, ServoPath]
 ) -> None:
     path = paths["daqp"]
     ee = EndEffectorStage.from_robot(robot)
@@ -267,7 +270,7 @@ joint_target = st.lists(finite, min_size=6, max_size=6)
 )
 @given(stream=st.lists(joint_target, min_size=2, max_size=5))
 def test_hypothesis_streams_never_break_the_guarantees(
-    robot: Robot, paths: dict[Backend, ServoPath], stream: list[list[float]]
+    robot: Robot, paths: dict[SafetyBackend, ServoPath], stream: list[list[float]]
 ) -> None:
     checker = Checker(robot)
     checker.check(run_stream(paths["daqp"], robot, np.array(stream)))
@@ -350,8 +353,9 @@ def test_servo_path_resyncs_the_smoother_when_held_back(robot: Robot) -> None:
 def test_servo_path_faults_on_bad_feedback(robot: Robot) -> None:
     from vote_ctrl.control.faults import ControlFault
 
-    path = ServoPath.for_robot(robot, safety=SafetyConfig(backend="daqp",
-                                                     breach_tolerance_rad=0.02))
+    path = ServoPath.for_robot(
+        robot, safety=SafetyConfig(backend="daqp", breach_tolerance_rad=0.02)
+    )
     path.reset(robot.home_q)
     q = np.array(robot.home_q)
     q[2] = robot.upper_rad[2] + 0.03
@@ -377,8 +381,13 @@ def test_servo_stage_faults_when_the_arm_lags_its_command(robot: Robot) -> None:
     path = ServoPath.for_robot(robot, safety=SafetyConfig(backend="daqp"))
     driver = RecordingDriver(robot.n_joints)
     driver.q = np.array(robot.home_q)
-    stage = ArmServoStage(robot, path, driver, feedback=FeedbackWatchdog(1.0),
-                          tracking=TrackingWatchdog(np.full(robot.n_joints, 0.1), ticks=1))
+    stage = ArmServoStage(
+        robot,
+        path,
+        driver,
+        feedback=FeedbackWatchdog(1.0),
+        tracking=TrackingWatchdog(np.full(robot.n_joints, 0.1), ticks=1),
+    )
     path.reset(robot.home_q)
     stage.servo(0, 0.0)
     driver.q = path.q_cmd.copy()

@@ -7,16 +7,16 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from vote_ctrl.config import SafetyConfig
+from vote_ctrl.config import SafetyBackend, SafetyConfig
 from vote_ctrl.control.faults import ControlFault
-from vote_ctrl.control.safety import Backend, SafetyFilter
+from vote_ctrl.control.safety import SafetyFilter
 from vote_ctrl.robot import Robot, load_robot
 
 DT = 0.002
 # wrist_rotate turns about the gripper axis: it moves neither the TCP nor the wrist point, so
 # the workspace rows stay out of the joint tests.
 WRIST_ROTATE = 5
-BACKENDS: list[Backend] = ["osqp", "daqp"]
+BACKENDS: list[SafetyBackend] = ["osqp", "daqp"]
 TOL = 1e-9
 
 
@@ -25,7 +25,7 @@ def robot() -> Robot:
     return load_robot("widowx")
 
 
-def make(robot: Robot, backend: Backend, **config: float | bool | int) -> SafetyFilter:
+def make(robot: Robot, backend: SafetyBackend, **config: float | bool | int) -> SafetyFilter:
     f = SafetyFilter(robot, DT, SafetyConfig(backend=backend, **config))  # type: ignore[arg-type]
     f.warm_up(robot.home_q)
     return f
@@ -62,7 +62,9 @@ def assert_accel_within(robot: Robot, vs: np.ndarray, v0: np.ndarray | None = No
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_reference_past_a_joint_limit_is_cut_at_the_barrier(robot: Robot, backend: Backend) -> None:
+def test_reference_past_a_joint_limit_is_cut_at_the_barrier(
+    robot: Robot, backend: SafetyBackend
+) -> None:
     f = make(robot, backend)
     j = WRIST_ROTATE
     vmax = robot.velocity_rad_s[j]
@@ -82,7 +84,7 @@ def test_reference_past_a_joint_limit_is_cut_at_the_barrier(robot: Robot, backen
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_velocity_is_capped(robot: Robot, backend: Backend) -> None:
+def test_velocity_is_capped(robot: Robot, backend: SafetyBackend) -> None:
     f = make(robot, backend)
     q = np.array(robot.home_q)
     f.reset(q)
@@ -103,7 +105,7 @@ def jac_pinv_velocity(robot: Robot, q: np.ndarray, tcp_velocity: np.ndarray) -> 
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_reference_into_the_table_stops_at_the_floor(robot: Robot, backend: Backend) -> None:
+def test_reference_into_the_table_stops_at_the_floor(robot: Robot, backend: SafetyBackend) -> None:
     f = make(robot, backend)
     down = np.array([0.0, 0.0, -0.3])  # m/s, straight down through the table
     qs, vs, _ = push(f, robot.home_q, lambda q: jac_pinv_velocity(robot, q, down), 800)
@@ -117,7 +119,7 @@ def test_reference_into_the_table_stops_at_the_floor(robot: Robot, backend: Back
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_reference_out_of_the_box_stops_at_the_wall(robot: Robot, backend: Backend) -> None:
+def test_reference_out_of_the_box_stops_at_the_wall(robot: Robot, backend: SafetyBackend) -> None:
     f = make(robot, backend)
     out = np.array([0.4, 0.0, 0.0])  # m/s, forward through the box's x wall at 0.45 m
     qs, vs, _ = push(f, robot.home_q, lambda q: jac_pinv_velocity(robot, q, out), 800)
@@ -130,7 +132,7 @@ def test_reference_out_of_the_box_stops_at_the_wall(robot: Robot, backend: Backe
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_workspace_outranks_acceleration(robot: Robot, backend: Backend) -> None:
+def test_workspace_outranks_acceleration(robot: Robot, backend: SafetyBackend) -> None:
     """Diving at the floor too fast to stop within the acceleration limit: stage 2 relaxes the
     acceleration (counted) and the floor holds."""
     f = make(robot, backend)
@@ -156,7 +158,7 @@ def test_workspace_outranks_acceleration(robot: Robot, backend: Backend) -> None
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_joint_barrier_outranks_acceleration(robot: Robot, backend: Backend) -> None:
+def test_joint_barrier_outranks_acceleration(robot: Robot, backend: SafetyBackend) -> None:
     """At full speed 0.01 rad before the limit: the joint stops there, beyond a_max."""
     f = make(robot, backend)
     j = WRIST_ROTATE
@@ -232,7 +234,7 @@ def test_jacobian_entries_at_exact_zero_keep_the_osqp_pattern(robot: Robot) -> N
     [("osqp", {"osqp_max_iter": 1}), ("daqp", {"daqp_iter_limit": 1})],
 )
 def test_solver_failure_brakes_and_is_counted(
-    robot: Robot, backend: Backend, config: dict[str, int]
+    robot: Robot, backend: SafetyBackend, config: dict[str, int]
 ) -> None:
     f = SafetyFilter(robot, DT, SafetyConfig(backend=backend, **config))
     q = np.array(robot.home_q)
@@ -246,7 +248,7 @@ def test_solver_failure_brakes_and_is_counted(
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_non_finite_reference_brakes(robot: Robot, backend: Backend) -> None:
+def test_non_finite_reference_brakes(robot: Robot, backend: SafetyBackend) -> None:
     f = make(robot, backend)
     q = np.array(robot.home_q)
     f.reset(q, np.full(robot.n_joints, -0.2))
@@ -268,7 +270,7 @@ def test_non_finite_measured_joints_raise_a_control_fault(robot: Robot) -> None:
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_measured_joints_outside_are_never_pushed_further_out(
-    robot: Robot, backend: Backend
+    robot: Robot, backend: SafetyBackend
 ) -> None:
     f = make(robot, backend)
     j = WRIST_ROTATE
@@ -290,7 +292,7 @@ def test_measured_joints_outside_are_never_pushed_further_out(
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_stats_tell_pass_from_intervention(robot: Robot, backend: Backend) -> None:
+def test_stats_tell_pass_from_intervention(robot: Robot, backend: SafetyBackend) -> None:
     f = make(robot, backend)
     q = np.array(robot.home_q)
     f.reset(q)

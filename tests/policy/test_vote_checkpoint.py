@@ -139,7 +139,7 @@ def test_bad_json_version_and_missing_files(tmp_path: Path) -> None:
     path, _ = _save(tmp_path)
     good = (path / "config.json").read_text()
     (path / "config.json").write_text(good[:-10])
-    with pytest.raises(CheckpointError, match=r"config\.json: bad JSON"):
+    with pytest.raises(CheckpointError, match=r"config\.json: invalid JSON"):
         load_checkpoint(path)
     cfg = json.loads(good)
     (path / "config.json").write_text(json.dumps({**cfg, "version": 99}))

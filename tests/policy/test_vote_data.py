@@ -120,7 +120,7 @@ def test_reader_errors_name_the_file(tmp_path: Path) -> None:
         DemoDataset(tmp_path)
     root = write_dataset(tmp_path / "ds", episodes=2, length=4)
     (root / "meta.json").write_text("{not json")
-    with pytest.raises(VoteCtrlError, match=r"meta\.json: unreadable JSON"):
+    with pytest.raises(VoteCtrlError, match=r"meta\.json: invalid JSON"):
         DemoDataset(root)
     root = write_dataset(tmp_path / "ds2", episodes=2, length=4)
     meta = json.loads((root / "meta.json").read_text())

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from vote_ctrl.chunks import ACTION_DIM
-from vote_ctrl.config import DEFAULT_ROBOT, DEFAULT_TASK, Config, load_config
+from vote_ctrl.config import DEFAULT_ROBOT, DEFAULT_TASK, Config, SafetyBackend, load_config
 from vote_ctrl.control.ee import EndEffectorStage
 from vote_ctrl.control.ik import make_ik
 from vote_ctrl.control.watchdog import LimitWatchdog
@@ -98,7 +98,7 @@ def run_pipeline_bench(
     iks = {b: make_ik(robot, dataclasses.replace(config.ik, backend=b), tick_s=1.0 / a_hz)
            for b in ("mink", "pinocchio")}
     default_ik = config.ik.backend
-    def path_for(backend: str) -> Any:
+    def path_for(backend: SafetyBackend) -> Any:
         cfg = dataclasses.replace(config, safety=dataclasses.replace(config.safety,
                                                                      backend=backend))
         return build_servo_path(cfg, robot)

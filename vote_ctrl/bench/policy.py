@@ -39,6 +39,7 @@ the mean time of a full training step (forward, backward, AdamW) at a fixed batc
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import resource
 import statistics
@@ -55,12 +56,12 @@ from vote_ctrl.policy.base import MAIN_CAMERA, Observation
 from vote_ctrl.policy.vote.data import NormStats
 from vote_ctrl.policy.vote.model import AR_STEPS, ModelConfig, VoteModel, build_model
 from vote_ctrl.policy.vote.policy import VotePolicy
+from vote_ctrl.policy.vote.settings import NUM_BINS, HeadType
 from vote_ctrl.policy.vote.tokenizer import Tokenizer
 
 CONFIG_NAMES: tuple[str, ...] = ("default", "openvla_shaped")
 INSTRUCTION = "What action should the robot take to pick the cup?"  # the paper's timing prompt
 OPENVLA_TEXT_VOCAB = 32000
-NUM_BINS = 256
 # OpenVLA bridge_orig statistics (vote-method.md section 4); timing does not depend on them
 _BRIDGE_Q01 = [-0.028727, -0.041703, -0.026094, -0.080921, -0.092887, -0.207183, 0.0]
 _BRIDGE_Q99 = [0.028310, 0.040855, 0.040162, 0.081920, 0.077929, 0.203826, 1.0]
@@ -80,7 +81,7 @@ def bench_stats(proprio_dim: int) -> NormStats:
                      proprio_mean=np.zeros(proprio_dim), proprio_std=np.ones(proprio_dim))
 
 
-def bench_model_config(name: str, *, head: str, chunk_size: int,
+def bench_model_config(name: str, *, head: HeadType, chunk_size: int,
                        overrides: dict[str, Any] | None = None) -> ModelConfig:
     """The architecture of configuration ``name`` with the given head.
 
@@ -90,10 +91,10 @@ def bench_model_config(name: str, *, head: str, chunk_size: int,
         raise ValueError(f"unknown bench configuration {name!r}; choose from {CONFIG_NAMES}")
     text = _tokenizer().size if name == "default" else OPENVLA_TEXT_VOCAB
     fields: dict[str, Any] = {"vocab_size": text + NUM_BINS, **(overrides or {})}
-    return ModelConfig(head=head, chunk_size=chunk_size, **fields)  # type: ignore[arg-type]
+    return ModelConfig(head=head, chunk_size=chunk_size, **fields)
 
 
-def _variants(chunks: Sequence[int]) -> list[tuple[str, str, int]]:
+def _variants(chunks: Sequence[int]) -> list[tuple[str, HeadType, int]]:
     return [(f"vote_chunk{n}", "bottleneck", n) for n in chunks] + [("autoregressive", "ar", 1)]
 
 
@@ -195,7 +196,8 @@ def _train_cost(name: str, chunks: Sequence[int], overrides: dict[str, Any] | No
     prompt = tok.encode_prompt(INSTRUCTION)
     out: dict[str, Any] = {"batch": batch, "steps_timed": steps}
     n = chunks[0]
-    for key, head, chunk in (("vote", "bottleneck", n), ("autoregressive", "ar", 1)):
+    runs: list[tuple[str, HeadType, int]] = [("vote", "bottleneck", n), ("autoregressive", "ar", 1)]
+    for key, head, chunk in runs:
         cfg = bench_model_config(name, head=head, chunk_size=chunk, overrides=overrides)
         model = build_model(cfg, seed=seed).train()
         opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
@@ -346,7 +348,7 @@ def run_policy_bench(*, configs: Sequence[str] = CONFIG_NAMES, timed_calls: int 
             for key, pol in policies.items():
                 tell(f"{name}: timing {key}")
                 calls0 = pol.model.decoder.forward_calls
-                samples = _time_calls(lambda pol=pol, obs=obs: pol.predict(obs), warmup,
+                samples = _time_calls(functools.partial(pol.predict, obs), warmup,
                                       timed_calls)
                 passes = (pol.model.decoder.forward_calls - calls0) // (warmup + timed_calls)
                 r[key] = _latency(samples, pol.chunk_size, passes)

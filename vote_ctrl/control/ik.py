@@ -41,7 +41,7 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass
-from typing import Literal, Protocol
+from typing import Protocol
 
 import mink
 import numpy as np
@@ -54,7 +54,6 @@ from vote_ctrl.control.vectors import joint_vector
 from vote_ctrl.robot.model import Robot
 
 FloatArray = npt.NDArray[np.float64]
-Backend = Literal["mink", "pinocchio"]
 # An iteration that lowers the weighted squared error by less than this fraction, without
 # being held back by the tick budget, is a stall.
 _STALL_RELATIVE_DECREASE = 1e-3

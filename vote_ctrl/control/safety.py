@@ -101,7 +101,7 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
-from vote_ctrl.config import SafetyConfig
+from vote_ctrl.config import SafetyBackend, SafetyConfig
 from vote_ctrl.control.faults import ControlFault
 from vote_ctrl.control.qp import INF, DaqpBackend, OsqpBackend, QPBackend
 from vote_ctrl.control.vectors import BrakingBound, joint_vector
@@ -109,7 +109,6 @@ from vote_ctrl.robot.model import Robot
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
-Backend = Literal["osqp", "daqp"]
 Status = Literal["idle", "pass", "solved", "relaxed", "brake_solver", "brake_input"]
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
@@ -276,7 +275,7 @@ class SafetyFilter:
     def __init__(self, robot: Robot, dt_s: float, config: SafetyConfig) -> None:
         _check_arguments(dt_s, config)
         self.config = config
-        self.backend_name: Backend = config.backend
+        self.backend_name: SafetyBackend = config.backend
         self.dt_s = float(dt_s)
         self.n = robot.n_joints
         self._init_limits(robot)

@@ -74,12 +74,12 @@ def check_policy(policy: object) -> Policy:
     """``policy`` if it implements :class:`Policy` (``chunk_size``, ``predict``, ``reset``);
     TypeError naming what it lacks otherwise (before anything runs, not at the first episode).
     """
-    missing = [n for n in ("chunk_size", "predict", "reset") if not hasattr(policy, n)]
-    if missing:
+    if not isinstance(policy, Policy):
+        missing = [n for n in ("chunk_size", "predict", "reset") if not hasattr(policy, n)]
         raise TypeError(f"{type(policy).__name__} is not a Policy: it lacks "
                         f"{', '.join(missing)} (see vote_ctrl.policy.base.Policy)")
-    size = policy.chunk_size  # type: ignore[attr-defined]
+    size = policy.chunk_size
     if isinstance(size, bool) or not isinstance(size, int) or size < 1:
         raise TypeError(f"{type(policy).__name__}.chunk_size must be a positive int, "
                         f"got {size!r}")
-    return policy  # type: ignore[return-value]
+    return policy

@@ -21,7 +21,7 @@ from typing import Annotated, Literal
 
 import numpy as np
 import numpy.typing as npt
-from pydantic import Field
+from pydantic import AfterValidator, Field
 
 from vote_ctrl.robot.errors import RobotDescriptionError
 from vote_ctrl.schema import (
@@ -31,7 +31,7 @@ from vote_ctrl.schema import (
     NonNegative,
     Positive,
     Schema,
-    numbers,
+    Vec3,
     read_toml,
     validate,
 )
@@ -205,14 +205,20 @@ class _GripperTable(Schema):
 
 
 class _BoxTable(Schema):
-    lo_m: numbers(3)  # type: ignore[valid-type]
-    hi_m: numbers(3)  # type: ignore[valid-type]
+    lo_m: Vec3
+    hi_m: Vec3
 
 
 class _WorkspaceTable(Schema):
     tcp: _BoxTable
     wrist: _BoxTable
     table_z_m: float
+
+
+def _zero_or_one(value: float) -> float:
+    if value not in (0.0, 1.0):
+        raise ValueError(f"expected 0 or 1 (the command value of an open gripper), got {value}")
+    return value
 
 
 class _ActionTable(Schema):
@@ -222,7 +228,7 @@ class _ActionTable(Schema):
     max_step_rad: Positive
     binarize_gripper: bool
     gripper_threshold: Fraction
-    gripper_open_value: Literal[0.0, 1.0]
+    gripper_open_value: Annotated[float, AfterValidator(_zero_or_one)]
 
 
 class _RobotTable(Schema):

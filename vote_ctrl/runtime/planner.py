@@ -44,7 +44,7 @@ from vote_ctrl.config import PlannerConfig
 from vote_ctrl.policy.base import Observation
 from vote_ctrl.runtime.inference import Inference, PolicyStartError
 from vote_ctrl.runtime.wire import Result
-from vote_ctrl.timing.clock import Clock
+from vote_ctrl.timing.clock import Clock, SimClock
 
 log = logging.getLogger(__name__)
 
@@ -113,6 +113,9 @@ class Planner:
         chunk_size = int(inference.chunk_size)
         if chunk_size < 1:
             raise ValueError(f"policy chunk_size must be >= 1, got {chunk_size}")
+        self._sim = clock if isinstance(clock, SimClock) else None  # its latency model
+        if clock.is_virtual and self._sim is None:
+            raise TypeError(f"a virtual clock must be a SimClock, got {type(clock).__name__}")
         self.inference = inference
         self.history = history
         self.clock = clock
@@ -337,7 +340,7 @@ class Planner:
             log.error("planner: %s; treating the policy as hung", self.stats.last_error)
             self._record(rid, p, math.nan, 0.0, "hung", self.stats.last_error)
             return
-        latency = self.clock.policy_latency()  # type: ignore[attr-defined]
+        latency = self._sim.policy_latency() if self._sim is not None else 0.0
         t_ready = t_start + latency
         self._busy_until = t_ready
         self._finish(res, p, t_ready, t_start, math.nan)

@@ -32,10 +32,14 @@ _WARM_OFFSET_M = 0.002
 
 
 class Stack(Protocol):
-    """What the runner needs from the stages of one episode."""
+    """What the runner needs from the stages of one episode (read-only: a stack may hold
+    more specific stages)."""
 
-    action_stage: ActionStage
-    servo_stage: ServoStage | None
+    @property
+    def action_stage(self) -> ActionStage: ...
+
+    @property
+    def servo_stage(self) -> ServoStage | None: ...
 
     def warm_up(self, q: np.ndarray) -> None: ...
 

@@ -125,7 +125,8 @@ class EvalOptions:
 
 def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
     ensembles = list(args.ensembles)
-    bad = [e for e in ensembles if _ensemble_settings(e) is None]
+    settings = {e: _ensemble_settings(e) for e in ensembles}
+    bad = [e for e, keys in settings.items() if keys is None]
     if bad or not ensembles:
         raise VoteCtrlError(f"--ensembles: unknown {bad}; choose from {', '.join(ENSEMBLES)} "
                             "(vote:paper / vote:upstream pick the tie rule)")
@@ -156,7 +157,7 @@ def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
                 for ens in ensembles:
                     if stop.requested:
                         break
-                    s.config = _with(cfg, ensemble=_ensemble_settings(ens))
+                    s.config = _with(cfg, ensemble=settings[ens] or {})
                     sub = log.path / f"{label.replace(' ', '_')}-{ens.replace(':', '_')}"
                     results, ep_rows = run_episodes(s, seeds, inference, run_dir=None,
                                                     stop=stop, label=f"{label} {ens}",

@@ -236,20 +236,23 @@ class _Kind(Schema):
     kind: Literal["pick", "put_in_bowl"]
 
 
-class _PickTask(Schema):
+class _TaskTable(Schema):
     name: NonEmptyStr
-    kind: Literal["pick"]
     instructions: Annotated[list[NonEmptyStr], Field(min_length=1)]
     step_limit: Annotated[int, Field(ge=1, le=1_000_000)]
     cubes: _CubesTable
     placement: _PlacementTable
+
+
+class _PickTask(_TaskTable):
+    kind: Literal["pick"]
     success: _PickSuccess
 
 
-class _BowlTask(_PickTask):
-    kind: Literal["put_in_bowl"]  # type: ignore[assignment]
+class _BowlTask(_TaskTable):
+    kind: Literal["put_in_bowl"]
     bowl: _BowlTable
-    success: _BowlSuccess  # type: ignore[assignment]
+    success: _BowlSuccess
 
 
 def _instructions(templates: list[str], err: _Err) -> tuple[str, ...]:
@@ -342,15 +345,17 @@ def parse_task(data: Mapping[str, Any], source: str | Path) -> TaskSpec:
     kind = validate(_Kind, table, source=src, prefix="task", error=TaskError).kind
     if kind == "pick" and isinstance(table, dict) and "bowl" in table:
         raise err("task.bowl", f"a bowl belongs to put_in_bowl tasks, not to kind {kind!r}")
-    t = validate(_PickTask if kind == "pick" else _BowlTask, table, source=src, prefix="task",
-                 error=TaskError)
-    cubes = _cubes(t.cubes, err)
-    if isinstance(t, _BowlTask):
-        bowl: BowlSpec | None = _bowl(t.bowl, cubes, err)
-        success = SuccessSpec(hold_s=t.success.hold_s, rest_speed_m_s=t.success.rest_speed_m_s)
-    else:
-        bowl = None
+    t: _PickTask | _BowlTask
+    bowl: BowlSpec | None = None
+    if kind == "pick":
+        t = validate(_PickTask, table, source=src, prefix="task", error=TaskError)
+        cubes = _cubes(t.cubes, err)
         success = SuccessSpec(hold_s=t.success.hold_s, lift_m=t.success.lift_m)
+    else:
+        t = validate(_BowlTask, table, source=src, prefix="task", error=TaskError)
+        cubes = _cubes(t.cubes, err)
+        bowl = _bowl(t.bowl, cubes, err)
+        success = SuccessSpec(hold_s=t.success.hold_s, rest_speed_m_s=t.success.rest_speed_m_s)
     return TaskSpec(
         name=t.name,
         source=Path(source),

@@ -83,6 +83,10 @@ class WallClock:
         self.spin_s = spin_s
         self.wake_switch_interval_s = wake_switch_interval_s
         self.hold_switch_interval_s = hold_switch_interval_s
+        self._switch: tuple[float, float] | None = None  # (while sleeping, while spinning)
+        if (wake_switch_interval_s is not None and hold_switch_interval_s is not None
+                and wake_switch_interval_s != hold_switch_interval_s):
+            self._switch = (wake_switch_interval_s, hold_switch_interval_s)
 
     def now(self) -> float:
         return time.perf_counter()
@@ -93,11 +97,10 @@ class WallClock:
         if remaining <= 0.0:
             return
         if remaining > self.spin_s:
-            if (self.wake_switch_interval_s is not None
-                    and self.wake_switch_interval_s != self.hold_switch_interval_s):
-                sys.setswitchinterval(self.wake_switch_interval_s)
+            if self._switch is not None:
+                sys.setswitchinterval(self._switch[0])
                 time.sleep(remaining - self.spin_s)
-                sys.setswitchinterval(self.hold_switch_interval_s)  # type: ignore[arg-type]
+                sys.setswitchinterval(self._switch[1])
             else:
                 time.sleep(remaining - self.spin_s)
         while clock() < t_s:

@@ -69,7 +69,7 @@ from vote_ctrl.chunks import ACTION_DIM
 from vote_ctrl.errors import FileError
 from vote_ctrl.policy.vote.settings import PadMode
 from vote_ctrl.policy.vote.tokenizer import PAD_ID, Tokenizer
-from vote_ctrl.schema import NonEmptyStr, Positive, Schema, numbers, validate
+from vote_ctrl.schema import ImageSize, NonEmptyStr, Positive, Schema, read_json, validate
 
 FORMAT = "vote-ctrl-demos"
 VERSION = 1
@@ -267,10 +267,12 @@ class DatasetWriter:
             raise DatasetError(self.root / f"episode_{index:05d}.npz", "; ".join(problems))
         name = f"episode_{index:05d}.npz"
         tmp = self.root / f".{name}.tmp.npz"
-        np.savez_compressed(tmp, images=images, proprio=proprio, actions=actions,
-                            instruction=np.array(instruction), task=np.array(task),
-                            seed=np.array(int(seed), dtype=np.int64),
-                            success=np.array(bool(success)), **arrays)
+        record: dict[str, Any] = {
+            "images": images, "proprio": proprio, "actions": actions,
+            "instruction": np.array(instruction), "task": np.array(task),
+            "seed": np.array(int(seed), dtype=np.int64), "success": np.array(bool(success)),
+            **arrays}
+        np.savez_compressed(tmp, **record)
         os.replace(tmp, self.root / name)
         self.episodes.append(EpisodeInfo(file=name, length=t, task=task, instruction=instruction,
                                          seed=int(seed), success=bool(success)))
@@ -302,15 +304,9 @@ class DatasetWriter:
 def read_meta(root: str | os.PathLike[str]) -> DatasetMeta:
     """Parse and validate ``<root>/meta.json`` (raises :class:`DatasetError`)."""
     path = Path(root) / "meta.json"
-    if not path.is_file():
-        raise DatasetError(path, "missing (not a vote-ctrl dataset directory?)")
-    try:
-        d = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise DatasetError(path, f"unreadable JSON: {e}") from None
-    if not isinstance(d, dict) or d.get("format") != FORMAT:
-        raise DatasetError(path, f"not a {FORMAT} file (format={d.get('format')!r})"
-                           if isinstance(d, dict) else "not a JSON object")
+    d = read_json(path, _meta_error, missing="missing (not a vote-ctrl dataset directory?)")
+    if d.get("format") != FORMAT:
+        raise DatasetError(path, f"not a {FORMAT} file (format={d.get('format')!r})")
     if d.get("version") != VERSION:
         raise DatasetError(path, f"unsupported version {d.get('version')!r} "
                            f"(this build reads {VERSION})")
@@ -330,8 +326,8 @@ class _MetaFile(Schema):
 
     format: Literal["vote-ctrl-demos"]
     version: Literal[1]
-    image_size: numbers(2, Annotated[int, Field(ge=1)])  # type: ignore[valid-type]
-    wrist_image_size: numbers(2, Annotated[int, Field(ge=1)]) | None = None  # type: ignore[valid-type]
+    image_size: ImageSize
+    wrist_image_size: ImageSize | None = None
     proprio_dim: Annotated[int, Field(ge=0)]
     action_dim: Annotated[int, Field(ge=1)] = ACTION_DIM
     action_convention: str = "bridge"
@@ -524,7 +520,12 @@ class ChunkDataset(torch.utils.data.Dataset):
         if not episodes:
             raise ValueError("ChunkDataset needs at least one episode")
         self.chunk_size = chunk_size
-        images, proprio, actions, masks, prompts, prompt_of = [], [], [], [], [], []
+        images: list[np.ndarray] = []
+        proprio: list[np.ndarray] = []
+        actions: list[np.ndarray] = []
+        masks: list[np.ndarray] = []
+        prompt_of: list[np.ndarray] = []
+        prompts: list[torch.Tensor] = []
         cache: dict[str, int] = {}
         for ep in episodes:
             t = ep.length

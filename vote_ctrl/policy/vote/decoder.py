@@ -145,6 +145,9 @@ class Decoder(nn.Module):
     benchmark use it to verify 7 forward passes per action).
     """
 
+    rope_cos: torch.Tensor  # buffers [max_len, head_dim]
+    rope_sin: torch.Tensor
+
     def __init__(self, hidden: int, num_layers: int, num_heads: int, mlp_inner: int,
                  max_len: int, rope_theta: float = 10000.0, eps: float = 1e-5) -> None:
         super().__init__()

@@ -41,6 +41,9 @@ class PatchEncoder(nn.Module):
         stem_channels: channels of the 3x3 stem convolution.
     """
 
+    coords: torch.Tensor  # buffer [1, 2, S, S] (with stem layers)
+    kp_grid: torch.Tensor  # buffer [side*side, 2] (with keypoints)
+
     def __init__(self, image_size: int, patch_size: int, hidden_size: int,
                  stem_channels: int = 32, stem_layers: int = 0, keypoints: int = 0) -> None:
         super().__init__()

@@ -10,7 +10,6 @@ weights included, run when the worker loads it).
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,8 +17,9 @@ from typing import Annotated, Any, Literal
 
 from pydantic import Field
 
+from vote_ctrl.chunks import ACTION_DIM
 from vote_ctrl.errors import VoteCtrlError
-from vote_ctrl.schema import NonEmptyStr, Schema, numbers, validate
+from vote_ctrl.schema import ImageSize, NonEmptyStr, Schema, read_json, validate
 
 FORMAT = "vote-ctrl-policy"
 VERSION = 1
@@ -36,15 +36,7 @@ class CheckpointError(VoteCtrlError):
 
 
 def _read_json(path: Path) -> dict[str, Any]:
-    if not path.is_file():
-        raise CheckpointError(path, "missing")
-    try:
-        d = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise CheckpointError(path, f"bad JSON: {e}") from None
-    if not isinstance(d, dict):
-        raise CheckpointError(path, "bad JSON: expected an object at the top level")
-    return d
+    return read_json(path, _config_error)
 
 
 class _Tokenizer(Schema):
@@ -53,15 +45,20 @@ class _Tokenizer(Schema):
     max_len: Annotated[int, Field(ge=3)]
 
 
+_PerDim = Annotated[list[float], Field(min_length=ACTION_DIM, max_length=ACTION_DIM)]
+"""One number per action dimension."""
+_MaskPerDim = Annotated[list[bool], Field(min_length=ACTION_DIM, max_length=ACTION_DIM)]
+
+
 class _Normalization(Schema):
     method: Literal["bounds_q99"] = "bounds_q99"
-    q01: numbers(7)  # type: ignore[valid-type]
-    q99: numbers(7)  # type: ignore[valid-type]
-    mean: numbers(7)  # type: ignore[valid-type]
-    std: numbers(7)  # type: ignore[valid-type]
-    min: numbers(7)  # type: ignore[valid-type]
-    max: numbers(7)  # type: ignore[valid-type]
-    mask: numbers(7, bool)  # type: ignore[valid-type]
+    q01: _PerDim
+    q99: _PerDim
+    mean: _PerDim
+    std: _PerDim
+    min: _PerDim
+    max: _PerDim
+    mask: _MaskPerDim
     proprio_mean: list[float]
     proprio_std: list[float]
 
@@ -82,7 +79,7 @@ class CheckpointFile(Schema):
     model: dict[str, Any]
     head: str
     chunk_size: Annotated[int, Field(ge=1)]
-    image_size: numbers(2, Annotated[int, Field(ge=1)])  # type: ignore[valid-type]
+    image_size: ImageSize
     proprio_dim: Annotated[int, Field(ge=0)]
     action_dim: Annotated[int, Field(ge=1)]
     action_convention: str

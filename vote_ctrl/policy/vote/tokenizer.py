@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 PAD, BOS, UNK, ACT = "<pad>", "<bos>", "<unk>", "<ACT>"
 SPECIAL_TOKENS: tuple[str, ...] = (PAD, BOS, UNK, ACT)
@@ -51,6 +51,7 @@ class Tokenizer:
 
     vocab: tuple[str, ...]
     max_len: int = 32
+    _ids: dict[str, int] = field(init=False, repr=False, compare=False, default_factory=dict)
 
     def __post_init__(self) -> None:
         if tuple(self.vocab[: len(SPECIAL_TOKENS)]) != SPECIAL_TOKENS:
@@ -59,7 +60,7 @@ class Tokenizer:
             raise ValueError("tokenizer vocabulary has duplicate entries")
         if self.max_len < 3:
             raise ValueError(f"max_len must be >= 3 (<bos>, a word, <ACT>), got {self.max_len}")
-        object.__setattr__(self, "_ids", {t: i for i, t in enumerate(self.vocab)})
+        self._ids.update((t, i) for i, t in enumerate(self.vocab))
 
     @classmethod
     def from_texts(cls, texts: Iterable[str], *, max_len: int = 32) -> Tokenizer:
@@ -74,8 +75,7 @@ class Tokenizer:
 
     def encode(self, text: str) -> list[int]:
         """Word ids of ``text`` (no specials); unknown words map to ``<unk>``."""
-        ids: dict[str, int] = self._ids  # type: ignore[attr-defined]
-        return [ids.get(w, UNK_ID) for w in split_words(text)]
+        return [self._ids.get(w, UNK_ID) for w in split_words(text)]
 
     def encode_prompt(self, text: str) -> list[int]:
         """The model prompt ``<bos> words... <ACT>``, at most ``max_len`` ids."""
