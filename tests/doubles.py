@@ -195,8 +195,13 @@ class DyingPolicy(StepTaggedPolicy):
         return super().predict(obs)
 
 
-POLICIES = {"step_tagged": StepTaggedPolicy, "flaky": FlakyPolicy, "sleepy": SleepyPolicy,
-            "hanging": HangingPolicy, "dying": DyingPolicy}
+POLICIES = {
+    "step_tagged": StepTaggedPolicy,
+    "flaky": FlakyPolicy,
+    "sleepy": SleepyPolicy,
+    "hanging": HangingPolicy,
+    "dying": DyingPolicy,
+}
 
 
 def host(policy: str, **kwargs: object) -> PolicyAsHost:
@@ -214,5 +219,10 @@ def start(mode: str, policy: str, **kwargs: object) -> ThreadInference | Process
     if mode == "thread":
         return ThreadInference(spec(policy, **kwargs)).start()
     path = os.pathsep.join(p for p in (TESTS_DIR, os.environ.get("PYTHONPATH", "")) if p)
-    return ProcessInference(spec(policy, **kwargs), cpus=None, env={"PYTHONPATH": path},
-                            start_timeout_s=60.0, timeout_s=30.0).start()
+    return ProcessInference(
+        spec(policy, **kwargs),
+        cpus=None,
+        env={"PYTHONPATH": path},
+        start_timeout_s=60.0,
+        timeout_s=30.0,
+    ).start()

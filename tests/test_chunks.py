@@ -11,8 +11,9 @@ import pytest
 from vote_ctrl.chunks import ActionChunk, ChunkHistory, ChunkRejected, check_actions
 
 
-def chunk(start: int, n: int = 4, value: float | None = None, t_ready: float = 0.0,
-          cid: int = -1) -> ActionChunk:
+def chunk(
+    start: int, n: int = 4, value: float | None = None, t_ready: float = 0.0, cid: int = -1
+) -> ActionChunk:
     """Actions whose dim 0 encodes (start, i): start + i / 100 unless ``value`` is given."""
     a = np.zeros((n, 7))
     a[:, 0] = value if value is not None else start + np.arange(n) / 100

@@ -14,8 +14,13 @@ from vote_ctrl.cli import main
 
 
 def run_cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "vote_ctrl.cli", *args], capture_output=True,
-                          text=True, timeout=120, cwd=cwd)
+    return subprocess.run(
+        [sys.executable, "-m", "vote_ctrl.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=cwd,
+    )
 
 
 def test_help_and_version(capsys: pytest.CaptureFixture[str]) -> None:
@@ -42,8 +47,10 @@ def test_config_show_prints_resolved_toml(capsys: pytest.CaptureFixture[str]) ->
 @pytest.mark.parametrize(
     "args, needle",
     [
-        (["config", "show", "--set", "ensemble.tau=2"],
-         "ensemble.tau: expected a number in [-1, 1], got 2"),
+        (
+            ["config", "show", "--set", "ensemble.tau=2"],
+            "ensemble.tau: expected a number in [-1, 1], got 2",
+        ),
         (["config", "show", "--set", "control.action_hz=-1"], "control.action_hz"),
         (["config", "show", "--robot", "nope"], "unknown robot 'nope'"),
     ],
@@ -97,7 +104,13 @@ def test_bench_pipeline_smoke() -> None:
     p = run_cli("bench", "pipeline", "--episodes", "1", "--repeats", "1", "--json")
     assert p.returncode == 0, p.stderr
     res = json.loads(p.stdout.strip().splitlines()[-1])
-    assert set(res["stages"]) == {"ee", "ik-mink", "ik-pinocchio", "ruckig", "safety-osqp",
-                                  "safety-daqp"}
+    assert set(res["stages"]) == {
+        "ee",
+        "ik-mink",
+        "ik-pinocchio",
+        "ruckig",
+        "safety-osqp",
+        "safety-daqp",
+    }
     for key in ("action_tick", "servo_tick"):
         assert {"p50_us", "p99_us", "max_us"} <= set(res[key]) and res[key]["n"] > 10

@@ -38,11 +38,14 @@ def test_the_documented_defaults_are_the_schema_and_read_back_unchanged(tmp_path
 
 
 def test_precedence_default_preset_robot_file_set(tmp_path: Path) -> None:
-    preset = write(tmp_path / "p.toml", "[control]\naction_hz = 10.0\nservo_hz = 250.0\n"
-                                       "[ensemble]\ntau = 0.1\n")
+    preset = write(
+        tmp_path / "p.toml",
+        "[control]\naction_hz = 10.0\nservo_hz = 250.0\n[ensemble]\ntau = 0.1\n",
+    )
     user = write(tmp_path / "u.toml", "[control]\nmax_committee = 4\n[ensemble]\ntau = 0.2\n")
-    r = load_config(robot="widowx", preset=str(preset), config_file=user,
-                    overrides=["ensemble.tau=0.3"])
+    r = load_config(
+        robot="widowx", preset=str(preset), config_file=user, overrides=["ensemble.tau=0.3"]
+    )
     c = r.config
     assert c.control.action_hz == 5.0  # robot.toml beats the preset
     assert c.control.max_committee == 4  # --config beats default
@@ -54,8 +57,9 @@ def test_precedence_default_preset_robot_file_set(tmp_path: Path) -> None:
 
 
 def test_task_layer_skips_the_task_description(tmp_path: Path) -> None:
-    task = write(tmp_path / "t.toml", '[task]\nname = "pick"\nobjects = 3\n[control]\n'
-                                      "action_hz = 8.0\n")
+    task = write(
+        tmp_path / "t.toml", '[task]\nname = "pick"\nobjects = 3\n[control]\naction_hz = 8.0\n'
+    )
     layer = file_layer(task, description_table="task")
     config, _ = merge_layers([layer])
     assert config.control.action_hz == 8.0 and "task" not in layer.tables
@@ -64,10 +68,16 @@ def test_task_layer_skips_the_task_description(tmp_path: Path) -> None:
 
 
 def test_set_values_are_parsed_as_toml_with_bare_strings() -> None:
-    c = load_config(overrides=[
-        "ensemble.kind=temporal", "ensemble.dims=[0, 1, 2]", "realtime.sched_fifo=false",
-        "control.action_hz=46", 'run.runs_dir="/tmp/x y"', "planner.trigger = every",
-    ]).config
+    c = load_config(
+        overrides=[
+            "ensemble.kind=temporal",
+            "ensemble.dims=[0, 1, 2]",
+            "realtime.sched_fifo=false",
+            "control.action_hz=46",
+            'run.runs_dir="/tmp/x y"',
+            "planner.trigger = every",
+        ]
+    ).config
     assert c.ensemble.kind == "temporal" and c.ensemble.dims == [0, 1, 2]
     assert c.realtime.sched_fifo is False
     assert c.control.action_hz == 46.0 and isinstance(c.control.action_hz, float)
@@ -80,8 +90,8 @@ def test_set_values_are_parsed_as_toml_with_bare_strings() -> None:
         ("[control]\naction_hz = -5.0\n", "control.action_hz", "expected a number in (0, 10000]"),
         ("[control]\nservo_hz = 0\n", "control.servo_hz", "expected a number in (0, 20000]"),
         ("[ensemble]\ntau = 1.5\n", "ensemble.tau", "expected a number in [-1, 1], got 1.5"),
-        ("[ensemble]\ntau = \"high\"\n", "ensemble.tau", "got 'high'"),
-        ("[ensemble]\nkind = \"voting\"\n", "ensemble.kind", "expected one of 'vote'"),
+        ('[ensemble]\ntau = "high"\n', "ensemble.tau", "got 'high'"),
+        ('[ensemble]\nkind = "voting"\n', "ensemble.kind", "expected one of 'vote'"),
         ("[control]\nmax_committee = 2.5\n", "control.max_committee", "expected an integer"),
         ("[control]\nmax_committee = true\n", "control.max_committee", "expected an integer"),
         ("[realtime]\nsched_fifo = 1\n", "realtime.sched_fifo", "expected true or false"),
@@ -91,7 +101,7 @@ def test_set_values_are_parsed_as_toml_with_bare_strings() -> None:
         ("[chunks]\nmax_abs = [1.0, 2.0]\n", "chunks.max_abs", "expected 7 numbers"),
         ("[control]\nrate = 5\n", "control.rate", "unknown key; [control] has: action_hz"),
         ("[contorl]\naction_hz = 5\n", "contorl", "unknown section; sections are: run"),
-        ("[robot]\nname = \"x\"\n", "robot", "belongs in robot.toml files"),
+        ('[robot]\nname = "x"\n', "robot", "belongs in robot.toml files"),
         ("control = 5\n", "control", "expected a table [control]"),
     ],
 )
@@ -144,8 +154,11 @@ def test_resolved_toml_round_trips(tmp_path: Path) -> None:
 def test_rates_and_gains_are_cross_checked() -> None:
     """action_hz above servo_hz, or a filter gain above 1/dt, is a one-line ConfigError
     naming the key, before anything runs."""
-    with pytest.raises(ConfigError, match=r"control\.action_hz: expected at most "
-                                          r"control\.servo_hz = 500"):
+    with pytest.raises(
+        ConfigError,
+        match=r"control\.action_hz: expected at most "
+        r"control\.servo_hz = 500",
+    ):
         load_config(overrides=["control.action_hz=1000"])
     with pytest.raises(ConfigError, match=r"safety\.kp_1_s: expected at most"):
         load_config(overrides=["control.servo_hz=10", "control.action_hz=5"])
@@ -160,5 +173,4 @@ def test_sections_built_in_python_are_validated_too() -> None:
         IKConfig(max_iterations=0)
     with pytest.raises(ValueError, match=r"planner\.mode: expected one of"):
         PlannerConfig(mode="fork")  # type: ignore[arg-type]
-    assert SafetyConfig(kp_1_s=5).kp_1_s == 5.0 and isinstance(SafetyConfig(kp_1_s=5).kp_1_s,
-                                                               float)
+    assert SafetyConfig(kp_1_s=5).kp_1_s == 5.0 and isinstance(SafetyConfig(kp_1_s=5).kp_1_s, float)

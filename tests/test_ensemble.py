@@ -30,8 +30,9 @@ def rows(*vs: list[float]) -> np.ndarray:
 
 def test_vote_majority_agrees_with_reference() -> None:
     # Three predictions along +x, one along +y (an outlier mode). Newest (last) is +x.
-    c = rows([1, 0, 0, 0, 0, 0, 0], [0, 1, 0, 0, 0, 0, 0], [2, 0, 0, 0, 0, 0, 0],
-             [1, 0, 0, 0, 0, 0, 0])
+    c = rows(
+        [1, 0, 0, 0, 0, 0, 0], [0, 1, 0, 0, 0, 0, 0], [2, 0, 0, 0, 0, 0, 0], [1, 0, 0, 0, 0, 0, 0]
+    )
     out = make_ensemble("vote", tau=0.5).combine(c)
     np.testing.assert_allclose(out, [4 / 3, 0, 0, 0, 0, 0, 0])
 
@@ -39,8 +40,9 @@ def test_vote_majority_agrees_with_reference() -> None:
 def test_vote_newest_is_the_outlier() -> None:
     # Newest points along +y; three older ones along +x. M = {newest}, N = 3 older.
     # upstream: |M| = 1 >= floor(4/2) = 2? no -> mean(N); paper: 1 > 3? no -> mean(N).
-    c = rows([1, 0, 0, 0, 0, 0, 0], [3, 0, 0, 0, 0, 0, 0], [2, 0, 0, 0, 0, 0, 0],
-             [0, 1, 0, 0, 0, 0, 0])
+    c = rows(
+        [1, 0, 0, 0, 0, 0, 0], [3, 0, 0, 0, 0, 0, 0], [2, 0, 0, 0, 0, 0, 0], [0, 1, 0, 0, 0, 0, 0]
+    )
     for tie in ("upstream", "paper"):
         out = make_ensemble("vote", tau=0.5, tie=tie).combine(c)
         np.testing.assert_allclose(out, [2, 0, 0, 0, 0, 0, 0])
@@ -57,8 +59,9 @@ def test_vote_tie_rules_differ_on_two_disagreeing_predictions() -> None:
 
 def test_vote_tie_rules_on_an_even_split_of_four() -> None:
     # n = 4: two agree with the newest (incl. itself), two do not. |M| = |N| = 2.
-    c = rows([0, 1, 0, 0, 0, 0, 0], [0, 3, 0, 0, 0, 0, 0], [1, 0, 0, 0, 0, 0, 0],
-             [3, 0, 0, 0, 0, 0, 0])
+    c = rows(
+        [0, 1, 0, 0, 0, 0, 0], [0, 3, 0, 0, 0, 0, 0], [1, 0, 0, 0, 0, 0, 0], [3, 0, 0, 0, 0, 0, 0]
+    )
     up = make_ensemble("vote", tie="upstream").combine(c)
     paper = make_ensemble("vote", tie="paper").combine(c)
     np.testing.assert_allclose(up, [2, 0, 0, 0, 0, 0, 0])  # 2 >= 2 -> M
@@ -69,8 +72,9 @@ def test_vote_upstream_minority_of_three() -> None:
     # n = 3, M = {newest} only: upstream 1 >= floor(3/2) = 1 -> M (the newest alone).
     c = rows([0, 1, 0, 0, 0, 0, 0], [0, 2, 0, 0, 0, 0, 0], [1, 0, 0, 0, 0, 0, 0])
     np.testing.assert_allclose(make_ensemble("vote").combine(c), c[2])
-    np.testing.assert_allclose(make_ensemble("vote", tie="paper").combine(c), [0, 1.5, 0, 0, 0,
-                                                                               0, 0])
+    np.testing.assert_allclose(
+        make_ensemble("vote", tie="paper").combine(c), [0, 1.5, 0, 0, 0, 0, 0]
+    )
 
 
 def test_vote_threshold_is_strict() -> None:
@@ -161,11 +165,13 @@ def test_adaptive_weights_by_cosine_to_newest() -> None:
 def test_blend_folds_pairwise_like_lerobot() -> None:
     c = rows([1, 0, 0, 0, 0, 0, 0], [0, 1, 0, 0, 0, 0, 0], [0, 0, 1, 0, 0, 0, 0])
     # ((a0 * 0.3 + a1 * 0.7) * 0.3 + a2 * 0.7)
-    np.testing.assert_allclose(make_ensemble("blend", w_new=0.7).combine(c),
-                               [0.09, 0.21, 0.7, 0, 0, 0, 0])
+    np.testing.assert_allclose(
+        make_ensemble("blend", w_new=0.7).combine(c), [0.09, 0.21, 0.7, 0, 0, 0, 0]
+    )
     np.testing.assert_allclose(make_ensemble("blend", w_new=1.0).combine(c), c[2])
-    np.testing.assert_allclose(make_ensemble("blend", w_new=0.5).combine(c[:2]),
-                               [0.5, 0.5, 0, 0, 0, 0, 0])
+    np.testing.assert_allclose(
+        make_ensemble("blend", w_new=0.5).combine(c[:2]), [0.5, 0.5, 0, 0, 0, 0, 0]
+    )
 
 
 def test_factory_rejects_bad_names_and_parameters() -> None:
@@ -236,8 +242,9 @@ def test_permutations_of_older_predictions(c: np.ndarray, rnd) -> None:  # type:
         np.testing.assert_allclose(e.combine(c[perm]), e.combine(c), atol=1e-12)
     full = list(range(n))
     rnd.shuffle(full)
-    np.testing.assert_allclose(make_ensemble("average").combine(c[full]),
-                               make_ensemble("average").combine(c), atol=1e-12)
+    np.testing.assert_allclose(
+        make_ensemble("average").combine(c[full]), make_ensemble("average").combine(c), atol=1e-12
+    )
     np.testing.assert_array_equal(make_ensemble("none").combine(c[perm]), c[-1])
 
 
@@ -250,7 +257,8 @@ def test_order_matters_where_it_should() -> None:
 
 
 nonzero_rows = arrays(
-    np.float64, st.tuples(st.integers(2, 9), st.just(7)),
+    np.float64,
+    st.tuples(st.integers(2, 9), st.just(7)),
     elements=st.floats(-1.0, 1.0, allow_nan=False, width=64),
 ).filter(lambda c: np.all(np.linalg.norm(c, axis=1) > 1e-2))
 
@@ -266,5 +274,4 @@ def test_vote_commutes_with_scaling(c: np.ndarray, scale: float) -> None:
     if np.any(np.abs(s - 0.5) < 1e-6):  # too close to the threshold to be scale-stable
         return
     np.testing.assert_array_equal(e.agreeing(scale * c), base_mask)
-    np.testing.assert_allclose(e.combine(scale * c), scale * e.combine(c), rtol=1e-9,
-                               atol=1e-12)
+    np.testing.assert_allclose(e.combine(scale * c), scale * e.combine(c), rtol=1e-9, atol=1e-12)

@@ -16,13 +16,23 @@ ROOT = Path(vote_ctrl.__file__).parent
 
 # Lower numbers are lower layers; a module may import its own package or a lower layer.
 LAYERS: dict[str, int] = {
-    "__init__": 0, "errors": 0, "resources": 0, "schema": 0, "config": 0, "timing": 0,
-    "chunks": 0, "ensemble": 0, "progress": 0,
+    "__init__": 0,
+    "errors": 0,
+    "resources": 0,
+    "schema": 0,
+    "config": 0,
+    "timing": 0,
+    "chunks": 0,
+    "ensemble": 0,
+    "progress": 0,
     "robot": 1,
-    "control": 2, "policy": 2, "drivers": 2,
+    "control": 2,
+    "policy": 2,
+    "drivers": 2,
     "runtime": 3,
     "runlog": 4,
-    "sim": 5, "report": 5,
+    "sim": 5,
+    "report": 5,
     "bench": 6,
     "cli": 7,
 }
@@ -39,7 +49,8 @@ def _module_name(path: Path) -> str:
 def _is_type_checking(node: ast.If) -> bool:
     t = node.test
     return (isinstance(t, ast.Name) and t.id == "TYPE_CHECKING") or (
-        isinstance(t, ast.Attribute) and t.attr == "TYPE_CHECKING")
+        isinstance(t, ast.Attribute) and t.attr == "TYPE_CHECKING"
+    )
 
 
 def _imports(path: Path, module: str) -> set[str]:
@@ -94,7 +105,7 @@ def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
         stack.append(n)
         for m in sorted(graph.get(n, ())):
             if state.get(m) == 1:
-                return [*stack[stack.index(m):], m]
+                return [*stack[stack.index(m) :], m]
             if m not in state:
                 found = dfs(m)
                 if found:
@@ -146,10 +157,18 @@ def test_named_boundaries() -> None:
     """The boundaries DESIGN.md names: control never imports runtime or sim; policy and
     drivers never import the simulator."""
     graph = _graph()
-    forbidden = {"control": {"runtime", "sim"}, "policy": {"sim", "runtime"},
-                 "drivers": {"sim", "runtime"}, "runtime": {"sim", "bench", "cli"}}
-    bad = [f"{m} imports {d}" for m, deps in graph.items() for d in deps
-           if _top(d) in forbidden.get(_top(m), set())]
+    forbidden = {
+        "control": {"runtime", "sim"},
+        "policy": {"sim", "runtime"},
+        "drivers": {"sim", "runtime"},
+        "runtime": {"sim", "bench", "cli"},
+    }
+    bad = [
+        f"{m} imports {d}"
+        for m, deps in graph.items()
+        for d in deps
+        if _top(d) in forbidden.get(_top(m), set())
+    ]
     assert not bad, "\n".join(sorted(bad))
 
 

@@ -50,7 +50,8 @@ def make(running: list[Inference], mode: str, policy: str, **kw: object) -> Infe
 
 @pytest.mark.parametrize("mode", MODES)
 def test_newest_observation_replaces_an_unprocessed_older_one(
-        running: list[Inference], mode: str) -> None:
+    running: list[Inference], mode: str
+) -> None:
     clock = WallClock()
     history = ChunkHistory(7, 16)
     inf = make(running, mode, "sleepy", chunk_size=4, sleep_s=0.3)
@@ -99,7 +100,8 @@ def test_every_trigger_counts_steps(running: list[Inference]) -> None:
 
 @pytest.mark.parametrize("mode", MODES)
 def test_policy_exceptions_and_invalid_outputs_are_counted_not_fatal(
-        running: list[Inference], mode: str) -> None:
+    running: list[Inference], mode: str
+) -> None:
     clock = SimClock(latency=Constant(0.01))
     history = ChunkHistory(7, 16, chunk_size=4)
     inf = make(running, mode, "flaky", chunk_size=4)

@@ -36,8 +36,13 @@ def inference() -> Iterator[Inference]:
 class TrackingStack(BareStack):
     """Bare stages that record the life-cycle calls the runner makes."""
 
-    def __init__(self, action_stage: RecordingStage, servo_stage: object = None,
-                 calls: list[str] | None = None, wind: bool = True) -> None:
+    def __init__(
+        self,
+        action_stage: RecordingStage,
+        servo_stage: object = None,
+        calls: list[str] | None = None,
+        wind: bool = True,
+    ) -> None:
         super().__init__(action_stage, servo_stage)  # type: ignore[arg-type]
         self.calls = calls if calls is not None else []
         self.wind = wind
@@ -57,8 +62,7 @@ def test_runner_runs_an_episode_and_parks_the_driver(inference: Inference) -> No
     drv = RecordingDriver()
     stage = RecordingStage()
     stack = TrackingStack(stage)
-    r = Runner(config("latency.constant_s=0.1"), stack, inference, source=StepSource(),
-               driver=drv)
+    r = Runner(config("latency.constant_s=0.1"), stack, inference, source=StepSource(), driver=drv)
     res = r.run(duration_s=5.0)
     assert drv.calls == ["connect", "enable", "hold", "close"]
     assert stack.calls == ["warm_up", "start", "wind_down"]
@@ -91,8 +95,13 @@ def test_an_exception_in_a_stage_still_parks_the_driver(inference: Inference) ->
             raise RuntimeError("bug in a stage")
 
     drv = RecordingDriver()
-    r = Runner(config("latency.constant_s=0.0"), TrackingStack(Broken()), inference,
-               source=StepSource(), driver=drv)
+    r = Runner(
+        config("latency.constant_s=0.0"),
+        TrackingStack(Broken()),
+        inference,
+        source=StepSource(),
+        driver=drv,
+    )
     with pytest.raises(RuntimeError, match="bug in a stage"):
         r.run(duration_s=2.0)
     assert drv.calls[-2:] == ["estop", "close"]
@@ -102,8 +111,9 @@ def test_a_policy_that_cannot_start_never_enables_the_arm() -> None:
     inf = start("thread", "flaky", chunk_size=4)  # its first answer raises
     try:
         drv = RecordingDriver()
-        res = Runner(config(), TrackingStack(RecordingStage()), inf, source=StepSource(),
-                     driver=drv).run(duration_s=2.0)
+        res = Runner(
+            config(), TrackingStack(RecordingStage()), inf, source=StepSource(), driver=drv
+        ).run(duration_s=2.0)
     finally:
         inf.close()
     assert drv.calls == ["connect", "close"]  # read, never energized
@@ -115,10 +125,15 @@ def test_stale_policy_stop_holds_not_estops() -> None:
     inf = start("thread", "hanging", chunk_size=8, answer=3)
     try:
         drv = RecordingDriver()
-        cfg = config("watchdog.stale_timeout_s=0.3", "latency.constant_s=0.05",
-                     "planner.virtual_timeout_s=0.5", "planner.stop_timeout_s=0.2")
-        res = Runner(cfg, TrackingStack(RecordingStage()), inf, source=StepSource(),
-                     driver=drv).run(duration_s=20.0)
+        cfg = config(
+            "watchdog.stale_timeout_s=0.3",
+            "latency.constant_s=0.05",
+            "planner.virtual_timeout_s=0.5",
+            "planner.stop_timeout_s=0.2",
+        )
+        res = Runner(
+            cfg, TrackingStack(RecordingStage()), inf, source=StepSource(), driver=drv
+        ).run(duration_s=20.0)
     finally:
         inf.close()
     assert res.loop.stopped_by == "fault:stale_policy"
@@ -138,7 +153,8 @@ def test_a_stop_request_ends_the_loop_and_rests_the_arm(inference: Inference) ->
     drv = RecordingDriver()
     stack = TrackingStack(StopAt())
     res = Runner(config(), stack, inference, source=StepSource(), driver=drv).run(
-        duration_s=10.0, stop=stop)
+        duration_s=10.0, stop=stop
+    )
     assert res.loop.interrupted and res.loop.stopped_by == "SIGTERM"
     assert len(res.loop.action) == 21 and stack.calls[-1] == "wind_down" and res.rested
     assert drv.calls == ["connect", "enable", "hold", "close"] and stop.exit_code == 143
@@ -160,8 +176,9 @@ def test_a_second_signal_during_the_wind_down_estops_at_once(inference: Inferenc
                 stop.request(signal.SIGHUP)
 
     drv = RecordingDriver()
-    res = Runner(config(), SecondSignal(StopAt()), inference, source=StepSource(),
-                 driver=drv).run(duration_s=10.0, stop=stop)
+    res = Runner(config(), SecondSignal(StopAt()), inference, source=StepSource(), driver=drv).run(
+        duration_s=10.0, stop=stop
+    )
     assert drv.calls == ["connect", "enable", "estop", "close"]
     assert res.estopped and not res.rested and res.loop.stopped_by == "SIGHUP"
     assert res.faults[-1].kind == "emergency_stop" and stop.second == "SIGINT"
@@ -175,8 +192,13 @@ def test_a_second_signal_during_the_wind_down_estops_at_once(inference: Inferenc
 
 
 def test_models_and_clock_from_config() -> None:
-    c = config("latency.model=lognormal", "latency.median_s=0.2", "lateness.model=exponential",
-               "lateness.exp_mean_s=0.003", "run.seed=4")
+    c = config(
+        "latency.model=lognormal",
+        "latency.median_s=0.2",
+        "lateness.model=exponential",
+        "lateness.exp_mean_s=0.003",
+        "run.seed=4",
+    )
     assert isinstance(latency_model(c.latency, 4), LogNormal)
     assert isinstance(lateness_model(c.lateness, 4), Exponential)
     clock = build_clock(c)
@@ -184,8 +206,9 @@ def test_models_and_clock_from_config() -> None:
     assert isinstance(latency_model(config("latency.model=normal").latency, 0), Normal)
     assert isinstance(latency_model(config().latency, 0), Constant)
     assert lateness_model(config().lateness, 0) is None
-    assert isinstance(build_clock(dataclasses.replace(c, run=dataclasses.replace(
-        c.run, clock="wall"))), WallClock)
+    assert isinstance(
+        build_clock(dataclasses.replace(c, run=dataclasses.replace(c.run, clock="wall"))), WallClock
+    )
     from vote_ctrl.errors import ConfigError
 
     with pytest.raises(ConfigError, match=r"latency\.trace_path"):

@@ -19,8 +19,14 @@ from vote_ctrl.runlog import read_arrays
 
 def launch(*args: str, cwd: Path) -> subprocess.Popen[str]:
     env = {**os.environ, "MUJOCO_GL": "egl"}
-    return subprocess.Popen([sys.executable, "-m", "vote_ctrl.cli", *args], cwd=cwd, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-m", "vote_ctrl.cli", *args],
+        cwd=cwd,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def children(pid: int) -> list[int]:
@@ -55,8 +61,19 @@ def gone(pid: int, timeout: float = 5.0) -> bool:
 
 
 def test_sigterm_to_a_wall_clock_sim_rests_the_arm_and_exits_143(tmp_path: Path) -> None:
-    proc = launch("sim", "--robot", "widowx", "--policy", "scripted", "--clock", "wall",
-                  "--episodes", "3", "--json", cwd=tmp_path)
+    proc = launch(
+        "sim",
+        "--robot",
+        "widowx",
+        "--policy",
+        "scripted",
+        "--clock",
+        "wall",
+        "--episodes",
+        "3",
+        "--json",
+        cwd=tmp_path,
+    )
     worker = wait_for_worker(proc)
     time.sleep(2.5)  # the worker started, warmed, primed; the loop is running
     proc.send_signal(signal.SIGTERM)
@@ -83,8 +100,18 @@ def test_sigterm_to_a_wall_clock_sim_rests_the_arm_and_exits_143(tmp_path: Path)
 def interrupt_collect(cwd: Path, out_dir: Path, written: str, *args: str) -> str:
     """Start a long collect, SIGINT it once an episode file matching ``written`` exists;
     returns stderr after asserting the exit code 130."""
-    proc = launch("collect", "--episodes", "200", "--out", str(out_dir), "--image-size", "16",
-                  "16", *args, cwd=cwd)
+    proc = launch(
+        "collect",
+        "--episodes",
+        "200",
+        "--out",
+        str(out_dir),
+        "--image-size",
+        "16",
+        "16",
+        *args,
+        cwd=cwd,
+    )
     t_end = time.monotonic() + 120
     while not list(out_dir.glob(written)) and time.monotonic() < t_end:
         assert proc.poll() is None, proc.communicate()
@@ -104,7 +131,8 @@ def test_sigint_stops_collect_and_leaves_a_loadable_dataset(tmp_path: Path) -> N
     n = len(data.meta.episodes)
     assert 1 <= n < 200
     assert sorted(p.name for p in out_dir.glob("episode_*.npz")) == sorted(
-        e.file for e in data.meta.episodes)  # no half-written episode on disk
+        e.file for e in data.meta.episodes
+    )  # no half-written episode on disk
     for i in range(n):
         ep = data.episode(i)
         assert ep.images.shape[0] == ep.actions.shape[0] > 0
@@ -121,8 +149,19 @@ def test_sigint_stops_a_parallel_collect_and_merges_what_was_kept(tmp_path: Path
 
 
 def test_sighup_stops_an_eval_series_and_marks_the_table(tmp_path: Path) -> None:
-    proc = launch("eval", "--robot", "widowx", "--policy", "scripted", "--episodes", "40",
-                  "--ensembles", "none,vote", "--json", cwd=tmp_path)
+    proc = launch(
+        "eval",
+        "--robot",
+        "widowx",
+        "--policy",
+        "scripted",
+        "--episodes",
+        "40",
+        "--ensembles",
+        "none,vote",
+        "--json",
+        cwd=tmp_path,
+    )
     wait_for_worker(proc)
     time.sleep(3.0)
     proc.send_signal(signal.SIGHUP)
@@ -133,6 +172,13 @@ def test_sighup_stops_an_eval_series_and_marks_the_table(tmp_path: Path) -> None
     row = table["rows"][0]
     assert "vote" not in row["success"]  # the series stopped: vote never ran
     assert row["episodes"]["none"] < 40  # the interrupted episode is not counted
-    assert "Stopped by SIGHUP" in (Path(table["run_dir"]) if Path(table["run_dir"]).is_absolute()
-                                   else tmp_path / table["run_dir"]).joinpath(
-        "table.md").read_text()
+    assert (
+        "Stopped by SIGHUP"
+        in (
+            Path(table["run_dir"])
+            if Path(table["run_dir"]).is_absolute()
+            else tmp_path / table["run_dir"]
+        )
+        .joinpath("table.md")
+        .read_text()
+    )

@@ -182,7 +182,8 @@ class ChunkHistory:
             if stored.t_ready_s <= self._now:
                 if not self._insert_visible(stored):
                     raise ChunkRejected(
-                        "stale", f"every step of the chunk ({stored.start_step}.."
+                        "stale",
+                        f"every step of the chunk ({stored.start_step}.."
                         f"{stored.end_step - 1}) is past (now at step {self._frontier})",
                     )
             else:

@@ -37,7 +37,11 @@ def _add_config_args(p: argparse.ArgumentParser, *, robot: bool = True) -> None:
     g.add_argument("--task", metavar="NAME", help="sim/tasks/<NAME>.toml")
     g.add_argument("--config", metavar="FILE", dest="config_file", help="a TOML file of yours")
     g.add_argument(
-        "--set", metavar="SECTION.KEY=VALUE", action="append", default=[], dest="overrides",
+        "--set",
+        metavar="SECTION.KEY=VALUE",
+        action="append",
+        default=[],
+        dest="overrides",
         help="override one key (repeatable), e.g. --set ensemble.tau=0.3",
     )
 
@@ -90,8 +94,9 @@ def _positive(kind: type) -> Callable[[str], float]:
     return parse
 
 
-def _print_bench(res: dict[str, Any], table: Callable[[dict[str, Any]], str], *,
-                 as_json: bool) -> int:
+def _print_bench(
+    res: dict[str, Any], table: Callable[[dict[str, Any]], str], *, as_json: bool
+) -> int:
     """The human table (to stderr with --json) and the one JSON object last on stdout."""
     if as_json:
         print(table(res), file=sys.stderr)
@@ -105,17 +110,26 @@ def _cmd_bench_clock(args: argparse.Namespace) -> int:
     from vote_ctrl.bench.clock import format_table, run_clock_bench
 
     resolved = _resolve(args)
-    res = run_clock_bench(args.hz, args.seconds, load=args.load, work_us=args.work_us,
-                          realtime=resolved.config.realtime)
+    res = run_clock_bench(
+        args.hz,
+        args.seconds,
+        load=args.load,
+        work_us=args.work_us,
+        realtime=resolved.config.realtime,
+    )
     return _print_bench(res, format_table, as_json=args.json)
 
 
 def _cmd_bench_pipeline(args: argparse.Namespace) -> int:
     from vote_ctrl.bench.pipeline import format_table, run_pipeline_bench
 
-    res = run_pipeline_bench(robot_name=args.robot, episodes=args.episodes,
-                             repeats=args.repeats, disable_gc=args.no_gc,
-                             progress=lambda msg: print(msg, file=sys.stderr))
+    res = run_pipeline_bench(
+        robot_name=args.robot,
+        episodes=args.episodes,
+        repeats=args.repeats,
+        disable_gc=args.no_gc,
+        progress=lambda msg: print(msg, file=sys.stderr),
+    )
     return _print_bench(res, format_table, as_json=args.json)
 
 
@@ -124,8 +138,13 @@ def _cmd_bench_loop(args: argparse.Namespace) -> int:
 
     if args.policy:
         args.overrides = [f'sim.policy="{args.policy}"', *args.overrides]
-    res = run_loop_bench(_resolve(args), seconds=args.seconds, block_s=args.block_s,
-                         seed=args.seed, progress=lambda msg: print(msg, file=sys.stderr))
+    res = run_loop_bench(
+        _resolve(args),
+        seconds=args.seconds,
+        block_s=args.block_s,
+        seed=args.seed,
+        progress=lambda msg: print(msg, file=sys.stderr),
+    )
     return _print_bench(res, format_table, as_json=args.json)
 
 
@@ -134,8 +153,11 @@ def _cmd_bench_policy(args: argparse.Namespace) -> int:
 
     res = run_policy_bench(
         configs=[c.strip() for c in args.configs.split(",") if c.strip()],
-        timed_calls=args.calls, warmup=args.warmup, num_threads=args.threads,
-        memory=not args.no_memory, train_steps=args.train_steps,
+        timed_calls=args.calls,
+        warmup=args.warmup,
+        num_threads=args.threads,
+        memory=not args.no_memory,
+        train_steps=args.train_steps,
         progress=lambda msg: print(msg, file=sys.stderr),
     )
     return _print_bench(res, format_table, as_json=args.json)
@@ -168,8 +190,9 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     from vote_ctrl.sim.app import SimOptions, sim_command
 
     args.overrides = [*_sim_overrides(args), *args.overrides]
-    opts = SimOptions(video=Path(args.video) if args.video else None, json=args.json,
-                      quiet=args.quiet)
+    opts = SimOptions(
+        video=Path(args.video) if args.video else None, json=args.json, quiet=args.quiet
+    )
     return sim_command(_resolve(args), opts)
 
 
@@ -177,10 +200,14 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from vote_ctrl.sim.evaluate import EvalOptions, eval_command
 
     args.overrides = [*_sim_overrides(args), *args.overrides]
-    opts = EvalOptions(ensembles=[e.strip() for e in args.ensembles.split(",") if e.strip()],
-                       episodes=args.episodes, noise=args.noise,
-                       out=Path(args.out) if args.out else None, json=args.json,
-                       quiet=args.quiet)
+    opts = EvalOptions(
+        ensembles=[e.strip() for e in args.ensembles.split(",") if e.strip()],
+        episodes=args.episodes,
+        noise=args.noise,
+        out=Path(args.out) if args.out else None,
+        json=args.json,
+        quiet=args.quiet,
+    )
     return eval_command(_resolve(args), opts)
 
 
@@ -194,9 +221,14 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     from vote_ctrl.sim.app import CollectOptions, collect_command
 
     args.overrides = [*_sim_overrides(args), *args.overrides]
-    opts = CollectOptions(out=Path(args.out), episodes=args.episodes,
-                          image_size=(int(args.image_size[0]), int(args.image_size[1])),
-                          wrist=args.wrist, workers=args.workers, overwrite=args.overwrite)
+    opts = CollectOptions(
+        out=Path(args.out),
+        episodes=args.episodes,
+        image_size=(int(args.image_size[0]), int(args.image_size[1])),
+        wrist=args.wrist,
+        workers=args.workers,
+        overwrite=args.overwrite,
+    )
     return collect_command(_resolve(args), opts)
 
 
@@ -204,9 +236,14 @@ def _cmd_collect(args: argparse.Namespace) -> int:
 
 
 # Flags of `train` with names of their own (the field names otherwise, dashed).
-_TRAIN_FLAG_NAMES = {"chunk_size": "--chunk", "num_layers": "--layers", "num_heads": "--heads",
-                     "wrist_patch_size": "--wrist-patch", "aux_key": "--aux-keys",
-                     "num_threads": "--threads"}
+_TRAIN_FLAG_NAMES = {
+    "chunk_size": "--chunk",
+    "num_layers": "--layers",
+    "num_heads": "--heads",
+    "wrist_patch_size": "--wrist-patch",
+    "aux_key": "--aux-keys",
+    "num_threads": "--threads",
+}
 _TRAIN_SKIP = {"dataset", "out_dir", "model", "use_proprio"}
 
 
@@ -236,8 +273,11 @@ def _add_train_args(tr: argparse.ArgumentParser) -> None:
             tp = args[0]
         default = info.get_default(call_default_factory=True)
         what = expected(info.annotation, info.metadata)
-        kw: dict[str, Any] = {"dest": name, "default": None,
-                              "help": f"{info.description} ({what}; default {default})"}
+        kw: dict[str, Any] = {
+            "dest": name,
+            "default": None,
+            "help": f"{info.description} ({what}; default {default})",
+        }
         if typing.get_origin(tp) is Literal:
             kw["choices"] = typing.get_args(tp)
         elif tp in (int, float, str):
@@ -246,8 +286,11 @@ def _add_train_args(tr: argparse.ArgumentParser) -> None:
             continue
         flag = _TRAIN_FLAG_NAMES.get(name, "--" + name.replace("_", "-"))
         tr.add_argument(flag, **kw)
-    tr.add_argument("--no-proprio", action="store_true",
-                    help="image and instruction only, as in the paper (no proprio token)")
+    tr.add_argument(
+        "--no-proprio",
+        action="store_true",
+        help="image and instruction only, as in the paper (no proprio token)",
+    )
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -256,17 +299,19 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from vote_ctrl.policy.vote.train import TextProgress, TrainConfig, resume_config, train
 
     command = "vote-ctrl " + shlex.join(sys.argv[1:])
-    given = {name: getattr(args, name) for name, _ in _train_fields()
-             if getattr(args, name) is not None}
+    given = {
+        name: getattr(args, name) for name, _ in _train_fields() if getattr(args, name) is not None
+    }
     if args.resume:
         cfg = resume_config(args.out)
-        changeable = {"steps", "precision", "num_threads", "val_every", "save_every",
-                      "log_every"}
+        changeable = {"steps", "precision", "num_threads", "val_every", "save_every", "log_every"}
         refused = sorted(set(given) - changeable)
         if refused or args.data or args.no_proprio:
-            raise VoteCtrlError(f"train --resume continues the recorded run; only "
-                                f"{', '.join(sorted(changeable))} may change (got "
-                                f"{', '.join(refused) or '--data/--no-proprio'})")
+            raise VoteCtrlError(
+                f"train --resume continues the recorded run; only "
+                f"{', '.join(sorted(changeable))} may change (got "
+                f"{', '.join(refused) or '--data/--no-proprio'})"
+            )
         import dataclasses
 
         cfg = dataclasses.replace(cfg, **given)
@@ -275,8 +320,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
         if args.data is None:
             raise VoteCtrlError("train: --data DIR is required (or --resume)")
         try:
-            cfg = TrainConfig.from_flat(dataset=args.data, out_dir=args.out, **given,
-                                        **({"use_proprio": False} if args.no_proprio else {}))
+            cfg = TrainConfig.from_flat(
+                dataset=args.data,
+                out_dir=args.out,
+                **given,
+                **({"use_proprio": False} if args.no_proprio else {}),
+            )
         except ValueError as exc:
             raise VoteCtrlError(f"train: {exc}") from None
         result = train(cfg, progress=TextProgress(), command=command)
@@ -291,8 +340,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
 def _config_parsers(sub: Any) -> None:
     cfg = sub.add_parser("config", help="show the resolved configuration")
     cfg_sub = cfg.add_subparsers(dest="config_command", metavar="ACTION")
-    show = cfg_sub.add_parser("show", help="print the configuration after merging every layer "
-                                           "(with no layer: the documented defaults)")
+    show = cfg_sub.add_parser(
+        "show",
+        help="print the configuration after merging every layer "
+        "(with no layer: the documented defaults)",
+    )
     _add_config_args(show)
     show.add_argument("--json", action="store_true", help="print JSON instead of TOML")
     show.set_defaults(handler=_cmd_config_show)
@@ -312,12 +364,18 @@ def _bench_parsers(sub: Any) -> None:
         "clock", help="WallClock deadline scheduler vs a naive time.sleep loop"
     )
     clock.add_argument("--hz", type=_positive(float), default=500.0, help="loop rate (500)")
-    clock.add_argument("--seconds", type=_positive(float), default=10.0,
-                       help="seconds per loop (10)")
-    clock.add_argument("--load", choices=("thread", "process", "none"), default="thread",
-                       help="busy torch-matmul load beside the loop (thread)")
-    clock.add_argument("--work-us", type=_positive(float), default=100.0,
-                       help="numpy work per tick, us (100)")
+    clock.add_argument(
+        "--seconds", type=_positive(float), default=10.0, help="seconds per loop (10)"
+    )
+    clock.add_argument(
+        "--load",
+        choices=("thread", "process", "none"),
+        default="thread",
+        help="busy torch-matmul load beside the loop (thread)",
+    )
+    clock.add_argument(
+        "--work-us", type=_positive(float), default=100.0, help="numpy work per tick, us (100)"
+    )
     _json_flag(clock)
     _add_config_args(clock)
     clock.set_defaults(handler=_cmd_bench_clock)
@@ -325,8 +383,9 @@ def _bench_parsers(sub: Any) -> None:
         "pipeline", help="per-stage cost: EE, IK (mink, Pinocchio), Ruckig, filter (OSQP, daqp)"
     )
     pipe.add_argument("--robot", default=DEFAULT_ROBOT, help=f"robot ({DEFAULT_ROBOT})")
-    pipe.add_argument("--episodes", type=int, default=6,
-                      help="expert episodes recorded as the trajectory (6)")
+    pipe.add_argument(
+        "--episodes", type=int, default=6, help="expert episodes recorded as the trajectory (6)"
+    )
     pipe.add_argument("--repeats", type=int, default=3, help="replays of the trajectory (3)")
     pipe.add_argument("--no-gc", action="store_true", help="disable the garbage collector")
     _json_flag(pipe)
@@ -335,25 +394,38 @@ def _bench_parsers(sub: Any) -> None:
         "loop", help="the whole stack on the wall clock: policy thread vs worker process"
     )
     _add_config_args(lp)
-    lp.add_argument("--policy", metavar="default|scripted|CKPT",
-                    help="the policy (default: the shipped checkpoint of the robot and task)")
-    lp.add_argument("--seconds", type=_positive(float), default=60.0,
-                    help="seconds of loop per mode (60)")
-    lp.add_argument("--block-s", type=_positive(float), default=10.0, dest="block_s",
-                    help="seconds per block; the modes alternate block by block (10)")
+    lp.add_argument(
+        "--policy",
+        metavar="default|scripted|CKPT",
+        help="the policy (default: the shipped checkpoint of the robot and task)",
+    )
+    lp.add_argument(
+        "--seconds", type=_positive(float), default=60.0, help="seconds of loop per mode (60)"
+    )
+    lp.add_argument(
+        "--block-s",
+        type=_positive(float),
+        default=10.0,
+        dest="block_s",
+        help="seconds per block; the modes alternate block by block (10)",
+    )
     lp.add_argument("--seed", type=int, default=0, help="seed of the first block's episode (0)")
     _json_flag(lp)
     lp.set_defaults(handler=_cmd_bench_loop, robot=DEFAULT_ROBOT)
     pol = bench_sub.add_parser(
         "policy", help="VOTE <ACT> chunk decoding vs the autoregressive baseline, same backbone"
     )
-    pol.add_argument("--configs", default="default,openvla_shaped",
-                     help="comma-separated: default, openvla_shaped")
+    pol.add_argument(
+        "--configs",
+        default="default,openvla_shaped",
+        help="comma-separated: default, openvla_shaped",
+    )
     pol.add_argument("--calls", type=int, default=100, help="timed calls per variant (100)")
     pol.add_argument("--warmup", type=int, default=5, help="warm-up calls (5)")
     pol.add_argument("--threads", type=int, default=1, help="torch threads (1)")
-    pol.add_argument("--train-steps", type=int, default=10,
-                     help="training steps timed per head (0 = skip)")
+    pol.add_argument(
+        "--train-steps", type=int, default=10, help="training steps timed per head (0 = skip)"
+    )
     pol.add_argument("--no-memory", action="store_true", help="skip the peak-memory subprocesses")
     _json_flag(pol)
     pol.set_defaults(handler=_cmd_bench_policy)
@@ -365,8 +437,12 @@ def _episode_args(p: argparse.ArgumentParser, *, policy_help: str) -> None:
     _add_config_args(p)
     p.add_argument("--policy", metavar="scripted|PATH", help=policy_help)
     p.add_argument("--seed", type=int, help="seed of the first episode (run.seed)")
-    p.add_argument("--latency-ms", type=float, dest="latency_ms",
-                   help="constant policy latency on the sim clock, ms (latency.constant_s)")
+    p.add_argument(
+        "--latency-ms",
+        type=float,
+        dest="latency_ms",
+        help="constant policy latency on the sim clock, ms (latency.constant_s)",
+    )
     p.add_argument("--chunk", type=int, help="scripted expert chunk size (sim.chunk)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     _json_flag(p)
@@ -374,13 +450,20 @@ def _episode_args(p: argparse.ArgumentParser, *, policy_help: str) -> None:
 
 def _sim_parser(sub: Any) -> None:
     sim = sub.add_parser("sim", help="run the whole stack on a MuJoCo tabletop task")
-    _episode_args(sim, policy_help="scripted expert or a checkpoint directory (default: the "
-                                   "shipped checkpoint of the robot and task, else scripted)")
-    sim.add_argument("--ensemble", choices=tuple(ENSEMBLES),
-                     help=f"ensemble ({', '.join(ENSEMBLES)}; ensemble.kind)")
+    _episode_args(
+        sim,
+        policy_help="scripted expert or a checkpoint directory (default: the "
+        "shipped checkpoint of the robot and task, else scripted)",
+    )
+    sim.add_argument(
+        "--ensemble",
+        choices=tuple(ENSEMBLES),
+        help=f"ensemble ({', '.join(ENSEMBLES)}; ensemble.kind)",
+    )
     sim.add_argument("--episodes", type=int, help="episodes (sim.episodes)")
-    sim.add_argument("--clock", choices=typing.get_args(ClockKind),
-                     help="virtual or real time (run.clock)")
+    sim.add_argument(
+        "--clock", choices=typing.get_args(ClockKind), help="virtual or real time (run.clock)"
+    )
     sim.add_argument("--video", metavar="FILE.mp4", help="write an MP4 of the first episode")
     sim.set_defaults(handler=_cmd_sim)
 
@@ -389,15 +472,23 @@ def _eval_parser(sub: Any) -> None:
     ev = sub.add_parser("eval", help="compare ensembles on the same seeds (success table)")
     _episode_args(ev, policy_help="as for sim; several, comma-separated, make several rows")
     default = "none,temporal,adaptive,average,vote"
-    ev.add_argument("--ensembles", default=default,
-                    help=f"comma-separated, from {', '.join(ENSEMBLES)} ({default}); "
-                         "vote:paper / vote:upstream pick the tie rule, :6d / :7d the dims")
+    ev.add_argument(
+        "--ensembles",
+        default=default,
+        help=f"comma-separated, from {', '.join(ENSEMBLES)} ({default}); "
+        "vote:paper / vote:upstream pick the tie rule, :6d / :7d the dims",
+    )
     ev.add_argument("--episodes", type=int, default=20, help="episodes per ensemble (20)")
-    ev.add_argument("--noise", metavar="MODEL",
-                    help="expert noise: none | gaussian[:SIGMA_M] | wrong_mode[:P] | "
-                         "mixed[:SIGMA_M:P]")
-    ev.add_argument("--out", metavar="DIR", help="where to save table.md/table.json "
-                                                 "(default: the run directory)")
+    ev.add_argument(
+        "--noise",
+        metavar="MODEL",
+        help="expert noise: none | gaussian[:SIGMA_M] | wrong_mode[:P] | mixed[:SIGMA_M:P]",
+    )
+    ev.add_argument(
+        "--out",
+        metavar="DIR",
+        help="where to save table.md/table.json (default: the run directory)",
+    )
     ev.set_defaults(handler=_cmd_eval)
 
 
@@ -408,21 +499,38 @@ def _collect_parser(sub: Any) -> None:
     col.add_argument("--out", metavar="DIR", required=True, help="dataset directory")
     col.add_argument("--seed", type=int, default=None, help="first episode seed (run.seed)")
     col.add_argument("--chunk", type=int, default=None, help="expert chunk size (sim.chunk)")
-    col.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), default=(64, 64),
-                     help="camera image size of the dataset, height width (64 64)")
+    col.add_argument(
+        "--image-size",
+        type=int,
+        nargs=2,
+        metavar=("H", "W"),
+        default=(64, 64),
+        help="camera image size of the dataset, height width (64 64)",
+    )
     col.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
-    col.add_argument("--wrist", action="store_true",
-                     help="also record the wrist camera (same size) for wrist-view policies")
-    col.add_argument("--workers", type=int, default=1,
-                     help="parallel collector processes (1); seeds interleave, merged in order")
+    col.add_argument(
+        "--wrist",
+        action="store_true",
+        help="also record the wrist camera (same size) for wrist-view policies",
+    )
+    col.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="parallel collector processes (1); seeds interleave, merged in order",
+    )
     col.set_defaults(handler=_cmd_collect, robot=DEFAULT_ROBOT, task=DEFAULT_TASK)
 
 
 def _train_parser(sub: Any) -> None:
     tr = sub.add_parser("train", help="train a VOTE policy on recorded demonstrations")
     tr.add_argument("--data", metavar="DIR", help="dataset written by `vote-ctrl collect`")
-    tr.add_argument("--out", metavar="DIR", required=True,
-                    help="training directory (checkpoints in DIR/best and DIR/last)")
+    tr.add_argument(
+        "--out",
+        metavar="DIR",
+        required=True,
+        help="training directory (checkpoints in DIR/best and DIR/last)",
+    )
     _add_train_args(tr)
     tr.add_argument("--resume", action="store_true", help="continue DIR/last where it stopped")
     tr.set_defaults(handler=_cmd_train)

@@ -61,9 +61,16 @@ class TextProgressBar:
         stream: where to write (stderr).  width: bar characters.
     """
 
-    def __init__(self, total: int, *, label: str = "", stream: TextIO | None = None,
-                 width: int = 24, min_interval_s: float = 0.1,
-                 line_interval_s: float = 10.0) -> None:
+    def __init__(
+        self,
+        total: int,
+        *,
+        label: str = "",
+        stream: TextIO | None = None,
+        width: int = 24,
+        min_interval_s: float = 0.1,
+        line_interval_s: float = 10.0,
+    ) -> None:
         self.total = max(1, int(total))
         self.label = label
         self.stream = stream if stream is not None else sys.stderr
@@ -74,19 +81,27 @@ class TextProgressBar:
         self._last_draw = -float("inf")
         self._drawn = False
 
-    def render(self, step: int, rate: float, eta_s: float | None,
-               scalars: dict[str, float]) -> str:
+    def render(self, step: int, rate: float, eta_s: float | None, scalars: dict[str, float]) -> str:
         """The bar line for ``step`` (no newline)."""
         frac = min(1.0, max(0.0, step / self.total))
         fill = round(frac * self.width)
         bar = "#" * fill + "-" * (self.width - fill)
         vals = "  ".join(f"{k} {v:.4g}" for k, v in scalars.items())
         head = f"{self.label}  " if self.label else ""
-        return (f"{head}[{bar}] {step:>{len(str(self.total))}}/{self.total} {frac:4.0%}  "
-                f"{vals}  {rate:.3g} it/s  ETA {format_duration(eta_s)}")
+        return (
+            f"{head}[{bar}] {step:>{len(str(self.total))}}/{self.total} {frac:4.0%}  "
+            f"{vals}  {rate:.3g} it/s  ETA {format_duration(eta_s)}"
+        )
 
-    def update(self, step: int, *, rate: float | None = None, eta_s: float | None = None,
-               force: bool = False, **scalars: float) -> None:
+    def update(
+        self,
+        step: int,
+        *,
+        rate: float | None = None,
+        eta_s: float | None = None,
+        force: bool = False,
+        **scalars: float,
+    ) -> None:
         """Record progress; redraw when due. ``rate``/``eta_s`` override the meter's."""
         now = time.perf_counter()
         self.meter.update(step, now)

@@ -68,8 +68,10 @@ def make_plots(run_dir: Path, episode: int = 0) -> list[Path]:
 
     # 1. period histogram
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
-    for axis, arr, hz, name in ((ax[0], ticks["loop_t_start_s"], a_hz, "action"),
-                                (ax[1], servo["loop_t_start_s"], s_hz, "servo")):
+    for axis, arr, hz, name in (
+        (ax[0], ticks["loop_t_start_s"], a_hz, "action"),
+        (ax[1], servo["loop_t_start_s"], s_hz, "servo"),
+    ):
         if arr.size > 1:
             err = (np.diff(arr) - 1.0 / hz) * 1e6
             axis.hist(err, bins=60, color="tab:blue")
@@ -97,13 +99,18 @@ def make_plots(run_dir: Path, episode: int = 0) -> list[Path]:
             a.plot(t, q_cmd[:, j], lw=1.0, label="commanded")
             if q_meas is not None:
                 a.plot(t, q_meas[:, j], lw=0.8, ls="--", label="measured")
-            for lim, style in ((robot.lower_rad[j], "-"), (robot.upper_rad[j], "-"),
-                               (robot.lower_safe_rad[j], ":"), (robot.upper_safe_rad[j], ":")):
+            for lim, style in (
+                (robot.lower_rad[j], "-"),
+                (robot.upper_rad[j], "-"),
+                (robot.lower_safe_rad[j], ":"),
+                (robot.upper_safe_rad[j], ":"),
+            ):
                 a.axhline(lim, color="red", ls=style, lw=0.8)
             lo, hi = q_cmd[:, j].min(), q_cmd[:, j].max()
             pad = max(0.2, 0.2 * (hi - lo))
-            a.set_ylim(max(robot.lower_rad[j] - 0.05, lo - pad),
-                       min(robot.upper_rad[j] + 0.05, hi + pad))
+            a.set_ylim(
+                max(robot.lower_rad[j] - 0.05, lo - pad), min(robot.upper_rad[j] + 0.05, hi + pad)
+            )
             a.set_ylabel(f"{robot.joint_names[j]}\n(rad)", fontsize=8)
         axes[0].legend(loc="upper right", fontsize=7)
         axes[-1].set_xlabel("time (s); red: limits (solid) and limits minus margin (dotted)")
@@ -123,12 +130,16 @@ def make_plots(run_dir: Path, episode: int = 0) -> list[Path]:
         ax.plot(t_obs, row, "o", color="tab:orange", ms=3)
         used = steps[(oldest <= rid) & (newest >= rid) & (committee > 0)]
         if used.size:
-            ax.plot([used.min() / a_hz, (used.max() + 1) / a_hz], [row, row], color="tab:blue",
-                    lw=3, alpha=0.5)
+            ax.plot(
+                [used.min() / a_hz, (used.max() + 1) / a_hz],
+                [row, row],
+                color="tab:blue",
+                lw=3,
+                alpha=0.5,
+            )
         if c["status"] != "ok":
             ax.plot(t_ready, row, "x", color="red")
-    ax.set_xlabel("time (s): orange = observation -> ready, blue = steps it voted on, "
-                  "x = rejected")
+    ax.set_xlabel("time (s): orange = observation -> ready, blue = steps it voted on, x = rejected")
     ax.set_ylabel("chunk")
     fig.tight_layout()
     out.append(_save(fig, ep_dir / "chunks.png"))

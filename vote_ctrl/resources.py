@@ -22,8 +22,7 @@ def data_dir(kind: str) -> Path:
         if candidate.is_dir():
             return candidate
     raise ResourceError(
-        f"data folder '{kind}/' not found next to the package ({_PACKAGE_DIR}); "
-        "reinstall vote-ctrl"
+        f"data folder '{kind}/' not found next to the package ({_PACKAGE_DIR}); reinstall vote-ctrl"
     )
 
 

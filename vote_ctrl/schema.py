@@ -129,8 +129,12 @@ def display_path(path: Path) -> str:
         return str(path)
 
 
-def read_toml(path: Path, error: Callable[[str, str, str], Exception] = FileError, *,
-              source: str | None = None) -> dict[str, Any]:
+def read_toml(
+    path: Path,
+    error: Callable[[str, str, str], Exception] = FileError,
+    *,
+    source: str | None = None,
+) -> dict[str, Any]:
     """Parse a TOML file; a missing file or a syntax error names the file (and the line)."""
     where = source or display_path(path)
     try:
@@ -144,8 +148,9 @@ def read_toml(path: Path, error: Callable[[str, str, str], Exception] = FileErro
         raise error(where, "", f"invalid TOML: {exc}") from None
 
 
-def read_json(path: Path, error: Callable[[str, str, str], Exception] = FileError, *,
-              missing: str = "missing") -> dict[str, Any]:
+def read_json(
+    path: Path, error: Callable[[str, str, str], Exception] = FileError, *, missing: str = "missing"
+) -> dict[str, Any]:
     """Parse a JSON file whose top level is an object; a missing file (``missing`` says
     what that means), unreadable text or another top level names the file."""
     where = str(path)
@@ -156,13 +161,15 @@ def read_json(path: Path, error: Callable[[str, str, str], Exception] = FileErro
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise error(where, "", f"invalid JSON: {exc}") from None
     if not isinstance(data, dict):
-        raise error(where, "", f"invalid JSON: expected an object at the top level, got "
-                               f"{describe(data)}")
+        raise error(
+            where, "", f"invalid JSON: expected an object at the top level, got {describe(data)}"
+        )
     return data
 
 
-def dump_toml(tables: Mapping[str, Mapping[str, Any]],
-              comments: Mapping[str, str] | None = None) -> str:
+def dump_toml(
+    tables: Mapping[str, Mapping[str, Any]], comments: Mapping[str, str] | None = None
+) -> str:
     """TOML text of ``{table: {key: value}}`` (tomli-w), with an optional end-of-line comment
     per ``table.key`` (tomli-w writes none, so they are added line by line)."""
     text = tomli_w.dumps({k: dict(v) for k, v in tables.items()})
@@ -253,15 +260,16 @@ def expected(tp: Any, meta: Sequence[Any] = ()) -> str:
         if n_lo is not None and n_lo == n_hi:
             return f"a list of {n_lo} {plural}"
         return f"a {'non-empty ' if n_lo else ''}list of {plural}"
-    if origin is dict or (isinstance(inner, type) and (issubclass(inner, BaseModel) or
-                                                       dataclasses.is_dataclass(inner))):
+    if origin is dict or (
+        isinstance(inner, type)
+        and (issubclass(inner, BaseModel) or dataclasses.is_dataclass(inner))
+    ):
         return "a table"
     if inner in (int, float):
         kind = "an integer" if inner is int else "a number"
         lo, lo_open, hi, hi_open = _bounds(meta)
         if lo is not None and hi is not None:
-            return (f"{kind} in {'(' if lo_open else '['}{_g(lo)}, {_g(hi)}"
-                    f"{')' if hi_open else ']'}")
+            return f"{kind} in {'(' if lo_open else '['}{_g(lo)}, {_g(hi)}{')' if hi_open else ']'}"
         if lo is not None:
             return f"{kind} {'>' if lo_open else '>='} {_g(lo)}"
         if hi is not None:
@@ -272,11 +280,16 @@ def expected(tp: Any, meta: Sequence[Any] = ()) -> str:
 
 def _plural(item: str) -> str:
     """``a number > 0`` -> ``numbers > 0``; ``an integer`` -> ``integers``."""
-    for one, many in (("a finite number", "numbers"), ("a non-empty string", "non-empty strings"),
-                      ("a number", "numbers"), ("an integer", "integers"),
-                      ("a string", "strings"), ("a table", "tables")):
+    for one, many in (
+        ("a finite number", "numbers"),
+        ("a non-empty string", "non-empty strings"),
+        ("a number", "numbers"),
+        ("an integer", "integers"),
+        ("a string", "strings"),
+        ("a table", "tables"),
+    ):
         if item.startswith(one):
-            return many + item[len(one):]
+            return many + item[len(one) :]
     return item
 
 
@@ -353,8 +366,9 @@ def _at(data: Any, loc: Sequence[str | int]) -> Any:
     return data
 
 
-def problem(exc: ValidationError, model: Any, prefix: str = "",
-            data: Any = None) -> tuple[str, str]:
+def problem(
+    exc: ValidationError, model: Any, prefix: str = "", data: Any = None
+) -> tuple[str, str]:
     """``(dotted key, problem)`` of the first error of ``exc`` raised validating ``data``
     against ``model`` (``prefix``: the dotted name of the validated table, e.g. ``robot``)."""
     err = exc.errors(include_url=False)[0]
@@ -369,7 +383,8 @@ def problem(exc: ValidationError, model: Any, prefix: str = "",
         table = ".".join([p for p in [prefix, *names[:-1]] if p])
         known = ", ".join(sorted(_fields(holder)))
         return key, f"unknown key; [{table}] has: {known}" if table else (
-            f"unknown key; known keys: {known}")
+            f"unknown key; known keys: {known}"
+        )
     if kind == "value_error":
         return key, str(err.get("msg", "")).removeprefix("Value error, ")
     item = next((i for i, p in enumerate(loc) if isinstance(p, int)), None)
@@ -386,7 +401,8 @@ def problem(exc: ValidationError, model: Any, prefix: str = "",
         n_lo, n_hi = _length(meta)
         args = typing.get_args(_split(tp)[0])
         what = {"a finite number": "numbers", "an integer": "integers"}.get(
-            _scalar(args[0]) if args else "", "items")
+            _scalar(args[0]) if args else "", "items"
+        )
         if n_lo is not None and n_lo == n_hi:
             return key, f"expected {n_lo} {what}, got {len(value)}"
         got = "an empty list" if not value else f"{len(value)} {what}"
@@ -407,8 +423,14 @@ def _range_words(meta: Sequence[Any]) -> str:
     return "in range"
 
 
-def validate(model: type[M], data: Any, *, source: str, prefix: str,
-             error: Callable[[str, str, str], Exception] = FileError) -> M:
+def validate(
+    model: type[M],
+    data: Any,
+    *,
+    source: str,
+    prefix: str,
+    error: Callable[[str, str, str], Exception] = FileError,
+) -> M:
     """``model`` validated from ``data`` (a parsed table); ``error(source, key, problem)`` on
     the first problem."""
     if not isinstance(data, dict):
@@ -420,12 +442,15 @@ def validate(model: type[M], data: Any, *, source: str, prefix: str,
         raise error(source, key, text) from None
 
 
-def build(cls: Callable[..., T], values: Mapping[str, Any], *, source: str,
-          error: Callable[[str, str, str], Exception] = FileError) -> T:
+def build(
+    cls: Callable[..., T],
+    values: Mapping[str, Any],
+    *,
+    source: str,
+    error: Callable[[str, str, str], Exception] = FileError,
+) -> T:
     """``cls(**values)`` for a :func:`section` dataclass; ``error(source, key, problem)``."""
     try:
         return cls(**values)
     except SchemaError as exc:
         raise error(source, exc.key, exc.problem) from None
-
-

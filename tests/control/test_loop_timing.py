@@ -47,8 +47,7 @@ def run_loop(
     history = ChunkHistory(7, 64, max_abs=[1.0] * 7)
     pol = policy or StepTaggedPolicy(chunk)
     inference = ThreadInference(PolicyAsHost(pol)).start()
-    planner = Planner(inference, history, clock,
-                      PlannerConfig(trigger=trigger, every_steps=every))  # type: ignore[arg-type]
+    planner = Planner(inference, history, clock, PlannerConfig(trigger=trigger, every_steps=every))  # type: ignore[arg-type]
     stage = RecordingStage()
 
     class NullServo:
@@ -59,11 +58,15 @@ def run_loop(
             self.ticks += 1
 
     loop = ControlLoop(
-        clock, history, make_ensemble(ensemble),
+        clock,
+        history,
+        make_ensemble(ensemble),
         ControlConfig(action_hz=HZ, servo_hz=servo_hz or 500.0, max_committee=max_committee),
-        WatchdogConfig(stale_timeout_s=stale_timeout_s,
-                       first_chunk_timeout_s=first_chunk_timeout_s,
-                       on_fault=on_fault),  # type: ignore[arg-type]
+        WatchdogConfig(
+            stale_timeout_s=stale_timeout_s,
+            first_chunk_timeout_s=first_chunk_timeout_s,
+            on_fault=on_fault,
+        ),  # type: ignore[arg-type]
         action_stage=stage,
         servo_stage=NullServo() if servo_hz else None,
         observer=planner,
@@ -128,8 +131,9 @@ def test_normal_lateness_reported_p99_matches_the_injected_distribution() -> Non
 
 def test_late_ticks_count_misses_and_execute_the_current_step() -> None:
     # Exponential lateness, mean 6 ms: P(late > 21.7 ms) = exp(-3.62) ~ 2.7 % of ticks.
-    result, planner, _, stage = run_loop(seconds=300.0, lateness=Exponential(0.006, seed=3),
-                                         chunk=24)
+    result, planner, _, stage = run_loop(
+        seconds=300.0, lateness=Exponential(0.006, seed=3), chunk=24
+    )
     rec = result.action
     late = rec["t_start_s"] - rec["t_deadline_s"]
     steps = rec["step"]
@@ -149,22 +153,25 @@ def test_late_ticks_count_misses_and_execute_the_current_step() -> None:
     assert result.action_jitter(HZ).misses == result.action_misses
 
 
-def expected_committee(k: int, obs_steps: list[int], ready_steps: list[float], n: int,
-                       max_n: int) -> int:
+def expected_committee(
+    k: int, obs_steps: list[int], ready_steps: list[float], n: int, max_n: int
+) -> int:
     """Chunks released by tick k (ready time <= k / hz) that cover step k."""
-    count = sum(1 for o, r in zip(obs_steps, ready_steps, strict=True)
-                if r <= k and o <= k < o + n)
+    count = sum(1 for o, r in zip(obs_steps, ready_steps, strict=True) if r <= k and o <= k < o + n)
     return min(count, max_n)
 
 
-@pytest.mark.parametrize("chunk, trigger, every", [(48, "idle", 4), (48, "every", 20),
-                                                   (40, "every", 17)])
-def test_346_ms_latency_committee_sizes_match_the_arithmetic(chunk: int, trigger: str,
-                                                             every: int) -> None:
+@pytest.mark.parametrize(
+    "chunk, trigger, every", [(48, "idle", 4), (48, "every", 20), (40, "every", 17)]
+)
+def test_346_ms_latency_committee_sizes_match_the_arithmetic(
+    chunk: int, trigger: str, every: int
+) -> None:
     lat = 0.346
     d = lat * HZ  # 15.92 steps of delay
-    result, planner, history, stage = run_loop(seconds=60.0, latency=Constant(lat), chunk=chunk,
-                                               trigger=trigger, every=every)
+    result, planner, history, stage = run_loop(
+        seconds=60.0, latency=Constant(lat), chunk=chunk, trigger=trigger, every=every
+    )
     # Observation steps: idle -> the first tick at or after the previous chunk is ready, i.e.
     # every ceil(d) = 16 steps; every -> every `every` steps (never busy: every > d).
     step_gap = math.ceil(d) if trigger == "idle" else every
@@ -186,8 +193,9 @@ def test_latency_beyond_the_chunk_horizon_holds_and_reports(lat: float) -> None:
     # Chunk 16 at 46 Hz spans 16 / 46 = 0.3478 s. With 346 ms of latency a chunk is ready
     # 15.92 steps after its observation: the first tick that could use it is step 16, one past
     # its last action. Nothing is ever executable; the watchdog holds and reports.
-    result, planner, history, stage = run_loop(seconds=10.0, latency=Constant(lat), chunk=16,
-                                               first_chunk_timeout_s=2.0, on_fault="hold")
+    result, planner, history, stage = run_loop(
+        seconds=10.0, latency=Constant(lat), chunk=16, first_chunk_timeout_s=2.0, on_fault="hold"
+    )
     rec = result.action
     assert not stage.applied and len(stage.held) == len(rec) == 460
     assert np.all(rec["committee"] == 0) and np.all(rec["held"])
@@ -204,8 +212,9 @@ def test_latency_beyond_the_chunk_horizon_holds_and_reports(lat: float) -> None:
 
 def test_watchdog_stops_the_run_when_the_policy_dies() -> None:
     pol = StepTaggedPolicy(16, fail_after=5)
-    result, planner, _, stage = run_loop(seconds=30.0, latency=Constant(0.1), policy=pol,
-                                         stale_timeout_s=0.5, on_fault="stop")
+    result, planner, _, stage = run_loop(
+        seconds=30.0, latency=Constant(0.1), policy=pol, stale_timeout_s=0.5, on_fault="stop"
+    )
     assert planner.stats.errors > 0 and "policy died" in planner.stats.last_error
     assert result.stopped_by == "fault:stale_policy"
     fault = result.faults[-1]
@@ -218,13 +227,17 @@ def test_watchdog_stops_the_run_when_the_policy_dies() -> None:
 def test_same_seed_gives_an_identical_per_tick_record() -> None:
     def once(seed: int) -> dict[str, np.ndarray]:
         result, planner, _, _ = run_loop(
-            seconds=120.0, latency=LogNormal(0.2, 0.4, seed), lateness=Normal(0.0, 0.004, seed),
-            chunk=16, servo_hz=500.0,
+            seconds=120.0,
+            latency=LogNormal(0.2, 0.4, seed),
+            lateness=Normal(0.0, 0.004, seed),
+            chunk=16,
+            servo_hz=500.0,
         )
         cols = result.action.as_arrays()
         cols.pop("compute_s")  # real CPU time, not part of the simulated record
-        cols.update({f"servo_{k}": v for k, v in result.servo.as_arrays().items()
-                     if k != "compute_s"})
+        cols.update(
+            {f"servo_{k}": v for k, v in result.servo.as_arrays().items() if k != "compute_s"}
+        )
         cols["chunk_ready"] = np.array([r.t_ready_s for r in planner.records])
         return cols
 
@@ -246,8 +259,13 @@ def test_servo_and_action_grids_share_one_time_base() -> None:
 
 def test_random_latency_and_lateness_never_execute_stale_predictions() -> None:
     result, planner, history, stage = run_loop(
-        seconds=300.0, latency=LogNormal(0.1, 0.5, 5), lateness=Exponential(0.004, 6),
-        chunk=16, ensemble="average", trigger="every", every=3,
+        seconds=300.0,
+        latency=LogNormal(0.1, 0.5, 5),
+        lateness=Exponential(0.004, 6),
+        chunk=16,
+        ensemble="average",
+        trigger="every",
+        every=3,
     )
     assert planner.stats.superseded > 0  # latency > 3 steps: newer observations replaced
     assert history.stats.stale_predictions_dropped > 0
@@ -267,9 +285,16 @@ def test_records_grow_past_their_initial_capacity_without_losing_rows() -> None:
     inference = ThreadInference(PolicyAsHost(StepTaggedPolicy(16))).start()
     planner = Planner(inference, history, clock, PlannerConfig())
     stage = RecordingStage()
-    loop = ControlLoop(clock, history, make_ensemble("vote"), ControlConfig(action_hz=HZ),
-                       WatchdogConfig(), action_stage=stage, observer=planner,
-                       source=StepSource())
+    loop = ControlLoop(
+        clock,
+        history,
+        make_ensemble("vote"),
+        ControlConfig(action_hz=HZ),
+        WatchdogConfig(),
+        action_stage=stage,
+        observer=planner,
+        source=StepSource(),
+    )
     try:
         result = loop.run(until=lambda: len(result_steps(stage)) >= 5000)
     finally:

@@ -23,8 +23,9 @@ def robot() -> Robot:
 
 
 def make(robot: Robot, pass_through: bool = True) -> JointSmoother:
-    s = JointSmoother(robot, SmoothingConfig(pass_through=pass_through), servo_hz=SERVO_HZ,
-                      action_hz=ACTION_HZ)
+    s = JointSmoother(
+        robot, SmoothingConfig(pass_through=pass_through), servo_hz=SERVO_HZ, action_hz=ACTION_HZ
+    )
     s.warm_up(robot.home_q)
     return s
 

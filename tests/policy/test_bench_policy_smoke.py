@@ -8,14 +8,22 @@ import torch
 
 from vote_ctrl.bench.policy import build_variants, format_table, run_policy_bench
 
-TINY = {"hidden_size": 32, "num_layers": 1, "num_heads": 2, "image_size": 16, "patch_size": 4,
-        "stem_channels": 4, "head_blocks": 1}
+TINY = {
+    "hidden_size": 32,
+    "num_layers": 1,
+    "num_heads": 2,
+    "image_size": 16,
+    "patch_size": 4,
+    "stem_channels": 4,
+    "head_blocks": 1,
+}
 
 
 def test_bench_structure_both_configurations() -> None:
     threads = torch.get_num_threads()
-    res = run_policy_bench(timed_calls=3, warmup=1, train_batch=2, train_steps=1, memory=False,
-                           overrides=TINY)
+    res = run_policy_bench(
+        timed_calls=3, warmup=1, train_batch=2, train_steps=1, memory=False, overrides=TINY
+    )
     assert torch.get_num_threads() == threads  # restored
     json.dumps(res)
     for name in ("default", "openvla_shaped"):
@@ -39,8 +47,15 @@ def test_bench_structure_both_configurations() -> None:
 
 
 def test_bench_memory_in_subprocesses() -> None:
-    res = run_policy_bench(configs=("default",), chunks=(8,), timed_calls=2, warmup=1,
-                           train_steps=0, memory=True, overrides=TINY)
+    res = run_policy_bench(
+        configs=("default",),
+        chunks=(8,),
+        timed_calls=2,
+        warmup=1,
+        train_steps=0,
+        memory=True,
+        overrides=TINY,
+    )
     mem = res["default"]["peak_mem_mb"]
     assert set(mem) == {"vote_chunk8", "autoregressive"}
     for v in mem.values():

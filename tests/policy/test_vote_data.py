@@ -34,9 +34,17 @@ BRIDGE_Q99 = np.array([0.028310, 0.040855, 0.040162, 0.081920, 0.077929, 0.20382
 
 def _stats(q01: np.ndarray = BRIDGE_Q01, q99: np.ndarray = BRIDGE_Q99) -> NormStats:
     z = np.zeros(7)
-    return NormStats(q01=q01, q99=q99, mean=z, std=z, min=q01, max=q99,
-                     mask=np.array([True] * 6 + [False]), proprio_mean=np.zeros(PROPRIO),
-                     proprio_std=np.ones(PROPRIO))
+    return NormStats(
+        q01=q01,
+        q99=q99,
+        mean=z,
+        std=z,
+        min=q01,
+        max=q99,
+        mask=np.array([True] * 6 + [False]),
+        proprio_mean=np.zeros(PROPRIO),
+        proprio_std=np.ones(PROPRIO),
+    )
 
 
 # -- format ------------------------------------------------------------------------------------
@@ -64,55 +72,90 @@ def test_writer_rejects_bad_episodes_and_non_empty_dirs(tmp_path: Path) -> None:
     w = DatasetWriter(tmp_path / "ds", image_size=(8, 8), proprio_dim=3)
     good_img = np.zeros((4, 8, 8, 3), np.uint8)
     with pytest.raises(DatasetError, match="images must be uint8"):
-        w.add_episode(good_img.astype(np.float32), np.zeros((4, 3)), np.zeros((4, 7)),
-                      instruction="x", task="t", seed=0)
+        w.add_episode(
+            good_img.astype(np.float32),
+            np.zeros((4, 3)),
+            np.zeros((4, 7)),
+            instruction="x",
+            task="t",
+            seed=0,
+        )
     with pytest.raises(DatasetError, match="proprio must be"):
-        w.add_episode(good_img, np.zeros((4, 2)), np.zeros((4, 7)), instruction="x", task="t",
-                      seed=0)
+        w.add_episode(
+            good_img, np.zeros((4, 2)), np.zeros((4, 7)), instruction="x", task="t", seed=0
+        )
     with pytest.raises(DatasetError, match="NaN"):
-        w.add_episode(good_img, np.zeros((4, 3)), np.full((4, 7), np.nan), instruction="x",
-                      task="t", seed=0)
-    assert w.add_episode(good_img, np.zeros((4, 3)), np.zeros((4, 7)), instruction="x",
-                         task="t", seed=0, extras={"obj_pos": np.ones((4, 3))}) == 0
+        w.add_episode(
+            good_img, np.zeros((4, 3)), np.full((4, 7), np.nan), instruction="x", task="t", seed=0
+        )
+    assert (
+        w.add_episode(
+            good_img,
+            np.zeros((4, 3)),
+            np.zeros((4, 7)),
+            instruction="x",
+            task="t",
+            seed=0,
+            extras={"obj_pos": np.ones((4, 3))},
+        )
+        == 0
+    )
     w.close()
     assert DemoDataset(tmp_path / "ds").episode(0).extras["obj_pos"].shape == (4, 3)
     with pytest.raises(DatasetError, match="not empty"):
         DatasetWriter(tmp_path / "ds", image_size=(8, 8), proprio_dim=3)
     w2 = DatasetWriter(tmp_path / "ds", image_size=(8, 8), proprio_dim=3, append=True)
-    w2.add_episode(good_img, np.zeros((4, 3)), np.zeros((4, 7)), instruction="y", task="t",
-                   seed=1)
+    w2.add_episode(good_img, np.zeros((4, 3)), np.zeros((4, 7)), instruction="y", task="t", seed=1)
     assert len(DemoDataset(tmp_path / "ds")) == 2
     with pytest.raises(DatasetError, match="cannot append"):
         DatasetWriter(tmp_path / "ds", image_size=(16, 16), proprio_dim=3, append=True)
 
 
 def test_wrist_images_round_trip_and_are_checked(tmp_path: Path) -> None:
-    w = DatasetWriter(tmp_path / "ds", image_size=(8, 8), proprio_dim=3,
-                      wrist_image_size=(8, 8))
+    w = DatasetWriter(tmp_path / "ds", image_size=(8, 8), proprio_dim=3, wrist_image_size=(8, 8))
     img = np.zeros((4, 8, 8, 3), np.uint8)
     wrist = np.full((4, 8, 8, 3), 7, np.uint8)
     with pytest.raises(DatasetError, match="wrist_images must be uint8 \\[4, 8, 8, 3\\], got none"):
-        w.add_episode(img, np.zeros((4, 3)), np.zeros((4, 7)), instruction="x", task="t",
-                      seed=0)
-    w.add_episode(img, np.zeros((4, 3)), np.zeros((4, 7)), instruction="x", task="t", seed=0,
-                  wrist_images=wrist)
+        w.add_episode(img, np.zeros((4, 3)), np.zeros((4, 7)), instruction="x", task="t", seed=0)
+    w.add_episode(
+        img,
+        np.zeros((4, 3)),
+        np.zeros((4, 7)),
+        instruction="x",
+        task="t",
+        seed=0,
+        wrist_images=wrist,
+    )
     w.close()
     ds = DemoDataset(tmp_path / "ds")
     assert ds.meta.wrist_image_size == (8, 8)
     assert np.array_equal(ds.episode(0).wrist_images, wrist)
-    stacked = ChunkDataset(ds.episodes(), Tokenizer.from_texts(["x"]), dataset_stats(
-        ds.episodes()), 2, wrist=True)
+    stacked = ChunkDataset(
+        ds.episodes(), Tokenizer.from_texts(["x"]), dataset_stats(ds.episodes()), 2, wrist=True
+    )
     assert stacked.images.shape == (4, 2, 8, 8, 3)
     assert np.array_equal(stacked.images[:, 1].numpy(), wrist)
     plain = write_dataset(tmp_path / "plain", episodes=1, length=4)
     assert DemoDataset(plain).meta.wrist_image_size is None
     with pytest.raises(ValueError, match="no wrist images"):
-        ChunkDataset(DemoDataset(plain).episodes(), tiny_tokenizer(),
-                     dataset_stats(DemoDataset(plain).episodes()), 2, wrist=True)
+        ChunkDataset(
+            DemoDataset(plain).episodes(),
+            tiny_tokenizer(),
+            dataset_stats(DemoDataset(plain).episodes()),
+            2,
+            wrist=True,
+        )
     w2 = DatasetWriter(tmp_path / "nowrist", image_size=(8, 8), proprio_dim=3)
     with pytest.raises(DatasetError, match="no wrist_image_size"):
-        w2.add_episode(img, np.zeros((4, 3)), np.zeros((4, 7)), instruction="x", task="t",
-                       seed=0, wrist_images=wrist)
+        w2.add_episode(
+            img,
+            np.zeros((4, 3)),
+            np.zeros((4, 7)),
+            instruction="x",
+            task="t",
+            seed=0,
+            wrist_images=wrist,
+        )
 
 
 def test_reader_errors_name_the_file(tmp_path: Path) -> None:
@@ -141,8 +184,9 @@ def test_normalize_formula_and_gripper_untouched() -> None:
     s = _stats()
     a = np.array([0.01, -0.05, 0.0, 0.081920, -0.2, 0.1, 0.7])
     n = normalize_actions(a, s)
-    expected = np.clip(2 * (a[:6] - BRIDGE_Q01[:6]) / (BRIDGE_Q99[:6] - BRIDGE_Q01[:6] + 1e-8)
-                       - 1, -1, 1)
+    expected = np.clip(
+        2 * (a[:6] - BRIDGE_Q01[:6]) / (BRIDGE_Q99[:6] - BRIDGE_Q01[:6] + 1e-8) - 1, -1, 1
+    )
     assert np.array_equal(n[:6], expected)
     assert n[6] == 0.7
     assert n[1] == -1.0 and n[4] == -1.0  # clipped

@@ -52,7 +52,7 @@ def test_keypoint_token_follows_a_bright_spot() -> None:
     xs = []
     for col in (4, 26):
         img = torch.zeros(1, 32, 32, 3, dtype=torch.uint8)
-        img[0, 14:18, col:col + 4, 0] = 255
+        img[0, 14:18, col : col + 4, 0] = 255
         with torch.no_grad():
             tok = enc(img)[0, -1]
         xs.append(float(tok[0]))

@@ -23,8 +23,9 @@ from vote_ctrl.policy.vote.model import AR_STEPS, ModelConfig, build_model, para
 from vote_ctrl.policy.vote.tokenizer import ACT_ID, BOS_ID, PAD_ID, UNK_ID, Tokenizer
 
 
-def _inputs(cfg: ModelConfig, b: int = 2, seed: int = 0
-            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _inputs(
+    cfg: ModelConfig, b: int = 2, seed: int = 0
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
     images = torch.randint(0, 256, (b, IMAGE, IMAGE, 3), dtype=torch.uint8, generator=g)
     proprio = torch.randn(b, PROPRIO, generator=g)
@@ -43,9 +44,13 @@ def test_bottleneck_head_shape_and_parameter_count(hidden: int, chunk: int, bloc
     w = hidden // 4
     # from the layer sizes: LN(H) + Linear(H,W) + blocks x [LN(W) + Linear(W,4W) + Linear(4W,W)]
     # + LN(W) + Linear(W, 7N), every LayerNorm/Linear with weight and bias
-    expected = (2 * hidden + (hidden * w + w)
-                + blocks * (2 * w + (w * 4 * w + 4 * w) + (4 * w * w + w))
-                + 2 * w + (w * 7 * chunk + 7 * chunk))
+    expected = (
+        2 * hidden
+        + (hidden * w + w)
+        + blocks * (2 * w + (w * 4 * w + 4 * w) + (4 * w * w + w))
+        + 2 * w
+        + (w * 7 * chunk + 7 * chunk)
+    )
     assert sum(p.numel() for p in head.parameters()) == expected
     assert head_param_count(hidden, w, chunk, blocks) == expected
 
@@ -163,7 +168,7 @@ def test_kv_cache_decoding_equals_full_recomputation() -> None:
         cache = dec.new_cache(2, 20)
         parts = [dec(x[:, :12], cache)]  # prefill
         parts.append(dec(x[:, 12:15], cache))  # several tokens after a cached prefix
-        parts += [dec(x[:, i:i + 1], cache) for i in range(15, 20)]  # one at a time
+        parts += [dec(x[:, i : i + 1], cache) for i in range(15, 20)]  # one at a time
     assert cache.length == 20
     assert torch.allclose(torch.cat(parts, dim=1), full, atol=1e-5)
 
@@ -200,7 +205,7 @@ def test_ar_cached_decode_equals_full_recomputation() -> None:
         bins, _ = model.generate_bins(images, proprio, ids)
         fed = torch.cat([ids, bins[:, :6] + model.cfg.action_token_start], dim=1)
         hs = model.decoder(model.embed(images, proprio, fed))
-        logits = model.lm_head(hs[:, -7:])[..., model.cfg.action_token_start:]
+        logits = model.lm_head(hs[:, -7:])[..., model.cfg.action_token_start :]
     assert torch.equal(logits.argmax(-1), bins)
 
 
@@ -212,8 +217,9 @@ def test_ar_generate_actions_groups_prompt_lengths() -> None:
     n = max(len(p0), len(p1))
     ids = torch.tensor([p0 + [PAD_ID] * (n - len(p0)), p1 + [PAD_ID] * (n - len(p1))])
     with torch.no_grad():
-        both = model.generate_actions(images, proprio, ids, torch.tensor([len(p0) - 1,
-                                                                          len(p1) - 1]))
+        both = model.generate_actions(
+            images, proprio, ids, torch.tensor([len(p0) - 1, len(p1) - 1])
+        )
         one = model.generate_actions(images[1:], proprio[1:], torch.tensor([p1]))
     assert both.shape == (2, 1, 7)
     assert torch.equal(both[1], one[0])
@@ -308,8 +314,9 @@ def test_keypoint_token_and_aux_probes_join_the_loss_only() -> None:
         x = model.embed(images, proprio, ids)
         h = model.act_hidden(images, proprio, ids, act)
         kp = x[:, model.cfg.num_visual_tokens - 1]
-    want = 0.5 * ((model.aux_head(h) - target).abs().mean()
-                  + (model.aux_kp_head(kp) - target).abs().mean())
+    want = 0.5 * (
+        (model.aux_head(h) - target).abs().mean() + (model.aux_kp_head(kp) - target).abs().mean()
+    )
     assert torch.isclose(t.aux, want, atol=1e-6)
     # without targets the aux term is zero and the action loss is unchanged
     t0 = model.losses(images, proprio, ids, act, actions)
@@ -334,8 +341,10 @@ def test_wrist_view_adds_its_own_tokens_and_changes_the_prediction() -> None:
         b = model.predict_chunk(torch.stack([main, wrist_b], dim=1), proprio, ids)
     assert x.shape[1] == cfg.prefix_len + ids.shape[1]
     assert a.shape == (2, cfg.chunk_size, 7) and not torch.allclose(a, b)
-    assert parameter_counts(model)["encoder"] > parameter_counts(
-        build_model(tiny_config("bottleneck", keypoints=2)))["encoder"]
+    assert (
+        parameter_counts(model)["encoder"]
+        > parameter_counts(build_model(tiny_config("bottleneck", keypoints=2)))["encoder"]
+    )
     with pytest.raises(ValueError, match=r"wrist view expects images \[B, 2"):
         model.predict_chunk(main, proprio, ids)
     with pytest.raises(ValueError, match="wrist_patch_size"):

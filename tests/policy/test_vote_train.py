@@ -36,8 +36,16 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def _cfg(dataset: Path, out: Path, **kw: Any) -> TrainConfig:
-    base: dict[str, Any] = {"chunk_size": 4, "steps": 6, "batch_size": 8, "lr": 2e-3,
-                            "warmup_steps": 2, "val_every": 3, "save_every": 3, **TINY_ARCH}
+    base: dict[str, Any] = {
+        "chunk_size": 4,
+        "steps": 6,
+        "batch_size": 8,
+        "lr": 2e-3,
+        "warmup_steps": 2,
+        "val_every": 3,
+        "save_every": 3,
+        **TINY_ARCH,
+    }
     return TrainConfig.from_flat(dataset=str(dataset), out_dir=str(out), **{**base, **kw})
 
 
@@ -45,11 +53,23 @@ def _weights(path: Path) -> dict[str, torch.Tensor]:
     return load_checkpoint(path).model.state_dict()
 
 
-@pytest.mark.parametrize(("head", "precision"),
-                         [("bottleneck", "fp32"), ("ar", "fp32"), ("bottleneck", "bf16")])
+@pytest.mark.parametrize(
+    ("head", "precision"), [("bottleneck", "fp32"), ("ar", "fp32"), ("bottleneck", "bf16")]
+)
 def test_losses_decrease(dataset: Path, tmp_path: Path, head: str, precision: str) -> None:
-    res = train(_cfg(dataset, tmp_path / "out", head=head, steps=30, val_every=30, log_every=1,
-                     save_every=30, warmup_steps=3, precision=precision))
+    res = train(
+        _cfg(
+            dataset,
+            tmp_path / "out",
+            head=head,
+            steps=30,
+            val_every=30,
+            log_every=1,
+            save_every=30,
+            warmup_steps=3,
+            precision=precision,
+        )
+    )
     steps = [h for h in res.history if h["kind"] == "step"]
     first = np.mean([h["loss_action"] for h in steps[:3]])
     last = np.mean([h["loss_action"] for h in steps[-3:]])
@@ -142,24 +162,39 @@ def _aux_dataset(root: Path, episodes: int = 8, length: int = 12) -> Path:
     """Synthetic episodes with a bright 4x4 square at a random place; ``extra_target`` is its
     centre in pixels (what an auxiliary localization probe should learn)."""
     rng = np.random.default_rng(3)
-    with DatasetWriter(root, image_size=(IMAGE, IMAGE), proprio_dim=PROPRIO,
-                       control_hz=5.0) as w:
+    with DatasetWriter(root, image_size=(IMAGE, IMAGE), proprio_dim=PROPRIO, control_hz=5.0) as w:
         for e in range(episodes):
             images, proprio, actions = synthetic_episode(rng, length, e % 2)
             xy = rng.integers(0, IMAGE - 4, (length, 2))
             for t, (x, y) in enumerate(xy):
-                images[t, y:y + 4, x:x + 4] = 255
+                images[t, y : y + 4, x : x + 4] = 255
             centre = xy + 2.0
-            w.add_episode(images, proprio, actions, instruction=INSTRUCTIONS[e % 2],
-                          task=f"task{e % 2}", seed=e,
-                          extras={"target": centre, "cubes": centre[:, ::-1]})
+            w.add_episode(
+                images,
+                proprio,
+                actions,
+                instruction=INSTRUCTIONS[e % 2],
+                task=f"task{e % 2}",
+                seed=e,
+                extras={"target": centre, "cubes": centre[:, ::-1]},
+            )
     return root
 
 
 def test_aux_probe_learns_and_stays_out_of_inference(tmp_path: Path) -> None:
     data = _aux_dataset(tmp_path / "aux")
-    res = train(_cfg(data, tmp_path / "out", steps=250, val_every=250, save_every=250,
-                     log_every=1, warmup_steps=3, aux_weight=1.0))
+    res = train(
+        _cfg(
+            data,
+            tmp_path / "out",
+            steps=250,
+            val_every=250,
+            save_every=250,
+            log_every=1,
+            warmup_steps=3,
+            aux_weight=1.0,
+        )
+    )
     assert res.model_config.aux_dim == 4  # default keys "target,cubes", side by side
     assert res.val is not None and res.val.loss_aux is not None
     ckpt = load_checkpoint(res.best)
@@ -168,8 +203,14 @@ def test_aux_probe_learns_and_stays_out_of_inference(tmp_path: Path) -> None:
     assert model.aux_head is not None
     # the trained probe beats the freshly initialized one on the same samples
     mean, std = (np.array(ckpt.training["aux"][k]) for k in ("mean", "std"))
-    ds = ChunkDataset(DemoDataset(data).episodes(), ckpt.tokenizer, ckpt.stats, 4,
-                      aux_key="target,cubes", aux_norm=(mean, std))
+    ds = ChunkDataset(
+        DemoDataset(data).episodes(),
+        ckpt.tokenizer,
+        ckpt.stats,
+        4,
+        aux_key="target,cubes",
+        aux_norm=(mean, std),
+    )
     cfg = _cfg(data, tmp_path, aux_weight=1.0)
     every = np.arange(len(ds))
     fresh = validate(build_model(res.model_config, seed=0), ds, cfg, every)
@@ -187,7 +228,13 @@ def test_aux_weight_needs_the_targets(dataset: Path, tmp_path: Path) -> None:
     with pytest.raises(TrainError, match="aux_weight"):
         train(_cfg(_aux_dataset(tmp_path / "aux"), tmp_path / "out2", head="ar", aux_weight=0.5))
     with pytest.raises(TrainError, match="extra_wrist"):
-        train(_cfg(_aux_dataset(tmp_path / "aux2"), tmp_path / "out3", aux_weight=0.5,
-                   aux_key="target,wrist"))
+        train(
+            _cfg(
+                _aux_dataset(tmp_path / "aux2"),
+                tmp_path / "out3",
+                aux_weight=0.5,
+                aux_key="target,wrist",
+            )
+        )
     with pytest.raises(ValueError, match=r"train\.aux_weight: expected a number >= 0"):
         _cfg(dataset, tmp_path, aux_weight=-1.0)

@@ -27,8 +27,9 @@ def test_one_cpu_or_pinning_off_pins_nothing() -> None:
 
 
 def test_configured_cpus_win_and_are_checked() -> None:
-    p = plan_cpus(cfg("planner.worker_cpus=[2, 3]", "realtime.control_cpus=[0]"),
-                  available=[0, 1, 2, 3])
+    p = plan_cpus(
+        cfg("planner.worker_cpus=[2, 3]", "realtime.control_cpus=[0]"), available=[0, 1, 2, 3]
+    )
     assert (p.control, p.worker, p.reason) == ([0], [2, 3], "configured")
     assert plan_cpus(cfg("planner.worker_cpus=[0]"), available=[0, 1]).control == [1]
     with pytest.raises(ConfigError, match=r"planner\.worker_cpus: CPUs \[7\] are not available"):

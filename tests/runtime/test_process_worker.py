@@ -54,8 +54,9 @@ def test_thread_and_process_modes_give_the_same_chunks_for_the_same_observations
     obs = observations(s, 7, 6)
     chunks = {}
     for mode in ("thread", "process"):
-        cfg = dataclasses.replace(s.config, planner=dataclasses.replace(s.config.planner,
-                                                                         mode=mode))
+        cfg = dataclasses.replace(
+            s.config, planner=dataclasses.replace(s.config.planner, mode=mode)
+        )
         inf = start_inference(cfg, s.host)  # type: ignore[arg-type]
         try:
             inf.reset({"seed": 7})
@@ -77,9 +78,13 @@ def test_thread_and_process_modes_give_the_same_chunks_for_the_same_observations
 
 
 def scripted(*overrides: str):  # type: ignore[no-untyped-def]
-    return setup(load_config(robot="widowx", task="pick_cube",
-                             overrides=["sim.policy=scripted", "run.clock=wall",
-                                        "planner.mode=process", *overrides]))
+    return setup(
+        load_config(
+            robot="widowx",
+            task="pick_cube",
+            overrides=["sim.policy=scripted", "run.clock=wall", "planner.mode=process", *overrides],
+        )
+    )
 
 
 def test_a_killed_worker_is_held_counted_recorded_and_replaced_next_episode() -> None:
@@ -109,14 +114,20 @@ def test_a_killed_worker_is_held_counted_recorded_and_replaced_next_episode() ->
 
 
 def test_a_hung_worker_leaves_the_policy_stale_and_the_arm_held() -> None:
-    cfg = load_config(overrides=["control.action_hz=20", "run.clock=wall",
-                                 "watchdog.stale_timeout_s=0.3",
-                                 "planner.stop_timeout_s=0.2"]).config
+    cfg = load_config(
+        overrides=[
+            "control.action_hz=20",
+            "run.clock=wall",
+            "watchdog.stale_timeout_s=0.3",
+            "planner.stop_timeout_s=0.2",
+        ]
+    ).config
     inf = start("process", "hanging", chunk_size=8, answer=4)
     try:
         drv = RecordingDriver()
-        res = Runner(cfg, BareStack(RecordingStage()), inf, source=StepSource(),
-                     driver=drv).run(duration_s=5.0)
+        res = Runner(cfg, BareStack(RecordingStage()), inf, source=StepSource(), driver=drv).run(
+            duration_s=5.0
+        )
         assert res.loop.stopped_by == "fault:stale_policy" and res.loop.held_steps > 0
         assert drv.calls == ["connect", "enable", "hold", "close"]
         assert res.planner.hung == 1 and res.chunks[-1].status == "hung"
@@ -138,8 +149,13 @@ def test_the_control_process_never_imports_torch_in_process_mode() -> None:
         "    ep = run_episode(s.config, s.robot, s.scene, s.task, inf, 0, max_steps=6)\n"
         "print(ep.run.planner.chunks, ep.run.inference['mode'], 'torch' in sys.modules)\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=300, env={**os.environ, "MUJOCO_GL": "egl"})
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "MUJOCO_GL": "egl"},
+    )
     assert out.returncode == 0, out.stderr
     chunks, mode, torch_loaded = out.stdout.split()
     assert int(chunks) >= 5 and mode == "process" and torch_loaded == "False"

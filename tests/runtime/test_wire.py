@@ -39,12 +39,21 @@ def one(frame: bytes):  # type: ignore[no-untyped-def]
 arrays = st.dictionaries(
     st.text(min_size=1, max_size=12),
     st.sampled_from(DTYPES).flatmap(
-        lambda dt: hnp.arrays(dt, hnp.array_shapes(min_dims=0, max_dims=3, max_side=5))),
+        lambda dt: hnp.arrays(dt, hnp.array_shapes(min_dims=0, max_dims=3, max_side=5))
+    ),
     max_size=5,
 )
-fields = st.dictionaries(st.text(max_size=8), st.one_of(
-    st.integers(-2**40, 2**40), st.floats(allow_nan=False, allow_infinity=False),
-    st.text(max_size=20), st.booleans(), st.none()), max_size=4)
+fields = st.dictionaries(
+    st.text(max_size=8),
+    st.one_of(
+        st.integers(-(2**40), 2**40),
+        st.floats(allow_nan=False, allow_infinity=False),
+        st.text(max_size=20),
+        st.booleans(),
+        st.none(),
+    ),
+    max_size=4,
+)
 
 
 @settings(max_examples=200, deadline=None)
@@ -74,11 +83,14 @@ def test_garbage_raises_only_wire_errors(data: bytes, cuts: list[int]) -> None:
 
 @settings(max_examples=200, deadline=None)
 @given(a=arrays, noise=st.binary(min_size=1, max_size=64), at=st.integers(0, 10_000))
-def test_a_corrupted_frame_is_refused_or_decoded_never_a_crash(a: dict, noise: bytes,  # type: ignore[type-arg]
-                                                               at: int) -> None:
+def test_a_corrupted_frame_is_refused_or_decoded_never_a_crash(
+    a: dict,
+    noise: bytes,  # type: ignore[type-arg]
+    at: int,
+) -> None:
     frame = bytearray(encode("x", {}, a))
     i = at % len(frame)
-    frame[i:i + len(noise)] = noise
+    frame[i : i + len(noise)] = noise
     with contextlib.suppress(WireError):
         FrameReader().feed(bytes(frame))
 
@@ -89,7 +101,7 @@ def test_frames_split_anywhere_reassemble_in_order() -> None:
     reader = FrameReader()
     got = []
     for i in range(0, len(stream), 7):
-        got += reader.feed(stream[i:i + 7])
+        got += reader.feed(stream[i : i + 7])
     assert [m.fields["i"] for m in got] == list(range(20)) and reader.pending_bytes == 0
     np.testing.assert_array_equal(got[5].arrays["v"], np.arange(5.0))
 
@@ -109,14 +121,17 @@ def test_malformed_frames_name_what_is_wrong() -> None:
     with pytest.raises(WireError, match="kind, fields and arrays"):
         FrameReader().feed(frame({"kind": "x"}))
     with pytest.raises(WireError, match="dtype '<c16' not allowed"):
-        FrameReader().feed(frame({"kind": "x", "fields": {}, "arrays": [["a", "<c16", [1]]]},
-                                 b"\0" * 16))
+        FrameReader().feed(
+            frame({"kind": "x", "fields": {}, "arrays": [["a", "<c16", [1]]]}, b"\0" * 16)
+        )
     with pytest.raises(WireError, match=r"'\|O8'"):  # object arrays (pickles) never decode
-        FrameReader().feed(frame({"kind": "x", "fields": {}, "arrays": [["a", "|O8", [1]]]},
-                                 b"\0" * 8))
+        FrameReader().feed(
+            frame({"kind": "x", "fields": {}, "arrays": [["a", "|O8", [1]]]}, b"\0" * 8)
+        )
     with pytest.raises(WireError, match="runs past the payload"):
-        FrameReader().feed(frame({"kind": "x", "fields": {}, "arrays": [["a", "<f8", [4]]]},
-                                 b"\0" * 8))
+        FrameReader().feed(
+            frame({"kind": "x", "fields": {}, "arrays": [["a", "<f8", [4]]]}, b"\0" * 8)
+        )
     with pytest.raises(WireError, match="beyond its arrays"):
         FrameReader().feed(frame({"kind": "x", "fields": {}, "arrays": []}, b"\0"))
     with pytest.raises(WireError, match="bad shape"):
@@ -127,13 +142,22 @@ def test_malformed_frames_name_what_is_wrong() -> None:
 
 def test_observations_and_results_cross_unchanged() -> None:
     rng = np.random.default_rng(0)
-    obs = Observation(step=12, t_obs_s=3.25, instruction="lift the green cube",
-                      images={"main": rng.integers(0, 255, (8, 8, 3), dtype=np.uint8),
-                              "wrist": rng.integers(0, 255, (4, 6, 3), dtype=np.uint8)},
-                      proprio=np.linspace(0, 1, 7),
-                      state={"sim/qpos": np.arange(29.0), "sim/t_s": np.array(3.25),
-                             "target_index": np.array(2, dtype=np.int32)},
-                      privileged=object())
+    obs = Observation(
+        step=12,
+        t_obs_s=3.25,
+        instruction="lift the green cube",
+        images={
+            "main": rng.integers(0, 255, (8, 8, 3), dtype=np.uint8),
+            "wrist": rng.integers(0, 255, (4, 6, 3), dtype=np.uint8),
+        },
+        proprio=np.linspace(0, 1, 7),
+        state={
+            "sim/qpos": np.arange(29.0),
+            "sim/t_s": np.array(3.25),
+            "target_index": np.array(2, dtype=np.int32),
+        },
+        privileged=object(),
+    )
     rid, back = observation_from(one(observation_message(7, obs)))
     assert rid == 7 and back.step == 12 and back.t_obs_s == 3.25
     assert back.instruction == obs.instruction

@@ -88,8 +88,9 @@ def run_episode(
     source = SimObservationSource(driver, episode)
     inputs = SimInputs(scene)  # the privileged state the expert reads, from the snapshot
     inputs.set_episode(episode)
-    expert = ScriptedExpert.from_robot(task, robot, chunk_size=chunk_size, noise=noise, seed=seed,
-                                       config=config)
+    expert = ScriptedExpert.from_robot(
+        task, robot, chunk_size=chunk_size, noise=noise, seed=seed, config=config
+    )
     assert isinstance(expert, Policy)
     ee = EndEffectorStage.from_robot(robot)
     ik = make_ik(robot, IKConfig(backend="mink"), tick_s=0.2)
@@ -161,8 +162,9 @@ def test_pick_cube(
 
 
 @pytest.mark.parametrize("seed", [0, 3, 6])
-def test_pick_cube_without_squaring_up(robot: Robot, scenes: dict[str, SimScene],
-                                       seed: int) -> None:
+def test_pick_cube_without_squaring_up(
+    robot: Robot, scenes: dict[str, SimScene], seed: int
+) -> None:
     # square_up=False: the fingers keep their yaw (no turn about z) and still grasp the cube.
     # Seed 6's cube is turned -0.77 rad (near the diagonal): the pads jam on two edges at an
     # open fraction of ~0.66, which must read as closed, or the expert waits in "close" forever
@@ -180,9 +182,7 @@ def test_pick_cube_without_squaring_up(robot: Robot, scenes: dict[str, SimScene]
 def test_put_in_bowl(
     robot: Robot, scenes: dict[str, SimScene], seed: int, delay: int, replan_every: int
 ) -> None:
-    result = run_episode(
-        robot, scenes["put_in_bowl"], seed, delay=delay, replan_every=replan_every
-    )
+    result = run_episode(robot, scenes["put_in_bowl"], seed, delay=delay, replan_every=replan_every)
     assert result.success, (result.steps, result.phases)
     expected = ["approach", "descend", "close", "carry", "lower", "release", "retreat"]
     if delay > 0:
@@ -270,10 +270,17 @@ def test_full_async_stack(
     checker = SuccessChecker(episode)
     inputs = SimInputs(scene, image_size=(32, 32))
     inputs.set_episode(episode)
-    inference = ThreadInference(PolicyAsHost(ScriptedExpert.from_robot(task, robot),
-                                             prepare=inputs)).start()
-    runner = Runner(config, BareStack(stages, stages), inference,
-                    source=SimObservationSource(driver, episode), driver=driver, clock=clock)
+    inference = ThreadInference(
+        PolicyAsHost(ScriptedExpert.from_robot(task, robot), prepare=inputs)
+    ).start()
+    runner = Runner(
+        config,
+        BareStack(stages, stages),
+        inference,
+        source=SimObservationSource(driver, episode),
+        driver=driver,
+        clock=clock,
+    )
     try:
         result = runner.run(
             max_steps=task.step_limit,
@@ -319,9 +326,16 @@ def make_obs(
         bowl = np.array([0.3, 0.15, 0.0])
         pos = np.vstack([pos, bowl])
         quat = np.vstack([quat, [1.0, 0.0, 0.0, 0.0]])
-    state = SimState(tcp_pose=pose, gripper=gripper, object_names=task.object_names,
-                     object_pos=pos, object_quat=quat, target_index=target,
-                     target_start_pos=start, bowl_pos=bowl)
+    state = SimState(
+        tcp_pose=pose,
+        gripper=gripper,
+        object_names=task.object_names,
+        object_pos=pos,
+        object_quat=quat,
+        target_index=target,
+        target_start_pos=start,
+        bowl_pos=bowl,
+    )
     return Observation(step=0, t_obs_s=0.0, instruction="", privileged=state)
 
 
@@ -360,11 +374,19 @@ def test_any_observation_gives_a_valid_chunk(
 ) -> None:
     robot = load_robot("widowx")
     task = load_task(kind)
-    noise = ExpertNoise(translation_sigma_m=sigma, rotation_sigma_rad=5 * sigma,
-                        wrong_mode_prob=0.5)
+    noise = ExpertNoise(
+        translation_sigma_m=sigma, rotation_sigma_rad=5 * sigma, wrong_mode_prob=0.5
+    )
     expert = ScriptedExpert.from_robot(task, robot, chunk_size=chunk_size, noise=noise)
-    obs = make_obs(task, robot, tcp_xyz=(x, y, z), tcp_yaw=tcp_yaw, gripper=gripper,
-                   cube_yaws=[cube_yaw_, 0.3, -0.2], lift_z=lift)
+    obs = make_obs(
+        task,
+        robot,
+        tcp_xyz=(x, y, z),
+        tcp_yaw=tcp_yaw,
+        gripper=gripper,
+        cube_yaws=[cube_yaw_, 0.3, -0.2],
+        lift_z=lift,
+    )
     check_chunk(expert.predict(obs), robot, chunk_size)
 
 
@@ -382,8 +404,9 @@ def test_phases_from_the_observed_state(robot: Robot) -> None:
     assert actions[0, 6] == 0.0 and np.abs(actions[0, :6]).max() == 0.0
     assert actions[1, 2] > 0.0  # lifting
     # Gripper closed on the cube: lift. Closed on nothing: reopen.
-    expert.predict(make_obs(task, robot, tcp_xyz=(*cube, 0.03), cube_xy=xy, gripper=0.4,
-                            lift_z=0.015))
+    expert.predict(
+        make_obs(task, robot, tcp_xyz=(*cube, 0.03), cube_xy=xy, gripper=0.4, lift_z=0.015)
+    )
     assert expert.last.phases[0] == "lift"
     expert.predict(make_obs(task, robot, tcp_xyz=(0.2, 0.0, 0.03), cube_xy=xy, gripper=0.0))
     assert expert.last.phases[0] == "reopen"
@@ -407,8 +430,7 @@ def test_chunk_is_a_continuation(robot: Robot) -> None:
     actions = expert.predict(above)
     m = expert.config.min_segment_steps
     assert expert.last.phases[: m + 1] == ("descend",) * m + ("close",)
-    np.testing.assert_allclose(actions[:m, :3], np.tile([0.0, 0.0, -0.04 / m], (m, 1)),
-                               atol=1e-12)
+    np.testing.assert_allclose(actions[:m, :3], np.tile([0.0, 0.0, -0.04 / m], (m, 1)), atol=1e-12)
 
 
 def test_wrong_modes(robot: Robot) -> None:

@@ -35,8 +35,13 @@ def test_shipped_checkpoint_is_small_complete_and_loads() -> None:
 
 def test_sim_uses_the_shipped_checkpoint_by_default_and_scripted_on_request() -> None:
     def policy(*overrides: str) -> str:
-        r = load_config(robot="widowx", task="pick_cube", preset=None, config_file=None,
-                        overrides=list(overrides))
+        r = load_config(
+            robot="widowx",
+            task="pick_cube",
+            preset=None,
+            config_file=None,
+            overrides=list(overrides),
+        )
         return resolve_policy(r.config)
 
     assert policy() == str(SHIPPED)
@@ -44,9 +49,26 @@ def test_sim_uses_the_shipped_checkpoint_by_default_and_scripted_on_request() ->
 
 
 def test_shipped_policy_picks_the_cube_by_default(tmp_path: Path) -> None:
-    p = subprocess.run([sys.executable, "-m", "vote_ctrl.cli", "sim", "--robot", "widowx",
-                        "--seed", "7", "--episodes", "2", "--json", "--quiet"],
-                       capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "vote_ctrl.cli",
+            "sim",
+            "--robot",
+            "widowx",
+            "--seed",
+            "7",
+            "--episodes",
+            "2",
+            "--json",
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
     assert p.returncode == 0, p.stderr
     res = json.loads(p.stdout.strip().splitlines()[-1])
     assert res["policy"] == str(SHIPPED) and res["policy_errors"] == 0

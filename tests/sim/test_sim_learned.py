@@ -18,26 +18,62 @@ from vote_ctrl.policy.vote.train import TrainConfig, train
 
 
 def run_cli(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "vote_ctrl.cli", *args], capture_output=True,
-                          text=True, timeout=300, cwd=cwd)
+    return subprocess.run(
+        [sys.executable, "-m", "vote_ctrl.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=cwd,
+    )
 
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("learned")
-    p = run_cli("collect", "--robot", "widowx", "--episodes", "2", "--out", "demos",
-                "--image-size", "16", "16", cwd=root)
+    p = run_cli(
+        "collect",
+        "--robot",
+        "widowx",
+        "--episodes",
+        "2",
+        "--out",
+        "demos",
+        "--image-size",
+        "16",
+        "16",
+        cwd=root,
+    )
     assert p.returncode == 0, p.stderr
-    cfg = TrainConfig.from_flat(dataset=str(root / "demos"), out_dir=str(root / "train"), steps=4,
-                      batch_size=4, val_every=2, save_every=2, log_every=1, num_threads=1,
-                      **{k: v for k, v in TINY_ARCH.items() if k != "max_text_len"})
+    cfg = TrainConfig.from_flat(
+        dataset=str(root / "demos"),
+        out_dir=str(root / "train"),
+        steps=4,
+        batch_size=4,
+        val_every=2,
+        save_every=2,
+        log_every=1,
+        num_threads=1,
+        **{k: v for k, v in TINY_ARCH.items() if k != "max_text_len"},
+    )
     result = train(cfg)
     return result.best
 
 
 def test_sim_runs_a_checkpoint_through_the_whole_stack(checkpoint: Path, tmp_path: Path) -> None:
-    p = run_cli("sim", "--robot", "widowx", "--policy", str(checkpoint), "--episodes", "1",
-                "--json", "--quiet", "--set", "watchdog.on_fault=hold", cwd=tmp_path)
+    p = run_cli(
+        "sim",
+        "--robot",
+        "widowx",
+        "--policy",
+        str(checkpoint),
+        "--episodes",
+        "1",
+        "--json",
+        "--quiet",
+        "--set",
+        "watchdog.on_fault=hold",
+        cwd=tmp_path,
+    )
     assert p.returncode == 0, p.stderr
     res = json.loads(p.stdout.strip().splitlines()[-1])
     assert res["policy"] == str(checkpoint)
@@ -49,8 +85,20 @@ def test_sim_runs_a_checkpoint_through_the_whole_stack(checkpoint: Path, tmp_pat
 
 
 def test_eval_compares_two_policies_on_the_same_seeds(checkpoint: Path, tmp_path: Path) -> None:
-    p = run_cli("eval", "--robot", "widowx", "--policy", f"scripted,{checkpoint}",
-                "--ensembles", "vote", "--episodes", "1", "--json", "--quiet", cwd=tmp_path)
+    p = run_cli(
+        "eval",
+        "--robot",
+        "widowx",
+        "--policy",
+        f"scripted,{checkpoint}",
+        "--ensembles",
+        "vote",
+        "--episodes",
+        "1",
+        "--json",
+        "--quiet",
+        cwd=tmp_path,
+    )
     assert p.returncode == 0, p.stderr
     table = json.loads(p.stdout.strip().splitlines()[-1])
     assert [r["policy"] for r in table["rows"]] == ["scripted expert", checkpoint.name]
@@ -59,8 +107,24 @@ def test_eval_compares_two_policies_on_the_same_seeds(checkpoint: Path, tmp_path
 @pytest.fixture(scope="module")
 def wrist_demos(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("wrist")
-    p = run_cli("collect", "--robot", "widowx", "--episodes", "3", "--out", "demos", "--seed",
-                "10", "--image-size", "16", "16", "--wrist", "--workers", "2", cwd=root)
+    p = run_cli(
+        "collect",
+        "--robot",
+        "widowx",
+        "--episodes",
+        "3",
+        "--out",
+        "demos",
+        "--seed",
+        "10",
+        "--image-size",
+        "16",
+        "16",
+        "--wrist",
+        "--workers",
+        "2",
+        cwd=root,
+    )
     assert p.returncode == 0, p.stderr
     return root / "demos"
 
@@ -75,7 +139,11 @@ def test_parallel_wrist_collection_merges_shards_in_seed_order(wrist_demos: Path
     assert len(seeds) == 3 and seeds == sorted(seeds) and seeds[0] == 10
     assert [e.file for e in ds.meta.episodes] == [f"episode_{i:05d}.npz" for i in range(3)]
     assert sorted(p.name for p in wrist_demos.iterdir()) == [
-        "episode_00000.npz", "episode_00001.npz", "episode_00002.npz", "meta.json"]
+        "episode_00000.npz",
+        "episode_00001.npz",
+        "episode_00002.npz",
+        "meta.json",
+    ]
     assert ds.meta.wrist_image_size == (16, 16) and ds.meta.info["wrist_camera"] is True
     ep = ds.episode(0)
     assert ep.wrist_images is not None and ep.wrist_images.shape == ep.images.shape
@@ -85,13 +153,33 @@ def test_parallel_wrist_collection_merges_shards_in_seed_order(wrist_demos: Path
 
 
 def test_sim_runs_a_wrist_view_checkpoint(wrist_demos: Path, tmp_path: Path) -> None:
-    cfg = TrainConfig.from_flat(dataset=str(wrist_demos), out_dir=str(tmp_path / "train"), steps=2,
-                      batch_size=4, val_every=2, save_every=2, log_every=1, num_threads=1,
-                      wrist_patch_size=8,
-                      **{k: v for k, v in TINY_ARCH.items() if k != "max_text_len"})
+    cfg = TrainConfig.from_flat(
+        dataset=str(wrist_demos),
+        out_dir=str(tmp_path / "train"),
+        steps=2,
+        batch_size=4,
+        val_every=2,
+        save_every=2,
+        log_every=1,
+        num_threads=1,
+        wrist_patch_size=8,
+        **{k: v for k, v in TINY_ARCH.items() if k != "max_text_len"},
+    )
     ckpt = train(cfg).last
-    p = run_cli("sim", "--robot", "widowx", "--policy", str(ckpt), "--episodes", "1",
-                "--json", "--quiet", "--set", "watchdog.on_fault=hold", cwd=tmp_path)
+    p = run_cli(
+        "sim",
+        "--robot",
+        "widowx",
+        "--policy",
+        str(ckpt),
+        "--episodes",
+        "1",
+        "--json",
+        "--quiet",
+        "--set",
+        "watchdog.on_fault=hold",
+        cwd=tmp_path,
+    )
     assert p.returncode == 0, p.stderr
     res = json.loads(p.stdout.strip().splitlines()[-1])
     assert res["policy_errors"] == 0  # the wrist image reached the policy every call
@@ -103,8 +191,12 @@ def test_wrist_training_needs_wrist_images(checkpoint: Path, tmp_path: Path) -> 
     from vote_ctrl.policy.vote.train import TrainError
 
     demos = checkpoint.parent.parent / "demos"
-    cfg = TrainConfig.from_flat(dataset=str(demos), out_dir=str(tmp_path / "t"), steps=1,
-                      wrist_patch_size=8,
-                      **{k: v for k, v in TINY_ARCH.items() if k != "max_text_len"})
+    cfg = TrainConfig.from_flat(
+        dataset=str(demos),
+        out_dir=str(tmp_path / "t"),
+        steps=1,
+        wrist_patch_size=8,
+        **{k: v for k, v in TINY_ARCH.items() if k != "max_text_len"},
+    )
     with pytest.raises(TrainError, match="collect --wrist"):
         train(cfg)

@@ -46,16 +46,33 @@ def config(task: str, *overrides: str) -> Config:
     return load_config(robot="widowx", task=task, overrides=list(overrides)).config
 
 
-def episode(robot: Robot, worlds, task_name: str, seed: int, *overrides: str,  # type: ignore[no-untyped-def]
-            policy=None, chunk: int = 8, mode: str = "thread", **kw) -> EpisodeResult:  # type: ignore[no-untyped-def]
+def episode(
+    robot: Robot,
+    worlds,
+    task_name: str,
+    seed: int,
+    *overrides: str,  # type: ignore[no-untyped-def]
+    policy=None,
+    chunk: int = 8,
+    mode: str = "thread",
+    **kw,
+) -> EpisodeResult:  # type: ignore[no-untyped-def]
     """One episode through the whole stack; the scripted expert (or ``policy``, an object of
     this process: thread mode) runs as sim and eval run it."""
     task, scene = worlds[task_name]
     cfg = config(task_name, f"planner.mode={mode}", *overrides)
     if policy is None:
-        host = host_spec(robot=robot.name, task=task.name, policy="scripted", camera="policy",
-                         image_size=None, wrist_size=None, chunk=chunk, expert=ExpertConfig(),
-                         noise=None)
+        host = host_spec(
+            robot=robot.name,
+            task=task.name,
+            policy="scripted",
+            camera="policy",
+            image_size=None,
+            wrist_size=None,
+            chunk=chunk,
+            expert=ExpertConfig(),
+            noise=None,
+        )
     else:
         host = SimPolicyHost(build_scene(robot, task), task, policy)
     inference = start_inference(cfg, host)
@@ -75,11 +92,16 @@ def assert_never_stale(ep: EpisodeResult) -> None:
         assert ready[int(rec["oldest_chunk"][i])] <= t
 
 
-@pytest.mark.parametrize(("task_name", "seed"), [("pick_cube", 0), ("pick_cube", 1),
-                                                 ("pick_cube", 2), ("put_in_bowl", 0),
-                                                 ("put_in_bowl", 1)])
-def test_expert_succeeds_through_the_whole_stack(robot: Robot, worlds, task_name: str,  # type: ignore[no-untyped-def]
-                                                 seed: int) -> None:
+@pytest.mark.parametrize(
+    ("task_name", "seed"),
+    [("pick_cube", 0), ("pick_cube", 1), ("pick_cube", 2), ("put_in_bowl", 0), ("put_in_bowl", 1)],
+)
+def test_expert_succeeds_through_the_whole_stack(
+    robot: Robot,
+    worlds,
+    task_name: str,  # type: ignore[no-untyped-def]
+    seed: int,
+) -> None:
     ep = episode(robot, worlds, task_name, seed)
     s = ep.summary()
     assert ep.success, s
@@ -94,10 +116,28 @@ def test_expert_succeeds_through_the_whole_stack(robot: Robot, worlds, task_name
 
 @pytest.mark.parametrize("mode", ["thread", "process"])
 def test_a_sim_clock_run_is_bit_for_bit_repeatable(robot: Robot, worlds, mode: str) -> None:  # type: ignore[no-untyped-def]
-    a = episode(robot, worlds, "pick_cube", 5, "latency.model=lognormal", "latency.median_s=0.2",
-                "lateness.model=normal", "lateness.std_s=0.001", mode=mode)
-    b = episode(robot, worlds, "pick_cube", 5, "latency.model=lognormal", "latency.median_s=0.2",
-                "lateness.model=normal", "lateness.std_s=0.001", mode=mode)
+    a = episode(
+        robot,
+        worlds,
+        "pick_cube",
+        5,
+        "latency.model=lognormal",
+        "latency.median_s=0.2",
+        "lateness.model=normal",
+        "lateness.std_s=0.001",
+        mode=mode,
+    )
+    b = episode(
+        robot,
+        worlds,
+        "pick_cube",
+        5,
+        "latency.model=lognormal",
+        "latency.median_s=0.2",
+        "lateness.model=normal",
+        "lateness.std_s=0.001",
+        mode=mode,
+    )
     for name in ("t_start_s", "step", "committee", "action", "newest_chunk"):
         np.testing.assert_array_equal(a.run.loop.action[name], b.run.loop.action[name], name)
     for name in ("q_cmd_rad", "q_measured_rad", "qd_cmd_rad_s", "filter_delta_rad_s"):
@@ -109,15 +149,26 @@ def test_thread_and_process_runs_are_the_same_run(robot: Robot, worlds) -> None:
     # Under the SimClock the planner computes each request in order whatever runs it, so the
     # whole episode (noisy expert: its seeded noise stream lives where the policy runs) is
     # identical in both modes.
-    noisy = ("sim.noise_translation_m=0.004", "sim.noise_rotation_rad=0.02",
-             "sim.wrong_mode_prob=0.2")
+    noisy = (
+        "sim.noise_translation_m=0.004",
+        "sim.noise_rotation_rad=0.02",
+        "sim.wrong_mode_prob=0.2",
+    )
     runs = []
     for mode in ("thread", "process"):
         task, scene = worlds["pick_cube"]
         cfg = config("pick_cube", f"planner.mode={mode}", *noisy)
-        host = host_spec(robot=robot.name, task=task.name, policy="scripted", camera="policy",
-                         image_size=None, wrist_size=None, chunk=8, expert=ExpertConfig(),
-                         noise=expert_noise(cfg))
+        host = host_spec(
+            robot=robot.name,
+            task=task.name,
+            policy="scripted",
+            camera="policy",
+            image_size=None,
+            wrist_size=None,
+            chunk=8,
+            expert=ExpertConfig(),
+            noise=expert_noise(cfg),
+        )
         inference = start_inference(cfg, host)
         try:
             runs.append(run_episode(cfg, robot, scene, task, inference, 9))
@@ -134,8 +185,15 @@ def test_thread_and_process_runs_are_the_same_run(robot: Robot, worlds) -> None:
 
 def test_300_ms_latency_chunk_16_succeeds_and_executes_nothing_stale(robot: Robot, worlds) -> None:  # type: ignore[no-untyped-def]
     for seed in (0, 3):
-        ep = episode(robot, worlds, "pick_cube", seed, "latency.model=constant",
-                     "latency.constant_s=0.3", chunk=16)
+        ep = episode(
+            robot,
+            worlds,
+            "pick_cube",
+            seed,
+            "latency.model=constant",
+            "latency.constant_s=0.3",
+            chunk=16,
+        )
         s = ep.summary()
         assert ep.success, s
         assert s["latency_p50_ms"] == pytest.approx(300.0)
@@ -176,10 +234,20 @@ class HostilePolicy:
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-def test_a_hostile_policy_cannot_leave_the_box_or_go_below_the_table(robot: Robot, worlds,  # type: ignore[no-untyped-def]
-                                                                     seed: int) -> None:
-    ep = episode(robot, worlds, "pick_cube", seed, "ensemble.kind=none",
-                 policy=HostilePolicy(seed), max_steps=60)
+def test_a_hostile_policy_cannot_leave_the_box_or_go_below_the_table(
+    robot: Robot,
+    worlds,  # type: ignore[no-untyped-def]
+    seed: int,
+) -> None:
+    ep = episode(
+        robot,
+        worlds,
+        "pick_cube",
+        seed,
+        "ensemble.kind=none",
+        policy=HostilePolicy(seed),
+        max_steps=60,
+    )
     assert ep.run.planner.chunks > 20
     box = robot.workspace.tcp
     table_z = robot.workspace.table_z_m
@@ -254,17 +322,40 @@ def test_a_policy_that_raises_leaves_the_arm_held_and_the_run_recorded(  # type:
 
 
 def run_cli(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "vote_ctrl.cli", *args], capture_output=True,
-                          text=True, timeout=300, cwd=cwd)
+    return subprocess.run(
+        [sys.executable, "-m", "vote_ctrl.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=cwd,
+    )
 
 
 def test_sim_command_json_video_and_report(tmp_path: Path) -> None:
-    p = run_cli("sim", "--robot", "widowx", "--policy", "scripted", "--episodes", "1", "--json",
-                "--video", "ep.mp4", cwd=tmp_path)
+    p = run_cli(
+        "sim",
+        "--robot",
+        "widowx",
+        "--policy",
+        "scripted",
+        "--episodes",
+        "1",
+        "--json",
+        "--video",
+        "ep.mp4",
+        cwd=tmp_path,
+    )
     assert p.returncode == 0, p.stderr
     res = json.loads(p.stdout.strip().splitlines()[-1])
-    for key in ("episodes", "success_rate", "deadline_misses", "safety_interventions",
-                "stale_dropped", "latency_p99_ms", "run_dir"):
+    for key in (
+        "episodes",
+        "success_rate",
+        "deadline_misses",
+        "safety_interventions",
+        "stale_dropped",
+        "latency_p99_ms",
+        "run_dir",
+    ):
         assert key in res
     assert res["episodes"] == 1 and res["success_rate"] == 1.0
     assert (tmp_path / "ep.mp4").stat().st_size > 10_000
@@ -277,9 +368,26 @@ def test_sim_command_json_video_and_report(tmp_path: Path) -> None:
 
 
 def test_eval_saves_a_table_for_the_same_seeds(tmp_path: Path) -> None:
-    p = run_cli("eval", "--robot", "widowx", "--task", "pick_cube", "--policy", "scripted",
-                "--ensembles", "none,vote", "--episodes", "2", "--noise", "wrong_mode:0.2",
-                "--json", "--quiet", "--out", "tab", cwd=tmp_path)
+    p = run_cli(
+        "eval",
+        "--robot",
+        "widowx",
+        "--task",
+        "pick_cube",
+        "--policy",
+        "scripted",
+        "--ensembles",
+        "none,vote",
+        "--episodes",
+        "2",
+        "--noise",
+        "wrong_mode:0.2",
+        "--json",
+        "--quiet",
+        "--out",
+        "tab",
+        cwd=tmp_path,
+    )
     assert p.returncode == 0, p.stderr
     table = json.loads(p.stdout.strip().splitlines()[-1])
     assert table["ensembles"] == ["none", "vote"] and table["seeds"] == [0, 1]
@@ -296,8 +404,19 @@ def test_sim_rejects_a_bad_policy_path(tmp_path: Path) -> None:
 def test_collect_writes_a_dataset(tmp_path: Path) -> None:
     from vote_ctrl.policy.vote.data import DemoDataset
 
-    p = run_cli("collect", "--robot", "widowx", "--episodes", "2", "--out", "demos",
-                "--image-size", "32", "32", cwd=tmp_path)
+    p = run_cli(
+        "collect",
+        "--robot",
+        "widowx",
+        "--episodes",
+        "2",
+        "--out",
+        "demos",
+        "--image-size",
+        "32",
+        "32",
+        cwd=tmp_path,
+    )
     assert p.returncode == 0, p.stderr
     ds = DemoDataset(tmp_path / "demos")
     assert len(ds.meta.episodes) == 2
@@ -325,11 +444,23 @@ def test_parallel_collect_reports_a_failing_worker_and_keeps_its_shards(tmp_path
     from vote_ctrl.errors import VoteCtrlError
     from vote_ctrl.sim.collect import CollectJob, collect_parallel
 
-    cfg = load_config(robot="widowx", task="pick_cube", preset=None, config_file=None,
-                      overrides=[]).config
-    job = CollectJob(config=cfg, robot="widowx", task="pick_cube", episodes=2, seed0=0,
-                     seed_step=1, image_size=(16, 16), chunk=8, noise=None, motion=None,
-                     camera="no_such_camera", wrist=False)
+    cfg = load_config(
+        robot="widowx", task="pick_cube", preset=None, config_file=None, overrides=[]
+    ).config
+    job = CollectJob(
+        config=cfg,
+        robot="widowx",
+        task="pick_cube",
+        episodes=2,
+        seed0=0,
+        seed_step=1,
+        image_size=(16, 16),
+        chunk=8,
+        noise=None,
+        motion=None,
+        camera="no_such_camera",
+        wrist=False,
+    )
     out = tmp_path / "demos"
     with pytest.raises(VoteCtrlError, match=r"worker 0: .*no_such_camera.*shards kept in"):
         collect_parallel(job, out, workers=2)

@@ -135,22 +135,40 @@ def expect_error(path: Path, *fragments: str) -> TaskError:
         ("yaw_rad = [-0.785398, 0.785398]", "yaw_rad = [-4.0, 0.0]", ("task.placement.yaw_rad",)),
         ("max_attempts = 1000", "max_attempts = 0", ("task.placement.max_attempts",)),
         ("min_gap_m = 0.03", "min_gap_m = -0.01", ("task.placement.min_gap_m",)),
-        ("red = [0.85, 0.12, 0.10, 1.0]", "red = [0.85, 0.12, 1.5, 1.0]",
-         ("task.cubes.colors.red", "every value in [0, 1]")),
-        ("red = [0.85, 0.12, 0.10, 1.0]", "Red = [0.85, 0.12, 0.10, 1.0]",
-         ("task.cubes.colors.Red", "lower-case")),
-        ("friction = [1.0, 0.005, 0.0001]", "friction = [0.0, 0.005, 0.0001]",
-         ("task.cubes.friction", "sliding friction")),
+        (
+            "red = [0.85, 0.12, 0.10, 1.0]",
+            "red = [0.85, 0.12, 1.5, 1.0]",
+            ("task.cubes.colors.red", "every value in [0, 1]"),
+        ),
+        (
+            "red = [0.85, 0.12, 0.10, 1.0]",
+            "Red = [0.85, 0.12, 0.10, 1.0]",
+            ("task.cubes.colors.Red", "lower-case"),
+        ),
+        (
+            "friction = [1.0, 0.005, 0.0001]",
+            "friction = [0.0, 0.005, 0.0001]",
+            ("task.cubes.friction", "sliding friction"),
+        ),
         ('"lift the {color} cube"', '"lift the cube"', ("task.instructions", "{color}")),
-        ('"lift the {color} cube"', '"lift the {color} {size} cube"',
-         ("task.instructions", "no other field")),
+        (
+            '"lift the {color} cube"',
+            '"lift the {color} {size} cube"',
+            ("task.instructions", "no other field"),
+        ),
         ('"lift the {color} cube"', '"lift the {color cube"', ("task.instructions",)),
         ("instructions = [", "instructions = [] #", ("task.instructions", "non-empty list")),
-        ("lift_m = 0.05", "lift_m = 0.05\nrest_speed_m_s = 0.02",
-         ("task.success.rest_speed_m_s", "unknown key")),
+        (
+            "lift_m = 0.05",
+            "lift_m = 0.05\nrest_speed_m_s = 0.02",
+            ("task.success.rest_speed_m_s", "unknown key"),
+        ),
         ("lift_m = 0.05", "", ("task.success.lift_m", "missing required key")),
-        ("[task.success]", "[task.bowl]\ninner_radius_m = 0.05\n[task.success]",
-         ("task.bowl", "put_in_bowl")),
+        (
+            "[task.success]",
+            "[task.bowl]\ninner_radius_m = 0.05\n[task.success]",
+            ("task.bowl", "put_in_bowl"),
+        ),
     ],
 )
 def test_bad_pick_file(
@@ -199,9 +217,7 @@ def test_not_toml_and_no_task_table(tmp_path: Path) -> None:
     expect_error(tmp_path / "missing.toml", "file not found")
 
 
-def test_placement_outside_the_workspace(
-    task_copy: tuple[Path, Path], robot: Robot
-) -> None:
+def test_placement_outside_the_workspace(task_copy: tuple[Path, Path], robot: Robot) -> None:
     path = task_copy[0]
     edit(path, "x_m = [0.20, 0.38]", "x_m = [0.20, 0.60]")
     task = load_task(path)

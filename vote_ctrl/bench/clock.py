@@ -83,22 +83,32 @@ def _summary(blocks: list[dict[str, Any]], hz: float) -> dict[str, Any]:
         "ticks": int(ticks),
     }
     if "deadlines" in blocks[0]:
-        late = Percentiles.of(np.concatenate(
-            [np.maximum(b["starts"] - b["deadlines"], 0.0) for b in blocks]))
+        late = Percentiles.of(
+            np.concatenate([np.maximum(b["starts"] - b["deadlines"], 0.0) for b in blocks])
+        )
         out["lateness_p99_us"] = round(late.p99_us, 2)
         out["lateness_max_us"] = round(late.max_us, 2)
     return out
 
 
-def wall_loop(hz: float, seconds: float, work: Work, rt: RealtimeConfig,
-              out: dict[str, Any], cpus: list[int] | None = None) -> None:
+def wall_loop(
+    hz: float,
+    seconds: float,
+    work: Work,
+    rt: RealtimeConfig,
+    out: dict[str, Any],
+    cpus: list[int] | None = None,
+) -> None:
     """The WallClock scheduler alone at ``hz`` for ``seconds`` (``work`` per tick), with the
     real-time measures of ``rt`` (and pinned to ``cpus``); fills ``out`` with ``starts``,
     ``deadlines``, ``misses`` and the real-time report ``rt``."""
     with realtime_thread(
-        sched_fifo=rt.sched_fifo, fifo_priority=rt.fifo_priority,
-        timer_slack_ns=rt.timer_slack_ns, switch_interval_s=rt.hold_switch_interval_s,
-        spin_s=rt.spin_s, cpus=cpus,
+        sched_fifo=rt.sched_fifo,
+        fifo_priority=rt.fifo_priority,
+        timer_slack_ns=rt.timer_slack_ns,
+        switch_interval_s=rt.hold_switch_interval_s,
+        spin_s=rt.spin_s,
+        cpus=cpus,
     ) as report:
         clock = WallClock.from_config(rt)
         report.switch_interval_s = rt.switch_interval_s
@@ -209,11 +219,18 @@ def format_table(res: dict[str, Any]) -> str:
             f"{r['max_us']:>9.1f} {r['misses']:>7d} {r['achieved_hz']:>9.2f}"
         )
     rt = res["wall"]["rt"]
-    fifo = "SCHED_FIFO " + str(rt["fifo_priority"]) if rt["sched_fifo"] else (
-        f"no SCHED_FIFO ({rt['fifo_error']})")
-    lines.append(f"wall rt: {fifo}, timer slack {rt['timer_slack_ns']} ns, switch interval "
-                 f"{rt['switch_interval_s']:.0e} s asleep / {rt['hold_switch_interval_s']:.0e} s "
-                 f"awake, spin {rt['spin_s'] * 1e6:.0f} us")
-    lines.append("period error = |interval - period|; p99 ratio naive/wall = "
-                 f"{res['p99_ratio_naive_over_wall']}")
+    fifo = (
+        "SCHED_FIFO " + str(rt["fifo_priority"])
+        if rt["sched_fifo"]
+        else (f"no SCHED_FIFO ({rt['fifo_error']})")
+    )
+    lines.append(
+        f"wall rt: {fifo}, timer slack {rt['timer_slack_ns']} ns, switch interval "
+        f"{rt['switch_interval_s']:.0e} s asleep / {rt['hold_switch_interval_s']:.0e} s "
+        f"awake, spin {rt['spin_s'] * 1e6:.0f} us"
+    )
+    lines.append(
+        "period error = |interval - period|; p99 ratio naive/wall = "
+        f"{res['p99_ratio_naive_over_wall']}"
+    )
     return "\n".join(lines)

@@ -52,7 +52,9 @@ class BackgroundLoad:
             import torch  # noqa: F401  (import cost paid before timing starts)
 
             self._thread = threading.Thread(
-                target=_matmul_until, args=(self._stop, self.size), daemon=True,
+                target=_matmul_until,
+                args=(self._stop, self.size),
+                daemon=True,
                 name="bench-load",
             )
             self._thread.start()

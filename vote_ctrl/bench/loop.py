@@ -38,15 +38,24 @@ from vote_ctrl.timing.jitter import Percentiles
 
 MODES = ("thread", "process")
 STALL_S = 0.005
-TARGETS = {"servo_p99_us": 100.0, "servo_p999_us": 500.0, "stalls_over_5ms": 0,
-           "miss_fraction": 0.001, "ratio_p99": 5.0}
+TARGETS = {
+    "servo_p99_us": 100.0,
+    "servo_p999_us": 500.0,
+    "stalls_over_5ms": 0,
+    "miss_fraction": 0.001,
+    "ratio_p99": 5.0,
+}
 """What process mode must meet on the project's 2-core VM with the learned default policy."""
 
 
 def _with(config: Config, **sections: dict[str, Any]) -> Config:
-    return dataclasses.replace(config, **{
-        name: dataclasses.replace(getattr(config, name), **values)
-        for name, values in sections.items()})
+    return dataclasses.replace(
+        config,
+        **{
+            name: dataclasses.replace(getattr(config, name), **values)
+            for name, values in sections.items()
+        },
+    )
 
 
 def _figures(late_s: list[np.ndarray], starts: list[np.ndarray], misses: int) -> dict[str, Any]:
@@ -55,9 +64,15 @@ def _figures(late_s: list[np.ndarray], starts: list[np.ndarray], misses: int) ->
     ticks = int(late.size)
     span = sum(float(s[-1] - s[0]) for s in starts if s.size > 1)
     intervals = sum(max(s.size - 1, 0) for s in starts)
-    return {"p50_us": round(p.p50_us, 1), "p99_us": round(p.p99_us, 1),
-            "p999_us": round(p.p999_us, 1), "max_us": round(p.max_us, 1), "misses": misses,
-            "ticks": ticks, "achieved_hz": round(intervals / span, 3) if span > 0 else 0.0}
+    return {
+        "p50_us": round(p.p50_us, 1),
+        "p99_us": round(p.p99_us, 1),
+        "p999_us": round(p.p999_us, 1),
+        "max_us": round(p.max_us, 1),
+        "misses": misses,
+        "ticks": ticks,
+        "achieved_hz": round(intervals / span, 3) if span > 0 else 0.0,
+    }
 
 
 def _mode_summary(blocks: list[Any]) -> dict[str, Any]:
@@ -79,12 +94,15 @@ def _mode_summary(blocks: list[Any]) -> dict[str, Any]:
         lat.append(chunk_latencies_s(ep.run.chunks))
         faults += [f"{f.kind}: {f.message}" for f in loop.faults]
     servo = _figures(servo_late, servo_starts, s_miss)
-    servo["blocks_p99_us"] = [round(float(np.quantile(x, 0.99)) * 1e6, 1) if x.size else 0.0
-                              for x in servo_late]
+    servo["blocks_p99_us"] = [
+        round(float(np.quantile(x, 0.99)) * 1e6, 1) if x.size else 0.0 for x in servo_late
+    ]
     all_late = np.concatenate(servo_late) if servo_late else np.zeros(0)
-    stalls = [[b, round(float(st[i] - st[0]), 3), round(float(x[i]) * 1e3, 2)]
-              for b, (x, st) in enumerate(zip(servo_late, servo_starts, strict=True))
-              for i in np.flatnonzero(x > STALL_S)]
+    stalls = [
+        [b, round(float(st[i] - st[0]), 3), round(float(x[i]) * 1e3, 2)]
+        for b, (x, st) in enumerate(zip(servo_late, servo_starts, strict=True))
+        for i in np.flatnonzero(x > STALL_S)
+    ]
     latencies = np.concatenate(lat) if lat else np.zeros(0)
     pl = Percentiles.of(latencies)
     return {
@@ -103,9 +121,11 @@ def _floor_block(config: Config, seconds: float, cpus: list[int] | None) -> dict
     from vote_ctrl.bench.clock import Work, wall_loop
 
     out: dict[str, Any] = {}
-    th = threading.Thread(target=wall_loop, args=(config.control.servo_hz, seconds, Work(0.0),
-                                                  config.realtime, out, cpus),
-                          name="bench-floor")
+    th = threading.Thread(
+        target=wall_loop,
+        args=(config.control.servo_hz, seconds, Work(0.0), config.realtime, out, cpus),
+        name="bench-floor",
+    )
     th.start()
     th.join()
     return out
@@ -129,16 +149,20 @@ def run_loop_bench(
     base = _with(resolved.config, run={"clock": "wall"})
     pairs = max(1, round(seconds / block_s))
     per_block = seconds / pairs
-    setups = {m: setup(dataclasses.replace(resolved, config=_with(base, planner={"mode": m})))
-              for m in MODES}
+    setups = {
+        m: setup(dataclasses.replace(resolved, config=_with(base, planner={"mode": m})))
+        for m in MODES
+    }
     s0 = setups["process"]
     blocks: dict[str, list[Any]] = {m: [] for m in MODES}
     floor: list[dict[str, Any]] = []
     plan = plan_cpus(base)
     stop = StopRequest()
     t_start = time.perf_counter()
-    with policy_inference(setups["thread"]) as thread_inf, \
-            policy_inference(setups["process"]) as process_inf:
+    with (
+        policy_inference(setups["thread"]) as thread_inf,
+        policy_inference(setups["process"]) as process_inf,
+    ):
         inferences = {"thread": thread_inf, "process": process_inf}
         for p in range(pairs):
             order = (*MODES, "floor") if p % 2 == 0 else ("floor", *MODES[::-1])
@@ -149,18 +173,29 @@ def run_loop_bench(
                     continue
                 s = setups[mode]
                 tell(f"block {p + 1}/{pairs}: {mode}, {per_block:.1f} s, seed {seed + p}")
-                ep = run_episode(s.config, s.robot, s.scene, s.task, inferences[mode],
-                                 seed + p, duration_s=per_block,
-                                 max_steps=int(per_block * s.config.control.action_hz) + 2,
-                                 stop_at_success=False, stop=stop)
+                ep = run_episode(
+                    s.config,
+                    s.robot,
+                    s.scene,
+                    s.task,
+                    inferences[mode],
+                    seed + p,
+                    duration_s=per_block,
+                    max_steps=int(per_block * s.config.control.action_hz) + 2,
+                    stop_at_success=False,
+                    stop=stop,
+                )
                 blocks[mode].append(ep)
         info = {m: inf.info() for m, inf in inferences.items()}
     out: dict[str, Any] = {m: _mode_summary(blocks[m]) for m in MODES}
-    out["floor"] = {"servo": _figures([b["starts"] - b["deadlines"] for b in floor],
-                                      [b["starts"] for b in floor],
-                                      int(sum(b["misses"] for b in floor))),
-                    "stalls_over_5ms": int(sum(np.sum(b["starts"] - b["deadlines"] > STALL_S)
-                                               for b in floor))}
+    out["floor"] = {
+        "servo": _figures(
+            [b["starts"] - b["deadlines"] for b in floor],
+            [b["starts"] for b in floor],
+            int(sum(b["misses"] for b in floor)),
+        ),
+        "stalls_over_5ms": int(sum(np.sum(b["starts"] - b["deadlines"] > STALL_S) for b in floor)),
+    }
     ts, ps = out["thread"]["servo"], out["process"]["servo"]
     for key, name in (("p99_us", "ratio_p99"), ("p999_us", "ratio_p999"), ("max_us", "ratio_max")):
         out[name] = round(ts[key] / ps[key], 2) if ps[key] > 0 else None
@@ -175,12 +210,19 @@ def run_loop_bench(
     }
     rt = blocks["process"][0].run.realtime if blocks["process"] else None
     out["setup"] = {
-        "robot": s0.robot.name, "task": s0.task.name, "policy": s0.policy_name,
-        "seconds_per_mode": seconds, "blocks_per_mode": pairs, "block_s": round(per_block, 3),
-        "servo_hz": base.control.servo_hz, "action_hz": base.control.action_hz,
-        "cpus": plan.to_dict(), "inference": info,
+        "robot": s0.robot.name,
+        "task": s0.task.name,
+        "policy": s0.policy_name,
+        "seconds_per_mode": seconds,
+        "blocks_per_mode": pairs,
+        "block_s": round(per_block, 3),
+        "servo_hz": base.control.servo_hz,
+        "action_hz": base.control.action_hz,
+        "cpus": plan.to_dict(),
+        "inference": info,
         "realtime": rt.to_dict() if rt is not None else None,
-        "gc_freeze": base.realtime.gc_freeze, "wall_s": round(time.perf_counter() - t_start, 1),
+        "gc_freeze": base.realtime.gc_freeze,
+        "wall_s": round(time.perf_counter() - t_start, 1),
     }
     return out
 
@@ -200,17 +242,26 @@ def format_table(res: dict[str, Any]) -> str:
         r = res[mode]
         for tick in ("servo", "action"):
             f = r[tick]
-            extra = (f"{r['stalls_over_5ms']:>7d} {r['chunk_latency_ms']['p50']:>7.1f}/"
-                     f"{r['chunk_latency_ms']['p99']:<7.1f} {r['chunks']:>7d}"
-                     if tick == "servo" else "")
-            lines.append(f"{mode:<8} {tick:<6} {f['p50_us']:>8.1f} {f['p99_us']:>8.1f} "
-                         f"{f['p999_us']:>9.1f} {f['max_us']:>9.1f} {f['misses']:>7d} "
-                         f"{f['achieved_hz']:>9.2f} {extra}")
+            extra = (
+                f"{r['stalls_over_5ms']:>7d} {r['chunk_latency_ms']['p50']:>7.1f}/"
+                f"{r['chunk_latency_ms']['p99']:<7.1f} {r['chunks']:>7d}"
+                if tick == "servo"
+                else ""
+            )
+            lines.append(
+                f"{mode:<8} {tick:<6} {f['p50_us']:>8.1f} {f['p99_us']:>8.1f} "
+                f"{f['p999_us']:>9.1f} {f['max_us']:>9.1f} {f['misses']:>7d} "
+                f"{f['achieved_hz']:>9.2f} {extra}"
+            )
     f = res["floor"]["servo"]
-    lines.append(f"{'floor':<8} {'servo':<6} {f['p50_us']:>8.1f} {f['p99_us']:>8.1f} "
-                 f"{f['p999_us']:>9.1f} {f['max_us']:>9.1f} {f['misses']:>7d} "
-                 f"{f['achieved_hz']:>9.2f} {res['floor']['stalls_over_5ms']:>7d}   (the "
-                 "scheduler alone, same CPU and measures)")
-    lines.append(f"thread / process servo lateness: p99 {res['ratio_p99']}x, p99.9 "
-                 f"{res['ratio_p999']}x, max {res['ratio_max']}x; targets met: {res['targets']}")
+    lines.append(
+        f"{'floor':<8} {'servo':<6} {f['p50_us']:>8.1f} {f['p99_us']:>8.1f} "
+        f"{f['p999_us']:>9.1f} {f['max_us']:>9.1f} {f['misses']:>7d} "
+        f"{f['achieved_hz']:>9.2f} {res['floor']['stalls_over_5ms']:>7d}   (the "
+        "scheduler alone, same CPU and measures)"
+    )
+    lines.append(
+        f"thread / process servo lateness: p99 {res['ratio_p99']}x, p99.9 "
+        f"{res['ratio_p999']}x, max {res['ratio_max']}x; targets met: {res['targets']}"
+    )
     return "\n".join(lines)

@@ -44,8 +44,12 @@ from vote_ctrl.timing.jitter import Percentiles
 
 def _figures(samples_ns: list[int] | np.ndarray) -> dict[str, float]:
     p = Percentiles.of(np.asarray(samples_ns, dtype=np.float64) * 1e-9)
-    return {"p50_us": round(p.p50_us, 2), "p99_us": round(p.p99_us, 2),
-            "max_us": round(p.max_us, 2), "n": len(samples_ns)}
+    return {
+        "p50_us": round(p.p50_us, 2),
+        "p99_us": round(p.p99_us, 2),
+        "max_us": round(p.max_us, 2),
+        "n": len(samples_ns),
+    }
 
 
 def record_trajectory(config: Config, robot: Robot, episodes: int) -> list[np.ndarray]:
@@ -60,11 +64,18 @@ def record_trajectory(config: Config, robot: Robot, episodes: int) -> list[np.nd
 
     task = load_task(DEFAULT_TASK)
     scene = build_scene(robot, task)
-    config = dataclasses.replace(config, planner=dataclasses.replace(config.planner,
-                                                                     mode="thread"))
-    spec = host_spec(robot=robot.name, task=task.name, policy="scripted", camera="policy",
-                     image_size=None, wrist_size=None, chunk=config.sim.chunk,
-                     expert=ExpertConfig(), noise=None)
+    config = dataclasses.replace(config, planner=dataclasses.replace(config.planner, mode="thread"))
+    spec = host_spec(
+        robot=robot.name,
+        task=task.name,
+        policy="scripted",
+        camera="policy",
+        image_size=None,
+        wrist_size=None,
+        chunk=config.sim.chunk,
+        expert=ExpertConfig(),
+        noise=None,
+    )
     inference = start_inference(config, spec)
     out = []
     try:
@@ -95,12 +106,16 @@ def run_pipeline_bench(
     per_action = round(s_hz / a_hz)
     ensemble = ensemble_from_config(config.ensemble)
     ee = EndEffectorStage.from_robot(robot)
-    iks = {b: make_ik(robot, dataclasses.replace(config.ik, backend=b), tick_s=1.0 / a_hz)
-           for b in ("mink", "pinocchio")}
+    iks = {
+        b: make_ik(robot, dataclasses.replace(config.ik, backend=b), tick_s=1.0 / a_hz)
+        for b in ("mink", "pinocchio")
+    }
     default_ik = config.ik.backend
+
     def path_for(backend: SafetyBackend) -> Any:
-        cfg = dataclasses.replace(config, safety=dataclasses.replace(config.safety,
-                                                                     backend=backend))
+        cfg = dataclasses.replace(
+            config, safety=dataclasses.replace(config.safety, backend=backend)
+        )
         return build_servo_path(cfg, robot)
 
     # Per-stage timing drives smoother and filter by hand; whole-tick timing uses
@@ -108,11 +123,24 @@ def run_pipeline_bench(
     stage_paths = {b: path_for(b) for b in ("osqp", "daqp")}
     tick_paths = {b: path_for(b) for b in ("osqp", "daqp")}
     default_safety = config.safety.backend
-    limits = LimitWatchdog(np.asarray(robot.lower_rad), np.asarray(robot.upper_rad),
-                           np.asarray(robot.velocity_rad_s))
-    t: dict[str, list[int]] = {k: [] for k in (
-        "ee", "ik-mink", "ik-pinocchio", "ruckig", "safety-osqp", "safety-daqp", "action_tick",
-        "servo_tick-osqp", "servo_tick-daqp", "vote")}
+    limits = LimitWatchdog(
+        np.asarray(robot.lower_rad), np.asarray(robot.upper_rad), np.asarray(robot.velocity_rad_s)
+    )
+    t: dict[str, list[int]] = {
+        k: []
+        for k in (
+            "ee",
+            "ik-mink",
+            "ik-pinocchio",
+            "ruckig",
+            "safety-osqp",
+            "safety-daqp",
+            "action_tick",
+            "servo_tick-osqp",
+            "servo_tick-daqp",
+            "vote",
+        )
+    }
     rng = np.random.default_rng(0)
     ns = time.perf_counter_ns
     other = "pinocchio" if default_ik == "mink" else "mink"
@@ -147,8 +175,10 @@ def run_pipeline_bench(
                     t4 = ns()
                     iks[other].solve(target.pose)
                     t5 = ns()
-                    for path in (*stage_paths.values(), tick_paths["daqp" if default_safety ==
-                                                                   "osqp" else "osqp"]):
+                    for path in (
+                        *stage_paths.values(),
+                        tick_paths["daqp" if default_safety == "osqp" else "osqp"],
+                    ):
                         path.set_target(res.q)
                     t["vote"].append(t1 - t0)
                     t["ee"].append(t2 - t1)
@@ -176,15 +206,22 @@ def run_pipeline_bench(
     finally:
         if disable_gc and gc_was:
             gc.enable()
-    stages = {k: _figures(t[k]) for k in ("ee", "ik-mink", "ik-pinocchio", "ruckig",
-                                          "safety-osqp", "safety-daqp")}
+    stages = {
+        k: _figures(t[k])
+        for k in ("ee", "ik-mink", "ik-pinocchio", "ruckig", "safety-osqp", "safety-daqp")
+    }
     out: dict[str, Any] = {
         "robot": robot_name,
         "trajectory": f"{len(streams)} scripted-expert pick_cube episodes x {repeats} replays, "
-                      f"{sum(len(s) for s in streams) * repeats} action ticks, "
-                      f"{ticks} servo ticks per back end",
-        "defaults": {"ik": default_ik, "ik_solver": config.ik.solver,
-                     "safety": default_safety, "servo_hz": s_hz, "action_hz": a_hz},
+        f"{sum(len(s) for s in streams) * repeats} action ticks, "
+        f"{ticks} servo ticks per back end",
+        "defaults": {
+            "ik": default_ik,
+            "ik_solver": config.ik.solver,
+            "safety": default_safety,
+            "servo_hz": s_hz,
+            "action_hz": a_hz,
+        },
         "gc_disabled": disable_gc,
         "stages": stages,
         "vote": _figures(t["vote"]),
@@ -202,15 +239,24 @@ def run_pipeline_bench(
 
 
 def format_table(res: dict[str, Any]) -> str:
-    lines = [f"pipeline benchmark ({res['robot']}): {res['trajectory']}",
-             f"{'stage':<18} {'p50 us':>9} {'p99 us':>9} {'max us':>9} {'n':>8}"]
-    rows = [*res["stages"].items(), ("vote (8)", res["vote"]), ("action_tick", res["action_tick"]),
-            ("servo_tick_osqp", res["servo_tick_osqp"]),
-            ("servo_tick_daqp", res["servo_tick_daqp"])]
+    lines = [
+        f"pipeline benchmark ({res['robot']}): {res['trajectory']}",
+        f"{'stage':<18} {'p50 us':>9} {'p99 us':>9} {'max us':>9} {'n':>8}",
+    ]
+    rows = [
+        *res["stages"].items(),
+        ("vote (8)", res["vote"]),
+        ("action_tick", res["action_tick"]),
+        ("servo_tick_osqp", res["servo_tick_osqp"]),
+        ("servo_tick_daqp", res["servo_tick_daqp"]),
+    ]
     for name, f in rows:
-        lines.append(f"{name:<18} {f['p50_us']:>9.1f} {f['p99_us']:>9.1f} {f['max_us']:>9.1f} "
-                     f"{f['n']:>8d}")
+        lines.append(
+            f"{name:<18} {f['p50_us']:>9.1f} {f['p99_us']:>9.1f} {f['max_us']:>9.1f} {f['n']:>8d}"
+        )
     d = res["defaults"]
-    lines.append(f"defaults: IK {d['ik']} ({d['ik_solver']}), safety filter {d['safety']}; "
-                 f"targets met: {res['targets']}")
+    lines.append(
+        f"defaults: IK {d['ik']} ({d['ik_solver']}), safety filter {d['safety']}; "
+        f"targets met: {res['targets']}"
+    )
     return "\n".join(lines)

@@ -69,20 +69,36 @@ PAPER_SPEEDUP = {"vote_chunk8": 24.4, "vote_chunk16": 48.8}  # A6000, vs OpenVLA
 
 
 def _tokenizer() -> Tokenizer:
-    return Tokenizer.from_texts([INSTRUCTION, "pick up the red cube", "put the spoon on the "
-                                 "towel", "put the carrot on the plate", "stack the blocks"])
+    return Tokenizer.from_texts(
+        [
+            INSTRUCTION,
+            "pick up the red cube",
+            "put the spoon on the towel",
+            "put the carrot on the plate",
+            "stack the blocks",
+        ]
+    )
 
 
 def bench_stats(proprio_dim: int) -> NormStats:
     """bridge_orig bounds; proprio standardized with mean 0 / std 1."""
     q01, q99 = np.array(_BRIDGE_Q01), np.array(_BRIDGE_Q99)
-    return NormStats(q01=q01, q99=q99, mean=(q01 + q99) / 2, std=(q99 - q01) / 4, min=q01,
-                     max=q99, mask=np.array([True] * 6 + [False]),
-                     proprio_mean=np.zeros(proprio_dim), proprio_std=np.ones(proprio_dim))
+    return NormStats(
+        q01=q01,
+        q99=q99,
+        mean=(q01 + q99) / 2,
+        std=(q99 - q01) / 4,
+        min=q01,
+        max=q99,
+        mask=np.array([True] * 6 + [False]),
+        proprio_mean=np.zeros(proprio_dim),
+        proprio_std=np.ones(proprio_dim),
+    )
 
 
-def bench_model_config(name: str, *, head: HeadType, chunk_size: int,
-                       overrides: dict[str, Any] | None = None) -> ModelConfig:
+def bench_model_config(
+    name: str, *, head: HeadType, chunk_size: int, overrides: dict[str, Any] | None = None
+) -> ModelConfig:
     """The architecture of configuration ``name`` with the given head.
 
     ``overrides``: ModelConfig fields to change (e.g. tiny sizes for a smoke test).
@@ -98,14 +114,16 @@ def _variants(chunks: Sequence[int]) -> list[tuple[str, HeadType, int]]:
     return [(f"vote_chunk{n}", "bottleneck", n) for n in chunks] + [("autoregressive", "ar", 1)]
 
 
-def build_variants(name: str, chunks: Sequence[int], overrides: dict[str, Any] | None,
-                   seed: int = 0) -> dict[str, VoteModel]:
+def build_variants(
+    name: str, chunks: Sequence[int], overrides: dict[str, Any] | None, seed: int = 0
+) -> dict[str, VoteModel]:
     """One model per variant, all with the backbone weights of the first one."""
     models: dict[str, VoteModel] = {}
     backbone: dict[str, torch.Tensor] | None = None
     for key, head, n in _variants(chunks):
-        m = build_model(bench_model_config(name, head=head, chunk_size=n, overrides=overrides),
-                        seed=seed)
+        m = build_model(
+            bench_model_config(name, head=head, chunk_size=n, overrides=overrides), seed=seed
+        )
         if backbone is None:
             backbone = {k: v for k, v in m.state_dict().items() if not k.startswith("head.")}
         else:
@@ -118,9 +136,13 @@ def build_variants(name: str, chunks: Sequence[int], overrides: dict[str, Any] |
 def _observation(cfg: ModelConfig, seed: int) -> Observation:
     rng = np.random.default_rng(seed)
     s = cfg.image_size
-    return Observation(step=0, t_obs_s=0.0, instruction=INSTRUCTION,
-                       images={MAIN_CAMERA: rng.integers(0, 256, (s, s, 3), dtype=np.uint8)},
-                       proprio=rng.standard_normal(cfg.proprio_dim) * 0.3)
+    return Observation(
+        step=0,
+        t_obs_s=0.0,
+        instruction=INSTRUCTION,
+        images={MAIN_CAMERA: rng.integers(0, 256, (s, s, 3), dtype=np.uint8)},
+        proprio=rng.standard_normal(cfg.proprio_dim) * 0.3,
+    )
 
 
 def _time_calls(fn: Callable[[], object], warmup: int, calls: int) -> list[float]:
@@ -134,8 +156,7 @@ def _time_calls(fn: Callable[[], object], warmup: int, calls: int) -> list[float
     return out
 
 
-def _latency(samples_ms: list[float], actions_per_call: int,
-             forward_passes: int) -> dict[str, Any]:
+def _latency(samples_ms: list[float], actions_per_call: int, forward_passes: int) -> dict[str, Any]:
     mean = statistics.fmean(samples_ms)
     return {
         "latency_p50_ms": round(float(np.percentile(samples_ms, 50)), 3),
@@ -148,8 +169,9 @@ def _latency(samples_ms: list[float], actions_per_call: int,
     }
 
 
-def _breakdown(models: dict[str, VoteModel], obs: Observation, policy: VotePolicy,
-               warmup: int, calls: int) -> dict[str, float]:
+def _breakdown(
+    models: dict[str, VoteModel], obs: Observation, policy: VotePolicy, warmup: int, calls: int
+) -> dict[str, float]:
     """Median ms of the parts: encoder, VOTE forward, AR prefill, one AR decode step, the
     output layer alone on one position."""
     ar = models["autoregressive"]
@@ -178,8 +200,9 @@ def _breakdown(models: dict[str, VoteModel], obs: Observation, policy: VotePolic
         hid = torch.zeros(1, ar.cfg.hidden_size)
         parts = {
             "encoder_ms": med(_time_calls(lambda: vote.encoder(image), warmup, calls)),
-            "vote_forward_ms": med(_time_calls(
-                lambda: vote.predict_chunk(image, proprio, ids), warmup, calls)),
+            "vote_forward_ms": med(
+                _time_calls(lambda: vote.predict_chunk(image, proprio, ids), warmup, calls)
+            ),
             "ar_prefill_ms": med(_time_calls(prefill, warmup, calls)),
             "ar_decode_step_ms": med(_time_calls(decode_step, warmup, calls)),
             "lm_head_one_position_ms": med(_time_calls(lambda: ar.lm_head(hid), warmup, calls)),
@@ -189,8 +212,14 @@ def _breakdown(models: dict[str, VoteModel], obs: Observation, policy: VotePolic
     return parts
 
 
-def _train_cost(name: str, chunks: Sequence[int], overrides: dict[str, Any] | None,
-                batch: int, steps: int, seed: int) -> dict[str, Any]:
+def _train_cost(
+    name: str,
+    chunks: Sequence[int],
+    overrides: dict[str, Any] | None,
+    batch: int,
+    steps: int,
+    seed: int,
+) -> dict[str, Any]:
     """Mean training-step time (forward + backward + AdamW) at ``batch`` for VOTE and AR."""
     tok = _tokenizer()
     prompt = tok.encode_prompt(INSTRUCTION)
@@ -202,18 +231,24 @@ def _train_cost(name: str, chunks: Sequence[int], overrides: dict[str, Any] | No
         model = build_model(cfg, seed=seed).train()
         opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
         g = torch.Generator().manual_seed(seed)
-        images = torch.randint(0, 256, (batch, cfg.image_size, cfg.image_size, 3),
-                               dtype=torch.uint8, generator=g)
+        images = torch.randint(
+            0, 256, (batch, cfg.image_size, cfg.image_size, 3), dtype=torch.uint8, generator=g
+        )
         proprio = torch.randn(batch, cfg.proprio_dim, generator=g)
         ids = torch.tensor([prompt] * batch)
         act_index = torch.full((batch,), len(prompt) - 1)
         actions = torch.rand(batch, chunk, 7, generator=g) * 2 - 1
         actions[..., 6] = (actions[..., 6] > 0).float()
 
-        def step(model: VoteModel = model, opt: torch.optim.Optimizer = opt,
-                 ids: torch.Tensor = ids, actions: torch.Tensor = actions,
-                 images: torch.Tensor = images, proprio: torch.Tensor = proprio,
-                 act_index: torch.Tensor = act_index) -> None:
+        def step(
+            model: VoteModel = model,
+            opt: torch.optim.Optimizer = opt,
+            ids: torch.Tensor = ids,
+            actions: torch.Tensor = actions,
+            images: torch.Tensor = images,
+            proprio: torch.Tensor = proprio,
+            act_index: torch.Tensor = act_index,
+        ) -> None:
             terms = model.losses(images, proprio, ids, act_index, actions)
             opt.zero_grad(set_to_none=True)
             terms.total.backward()
@@ -222,11 +257,16 @@ def _train_cost(name: str, chunks: Sequence[int], overrides: dict[str, Any] | No
 
         ms = statistics.fmean(_time_calls(step, 1, steps))
         tokens = cfg.prefix_len + len(prompt) + (AR_STEPS - 1 if head == "ar" else 0)
-        out[key] = {"chunk": chunk, "tokens_per_sample": tokens, "step_ms": round(ms, 2),
-                    "samples_per_s": round(batch / (ms * 1e-3), 1),
-                    "actions_supervised_per_sample": chunk}
+        out[key] = {
+            "chunk": chunk,
+            "tokens_per_sample": tokens,
+            "step_ms": round(ms, 2),
+            "samples_per_s": round(batch / (ms * 1e-3), 1),
+            "actions_supervised_per_sample": chunk,
+        }
     out["step_time_ratio_ar_over_vote"] = round(
-        out["autoregressive"]["step_ms"] / out["vote"]["step_ms"], 3)
+        out["autoregressive"]["step_ms"] / out["vote"]["step_ms"], 3
+    )
     return out
 
 
@@ -252,26 +292,49 @@ def _child_memory(spec: dict[str, Any]) -> dict[str, float]:
     torch.set_num_threads(int(spec["threads"]))
     torch.zeros(8) @ torch.zeros(8)  # touch torch's kernels before the baseline
     before = _maxrss_mb()
-    cfg = bench_model_config(spec["config"], head=spec["head"], chunk_size=spec["chunk"],
-                             overrides=spec["overrides"])
+    cfg = bench_model_config(
+        spec["config"], head=spec["head"], chunk_size=spec["chunk"], overrides=spec["overrides"]
+    )
     model = build_model(cfg, seed=spec["seed"])
     policy = VotePolicy.from_model(model, _tokenizer(), bench_stats(cfg.proprio_dim))
     obs = _observation(cfg, spec["seed"])
     _time_calls(lambda: policy.predict(obs), spec["warmup"], spec["calls"])
     peak = _maxrss_mb()
-    return {"rss_before_mb": round(before, 1), "rss_peak_mb": round(peak, 1),
-            "delta_mb": round(peak - before, 1)}
+    return {
+        "rss_before_mb": round(before, 1),
+        "rss_peak_mb": round(peak, 1),
+        "delta_mb": round(peak - before, 1),
+    }
 
 
-def _memory(name: str, chunks: Sequence[int], overrides: dict[str, Any] | None,
-            threads: int, warmup: int, calls: int, seed: int) -> dict[str, Any]:
+def _memory(
+    name: str,
+    chunks: Sequence[int],
+    overrides: dict[str, Any] | None,
+    threads: int,
+    warmup: int,
+    calls: int,
+    seed: int,
+) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for key, head, n in _variants(chunks):
-        spec = {"config": name, "head": head, "chunk": n, "overrides": overrides,
-                "threads": threads, "warmup": warmup, "calls": calls, "seed": seed}
-        proc = subprocess.run([sys.executable, "-m", "vote_ctrl.bench.policy", "--child",
-                               json.dumps(spec)], capture_output=True, text=True, timeout=600,
-                              check=False)
+        spec = {
+            "config": name,
+            "head": head,
+            "chunk": n,
+            "overrides": overrides,
+            "threads": threads,
+            "warmup": warmup,
+            "calls": calls,
+            "seed": seed,
+        }
+        proc = subprocess.run(
+            [sys.executable, "-m", "vote_ctrl.bench.policy", "--child", json.dumps(spec)],
+            capture_output=True,
+            text=True,
+            timeout=600,
+            check=False,
+        )
         if proc.returncode != 0:
             raise RuntimeError(f"memory child for {name}/{key} failed: {proc.stderr[-2000:]}")
         out[key] = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -290,19 +353,32 @@ def _note(r: dict[str, Any], chunks: Sequence[int]) -> str:
         f"N (1 + 6 d/p), d/p = {d / p:.2f}.",
     ]
     for n in chunks:
-        parts.append(f"chunk {n}: measured {r[f'speedup_chunk{n}']:.1f}x, predicted "
-                     f"{n * (p + 6 * d) / v:.1f}x, ceiling 7N = {7 * n}.")
+        parts.append(
+            f"chunk {n}: measured {r[f'speedup_chunk{n}']:.1f}x, predicted "
+            f"{n * (p + 6 * d) / v:.1f}x, ceiling 7N = {7 * n}."
+        )
     dom = "the output layer" if lm > 0.5 * d else "the per-layer decoder work and call overhead"
-    parts.append(f"A decode step is dominated by {dom}; the ceiling 7N would need a decode step "
-                 "to cost a whole prefill, which a KV cache avoids.")
+    parts.append(
+        f"A decode step is dominated by {dom}; the ceiling 7N would need a decode step "
+        "to cost a whole prefill, which a KV cache avoids."
+    )
     return " ".join(parts)
 
 
-def run_policy_bench(*, configs: Sequence[str] = CONFIG_NAMES, timed_calls: int = 100,
-                     warmup: int = 5, chunks: Sequence[int] = (8, 16), num_threads: int = 1,
-                     train_batch: int = 16, train_steps: int = 10, memory: bool = True,
-                     overrides: dict[str, Any] | None = None, seed: int = 0,
-                     progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+def run_policy_bench(
+    *,
+    configs: Sequence[str] = CONFIG_NAMES,
+    timed_calls: int = 100,
+    warmup: int = 5,
+    chunks: Sequence[int] = (8, 16),
+    num_threads: int = 1,
+    train_batch: int = 16,
+    train_steps: int = 10,
+    memory: bool = True,
+    overrides: dict[str, Any] | None = None,
+    seed: int = 0,
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
     """Run the benchmark; returns the JSON-ready figures (see the module docstring).
 
     Args:
@@ -323,11 +399,15 @@ def run_policy_bench(*, configs: Sequence[str] = CONFIG_NAMES, timed_calls: int 
     tell = progress or (lambda _m: None)
     result: dict[str, Any] = {
         "method": {
-            "batch": 1, "warmup_calls": warmup, "timed_calls": timed_calls,
-            "torch_threads": num_threads, "instruction": INSTRUCTION,
+            "batch": 1,
+            "warmup_calls": warmup,
+            "timed_calls": timed_calls,
+            "torch_threads": num_threads,
+            "instruction": INSTRUCTION,
             "actions_per_s": "actions per call / mean latency (paper's method)",
             "timed_path": "VotePolicy.predict(obs) with obs prepared once",
-            "device": "cpu", "torch": torch.__version__,
+            "device": "cpu",
+            "torch": torch.__version__,
         },
         "paper_reference_speedup": PAPER_SPEEDUP,
     }
@@ -338,18 +418,24 @@ def run_policy_bench(*, configs: Sequence[str] = CONFIG_NAMES, timed_calls: int 
             any_cfg = next(iter(models.values())).cfg
             obs = _observation(any_cfg, seed)
             tok, stats = _tokenizer(), bench_stats(any_cfg.proprio_dim)
-            r: dict[str, Any] = {"model": {
-                "hidden_size": any_cfg.hidden_size, "num_layers": any_cfg.num_layers,
-                "num_heads": any_cfg.num_heads, "vocab_size": any_cfg.vocab_size,
-                "image_size": any_cfg.image_size, "visual_tokens": any_cfg.num_visual_tokens,
-                "params": {k: sum(p.numel() for p in m.parameters()) for k, m in models.items()},
-            }}
+            r: dict[str, Any] = {
+                "model": {
+                    "hidden_size": any_cfg.hidden_size,
+                    "num_layers": any_cfg.num_layers,
+                    "num_heads": any_cfg.num_heads,
+                    "vocab_size": any_cfg.vocab_size,
+                    "image_size": any_cfg.image_size,
+                    "visual_tokens": any_cfg.num_visual_tokens,
+                    "params": {
+                        k: sum(p.numel() for p in m.parameters()) for k, m in models.items()
+                    },
+                }
+            }
             policies = {k: VotePolicy.from_model(m, tok, stats) for k, m in models.items()}
             for key, pol in policies.items():
                 tell(f"{name}: timing {key}")
                 calls0 = pol.model.decoder.forward_calls
-                samples = _time_calls(functools.partial(pol.predict, obs), warmup,
-                                      timed_calls)
+                samples = _time_calls(functools.partial(pol.predict, obs), warmup, timed_calls)
                 passes = (pol.model.decoder.forward_calls - calls0) // (warmup + timed_calls)
                 r[key] = _latency(samples, pol.chunk_size, passes)
             ar_aps = r["autoregressive"]["actions_per_s"]
@@ -357,19 +443,20 @@ def run_policy_bench(*, configs: Sequence[str] = CONFIG_NAMES, timed_calls: int 
                 r[f"speedup_chunk{n}"] = round(r[f"vote_chunk{n}"]["actions_per_s"] / ar_aps, 2)
                 r[f"ceiling_chunk{n}"] = AR_STEPS * n
             tell(f"{name}: breakdown")
-            r["breakdown_ms"] = _breakdown(models, obs, policies["autoregressive"], warmup,
-                                           timed_calls)
+            r["breakdown_ms"] = _breakdown(
+                models, obs, policies["autoregressive"], warmup, timed_calls
+            )
             r["note"] = _note(r, chunks)
             if memory:
                 tell(f"{name}: peak memory (one subprocess per variant)")
-                r["peak_mem_mb"] = _memory(name, chunks, overrides, num_threads, warmup,
-                                           timed_calls, seed)
+                r["peak_mem_mb"] = _memory(
+                    name, chunks, overrides, num_threads, warmup, timed_calls, seed
+                )
             else:
                 r["peak_mem_mb"] = None
             if train_steps > 0:
                 tell(f"{name}: training cost")
-                r["train"] = _train_cost(name, chunks, overrides, train_batch, train_steps,
-                                         seed)
+                r["train"] = _train_cost(name, chunks, overrides, train_batch, train_steps, seed)
             else:
                 r["train"] = None
             result[name] = r
@@ -381,40 +468,52 @@ def run_policy_bench(*, configs: Sequence[str] = CONFIG_NAMES, timed_calls: int 
 def format_table(res: dict[str, Any]) -> str:
     """Human-readable summary of :func:`run_policy_bench`."""
     m = res["method"]
-    lines = [f"policy benchmark: batch 1, {m['warmup_calls']} warm-up + {m['timed_calls']} "
-             f"timed calls, {m['torch_threads']} torch thread(s), {m['device']}"]
+    lines = [
+        f"policy benchmark: batch 1, {m['warmup_calls']} warm-up + {m['timed_calls']} "
+        f"timed calls, {m['torch_threads']} torch thread(s), {m['device']}"
+    ]
     for name in CONFIG_NAMES:
         if name not in res:
             continue
         r = res[name]
         mod = r["model"]
         lines.append("")
-        lines.append(f"[{name}] H={mod['hidden_size']} layers={mod['num_layers']} "
-                     f"vocab={mod['vocab_size']} image={mod['image_size']}px "
-                     f"({mod['visual_tokens']} visual tokens)")
-        lines.append(f"{'variant':<16} {'params':>10} {'fwd/call':>8} {'p50 ms':>9} "
-                     f"{'p99 ms':>9} {'actions/s':>10} {'speed-up':>9} {'peak MB':>8}")
+        lines.append(
+            f"[{name}] H={mod['hidden_size']} layers={mod['num_layers']} "
+            f"vocab={mod['vocab_size']} image={mod['image_size']}px "
+            f"({mod['visual_tokens']} visual tokens)"
+        )
+        lines.append(
+            f"{'variant':<16} {'params':>10} {'fwd/call':>8} {'p50 ms':>9} "
+            f"{'p99 ms':>9} {'actions/s':>10} {'speed-up':>9} {'peak MB':>8}"
+        )
         for key in [k for k in r if k.startswith("vote_chunk")] + ["autoregressive"]:
             v = r[key]
             n = key.removeprefix("vote_chunk")
             sp = f"{r[f'speedup_chunk{n}']:.1f}x" if key != "autoregressive" else "1.0x"
             mem = r["peak_mem_mb"][key]["rss_peak_mb"] if r["peak_mem_mb"] else float("nan")
-            lines.append(f"{key:<16} {mod['params'][key]:>10,} {v['forward_passes']:>8} "
-                         f"{v['latency_p50_ms']:>9.2f} {v['latency_p99_ms']:>9.2f} "
-                         f"{v['actions_per_s']:>10.1f} {sp:>9} {mem:>8.0f}")
+            lines.append(
+                f"{key:<16} {mod['params'][key]:>10,} {v['forward_passes']:>8} "
+                f"{v['latency_p50_ms']:>9.2f} {v['latency_p99_ms']:>9.2f} "
+                f"{v['actions_per_s']:>10.1f} {sp:>9} {mem:>8.0f}"
+            )
         b = r["breakdown_ms"]
-        lines.append(f"breakdown: encoder {b['encoder_ms']:.2f} ms, VOTE forward "
-                     f"{b['vote_forward_ms']:.2f} ms, AR prefill {b['ar_prefill_ms']:.2f} ms, "
-                     f"AR decode step {b['ar_decode_step_ms']:.2f} ms (output layer "
-                     f"{b['lm_head_one_position_ms']:.2f} ms)")
+        lines.append(
+            f"breakdown: encoder {b['encoder_ms']:.2f} ms, VOTE forward "
+            f"{b['vote_forward_ms']:.2f} ms, AR prefill {b['ar_prefill_ms']:.2f} ms, "
+            f"AR decode step {b['ar_decode_step_ms']:.2f} ms (output layer "
+            f"{b['lm_head_one_position_ms']:.2f} ms)"
+        )
         if r["train"]:
             t = r["train"]
-            lines.append(f"train (batch {t['batch']}): VOTE {t['vote']['tokens_per_sample']} "
-                         f"tok/sample {t['vote']['step_ms']:.0f} ms/step "
-                         f"({t['vote']['samples_per_s']:.0f} samples/s); AR "
-                         f"{t['autoregressive']['tokens_per_sample']} tok/sample "
-                         f"{t['autoregressive']['step_ms']:.0f} ms/step "
-                         f"({t['autoregressive']['samples_per_s']:.0f} samples/s)")
+            lines.append(
+                f"train (batch {t['batch']}): VOTE {t['vote']['tokens_per_sample']} "
+                f"tok/sample {t['vote']['step_ms']:.0f} ms/step "
+                f"({t['vote']['samples_per_s']:.0f} samples/s); AR "
+                f"{t['autoregressive']['tokens_per_sample']} tok/sample "
+                f"{t['autoregressive']['step_ms']:.0f} ms/step "
+                f"({t['autoregressive']['samples_per_s']:.0f} samples/s)"
+            )
         lines.append("note: " + r["note"])
     return "\n".join(lines)
 
@@ -433,10 +532,14 @@ def _main(argv: Sequence[str] | None = None) -> int:
     if args.child:
         print(json.dumps(_child_memory(json.loads(args.child))))
         return 0
-    res = run_policy_bench(configs=args.configs.split(","), timed_calls=args.calls,
-                           warmup=args.warmup, num_threads=args.threads,
-                           memory=not args.no_memory,
-                           progress=lambda msg: print(msg, file=sys.stderr))
+    res = run_policy_bench(
+        configs=args.configs.split(","),
+        timed_calls=args.calls,
+        warmup=args.warmup,
+        num_threads=args.threads,
+        memory=not args.no_memory,
+        progress=lambda msg: print(msg, file=sys.stderr),
+    )
     print(format_table(res), file=sys.stderr if args.json else sys.stdout)
     if args.json:
         print(json.dumps(res))

@@ -461,4 +461,3 @@ def make_ik(robot: Robot, config: IKConfig, *, tick_s: float) -> IKSolver:
     if config.backend == "pinocchio":
         return PinocchioIK(robot, config, tick_s)
     raise ValueError(f"unknown IK backend {config.backend!r}; expected 'mink' or 'pinocchio'")
-

@@ -101,12 +101,20 @@ class LoopResult:
     """duration | max_steps | until | fault:<kind> | the stop request's reason (SIGINT, ...)"""
 
     def action_jitter(self, hz: float) -> JitterStats:
-        return jitter_stats(self.action["t_start_s"], hz, deadline_s=self.action["t_deadline_s"],
-                            misses=self.action_misses)
+        return jitter_stats(
+            self.action["t_start_s"],
+            hz,
+            deadline_s=self.action["t_deadline_s"],
+            misses=self.action_misses,
+        )
 
     def servo_jitter(self, hz: float) -> JitterStats:
-        return jitter_stats(self.servo["t_start_s"], hz, deadline_s=self.servo["t_deadline_s"],
-                            misses=self.servo_misses)
+        return jitter_stats(
+            self.servo["t_start_s"],
+            hz,
+            deadline_s=self.servo["t_deadline_s"],
+            misses=self.servo_misses,
+        )
 
 
 def action_columns(action_dim: int) -> dict[str, tuple[type, tuple[int, ...]]]:
@@ -180,8 +188,9 @@ class ControlLoop:
         self.servo_stage = servo_stage
         self.observer = observer
         self.source = source
-        self.watchdog = StalePolicyWatchdog(watchdog.stale_timeout_s,
-                                            watchdog.first_chunk_timeout_s)
+        self.watchdog = StalePolicyWatchdog(
+            watchdog.stale_timeout_s, watchdog.first_chunk_timeout_s
+        )
         self._action_dim = history.action_dim
         self.result: LoopResult | None = None
         """The records of the current (or last) run, also while it runs: what an exception
@@ -248,9 +257,7 @@ class ControlLoop:
 
     # Steps of the run --------------------------------------------------------------------------
 
-    def _new_result(
-        self, t0: float, duration_s: float | None, max_steps: int | None
-    ) -> LoopResult:
+    def _new_result(self, t0: float, duration_s: float | None, max_steps: int | None) -> LoopResult:
         """An empty result whose records are sized for the whole run (at most an hour; 60 s
         when the run has no length), so they never grow (reallocate) inside it."""
         a_hz, s_hz = self.control.action_hz, self.control.servo_hz
@@ -261,8 +268,9 @@ class ControlLoop:
         return LoopResult(
             t0_s=t0,
             action=TickRecord(action_columns(self._action_dim), int(span_s * a_hz) + 2),
-            servo=TickRecord(SERVO_COLUMNS, int(span_s * s_hz) + 2
-                             if self.servo_stage is not None else 1),
+            servo=TickRecord(
+                SERVO_COLUMNS, int(span_s * s_hz) + 2 if self.servo_stage is not None else 1
+            ),
         )
 
     @staticmethod
@@ -375,12 +383,16 @@ class ControlLoop:
         if state is PolicyState.FAULT:
             limit = self.watchdog.last_limit_s
             stop = self.on_stale_fault == "stop"
-            result.faults.append(Fault(
-                now, k, "stale_policy",
-                f"no prediction covers step {k}: none for "
-                f"{self.watchdog.uncovered_for(now):.3f} s (limit {limit:g} s); holding",
-                estop=False,
-            ))
+            result.faults.append(
+                Fault(
+                    now,
+                    k,
+                    "stale_policy",
+                    f"no prediction covers step {k}: none for "
+                    f"{self.watchdog.uncovered_for(now):.3f} s (limit {limit:g} s); holding",
+                    estop=False,
+                )
+            )
             if stop:
                 result.stopped_by = "fault:stale_policy"
                 return True

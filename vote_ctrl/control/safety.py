@@ -238,8 +238,7 @@ def _check_arguments(dt_s: float, config: SafetyConfig) -> None:
         )
     if config.kp_1_s * dt_s > 1.0:
         raise ValueError(
-            f"safety.kp_1_s * dt_s must be <= 1 (1/dt is deadbeat), got "
-            f"{config.kp_1_s} * {dt_s}"
+            f"safety.kp_1_s * dt_s must be <= 1 (1/dt is deadbeat), got {config.kp_1_s} * {dt_s}"
         )
 
 

@@ -153,8 +153,9 @@ class ServoPath:
         control = control or ControlConfig()
         smoothing = smoothing or SmoothingConfig()
         safety = safety or SafetyConfig()
-        smoother = JointSmoother(robot, smoothing, servo_hz=control.servo_hz,
-                                 action_hz=control.action_hz)
+        smoother = JointSmoother(
+            robot, smoothing, servo_hz=control.servo_hz, action_hz=control.action_hz
+        )
         return cls(
             robot,
             smoother,

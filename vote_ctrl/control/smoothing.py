@@ -135,8 +135,9 @@ class JointSmoother:
             ``1/action_hz``.
     """
 
-    def __init__(self, robot: Robot, config: SmoothingConfig, *, servo_hz: float,
-                 action_hz: float) -> None:
+    def __init__(
+        self, robot: Robot, config: SmoothingConfig, *, servo_hz: float, action_hz: float
+    ) -> None:
         for name, hz in (("servo_hz", servo_hz), ("action_hz", action_hz)):
             if not (math.isfinite(hz) and hz > 0.0):
                 raise ValueError(f"{name} must be a finite number > 0, got {hz}")

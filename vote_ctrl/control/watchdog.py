@@ -66,8 +66,8 @@ class StalePolicyWatchdog:
             self._faulted = False
             return PolicyState.OK
         self.held_steps += 1
-        limit = self.stale_timeout_s if self._last_covered is not None else (
-            self.first_chunk_timeout_s
+        limit = (
+            self.stale_timeout_s if self._last_covered is not None else (self.first_chunk_timeout_s)
         )
         self.last_limit_s = limit
         if not self._faulted and self.uncovered_for(now_s) > limit:
@@ -128,8 +128,10 @@ class TrackingWatchdog:
             self._over += 1
             if self._over >= self.ticks:
                 j = int(np.argmax(self._err / self.threshold_rad))
-                return (f"joint {j} is {self._err[j]:.3f} rad from its command for "
-                        f"{self._over} servo ticks (limit {self.threshold_rad[j]:.3f} rad)")
+                return (
+                    f"joint {j} is {self._err[j]:.3f} rad from its command for "
+                    f"{self._over} servo ticks (limit {self.threshold_rad[j]:.3f} rad)"
+                )
         else:
             self._over = 0
         return None
@@ -155,9 +157,7 @@ class LimitWatchdog:
         """None when the command is inside the limits (fast path: three comparisons; NaN
         fails them), else a message naming the joint."""
         np.abs(qd_cmd, out=self._abs)
-        if (q_cmd >= self._lo).all() and (q_cmd <= self._hi).all() and (
-            self._abs <= self._v
-        ).all():
+        if (q_cmd >= self._lo).all() and (q_cmd <= self._hi).all() and (self._abs <= self._v).all():
             return None
         if not (np.all(np.isfinite(q_cmd)) and np.all(np.isfinite(qd_cmd))):
             return "non-finite joint command"
@@ -165,11 +165,14 @@ class LimitWatchdog:
         above = q_cmd - self.upper_rad
         if below.max() > self.tol or above.max() > self.tol:
             j = int(np.argmax(np.maximum(below, above)))
-            return (f"joint {j} command {q_cmd[j]:.4f} rad outside "
-                    f"[{self.lower_rad[j]:.4f}, {self.upper_rad[j]:.4f}]")
+            return (
+                f"joint {j} command {q_cmd[j]:.4f} rad outside "
+                f"[{self.lower_rad[j]:.4f}, {self.upper_rad[j]:.4f}]"
+            )
         j = int(np.argmax(np.abs(qd_cmd) - self.velocity_rad_s))
-        return (f"joint {j} velocity command {qd_cmd[j]:.4f} rad/s beyond "
-                f"{self.velocity_rad_s[j]:.4f}")
+        return (
+            f"joint {j} velocity command {qd_cmd[j]:.4f} rad/s beyond {self.velocity_rad_s[j]:.4f}"
+        )
 
 
 def motor_fault_message(faults: np.ndarray) -> str | None:

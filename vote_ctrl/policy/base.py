@@ -76,10 +76,11 @@ def check_policy(policy: object) -> Policy:
     """
     if not isinstance(policy, Policy):
         missing = [n for n in ("chunk_size", "predict", "reset") if not hasattr(policy, n)]
-        raise TypeError(f"{type(policy).__name__} is not a Policy: it lacks "
-                        f"{', '.join(missing)} (see vote_ctrl.policy.base.Policy)")
+        raise TypeError(
+            f"{type(policy).__name__} is not a Policy: it lacks "
+            f"{', '.join(missing)} (see vote_ctrl.policy.base.Policy)"
+        )
     size = policy.chunk_size
     if isinstance(size, bool) or not isinstance(size, int) or size < 1:
-        raise TypeError(f"{type(policy).__name__}.chunk_size must be a positive int, "
-                        f"got {size!r}")
+        raise TypeError(f"{type(policy).__name__}.chunk_size must be a positive int, got {size!r}")
     return policy

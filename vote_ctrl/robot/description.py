@@ -255,8 +255,14 @@ def _joints(t: _JointsTable, err: _Err) -> JointSpec:
     if len(t.actuators) != n:
         raise err("robot.joints.actuators", f"expected {n} names, got {len(t.actuators)}")
     arrays = {}
-    for key in ("lower_rad", "upper_rad", "velocity_rad_s", "acceleration_rad_s2",
-                "jerk_rad_s3", "effort_nm"):
+    for key in (
+        "lower_rad",
+        "upper_rad",
+        "velocity_rad_s",
+        "acceleration_rad_s2",
+        "jerk_rad_s3",
+        "effort_nm",
+    ):
         values = getattr(t, key)
         if len(values) != n:
             raise err(f"robot.joints.{key}", f"expected {n} numbers, got {len(values)}")
@@ -264,20 +270,30 @@ def _joints(t: _JointsTable, err: _Err) -> JointSpec:
     lower, upper = arrays["lower_rad"], arrays["upper_rad"]
     for i, joint in enumerate(names):
         if lower[i] >= upper[i]:
-            raise err("robot.joints.lower_rad",
-                      f"joint {joint!r}: lower limit {lower[i]} must be < upper limit {upper[i]}")
+            raise err(
+                "robot.joints.lower_rad",
+                f"joint {joint!r}: lower limit {lower[i]} must be < upper limit {upper[i]}",
+            )
     margin = t.margin_rad
     span = upper - lower
     narrow = int(np.argmin(span))
     if 2.0 * margin >= span[narrow]:
-        raise err("robot.joints.margin_rad",
-                  f"margin {margin} leaves no range for joint {names[narrow]!r} "
-                  f"(range {span[narrow]:.6g} rad)")
+        raise err(
+            "robot.joints.margin_rad",
+            f"margin {margin} leaves no range for joint {names[narrow]!r} "
+            f"(range {span[narrow]:.6g} rad)",
+        )
     return JointSpec(
-        names=names, actuators=tuple(t.actuators), lower_rad=lower, upper_rad=upper,
-        margin_rad=margin, velocity_rad_s=arrays["velocity_rad_s"],
-        acceleration_rad_s2=arrays["acceleration_rad_s2"], jerk_rad_s3=arrays["jerk_rad_s3"],
-        effort_nm=arrays["effort_nm"], lower_safe_rad=_frozen(list(lower + margin)),
+        names=names,
+        actuators=tuple(t.actuators),
+        lower_rad=lower,
+        upper_rad=upper,
+        margin_rad=margin,
+        velocity_rad_s=arrays["velocity_rad_s"],
+        acceleration_rad_s2=arrays["acceleration_rad_s2"],
+        jerk_rad_s3=arrays["jerk_rad_s3"],
+        effort_nm=arrays["effort_nm"],
+        lower_safe_rad=_frozen(list(lower + margin)),
         upper_safe_rad=_frozen(list(upper - margin)),
     )
 
@@ -285,12 +301,18 @@ def _joints(t: _JointsTable, err: _Err) -> JointSpec:
 def _gripper(t: _GripperTable, err: _Err) -> GripperSpec:
     if t.closed_m >= t.open_m:
         raise err("robot.gripper.closed_m", f"closed_m {t.closed_m} must be < open_m {t.open_m}")
-    return GripperSpec(joints=(t.joints[0], t.joints[1]), actuator=t.actuator,
-                       closed_m=t.closed_m, open_m=t.open_m, velocity_m_s=t.velocity_m_s)
+    return GripperSpec(
+        joints=(t.joints[0], t.joints[1]),
+        actuator=t.actuator,
+        closed_m=t.closed_m,
+        open_m=t.open_m,
+        velocity_m_s=t.velocity_m_s,
+    )
 
 
-def _poses(table: Mapping[str, list[float]], joints: JointSpec, err: _Err
-           ) -> Mapping[str, FloatArray]:
+def _poses(
+    table: Mapping[str, list[float]], joints: JointSpec, err: _Err
+) -> Mapping[str, FloatArray]:
     poses: dict[str, FloatArray] = {}
     for name, values in table.items():
         if len(values) != joints.count:
@@ -300,9 +322,11 @@ def _poses(table: Mapping[str, list[float]], joints: JointSpec, err: _Err
         above = q > joints.upper_safe_rad + _POSE_TOLERANCE_RAD
         if below.any() or above.any():
             i = int(np.argmax(below | above))
-            raise err(f"robot.poses.{name}",
-                      f"joint {joints.names[i]!r} = {q[i]} rad lies outside its limits minus the "
-                      f"margin [{joints.lower_safe_rad[i]:.6g}, {joints.upper_safe_rad[i]:.6g}]")
+            raise err(
+                f"robot.poses.{name}",
+                f"joint {joints.names[i]!r} = {q[i]} rad lies outside its limits minus the "
+                f"margin [{joints.lower_safe_rad[i]:.6g}, {joints.upper_safe_rad[i]:.6g}]",
+            )
         poses[name] = q
     for required in REQUIRED_POSES:
         if required not in poses:
@@ -322,16 +346,23 @@ def _workspace(t: _WorkspaceTable, err: _Err) -> Workspace:
     tcp = _box(t.tcp, "robot.workspace.tcp", err)
     wrist = _box(t.wrist, "robot.workspace.wrist", err)
     if t.table_z_m > tcp.hi_m[2]:
-        raise err("robot.workspace.table_z_m",
-                  f"table plane {t.table_z_m} m lies above the TCP box top {tcp.hi_m[2]}")
+        raise err(
+            "robot.workspace.table_z_m",
+            f"table plane {t.table_z_m} m lies above the TCP box top {tcp.hi_m[2]}",
+        )
     return Workspace(tcp=tcp, wrist=wrist, table_z_m=t.table_z_m)
 
 
 def _action(t: _ActionTable) -> ActionSpec:
-    return ActionSpec(convention=t.convention, step_clip=t.step_clip, max_step_m=t.max_step_m,
-                      max_step_rad=t.max_step_rad, binarize_gripper=t.binarize_gripper,
-                      gripper_threshold=t.gripper_threshold,
-                      gripper_open_value=float(t.gripper_open_value))
+    return ActionSpec(
+        convention=t.convention,
+        step_clip=t.step_clip,
+        max_step_m=t.max_step_m,
+        max_step_rad=t.max_step_rad,
+        binarize_gripper=t.binarize_gripper,
+        gripper_threshold=t.gripper_threshold,
+        gripper_open_value=float(t.gripper_open_value),
+    )
 
 
 def robot_toml_path(path: str | Path) -> Path:
@@ -353,8 +384,9 @@ def load_description(path: str | Path) -> RobotDescription:
     data = read_toml(toml_path, RobotDescriptionError, source=source)
     if "robot" not in data:
         raise RobotDescriptionError(source, "robot", "missing required table [robot]")
-    t = validate(_RobotTable, data["robot"], source=source, prefix="robot",
-                 error=RobotDescriptionError)
+    t = validate(
+        _RobotTable, data["robot"], source=source, prefix="robot", error=RobotDescriptionError
+    )
 
     def err(key: str, problem: str) -> RobotDescriptionError:
         return RobotDescriptionError(source, key, problem)

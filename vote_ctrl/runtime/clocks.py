@@ -41,8 +41,11 @@ def latency_model(cfg: LatencyConfig, seed: int) -> TimeModel:
     if cfg.model == "lognormal":
         return LogNormal(cfg.median_s, cfg.sigma, s, floor_s=cfg.min_s)
     if not cfg.trace_path:
-        raise ConfigError("configuration", "latency.trace_path",
-                          "expected a file of recorded latencies for latency.model = 'trace'")
+        raise ConfigError(
+            "configuration",
+            "latency.trace_path",
+            "expected a file of recorded latencies for latency.model = 'trace'",
+        )
     return Trace(load_trace(cfg.trace_path), s, floor_s=cfg.min_s)
 
 

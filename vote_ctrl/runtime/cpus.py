@@ -44,19 +44,28 @@ def plan_cpus(config: Config, available: list[int] | None = None) -> CpuPlan:
         return CpuPlan(avail, None, None, "realtime.pin_cpus = false")
     if len(avail) < 2:
         return CpuPlan(avail, None, None, f"{len(avail)} CPU available: nothing to separate")
-    for key, cpus in (("planner.worker_cpus", pl.worker_cpus),
-                      ("realtime.control_cpus", rt.control_cpus)):
+    for key, cpus in (
+        ("planner.worker_cpus", pl.worker_cpus),
+        ("realtime.control_cpus", rt.control_cpus),
+    ):
         missing = sorted(set(cpus) - set(avail))
         if missing:
-            raise ConfigError("configuration", key, f"CPUs {missing} are not available to "
-                              f"this process (it may use {avail})")
+            raise ConfigError(
+                "configuration",
+                key,
+                f"CPUs {missing} are not available to this process (it may use {avail})",
+            )
     worker = list(pl.worker_cpus) or [avail[-1]]
     control = list(rt.control_cpus) or [c for c in avail if c not in worker]
     if not control:
-        raise ConfigError("configuration", "planner.worker_cpus",
-                          f"{worker} leaves no CPU for the control thread (available {avail})")
-    return CpuPlan(avail, control, worker, "auto" if not (pl.worker_cpus or rt.control_cpus)
-                   else "configured")
+        raise ConfigError(
+            "configuration",
+            "planner.worker_cpus",
+            f"{worker} leaves no CPU for the control thread (available {avail})",
+        )
+    return CpuPlan(
+        avail, control, worker, "auto" if not (pl.worker_cpus or rt.control_cpus) else "configured"
+    )
 
 
 def pin_thread(cpus: list[int] | None) -> list[int] | None:

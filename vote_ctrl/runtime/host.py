@@ -62,16 +62,20 @@ class HostSpec:
         try:
             json.dumps(self.args, allow_nan=False)
         except (TypeError, ValueError) as exc:
-            raise HostError(f"host factory {self.factory!r}: arguments must be JSON ({exc})"
-                            ) from None
+            raise HostError(
+                f"host factory {self.factory!r}: arguments must be JSON ({exc})"
+            ) from None
 
     def to_json(self) -> dict[str, Any]:
         return {"factory": self.factory, "args": self.args}
 
     @classmethod
     def from_json(cls, data: Any) -> HostSpec:
-        if not (isinstance(data, dict) and isinstance(data.get("factory"), str)
-                and isinstance(data.get("args", {}), dict)):
+        if not (
+            isinstance(data, dict)
+            and isinstance(data.get("factory"), str)
+            and isinstance(data.get("args", {}), dict)
+        ):
             raise HostError(f"bad host description {data!r}")
         return cls(data["factory"], dict(data.get("args", {})))
 
@@ -89,8 +93,9 @@ class PolicyAsHost:
     """A plain :class:`~vote_ctrl.policy.base.Policy` as a host (no input preparation unless
     ``prepare`` is given). For policies built in this process: thread mode only."""
 
-    def __init__(self, policy: Policy,
-                 prepare: Callable[[Observation], Observation] | None = None) -> None:
+    def __init__(
+        self, policy: Policy, prepare: Callable[[Observation], Observation] | None = None
+    ) -> None:
         self.policy = check_policy(policy)
         self.prepare = prepare
         self.chunk_size = policy.chunk_size

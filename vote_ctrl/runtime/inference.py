@@ -105,8 +105,13 @@ class ThreadInference:
 
     mode: Mode = "thread"
 
-    def __init__(self, host: PolicyHost | HostSpec, *, cpus: list[int] | None = None,
-                 timeout_s: float | None = None) -> None:
+    def __init__(
+        self,
+        host: PolicyHost | HostSpec,
+        *,
+        cpus: list[int] | None = None,
+        timeout_s: float | None = None,
+    ) -> None:
         self._source = host
         self.host: PolicyHost | None = None
         self.cpus = cpus
@@ -151,8 +156,12 @@ class ThreadInference:
         self._broken = why
 
     def info(self) -> dict[str, Any]:
-        return {"mode": self.mode, "cpus": self._ran_on, "restarts": self.restarts,
-                "broken": self._broken or None}
+        return {
+            "mode": self.mode,
+            "cpus": self._ran_on,
+            "restarts": self.restarts,
+            "broken": self._broken or None,
+        }
 
     # control-thread calls -------------------------------------------------------------------
     def _call(self, what: str, *args: Any, timeout_s: float | None) -> None:
@@ -276,8 +285,15 @@ class ProcessInference:
 
     mode: Mode = "process"
 
-    def __init__(self, spec: HostSpec, *, cpus: list[int] | None, start_timeout_s: float,
-                 timeout_s: float, env: Mapping[str, str] | None = None) -> None:
+    def __init__(
+        self,
+        spec: HostSpec,
+        *,
+        cpus: list[int] | None,
+        start_timeout_s: float,
+        timeout_s: float,
+        env: Mapping[str, str] | None = None,
+    ) -> None:
         self.spec = spec
         self.cpus = cpus
         self.start_timeout_s = start_timeout_s
@@ -311,11 +327,19 @@ class ProcessInference:
         env.update(self.env)
         try:
             self._proc = subprocess.Popen(
-                [sys.executable, "-m", "vote_ctrl.runtime.worker", str(to_child_r),
-                 str(from_child_w)],
-                pass_fds=(to_child_r, from_child_w), stdin=subprocess.DEVNULL,
+                [
+                    sys.executable,
+                    "-m",
+                    "vote_ctrl.runtime.worker",
+                    str(to_child_r),
+                    str(from_child_w),
+                ],
+                pass_fds=(to_child_r, from_child_w),
+                stdin=subprocess.DEVNULL,
                 stdout=sys.__stderr__.fileno() if sys.__stderr__ else subprocess.DEVNULL,
-                start_new_session=True, env=env, close_fds=True,
+                start_new_session=True,
+                env=env,
+                close_fds=True,
             )
         finally:
             os.close(to_child_r)
@@ -340,15 +364,18 @@ class ProcessInference:
         while True:
             left = deadline - time.monotonic()
             if left <= 0:
-                raise PolicyStartError(f"policy worker: {what} did not finish within "
-                                       f"{timeout_s:g} s (planner.start_timeout_s)")
+                raise PolicyStartError(
+                    f"policy worker: {what} did not finish within "
+                    f"{timeout_s:g} s (planner.start_timeout_s)"
+                )
             try:
                 msg = self._channel.recv(min(left, 0.5))
             except (ChannelClosed, WireError) as exc:
                 self._note_exit()
-                raise PolicyStartError(f"policy worker exited during {what} "
-                                       f"({self._dead or exc}); see its messages above"
-                                       ) from None
+                raise PolicyStartError(
+                    f"policy worker exited during {what} "
+                    f"({self._dead or exc}); see its messages above"
+                ) from None
             if msg is None:
                 if self._proc is not None and self._proc.poll() is not None:
                     self._note_exit()
@@ -410,8 +437,13 @@ class ProcessInference:
         self._kill()
 
     def info(self) -> dict[str, Any]:
-        return {"mode": self.mode, "pid": self.pid, "cpus": self._ran_on,
-                "restarts": self.restarts, "exits": list(self.exits)}
+        return {
+            "mode": self.mode,
+            "pid": self.pid,
+            "cpus": self._ran_on,
+            "restarts": self.restarts,
+            "exits": list(self.exits),
+        }
 
     # calls ----------------------------------------------------------------------------------
     def _ensure(self) -> None:
@@ -447,15 +479,22 @@ class ProcessInference:
 
     def submit(self, request_id: int, obs: Observation) -> None:
         if self._channel is None or self._dead:
-            self._results.append(Result(request_id, "error", None,
-                                        f"policy worker is gone ({self._dead or 'not started'})"))
+            self._results.append(
+                Result(
+                    request_id,
+                    "error",
+                    None,
+                    f"policy worker is gone ({self._dead or 'not started'})",
+                )
+            )
             return
         try:
             self._channel.send(observation_message(request_id, obs))
         except ChannelClosed:
             self._note_exit()
-            self._results.append(Result(request_id, "error", None,
-                                        f"policy worker is gone ({self._dead})"))
+            self._results.append(
+                Result(request_id, "error", None, f"policy worker is gone ({self._dead})")
+            )
 
     def _drain(self, msgs: list[Message]) -> None:
         for msg in msgs:
@@ -499,7 +538,9 @@ def start_inference(config: Config, host: HostSpec | PolicyHost) -> Inference:
         if not isinstance(host, HostSpec):
             raise PolicyStartError(
                 "a policy object built in this process cannot move to a worker: describe it "
-                "with a HostSpec, or run it with --set planner.mode=thread")
-        return ProcessInference(host, cpus=plan.worker, start_timeout_s=pl.start_timeout_s,
-                                timeout_s=pl.start_timeout_s).start()
+                "with a HostSpec, or run it with --set planner.mode=thread"
+            )
+        return ProcessInference(
+            host, cpus=plan.worker, start_timeout_s=pl.start_timeout_s, timeout_s=pl.start_timeout_s
+        ).start()
     return ThreadInference(host, cpus=plan.worker, timeout_s=pl.start_timeout_s).start()

@@ -108,8 +108,15 @@ class Planner:
         step_offset: chunk action i is for step ``obs.step + i + step_offset``.
     """
 
-    def __init__(self, inference: Inference, history: ChunkHistory, clock: Clock,
-                 config: PlannerConfig, *, step_offset: int = 0) -> None:
+    def __init__(
+        self,
+        inference: Inference,
+        history: ChunkHistory,
+        clock: Clock,
+        config: PlannerConfig,
+        *,
+        step_offset: int = 0,
+    ) -> None:
         chunk_size = int(inference.chunk_size)
         if chunk_size < 1:
             raise ValueError(f"policy chunk_size must be >= 1, got {chunk_size}")
@@ -144,19 +151,20 @@ class Planner:
         self.inference.submit(rid, obs)
         res = self.inference.wait(rid, timeout_s)
         if res is None:
-            raise PolicyStartError(f"no first chunk within {timeout_s:g} s "
-                                   "(watchdog.first_chunk_timeout_s)")
+            raise PolicyStartError(
+                f"no first chunk within {timeout_s:g} s (watchdog.first_chunk_timeout_s)"
+            )
         if res.status != "ok":
             raise PolicyStartError(f"the first chunk failed ({res.status}): {res.detail}")
         try:
             actions = self._validate(res.actions)
         except ChunkRejected as exc:
-            raise PolicyStartError(f"the first chunk is invalid ({exc.reason}): {exc}"
-                                   ) from None
+            raise PolicyStartError(f"the first chunk is invalid ({exc.reason}): {exc}") from None
         self.stats.requests += 1
         self._primed = (obs, actions)
-        self._primed_record = ChunkRecord(rid, obs.step, obs.t_obs_s, t_start, math.nan,
-                                          res.compute_s, "ok", primed=True)
+        self._primed_record = ChunkRecord(
+            rid, obs.step, obs.t_obs_s, t_start, math.nan, res.compute_s, "ok", primed=True
+        )
 
     def begin(self, t0_s: float) -> None:
         """Put the primed chunk in the history for its step, ready at ``t0_s`` (the episode's
@@ -168,8 +176,9 @@ class Planner:
         assert self._primed_record is not None
         rec = dataclasses.replace(self._primed_record, t_ready_s=t0_s, t_received_s=t0_s)
         self.records.append(rec)
-        self.history.add(ActionChunk(obs.step + self.step_offset, actions, t0_s, t0_s,
-                                     rec.request_id))
+        self.history.add(
+            ActionChunk(obs.step + self.step_offset, actions, t0_s, t0_s, rec.request_id)
+        )
         self.stats.chunks += 1
         self._last_offer_step = obs.step
         self._busy_until = t0_s
@@ -189,7 +198,8 @@ class Planner:
             return False
         if self.config.trigger == "every":
             return self._last_offer_step is None or (
-                k - self._last_offer_step >= self.config.every_steps)
+                k - self._last_offer_step >= self.config.every_steps
+            )
         if virtual:
             return now_s >= self._busy_until and self._mailbox is None
         return not self._pending
@@ -225,8 +235,14 @@ class Planner:
             if res is not None:
                 self._handle(res, self.clock.now())
         for rid, p in list(self._pending.items()):
-            self._record(rid, p, math.nan, 0.0, "hung",
-                         f"no answer {self.config.stop_timeout_s:g} s after the episode ended")
+            self._record(
+                rid,
+                p,
+                math.nan,
+                0.0,
+                "hung",
+                f"no answer {self.config.stop_timeout_s:g} s after the episode ended",
+            )
             self.stats.hung += 1
             clean = False
         self._pending.clear()
@@ -242,8 +258,12 @@ class Planner:
         return rid
 
     def _validate(self, actions: object) -> np.ndarray:
-        return check_actions(actions, self.history.action_dim, chunk_size=self.chunk_size,
-                             max_abs=self.history.max_abs)
+        return check_actions(
+            actions,
+            self.history.action_dim,
+            chunk_size=self.chunk_size,
+            max_abs=self.history.max_abs,
+        )
 
     def _take_results(self, now_s: float) -> None:
         for res in self.inference.poll():
@@ -271,8 +291,9 @@ class Planner:
         t_ready = min(res.t_done_s, now_s) if math.isfinite(res.t_done_s) else now_s
         self._finish(res, p, t_ready, res.t_start_s, now_s)
 
-    def _finish(self, res: Result, p: _Pending, t_ready: float, t_start: float,
-                received: float) -> None:
+    def _finish(
+        self, res: Result, p: _Pending, t_ready: float, t_start: float, received: float
+    ) -> None:
         status, detail = res.status, res.detail
         if status == "superseded":
             self.stats.superseded += 1
@@ -288,8 +309,9 @@ class Planner:
                 status, detail = "invalid", f"{exc.reason}: {exc}"
                 self.stats.invalid[exc.reason] += 1
             else:
-                chunk = ActionChunk(p.step + self.step_offset, actions, p.t_obs_s, t_ready,
-                                    res.request_id)
+                chunk = ActionChunk(
+                    p.step + self.step_offset, actions, p.t_obs_s, t_ready, res.request_id
+                )
                 try:
                     self.history.add(chunk)
                     self.stats.chunks += 1
@@ -303,15 +325,29 @@ class Planner:
             self.stats.last_error = detail
             n = self.stats.errors + sum(self.stats.invalid.values())
             if n <= 5 or n % 100 == 0:
-                log.warning("planner: request %d %s: %s (%d so far)", res.request_id, status,
-                            detail, n)
-        self.records.append(ChunkRecord(res.request_id, p.step, p.t_obs_s, t_start, t_ready,
-                                        res.compute_s, status, detail, t_received_s=received))
+                log.warning(
+                    "planner: request %d %s: %s (%d so far)", res.request_id, status, detail, n
+                )
+        self.records.append(
+            ChunkRecord(
+                res.request_id,
+                p.step,
+                p.t_obs_s,
+                t_start,
+                t_ready,
+                res.compute_s,
+                status,
+                detail,
+                t_received_s=received,
+            )
+        )
 
-    def _record(self, rid: int, p: _Pending, t_ready: float, compute_s: float, status: str,
-                detail: str) -> None:
-        self.records.append(ChunkRecord(rid, p.step, p.t_obs_s, p.t_start_s, t_ready,
-                                        compute_s, status, detail))
+    def _record(
+        self, rid: int, p: _Pending, t_ready: float, compute_s: float, status: str, detail: str
+    ) -> None:
+        self.records.append(
+            ChunkRecord(rid, p.step, p.t_obs_s, p.t_start_s, t_ready, compute_s, status, detail)
+        )
 
     def _service_virtual(self, now_s: float) -> None:
         """Under SimClock: if the virtual worker is free at ``now_s``, run the waiting request
@@ -335,8 +371,9 @@ class Planner:
             self._hung = True
             self.stats.hung += 1
             self.stats.errors += 1
-            self.stats.last_error = (f"predict() did not return within "
-                                     f"{self.config.virtual_timeout_s:g} s")
+            self.stats.last_error = (
+                f"predict() did not return within {self.config.virtual_timeout_s:g} s"
+            )
             log.error("planner: %s; treating the policy as hung", self.stats.last_error)
             self._record(rid, p, math.nan, 0.0, "hung", self.stats.last_error)
             return

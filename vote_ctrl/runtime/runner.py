@@ -58,8 +58,12 @@ log = logging.getLogger(__name__)
 
 def build_history(config: Config, chunk_size: int | None = None) -> ChunkHistory:
     """The chunk history of ``[chunks]`` (safety layer 1: reject)."""
-    return ChunkHistory(config.chunks.action_dim, config.chunks.capacity,
-                        max_abs=config.chunks.max_abs, chunk_size=chunk_size)
+    return ChunkHistory(
+        config.chunks.action_dim,
+        config.chunks.capacity,
+        max_abs=config.chunks.max_abs,
+        chunk_size=chunk_size,
+    )
 
 
 @dataclass
@@ -110,8 +114,11 @@ def paused_gc(enabled: bool) -> Iterator[None]:
 
 
 def _empty_loop(t0_s: float, action_dim: int) -> LoopResult:
-    return LoopResult(t0_s=t0_s, action=TickRecord(action_columns(action_dim), 1),
-                      servo=TickRecord(SERVO_COLUMNS, 1))
+    return LoopResult(
+        t0_s=t0_s,
+        action=TickRecord(action_columns(action_dim), 1),
+        servo=TickRecord(SERVO_COLUMNS, 1),
+    )
 
 
 class Runner:
@@ -145,22 +152,37 @@ class Runner:
         self.driver = driver
         self.clock = clock if clock is not None else build_clock(config)
         self.history = build_history(config, inference.chunk_size)
-        self.planner = Planner(inference, self.history, self.clock, config.planner,
-                               step_offset=config.control.step_offset)
+        self.planner = Planner(
+            inference,
+            self.history,
+            self.clock,
+            config.planner,
+            step_offset=config.control.step_offset,
+        )
         self.loop = ControlLoop(
-            self.clock, self.history, ensemble_from_config(config.ensemble), config.control,
-            config.watchdog, action_stage=stack.action_stage, servo_stage=stack.servo_stage,
-            observer=self.planner, source=source,
+            self.clock,
+            self.history,
+            ensemble_from_config(config.ensemble),
+            config.control,
+            config.watchdog,
+            action_stage=stack.action_stage,
+            servo_stage=stack.servo_stage,
+            observer=self.planner,
+            source=source,
         )
 
     def _realtime(self, plan: CpuPlan) -> contextlib.AbstractContextManager[Any]:
         if self.clock.is_virtual:
             return contextlib.nullcontext(None)
         rt = self.config.realtime
-        return realtime_thread(sched_fifo=rt.sched_fifo, fifo_priority=rt.fifo_priority,
-                               timer_slack_ns=rt.timer_slack_ns,
-                               switch_interval_s=rt.hold_switch_interval_s, spin_s=rt.spin_s,
-                               cpus=plan.control)
+        return realtime_thread(
+            sched_fifo=rt.sched_fifo,
+            fifo_priority=rt.fifo_priority,
+            timer_slack_ns=rt.timer_slack_ns,
+            switch_interval_s=rt.hold_switch_interval_s,
+            spin_s=rt.spin_s,
+            cpus=plan.control,
+        )
 
     def run(
         self,
@@ -181,15 +203,15 @@ class Runner:
                 initial = driver.connect()
                 self.stack.warm_up(initial.q)
             self.inference.reset(dict(episode or {}))
-            self.planner.prime(self.source.observe(0, clock.now()),
-                               cfg.watchdog.first_chunk_timeout_s)
+            self.planner.prime(
+                self.source.observe(0, clock.now()), cfg.watchdog.first_chunk_timeout_s
+            )
         except PolicyStartError as exc:
             log.error("the policy is not ready: %s; the arm was not enabled", exc)
             loop = _empty_loop(clock.now(), cfg.chunks.action_dim)
             loop.faults.append(Fault(clock.now(), -1, "policy_not_ready", str(exc), False))
             loop.stopped_by = "fault:policy_not_ready"
-            return self._finish(loop, initial, None, plan, started=False, rested=False,
-                                estop=False)
+            return self._finish(loop, initial, None, plan, started=False, rested=False, estop=False)
         except BaseException:
             if driver is not None:
                 with contextlib.suppress(Exception):
@@ -198,14 +220,21 @@ class Runner:
         if stop.requested:  # a signal during set-up: never enable the arm
             loop = _empty_loop(clock.now(), cfg.chunks.action_dim)
             loop.stopped_by, loop.interrupted = str(stop.reason), True
-            return self._finish(loop, initial, None, plan, started=False, rested=True,
-                                estop=False)
-        return self._run_enabled(initial, plan, stop, duration_s=duration_s,
-                                 max_steps=max_steps, until=until)
+            return self._finish(loop, initial, None, plan, started=False, rested=True, estop=False)
+        return self._run_enabled(
+            initial, plan, stop, duration_s=duration_s, max_steps=max_steps, until=until
+        )
 
-    def _run_enabled(self, initial: JointState | None, plan: CpuPlan, stop: StopRequest, *,
-                     duration_s: float | None, max_steps: int | None,
-                     until: Callable[[], bool] | None) -> RunResult:
+    def _run_enabled(
+        self,
+        initial: JointState | None,
+        plan: CpuPlan,
+        stop: StopRequest,
+        *,
+        duration_s: float | None,
+        max_steps: int | None,
+        until: Callable[[], bool] | None,
+    ) -> RunResult:
         clock, driver, cfg = self.clock, self.driver, self.config
         estop = rested = False
         rt_report: RealtimeReport | None = None
@@ -217,12 +246,15 @@ class Runner:
             if driver is not None:
                 self.stack.start(driver.read().q)
             lead = 0.0 if clock.is_virtual else cfg.realtime.start_lead_s
-            with self._realtime(plan) as rt_report, paused_gc(
-                    cfg.realtime.gc_freeze and not clock.is_virtual):
+            with (
+                self._realtime(plan) as rt_report,
+                paused_gc(cfg.realtime.gc_freeze and not clock.is_virtual),
+            ):
                 t0 = clock.now() + lead  # after the collection: tick 0 is not late
                 self.planner.begin(t0)
-                loop = self.loop.run(t0_s=t0, duration_s=duration_s, max_steps=max_steps,
-                                     until=until, stop=stop)
+                loop = self.loop.run(
+                    t0_s=t0, duration_s=duration_s, max_steps=max_steps, until=until, stop=stop
+                )
                 estop = any(f.estop for f in loop.faults)
                 if not estop:
                     try:
@@ -245,8 +277,9 @@ class Runner:
             stop.moving = False
         self._park(estop=estop)
         assert loop is not None
-        return self._finish(loop, initial, rt_report, plan, started=True, rested=rested,
-                            estop=estop)
+        return self._finish(
+            loop, initial, rt_report, plan, started=True, rested=rested, estop=estop
+        )
 
     def _park(self, *, estop: bool) -> None:
         driver = self.driver
@@ -260,17 +293,26 @@ class Runner:
         finally:
             driver.close()
 
-    def _finish(self, loop: LoopResult, initial: JointState | None,
-                rt_report: RealtimeReport | None, plan: CpuPlan, *, started: bool,
-                rested: bool, estop: bool) -> RunResult:
+    def _finish(
+        self,
+        loop: LoopResult,
+        initial: JointState | None,
+        rt_report: RealtimeReport | None,
+        plan: CpuPlan,
+        *,
+        started: bool,
+        rested: bool,
+        estop: bool,
+    ) -> RunResult:
         if not started and self.driver is not None:
             with contextlib.suppress(Exception):
                 self.driver.close()
         clean = self.planner.stop()
         stats = self.planner.stats
         if stats.worker_exits:
-            loop.faults.append(Fault(self.clock.now(), -1, "policy_worker_died",
-                                     stats.last_error, False))
+            loop.faults.append(
+                Fault(self.clock.now(), -1, "policy_worker_died", stats.last_error, False)
+            )
         for f in loop.faults:
             log.warning("fault at step %d (t=%.3f s): %s", f.step, f.t_s, f.message)
         return RunResult(

@@ -67,8 +67,9 @@ class BareStack:
 
 def build_servo_path(config: Config, robot: Robot) -> ServoPath:
     """Ruckig -> safety filter as ``[control]``, ``[smoothing]`` and ``[safety]`` say."""
-    return ServoPath.for_robot(robot, control=config.control, smoothing=config.smoothing,
-                               safety=config.safety)
+    return ServoPath.for_robot(
+        robot, control=config.control, smoothing=config.smoothing, safety=config.safety
+    )
 
 
 def build_ik(config: Config, robot: Robot) -> IKSolver:
@@ -100,10 +101,13 @@ class ArmStack:
         wd = config.watchdog
         c = config.control
         servo_stage = ArmServoStage(
-            robot, servo, driver,
+            robot,
+            servo,
+            driver,
             feedback=FeedbackWatchdog(wd.feedback_timeout_s),
-            tracking=TrackingWatchdog(np.full(robot.n_joints, wd.tracking_error_rad),
-                                      wd.tracking_ticks),
+            tracking=TrackingWatchdog(
+                np.full(robot.n_joints, wd.tracking_error_rad), wd.tracking_ticks
+            ),
             capacity=int((max_steps / c.action_hz + 4) * c.servo_hz),
         )
         return cls(config, robot, driver, servo, ee, ik, action, servo_stage)

@@ -43,8 +43,11 @@ MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
 MAX_ARRAYS = 256
 MAX_NDIM = 8
 DTYPES: dict[str, np.dtype[Any]] = {
-    "<f8": np.dtype("<f8"), "<f4": np.dtype("<f4"), "<i8": np.dtype("<i8"),
-    "|u1": np.dtype("|u1"), "|b1": np.dtype("|b1"),
+    "<f8": np.dtype("<f8"),
+    "<f4": np.dtype("<f4"),
+    "<i8": np.dtype("<i8"),
+    "|u1": np.dtype("|u1"),
+    "|b1": np.dtype("|b1"),
 }
 IMAGE = "image/"
 STATE = "state/"
@@ -64,8 +67,11 @@ class Message:
     arrays: dict[str, np.ndarray] = field(default_factory=dict)
 
 
-def encode(kind: str, fields: Mapping[str, Any] | None = None,
-           arrays: Mapping[str, np.ndarray] | None = None) -> bytes:
+def encode(
+    kind: str,
+    fields: Mapping[str, Any] | None = None,
+    arrays: Mapping[str, np.ndarray] | None = None,
+) -> bytes:
     """One frame. Arrays are converted to a :data:`DTYPES` dtype (float64 stays float64)."""
     specs: list[list[Any]] = []
     chunks: list[bytes] = []
@@ -75,17 +81,23 @@ def encode(kind: str, fields: Mapping[str, Any] | None = None,
             arr = arr.astype("<i8")  # every integer array travels as int64
         key = arr.dtype.newbyteorder("<").str if arr.dtype.kind == "f" else arr.dtype.str
         if key not in DTYPES:
-            raise WireError(f"array {name!r}: dtype {arr.dtype} cannot be sent (allowed: "
-                            f"{', '.join(DTYPES)})")
+            raise WireError(
+                f"array {name!r}: dtype {arr.dtype} cannot be sent (allowed: {', '.join(DTYPES)})"
+            )
         arr = np.asarray(arr, dtype=DTYPES[key], order="C")  # (ascontiguousarray makes 0-d 1-d)
         specs.append([name, key, list(arr.shape)])
         chunks.append(arr.tobytes())
-    header = json.dumps({"kind": kind, "fields": dict(fields or {}), "arrays": specs},
-                        separators=(",", ":"), allow_nan=False).encode()
+    header = json.dumps(
+        {"kind": kind, "fields": dict(fields or {}), "arrays": specs},
+        separators=(",", ":"),
+        allow_nan=False,
+    ).encode()
     payload = b"".join(chunks)
     if len(header) > MAX_HEADER_BYTES or len(payload) > MAX_PAYLOAD_BYTES:
-        raise WireError(f"{kind} message too large: header {len(header)} B, payload "
-                        f"{len(payload)} B (limits {MAX_HEADER_BYTES}, {MAX_PAYLOAD_BYTES})")
+        raise WireError(
+            f"{kind} message too large: header {len(header)} B, payload "
+            f"{len(payload)} B (limits {MAX_HEADER_BYTES}, {MAX_PAYLOAD_BYTES})"
+        )
     return _PREFIX.pack(MAGIC, len(header), len(payload)) + header + payload
 
 
@@ -93,17 +105,24 @@ def frame_sizes(prefix: bytes) -> tuple[int, int]:
     """``(header_len, payload_len)`` from the first :data:`PREFIX_BYTES` bytes of a frame."""
     magic, h, p = _PREFIX.unpack(prefix)
     if magic != MAGIC:
-        raise WireError(f"bad frame magic {magic!r} (expected {MAGIC!r}): not a vote-ctrl "
-                        "worker stream, or out of step")
+        raise WireError(
+            f"bad frame magic {magic!r} (expected {MAGIC!r}): not a vote-ctrl "
+            "worker stream, or out of step"
+        )
     if h > MAX_HEADER_BYTES or p > MAX_PAYLOAD_BYTES:
         raise WireError(f"frame too large: header {h} B, payload {p} B")
     return h, p
 
 
 def _shape(name: str, value: Any) -> tuple[int, ...]:
-    if not isinstance(value, list) or len(value) > MAX_NDIM or not all(
+    if (
+        not isinstance(value, list)
+        or len(value) > MAX_NDIM
+        or not all(
             isinstance(d, int) and not isinstance(d, bool) and 0 <= d <= MAX_PAYLOAD_BYTES
-            for d in value):
+            for d in value
+        )
+    ):
         raise WireError(f"array {name!r}: bad shape {value!r}")
     return tuple(value)
 
@@ -124,8 +143,12 @@ def decode(header: bytes, payload: bytes) -> Message:
     arrays: dict[str, np.ndarray] = {}
     offset = 0
     for spec in specs:
-        if not (isinstance(spec, list) and len(spec) == 3 and isinstance(spec[0], str)
-                and isinstance(spec[1], str)):
+        if not (
+            isinstance(spec, list)
+            and len(spec) == 3
+            and isinstance(spec[0], str)
+            and isinstance(spec[1], str)
+        ):
             raise WireError(f"bad array description {spec!r}")
         name, key, shape = spec[0], spec[1], _shape(spec[0], spec[2])
         if key not in DTYPES:
@@ -135,8 +158,9 @@ def decode(header: bytes, payload: bytes) -> Message:
         dtype = DTYPES[key]
         nbytes = math.prod(shape) * dtype.itemsize
         if offset + nbytes > len(payload):
-            raise WireError(f"array {name!r} {list(shape)} runs past the payload "
-                            f"({len(payload)} B)")
+            raise WireError(
+                f"array {name!r} {list(shape)} runs past the payload ({len(payload)} B)"
+            )
         arr = np.frombuffer(payload, dtype=dtype, count=math.prod(shape), offset=offset)
         arrays[name] = arr.reshape(shape)
         offset += nbytes
@@ -183,8 +207,16 @@ def observation_message(request_id: int, obs: Observation, *, kind: str = "obs")
         arrays[IMAGE + name] = value
     for name, value in obs.state.items():
         arrays[STATE + name] = value
-    return encode(kind, {"id": request_id, "step": int(obs.step), "t_obs_s": float(obs.t_obs_s),
-                         "instruction": obs.instruction}, arrays)
+    return encode(
+        kind,
+        {
+            "id": request_id,
+            "step": int(obs.step),
+            "t_obs_s": float(obs.t_obs_s),
+            "instruction": obs.instruction,
+        },
+        arrays,
+    )
 
 
 def observation_from(msg: Message) -> tuple[int, Observation]:
@@ -196,14 +228,25 @@ def observation_from(msg: Message) -> tuple[int, Observation]:
         proprio = msg.arrays[PROPRIO]
     except KeyError as exc:
         raise WireError(f"obs message lacks {exc}") from None
-    if not (isinstance(rid, int) and isinstance(step, int) and isinstance(t_obs, int | float)
-            and isinstance(text, str)):
-        raise WireError("obs message: id and step must be integers, t_obs_s a number, "
-                        "instruction a string")
-    images = {k[len(IMAGE):]: v for k, v in msg.arrays.items() if k.startswith(IMAGE)}
-    state = {k[len(STATE):]: v for k, v in msg.arrays.items() if k.startswith(STATE)}
-    return rid, Observation(step=step, t_obs_s=float(t_obs), instruction=text, images=images,
-                            proprio=proprio, state=state)
+    if not (
+        isinstance(rid, int)
+        and isinstance(step, int)
+        and isinstance(t_obs, int | float)
+        and isinstance(text, str)
+    ):
+        raise WireError(
+            "obs message: id and step must be integers, t_obs_s a number, instruction a string"
+        )
+    images = {k[len(IMAGE) :]: v for k, v in msg.arrays.items() if k.startswith(IMAGE)}
+    state = {k[len(STATE) :]: v for k, v in msg.arrays.items() if k.startswith(STATE)}
+    return rid, Observation(
+        step=step,
+        t_obs_s=float(t_obs),
+        instruction=text,
+        images=images,
+        proprio=proprio,
+        state=state,
+    )
 
 
 @dataclass(frozen=True)
@@ -230,28 +273,47 @@ class Result:
 RESULT_STATUSES = ("ok", "error", "invalid", "superseded")
 
 
-def output_result(request_id: int, actions: object, t_start_s: float, t_done_s: float
-                  ) -> Result:
+def output_result(request_id: int, actions: object, t_start_s: float, t_done_s: float) -> Result:
     """The result of a host's output, checked the same way wherever it ran: a real-valued
     numpy array is ``ok`` (shape and values are the planner's to judge), anything else is
     ``invalid`` (``not_array``) and never crosses the wire."""
     compute = t_done_s - t_start_s
-    if not isinstance(actions, np.ndarray) or not (
-            np.issubdtype(actions.dtype, np.number) or actions.dtype == np.bool_) or (
-            np.iscomplexobj(actions)):
-        got = (f"dtype {actions.dtype}" if isinstance(actions, np.ndarray)
-               else type(actions).__name__)
-        return Result(request_id, "invalid", None, f"expected a real numpy array, got {got}",
-                      t_start_s, t_done_s, compute, "not_array")
+    if (
+        not isinstance(actions, np.ndarray)
+        or not (np.issubdtype(actions.dtype, np.number) or actions.dtype == np.bool_)
+        or (np.iscomplexobj(actions))
+    ):
+        got = (
+            f"dtype {actions.dtype}" if isinstance(actions, np.ndarray) else type(actions).__name__
+        )
+        return Result(
+            request_id,
+            "invalid",
+            None,
+            f"expected a real numpy array, got {got}",
+            t_start_s,
+            t_done_s,
+            compute,
+            "not_array",
+        )
     return Result(request_id, "ok", actions, "", t_start_s, t_done_s, compute)
 
 
 def result_message(res: Result) -> bytes:
     arrays = {"actions": res.actions} if res.actions is not None else {}
-    return encode("result", {"id": res.request_id, "status": res.status, "detail": res.detail,
-                             "reason": res.reason, "t_start_s": _finite(res.t_start_s),
-                             "t_done_s": _finite(res.t_done_s),
-                             "compute_s": _finite(res.compute_s)}, arrays)
+    return encode(
+        "result",
+        {
+            "id": res.request_id,
+            "status": res.status,
+            "detail": res.detail,
+            "reason": res.reason,
+            "t_start_s": _finite(res.t_start_s),
+            "t_done_s": _finite(res.t_done_s),
+            "compute_s": _finite(res.compute_s),
+        },
+        arrays,
+    )
 
 
 def _finite(x: float) -> float | None:
@@ -267,11 +329,23 @@ def result_from(msg: Message) -> Result:
     f = msg.fields
     rid, status, detail = f.get("id"), f.get("status"), f.get("detail", "")
     reason = f.get("reason", "")
-    if not isinstance(rid, int) or status not in RESULT_STATUSES or not isinstance(detail, str) \
-            or not isinstance(reason, str):
+    if (
+        not isinstance(rid, int)
+        or status not in RESULT_STATUSES
+        or not isinstance(detail, str)
+        or not isinstance(reason, str)
+    ):
         raise WireError(f"bad result message fields {sorted(f)}")
     actions = msg.arrays.get("actions")
     if status == "ok" and actions is None:
         raise WireError("an ok result without actions")
-    return Result(rid, status, actions, detail, _time(f.get("t_start_s")),
-                  _time(f.get("t_done_s")), _time(f.get("compute_s")), reason)
+    return Result(
+        rid,
+        status,
+        actions,
+        detail,
+        _time(f.get("t_start_s")),
+        _time(f.get("t_done_s")),
+        _time(f.get("compute_s")),
+        reason,
+    )

@@ -86,9 +86,17 @@ def _result_frame(res: Result) -> bytes:
     try:
         return result_message(res)
     except (WireError, TypeError, ValueError) as exc:
-        return result_message(Result(res.request_id, "error", None,
-                                     f"policy output cannot be sent: {exc}", res.t_start_s,
-                                     res.t_done_s, res.compute_s))
+        return result_message(
+            Result(
+                res.request_id,
+                "error",
+                None,
+                f"policy output cannot be sent: {exc}",
+                res.t_start_s,
+                res.t_done_s,
+                res.compute_s,
+            )
+        )
 
 
 def serve(channel: Channel, host: PolicyHost) -> None:
@@ -147,8 +155,11 @@ def main(argv: list[str] | None = None) -> int:
         try:
             cpus = _pin(setup.fields.get("cpus"))
             host = HostSpec.from_json(setup.fields.get("host")).build()
-            channel.send(encode("ready", {"chunk_size": int(host.chunk_size), "pid": os.getpid(),
-                                          "cpus": cpus}))
+            channel.send(
+                encode(
+                    "ready", {"chunk_size": int(host.chunk_size), "pid": os.getpid(), "cpus": cpus}
+                )
+            )
         except Exception as exc:
             traceback.print_exc(file=sys.stderr)
             channel.send(encode("fatal", {"error": _error(exc)}))

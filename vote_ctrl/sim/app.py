@@ -87,8 +87,11 @@ def expert_noise(config: Config) -> ExpertNoise | None:
     s = config.sim
     if s.noise_translation_m == 0 and s.noise_rotation_rad == 0 and s.wrong_mode_prob == 0:
         return None
-    return ExpertNoise(translation_sigma_m=s.noise_translation_m,
-                       rotation_sigma_rad=s.noise_rotation_rad, wrong_mode_prob=s.wrong_mode_prob)
+    return ExpertNoise(
+        translation_sigma_m=s.noise_translation_m,
+        rotation_sigma_rad=s.noise_rotation_rad,
+        wrong_mode_prob=s.wrong_mode_prob,
+    )
 
 
 def expert_config(config: Config) -> ExpertConfig:
@@ -126,11 +129,20 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
             check_image_size(scene, width=image_size[1], height=image_size[0])
         except ValueError as exc:
             raise VoteCtrlError(f"{policy_name}: {exc}") from None
-    host = host_spec(robot=robot.name, task=task.name, policy=policy_name, camera=camera,
-                     image_size=image_size, wrist_size=wrist_size, chunk=config.sim.chunk,
-                     expert=expert_config(config), noise=expert_noise(config))
-    return SimSetup(config, robot, task, scene, policy_name, image_size, camera, wrist_size,
-                    host, chunk)
+    host = host_spec(
+        robot=robot.name,
+        task=task.name,
+        policy=policy_name,
+        camera=camera,
+        image_size=image_size,
+        wrist_size=wrist_size,
+        chunk=config.sim.chunk,
+        expert=expert_config(config),
+        noise=expert_noise(config),
+    )
+    return SimSetup(
+        config, robot, task, scene, policy_name, image_size, camera, wrist_size, host, chunk
+    )
 
 
 # -- tables ------------------------------------------------------------------------------------
@@ -147,10 +159,15 @@ def _fmt(v: Any) -> str:
 
 
 EPISODE_COLUMNS = (
-    ("seed", "seed"), ("success", "success"), ("steps_to_success", "steps"),
-    ("action_ticks", "ticks"), ("deadline_misses", "misses"),
-    ("safety_interventions", "filter"), ("stale_dropped", "stale"),
-    ("committee_mean", "committee"), ("latency_p50_ms", "lat p50 ms"),
+    ("seed", "seed"),
+    ("success", "success"),
+    ("steps_to_success", "steps"),
+    ("action_ticks", "ticks"),
+    ("deadline_misses", "misses"),
+    ("safety_interventions", "filter"),
+    ("stale_dropped", "stale"),
+    ("committee_mean", "committee"),
+    ("latency_p50_ms", "lat p50 ms"),
     ("latency_p99_ms", "lat p99 ms"),
 )
 
@@ -166,16 +183,20 @@ def episode_table(rows: list[dict[str, Any]]) -> str:
 def summarize(rows: list[dict[str, Any]], results: list[EpisodeResult]) -> dict[str, Any]:
     """The run's totals. An interrupted episode (a signal) is neither a success nor a failure:
     ``success_rate`` is over the episodes that ran to their end."""
-    lat = np.concatenate([chunk_latencies_s(ep.run.chunks) for ep in results]) if results else (
-        np.zeros(0))
+    lat = (
+        np.concatenate([chunk_latencies_s(ep.run.chunks) for ep in results])
+        if results
+        else (np.zeros(0))
+    )
     done = [r for r in rows if not r["interrupted"]]
     succ = [r for r in done if r["success"]]
     return {
         "episodes": len(done),
         "interrupted_episodes": len(rows) - len(done),
         "success_rate": len(succ) / len(done) if done else 0.0,
-        "steps_to_success_mean": (float(np.mean([r["steps_to_success"] for r in succ]))
-                                  if succ else None),
+        "steps_to_success_mean": (
+            float(np.mean([r["steps_to_success"] for r in succ])) if succ else None
+        ),
         "action_ticks": int(sum(r["action_ticks"] for r in rows)),
         "deadline_misses": int(sum(r["deadline_misses"] for r in rows)),
         "safety_interventions": int(sum(r["safety_interventions"] for r in rows)),
@@ -209,8 +230,9 @@ def run_episodes(
     for i, seed in enumerate(seeds):
         if stop is not None and stop.requested:
             break
-        ep = run_episode(s.config, s.robot, s.scene, s.task, inference, seed,
-                         video_fps=video_fps, stop=stop)
+        ep = run_episode(
+            s.config, s.robot, s.scene, s.task, inference, seed, video_fps=video_fps, stop=stop
+        )
         results.append(ep)
         row = ep.summary()
         rows.append(row)
@@ -220,8 +242,10 @@ def run_episodes(
             bar.update(i + 1, success=sum(r["success"] for r in rows if not r["interrupted"]))
         if ep.run.loop.interrupted:
             how = "brought to rest" if ep.rested else "e-stopped"
-            print(f"\n{ep.run.loop.stopped_by}: the arm was {how}; the episodes so far are "
-                  "recorded", file=sys.stderr)
+            print(
+                f"\n{ep.run.loop.stopped_by}: the arm was {how}; the episodes so far are recorded",
+                file=sys.stderr,
+            )
             break
     if not quiet:
         bar.close()
@@ -275,24 +299,39 @@ def sim_command(resolved: ResolvedConfig, args: SimOptions) -> int:
     log.write_config(resolved)
     seeds = [cfg.run.seed + i for i in range(cfg.sim.episodes)]
     out = sys.stderr if args.json else sys.stdout
-    print(f"vote-ctrl sim: robot {cfg.run.robot}, task {s.task.name}, policy "
-          f"{s.policy_name}, ensemble {cfg.ensemble.kind}, clock {cfg.run.clock}, "
-          f"{cfg.control.action_hz:g} Hz actions / {cfg.control.servo_hz:g} Hz servo, "
-          f"planner {cfg.planner.mode}, {len(seeds)} episode(s)", file=out)
+    print(
+        f"vote-ctrl sim: robot {cfg.run.robot}, task {s.task.name}, policy "
+        f"{s.policy_name}, ensemble {cfg.ensemble.kind}, clock {cfg.run.clock}, "
+        f"{cfg.control.action_hz:g} Hz actions / {cfg.control.servo_hz:g} Hz servo, "
+        f"planner {cfg.planner.mode}, {len(seeds)} episode(s)",
+        file=out,
+    )
     t0 = time.perf_counter()
     video_fps = cfg.sim.video_fps if args.video else None
     with stop_signals() as stop:
         with policy_inference(s) as inference:
-            results, rows = run_episodes(s, seeds, inference, run_dir=log.path, stop=stop,
-                                         video_fps=video_fps, quiet=args.quiet)
+            results, rows = run_episodes(
+                s,
+                seeds,
+                inference,
+                run_dir=log.path,
+                stop=stop,
+                video_fps=video_fps,
+                quiet=args.quiet,
+            )
             worker = inference.info()
         summary = summarize(rows, results) | {
-            "robot": cfg.run.robot, "task": s.task.name, "policy": s.policy_name,
-            "ensemble": cfg.ensemble.kind, "clock": cfg.run.clock,
-            "planner": cfg.planner.mode, "inference": worker,
+            "robot": cfg.run.robot,
+            "task": s.task.name,
+            "policy": s.policy_name,
+            "ensemble": cfg.ensemble.kind,
+            "clock": cfg.run.clock,
+            "planner": cfg.planner.mode,
+            "inference": worker,
             "stopped_by": stop.reason or "completed",
             "rested": bool(results[-1].rested) if results else True,
-            "wall_s": round(time.perf_counter() - t0, 2), "run_dir": str(log.path),
+            "wall_s": round(time.perf_counter() - t0, 2),
+            "run_dir": str(log.path),
         }
         if args.video and results and not stop.requested:
             from vote_ctrl.sim.video import write_video
@@ -308,12 +347,17 @@ def sim_command(resolved: ResolvedConfig, args: SimOptions) -> int:
 
 
 def _summary_text(sm: dict[str, Any]) -> str:
-    lat = (f"chunk latency p50 {sm['latency_p50_ms']} ms, p99 {sm['latency_p99_ms']} ms"
-           if sm["latency_p50_ms"] is not None else "no chunks")
-    steps = (f"{sm['steps_to_success_mean']:.1f}" if sm["steps_to_success_mean"] is not None
-             else "-")
-    stopped = (f" ({sm['interrupted_episodes']} interrupted by {sm['stopped_by']}, not counted)"
-               if sm.get("interrupted_episodes") else "")
+    lat = (
+        f"chunk latency p50 {sm['latency_p50_ms']} ms, p99 {sm['latency_p99_ms']} ms"
+        if sm["latency_p50_ms"] is not None
+        else "no chunks"
+    )
+    steps = f"{sm['steps_to_success_mean']:.1f}" if sm["steps_to_success_mean"] is not None else "-"
+    stopped = (
+        f" ({sm['interrupted_episodes']} interrupted by {sm['stopped_by']}, not counted)"
+        if sm.get("interrupted_episodes")
+        else ""
+    )
     return (
         f"success {sm['success_rate'] * 100:.1f}% of {sm['episodes']}{stopped}; steps to success "
         f"{steps}; {sm['action_ticks']} action ticks; {sm['deadline_misses']} deadline misses; "
@@ -342,20 +386,40 @@ def collect_command(resolved: ResolvedConfig, args: CollectOptions) -> int:
         scene.camera_id(cfg.sim.camera)
     except ValueError as exc:
         raise VoteCtrlError(f"sim.camera: {exc}") from None
-    job = CollectJob(config=cfg, robot=robot.name, task=task.name, episodes=args.episodes,
-                     seed0=cfg.run.seed, seed_step=1, image_size=args.image_size,
-                     chunk=cfg.sim.chunk,
-                     noise=expert_noise(cfg), motion=expert_config(cfg), camera=cfg.sim.camera,
-                     wrist=args.wrist)
+    job = CollectJob(
+        config=cfg,
+        robot=robot.name,
+        task=task.name,
+        episodes=args.episodes,
+        seed0=cfg.run.seed,
+        seed_step=1,
+        image_size=args.image_size,
+        chunk=cfg.sim.chunk,
+        noise=expert_noise(cfg),
+        motion=expert_config(cfg),
+        camera=cfg.sim.camera,
+        wrist=args.wrist,
+    )
     with stop_signals() as stop:
-        st = collect_parallel(job, args.out, workers=args.workers,
-                              overwrite=args.overwrite, progress=progress, stop=stop)
+        st = collect_parallel(
+            job,
+            args.out,
+            workers=args.workers,
+            overwrite=args.overwrite,
+            progress=progress,
+            stop=stop,
+        )
         bar.close()
-        print(f"collected {st.kept} episodes ({st.steps} steps, {st.failed} failed and dropped) "
-              f"in {time.perf_counter() - t0:.0f} s -> {args.out}")
+        print(
+            f"collected {st.kept} episodes ({st.steps} steps, {st.failed} failed and dropped) "
+            f"in {time.perf_counter() - t0:.0f} s -> {args.out}"
+        )
         if st.stopped_by or stop.requested:
-            print(f"collect: stopped by {st.stopped_by or stop.reason}; the interrupted episode "
-                  f"was dropped, the {st.kept} before it are in {args.out}", file=sys.stderr)
+            print(
+                f"collect: stopped by {st.stopped_by or stop.reason}; the interrupted episode "
+                f"was dropped, the {st.kept} before it are in {args.out}",
+                file=sys.stderr,
+            )
             return stop.exit_code or exit_code(st.stopped_by)
     if st.kept < args.episodes:
         raise VoteCtrlError(f"collect: only {st.kept} of {args.episodes} episodes succeeded")

@@ -88,12 +88,23 @@ class RecordingHost:
     observation's rendered image, proprio, privileged targets and (DART) clean label are kept
     per step for the dataset. :meth:`take` hands an episode's records over and clears them."""
 
-    def __init__(self, robot: Robot, scene: SimScene, task: TaskSpec, *,
-                 image_size: tuple[int, int], camera: str, wrist: bool, chunk: int,
-                 noise: ExpertNoise | None, motion: ExpertConfig | None) -> None:
+    def __init__(
+        self,
+        robot: Robot,
+        scene: SimScene,
+        task: TaskSpec,
+        *,
+        image_size: tuple[int, int],
+        camera: str,
+        wrist: bool,
+        chunk: int,
+        noise: ExpertNoise | None,
+        motion: ExpertConfig | None,
+    ) -> None:
         self.robot, self.task = robot, task
-        self.inputs = SimInputs(scene, image_size=image_size, camera=camera,
-                                wrist_size=image_size if wrist else None)
+        self.inputs = SimInputs(
+            scene, image_size=image_size, camera=camera, wrist_size=image_size if wrist else None
+        )
         self.n_cubes = len(task.cubes.cubes)
         self.chunk, self.noise, self.motion = chunk, noise, motion
         self.chunk_size = chunk
@@ -109,8 +120,9 @@ class RecordingHost:
         self.cubes: dict[int, np.ndarray] = {}
 
     def _expert(self, noise: ExpertNoise | None) -> ScriptedExpert:
-        return ScriptedExpert.from_robot(self.task, self.robot, chunk_size=self.chunk,
-                                         config=self.motion, noise=noise)
+        return ScriptedExpert.from_robot(
+            self.task, self.robot, chunk_size=self.chunk, config=self.motion, noise=noise
+        )
 
     def reset(self, episode: Mapping[str, Any]) -> None:
         seed = int(episode["seed"])
@@ -196,19 +208,39 @@ def collect(
     height, width = image_size
     stats = CollectStats()
     info = {
-        "simulator": "mujoco", "robot": robot.name, "task": task.name,
-        "camera": camera, "wrist_camera": wrist, "expert": "ScriptedExpert", "chunk": chunk,
+        "simulator": "mujoco",
+        "robot": robot.name,
+        "task": task.name,
+        "camera": camera,
+        "wrist_camera": wrist,
+        "expert": "ScriptedExpert",
+        "chunk": chunk,
         "expert_square_up": (motion or ExpertConfig()).square_up,
         "noise": dataclasses.asdict(noise) if noise else None,
         "labels": "clean expert on the observed state (DART)" if noise else "executed actions",
         "settings": "latency 0, idle trigger, ensemble none (see vote_ctrl/sim/collect.py)",
     }
     seed = seed0
-    with DatasetWriter(out, image_size=(height, width), proprio_dim=robot.n_joints + 1,
-                       control_hz=cfg.control.action_hz, info=info, overwrite=overwrite,
-                       wrist_image_size=(height, width) if wrist else None) as writer:
-        host = RecordingHost(robot, scene, task, image_size=image_size, camera=camera,
-                             wrist=wrist, chunk=chunk, noise=noise, motion=motion)
+    with DatasetWriter(
+        out,
+        image_size=(height, width),
+        proprio_dim=robot.n_joints + 1,
+        control_hz=cfg.control.action_hz,
+        info=info,
+        overwrite=overwrite,
+        wrist_image_size=(height, width) if wrist else None,
+    ) as writer:
+        host = RecordingHost(
+            robot,
+            scene,
+            task,
+            image_size=image_size,
+            camera=camera,
+            wrist=wrist,
+            chunk=chunk,
+            noise=noise,
+            motion=motion,
+        )
         inference = ThreadInference(host).start()
         try:
             while stats.kept < episodes:
@@ -219,8 +251,7 @@ def collect(
                 if ep.run.loop.interrupted:  # neither kept nor a failure: the series ends
                     stats.stopped_by = ep.run.loop.stopped_by
                     break
-                _write(writer, host, ep, task, seed, stats, dart=noise is not None,
-                       wrist=wrist)
+                _write(writer, host, ep, task, seed, stats, dart=noise is not None, wrist=wrist)
                 seed += seed_step
                 if progress is not None:
                     progress((seed - seed0) // seed_step, stats)
@@ -231,13 +262,25 @@ def collect(
     return stats
 
 
-def _write(writer: DatasetWriter, host: RecordingHost, ep: EpisodeResult, task: TaskSpec,
-           seed: int, stats: CollectStats, *, dart: bool, wrist: bool) -> None:
+def _write(
+    writer: DatasetWriter,
+    host: RecordingHost,
+    ep: EpisodeResult,
+    task: TaskSpec,
+    seed: int,
+    stats: CollectStats,
+    *,
+    dart: bool,
+    wrist: bool,
+) -> None:
     """Add a successful episode's recorded steps to the dataset (else count a failure)."""
     actions = ep.run.loop.action
     steps = actions["step"]
-    rows = [i for i in range(len(steps))
-            if actions["committee"][i] > 0 and int(steps[i]) in host.by_step]
+    rows = [
+        i
+        for i in range(len(steps))
+        if actions["committee"][i] > 0 and int(steps[i]) in host.by_step
+    ]
     if not (ep.success and rows):
         stats.failed += 1
         return
@@ -245,12 +288,22 @@ def _write(writer: DatasetWriter, host: RecordingHost, ep: EpisodeResult, task: 
     images = np.stack([host.by_step[k][0] for k in at])
     proprio = np.stack([host.by_step[k][1] for k in at])
     labels = np.stack([host.labels[k] for k in at]) if dart else actions["action"][rows]
-    extras = {"target": np.stack([host.targets[k] for k in at]),
-              "cubes": np.stack([host.cubes[k] for k in at])}
+    extras = {
+        "target": np.stack([host.targets[k] for k in at]),
+        "cubes": np.stack([host.cubes[k] for k in at]),
+    }
     wrist_images = np.stack([host.wrist[k] for k in at]) if wrist else None
-    writer.add_episode(images, proprio, labels, instruction=ep.episode.instruction,
-                       task=task.name, seed=seed, success=True, extras=extras,
-                       wrist_images=wrist_images)
+    writer.add_episode(
+        images,
+        proprio,
+        labels,
+        instruction=ep.episode.instruction,
+        task=task.name,
+        seed=seed,
+        success=True,
+        extras=extras,
+        wrist_images=wrist_images,
+    )
     stats.kept += 1
     stats.steps += len(rows)
 
@@ -276,9 +329,14 @@ class CollectJob:
     wrist: bool
 
 
-def collect_job(job: CollectJob, out: Path, *, overwrite: bool = False,
-                progress: Callable[[int, CollectStats], None] | None = None,
-                stop: StopRequest | None = None) -> CollectStats:
+def collect_job(
+    job: CollectJob,
+    out: Path,
+    *,
+    overwrite: bool = False,
+    progress: Callable[[int, CollectStats], None] | None = None,
+    stop: StopRequest | None = None,
+) -> CollectStats:
     """:func:`collect` of ``job`` in this process (robot, task and scene loaded by name)."""
     from vote_ctrl.robot.model import load_robot
     from vote_ctrl.sim.scene import build_scene
@@ -287,10 +345,25 @@ def collect_job(job: CollectJob, out: Path, *, overwrite: bool = False,
     robot = load_robot(job.robot)
     task = load_task(job.task)
     scene = build_scene(robot, task)
-    return collect(job.config, robot, scene, task, out, episodes=job.episodes,
-                   seed0=job.seed0, image_size=job.image_size, chunk=job.chunk,
-                   noise=job.noise, motion=job.motion, overwrite=overwrite, progress=progress,
-                   camera=job.camera, wrist=job.wrist, seed_step=job.seed_step, stop=stop)
+    return collect(
+        job.config,
+        robot,
+        scene,
+        task,
+        out,
+        episodes=job.episodes,
+        seed0=job.seed0,
+        image_size=job.image_size,
+        chunk=job.chunk,
+        noise=job.noise,
+        motion=job.motion,
+        overwrite=overwrite,
+        progress=progress,
+        camera=job.camera,
+        wrist=job.wrist,
+        seed_step=job.seed_step,
+        stop=stop,
+    )
 
 
 def _worker(job: CollectJob, shard: str, index: int, report: Any) -> None:
@@ -300,6 +373,7 @@ def _worker(job: CollectJob, shard: str, index: int, report: Any) -> None:
     forwards one SIGTERM) and stops its series on that signal like the parent would."""
     os.setpgrp()
     try:
+
         def progress(_tried: int, st: CollectStats) -> None:
             report.put((index, st.kept, st.failed, st.steps))
 
@@ -315,11 +389,16 @@ def merge_shards(out: Path, shards: list[Path], *, overwrite: bool = False) -> i
     number of episodes. Shard directories are removed once emptied."""
     sources = [DemoDataset(p) for p in shards]
     first = sources[0].meta
-    entries = sorted(((e.seed, d, e) for d in sources for e in d.meta.episodes),
-                     key=lambda x: x[0])
-    with DatasetWriter(out, image_size=first.image_size, proprio_dim=first.proprio_dim,
-                       control_hz=first.control_hz, info=first.info, overwrite=overwrite,
-                       wrist_image_size=first.wrist_image_size) as writer:
+    entries = sorted(((e.seed, d, e) for d in sources for e in d.meta.episodes), key=lambda x: x[0])
+    with DatasetWriter(
+        out,
+        image_size=first.image_size,
+        proprio_dim=first.proprio_dim,
+        control_hz=first.control_hz,
+        info=first.info,
+        overwrite=overwrite,
+        wrist_image_size=first.wrist_image_size,
+    ) as writer:
         for _, d, e in entries:
             writer.adopt_episode(d.root / e.file, e)
     for p in shards:
@@ -327,9 +406,15 @@ def merge_shards(out: Path, shards: list[Path], *, overwrite: bool = False) -> i
     return len(entries)
 
 
-def collect_parallel(job: CollectJob, out: Path, *, workers: int, overwrite: bool = False,
-                     progress: Callable[[int, CollectStats], None] | None = None,
-                     stop: StopRequest | None = None) -> CollectStats:
+def collect_parallel(
+    job: CollectJob,
+    out: Path,
+    *,
+    workers: int,
+    overwrite: bool = False,
+    progress: Callable[[int, CollectStats], None] | None = None,
+    stop: StopRequest | None = None,
+) -> CollectStats:
     """``collect`` in ``workers`` processes (see the module docstring), merged into ``out``;
     ``workers = 1`` collects straight into ``out`` in this process. On a stop request every
     worker is sent SIGTERM, ends its series, and what they wrote is merged."""
@@ -343,12 +428,14 @@ def collect_parallel(job: CollectJob, out: Path, *, workers: int, overwrite: boo
     ctx = mp.get_context("spawn")  # MuJoCo/GL state must not be forked
     report = ctx.Queue()
     shards = [out / f".shard_{i}" for i in range(workers)]
-    per = [job.episodes // workers + (1 if i < job.episodes % workers else 0)
-           for i in range(workers)]
+    per = [
+        job.episodes // workers + (1 if i < job.episodes % workers else 0) for i in range(workers)
+    ]
     procs = []
     for i in range(workers):
-        part = dataclasses.replace(job, episodes=per[i], seed0=job.seed0 + i,
-                                   seed_step=job.seed_step * workers)
+        part = dataclasses.replace(
+            job, episodes=per[i], seed0=job.seed0 + i, seed_step=job.seed_step * workers
+        )
         proc = ctx.Process(target=_worker, args=(part, str(shards[i]), i, report), daemon=True)
         proc.start()
         procs.append(proc)
@@ -383,14 +470,23 @@ def collect_parallel(job: CollectJob, out: Path, *, workers: int, overwrite: boo
         else:
             state[i] = CollectStats(kept=msg[1], failed=msg[2], steps=msg[3])
             if progress is not None:
-                total = CollectStats(sum(s.kept for s in state), sum(s.failed for s in state),
-                                     sum(s.steps for s in state))
+                total = CollectStats(
+                    sum(s.kept for s in state),
+                    sum(s.failed for s in state),
+                    sum(s.steps for s in state),
+                )
                 progress(total.kept + total.failed, total)
     for p in procs:
         p.join(timeout=10.0)
     if errors:
-        raise VoteCtrlError("collect: " + "; ".join(errors) + f" (recorded shards kept in "
-                            f"{', '.join(str(p) for p in shards)})")
+        raise VoteCtrlError(
+            "collect: " + "; ".join(errors) + f" (recorded shards kept in "
+            f"{', '.join(str(p) for p in shards)})"
+        )
     merge_shards(out, shards, overwrite=True)
-    return CollectStats(sum(s.kept for s in state), sum(s.failed for s in state),
-                        sum(s.steps for s in state), stopped_by)
+    return CollectStats(
+        sum(s.kept for s in state),
+        sum(s.failed for s in state),
+        sum(s.steps for s in state),
+        stopped_by,
+    )

@@ -44,11 +44,13 @@ def parse_noise(text: str | None) -> dict[str, float]:
         return {"wrong_mode_prob": values[0] if values else 0.15}
     if name == "mixed" and len(values) in (0, 2):
         sigma, p = values if values else (0.004, 0.15)
-        return {"noise_translation_m": sigma, "noise_rotation_rad": 5.0 * sigma,
-                "wrong_mode_prob": p}
+        return {
+            "noise_translation_m": sigma,
+            "noise_rotation_rad": 5.0 * sigma,
+            "wrong_mode_prob": p,
+        }
     raise VoteCtrlError(
-        f"--noise {text!r}: expected none, gaussian[:SIGMA_M], wrong_mode[:P] or "
-        "mixed[:SIGMA_M:P]"
+        f"--noise {text!r}: expected none, gaussian[:SIGMA_M], wrong_mode[:P] or mixed[:SIGMA_M:P]"
     )
 
 
@@ -74,10 +76,13 @@ def _ensemble_settings(spec: str) -> dict[str, Any] | None:
 
 
 def _with(config: Config, **sections: dict[str, Any]) -> Config:
-    return dataclasses.replace(config, **{
-        name: dataclasses.replace(getattr(config, name), **values)
-        for name, values in sections.items()
-    })
+    return dataclasses.replace(
+        config,
+        **{
+            name: dataclasses.replace(getattr(config, name), **values)
+            for name, values in sections.items()
+        },
+    )
 
 
 def markdown_table(table: dict[str, Any]) -> str:
@@ -96,17 +101,22 @@ def markdown_table(table: dict[str, Any]) -> str:
                 continue
             n = row.get("episodes", {}).get(e, table["episodes"])
             partial = partial or n != table["episodes"]
-            cells.append(f"{row['success'][e] * 100:.1f}" + ("" if n == table["episodes"]
-                                                             else f" ({n} ep.)"))
+            cells.append(
+                f"{row['success'][e] * 100:.1f}" + ("" if n == table["episodes"] else f" ({n} ep.)")
+            )
         lines.append(f"| {row['policy']} | " + " | ".join(cells) + " |")
     lines.append("")
-    lines.append(f"Success % over {table['episodes']} episodes per cell (seeds "
-                 f"{table['seeds'][0]}..{table['seeds'][-1]}, the same for every cell); task "
-                 f"{table['task']}, noise {table['noise']}, latency {table['latency']}.")
+    lines.append(
+        f"Success % over {table['episodes']} episodes per cell (seeds "
+        f"{table['seeds'][0]}..{table['seeds'][-1]}, the same for every cell); task "
+        f"{table['task']}, noise {table['noise']}, latency {table['latency']}."
+    )
     if partial or table.get("stopped_by", "completed") != "completed":
-        lines.append(f"Stopped by {table.get('stopped_by')}: '-' cells did not run; a cell "
-                     "marked (n ep.) ran n episodes to their end (the interrupted one is not "
-                     "counted).")
+        lines.append(
+            f"Stopped by {table.get('stopped_by')}: '-' cells did not run; a cell "
+            "marked (n ep.) ran n episodes to their end (the interrupted one is not "
+            "counted)."
+        )
     return "\n".join(lines)
 
 
@@ -128,8 +138,10 @@ def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
     settings = {e: _ensemble_settings(e) for e in ensembles}
     bad = [e for e, keys in settings.items() if keys is None]
     if bad or not ensembles:
-        raise VoteCtrlError(f"--ensembles: unknown {bad}; choose from {', '.join(ENSEMBLES)} "
-                            "(vote:paper / vote:upstream pick the tie rule)")
+        raise VoteCtrlError(
+            f"--ensembles: unknown {bad}; choose from {', '.join(ENSEMBLES)} "
+            "(vote:paper / vote:upstream pick the tie rule)"
+        )
     noise = parse_noise(args.noise)
     policies = [p.strip() for p in (resolved.config.sim.policy).split(",") if p.strip()]
     base = _with(resolved.config, sim=noise) if noise else resolved.config
@@ -148,20 +160,31 @@ def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
             cfg = _with(base, sim={"policy": policy})
             s = setup(dataclasses.replace(resolved, config=cfg))
             task_name = s.task.name
-            label = (Path(s.policy_name).name if s.policy_name != "scripted"
-                     else "scripted expert")
-            row: dict[str, Any] = {"policy": label, "path": s.policy_name, "success": {},
-                                   "steps_to_success": {}, "stale_dropped": {},
-                                   "safety_interventions": {}, "episodes": {}}
+            label = Path(s.policy_name).name if s.policy_name != "scripted" else "scripted expert"
+            row: dict[str, Any] = {
+                "policy": label,
+                "path": s.policy_name,
+                "success": {},
+                "steps_to_success": {},
+                "stale_dropped": {},
+                "safety_interventions": {},
+                "episodes": {},
+            }
             with policy_inference(s) as inference:
                 for ens in ensembles:
                     if stop.requested:
                         break
                     s.config = _with(cfg, ensemble=settings[ens] or {})
                     sub = log.path / f"{label.replace(' ', '_')}-{ens.replace(':', '_')}"
-                    results, ep_rows = run_episodes(s, seeds, inference, run_dir=None,
-                                                    stop=stop, label=f"{label} {ens}",
-                                                    quiet=args.quiet)
+                    results, ep_rows = run_episodes(
+                        s,
+                        seeds,
+                        inference,
+                        run_dir=None,
+                        stop=stop,
+                        label=f"{label} {ens}",
+                        quiet=args.quiet,
+                    )
                     sm = summarize(ep_rows, results)
                     sub.mkdir(parents=True, exist_ok=True)
                     for i, ep in enumerate(results):
@@ -173,8 +196,11 @@ def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
                     row["steps_to_success"][ens] = sm["steps_to_success_mean"]
                     row["stale_dropped"][ens] = sm["stale_dropped"]
                     row["safety_interventions"][ens] = sm["safety_interventions"]
-                    print(f"{label:>24} {ens:>9}: success {sm['success_rate'] * 100:5.1f}% "
-                          f"of {sm['episodes']}", file=out)
+                    print(
+                        f"{label:>24} {ens:>9}: success {sm['success_rate'] * 100:5.1f}% "
+                        f"of {sm['episodes']}",
+                        file=out,
+                    )
             rows.append(row)
     lat = base.latency
     table = {
@@ -183,8 +209,7 @@ def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
         "episodes": len(seeds),
         "seeds": seeds,
         "noise": args.noise or "none",
-        "latency": (f"{lat.constant_s * 1e3:g} ms" if lat.model == "constant"
-                    else lat.model),
+        "latency": (f"{lat.constant_s * 1e3:g} ms" if lat.model == "constant" else lat.model),
         "rows": rows,
         "stopped_by": stop.reason or "completed",
         "wall_s": round(time.perf_counter() - t0, 1),

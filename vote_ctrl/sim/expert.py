@@ -347,9 +347,11 @@ class ScriptedExpert:
     def _observed(self, obs: Observation) -> tuple[_State, int]:
         st = obs.privileged
         if not isinstance(st, SimState):
-            raise KeyError("ScriptedExpert needs the simulator's privileged state "
-                           "(Observation.privileged, a SimState made by "
-                           "vote_ctrl.sim.observe.SimInputs)")
+            raise KeyError(
+                "ScriptedExpert needs the simulator's privileged state "
+                "(Observation.privileged, a SimState made by "
+                "vote_ctrl.sim.observe.SimInputs)"
+            )
         if self.task.bowl is not None and st.bowl_pos is None:
             raise KeyError("ScriptedExpert: the task has a bowl but the state has no bowl_pos")
         pose = np.asarray(st.tcp_pose, dtype=np.float64)
@@ -424,8 +426,7 @@ class ScriptedExpert:
         low = p[2] < z_hover - _HOVER_BAND_M
         if dxy < cfg.track_xy_m and yaw_err < cfg.align_yaw_rad:
             if dxy < cfg.align_xy_m:
-                return _Decision("descend", _xyz(c[0], c[1], z_grasp), _OPEN, cfg.slow_speed_m,
-                                 yaw)
+                return _Decision("descend", _xyz(c[0], c[1], z_grasp), _OPEN, cfg.slow_speed_m, yaw)
             # Still centring: hold the height, kept between just above the cube and hover.
             z_wait = min(max(p[2], c[2] + cfg.above_cube_m), z_hover)
             return _Decision("align", _xyz(c[0], c[1], z_wait), _OPEN, cfg.slow_speed_m, yaw)
@@ -444,8 +445,9 @@ class ScriptedExpert:
         if not held:
             # The success test's geometry only (a prediction has no speed and no contacts).
             if in_bowl(c, 0.0, bowl, b, rest_speed_m_s=math.inf):
-                return _Decision("retreat", _xyz(p[0], p[1], max(p[2], z_carry)), _OPEN,
-                                 cfg.speed_m)
+                return _Decision(
+                    "retreat", _xyz(p[0], p[1], max(p[2], z_carry)), _OPEN, cfg.speed_m
+                )
             return None
         z_release = bowl[2] + b.floor_m + cfg.release_gap_m + self.half_m
         dxy = math.hypot(bowl[0] - p[0], bowl[1] - p[1])

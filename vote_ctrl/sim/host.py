@@ -55,8 +55,7 @@ class SimPolicyHost:
     ) -> None:
         self.scene = scene
         self.task = task
-        self.inputs = SimInputs(scene, camera=camera, image_size=image_size,
-                                wrist_size=wrist_size)
+        self.inputs = SimInputs(scene, camera=camera, image_size=image_size, wrist_size=wrist_size)
         self.policy = check_policy(policy)
         self.chunk_size = policy.chunk_size
 
@@ -117,8 +116,9 @@ def build(
                 args["wrong_modes"] = tuple(args["wrong_modes"])
             noise_model = ExpertNoise(**args)
 
-        source = ScriptedExpert.from_robot(t, r, chunk_size=int(chunk), config=motion,
-                                           noise=noise_model)
+        source = ScriptedExpert.from_robot(
+            t, r, chunk_size=int(chunk), config=motion, noise=noise_model
+        )
     else:
         from vote_ctrl.policy.vote.policy import VotePolicy
 
@@ -146,10 +146,18 @@ def host_spec(
     if noise is not None:
         noise_args = asdict(noise)
         noise_args["wrong_modes"] = list(noise_args["wrong_modes"])
-    return HostSpec(f"{__name__}:build", {
-        "robot": robot, "task": task, "policy": policy, "camera": camera,
-        "image_size": list(image_size) if image_size else None,
-        "wrist_size": list(wrist_size) if wrist_size else None,
-        "chunk": chunk, "expert": asdict(expert), "noise": noise_args,
-        "torch_threads": torch_threads,
-    })
+    return HostSpec(
+        f"{__name__}:build",
+        {
+            "robot": robot,
+            "task": task,
+            "policy": policy,
+            "camera": camera,
+            "image_size": list(image_size) if image_size else None,
+            "wrist_size": list(wrist_size) if wrist_size else None,
+            "chunk": chunk,
+            "expert": asdict(expert),
+            "noise": noise_args,
+            "torch_threads": torch_threads,
+        },
+    )

@@ -171,8 +171,9 @@ class SimInputs:
             self.renderer = SnapshotRenderer(scene, width=w, height=h, camera=camera)
         self.wrist_renderer: SnapshotRenderer | None = None
         if wrist_size is not None:
-            self.wrist_renderer = SnapshotRenderer(scene, width=wrist_size[1],
-                                                   height=wrist_size[0], camera="wrist")
+            self.wrist_renderer = SnapshotRenderer(
+                scene, width=wrist_size[1], height=wrist_size[0], camera="wrist"
+            )
         self._kinematics = scene.robot.new_kinematics()
         self._arm = np.asarray(scene.arm_qpos_adr)
         self._finger = int(scene.finger_qpos_adr[0])

@@ -382,9 +382,7 @@ def build_scene(
     except ValueError as exc:
         raise SceneError(source, f"MuJoCo could not load it: {exc}") from None
     arm = mujoco.MjSpec.from_file(str(robot.description.mjcf_path))
-    spec.worldbody.add_frame().attach_body(
-        arm.body(robot.description.base_body), ROBOT_PREFIX, ""
-    )
+    spec.worldbody.add_frame().attach_body(arm.body(robot.description.base_body), ROBOT_PREFIX, "")
     if task is not None:
         _add_cubes(spec, task)
         if task.bowl is not None:

@@ -53,8 +53,7 @@ class FrameTap:
 def chunk_latencies_s(records: list[ChunkRecord]) -> np.ndarray:
     """Observation-to-ready latency (s) of every chunk that entered the history inside the
     loop (the primed chunk was computed before the clock started: left out)."""
-    return np.array([r.t_ready_s - r.t_obs_s for r in records
-                     if r.status == "ok" and not r.primed])
+    return np.array([r.t_ready_s - r.t_obs_s for r in records if r.status == "ok" and not r.primed])
 
 
 @dataclass
@@ -97,8 +96,9 @@ class EpisodeResult:
             "invalid_chunks": int(sum(self.run.planner.invalid.values())),
             "stale_dropped": self.run.history.stale_predictions_dropped,
             "safety_interventions": self.servo_counters.interventions,
-            "safety_brakes": (self.servo_counters.filter_brakes
-                              + self.servo_counters.smoother_brakes),
+            "safety_brakes": (
+                self.servo_counters.filter_brakes + self.servo_counters.smoother_brakes
+            ),
             "ik_unreachable": self.extra.get("ik_unreachable", 0),
             "latency_p50_ms": round(pl.p50_us / 1e3, 3) if pl else None,
             "latency_p99_ms": round(pl.p99_us / 1e3, 3) if pl else None,
@@ -156,10 +156,17 @@ def run_episode(
             success_step.append(int(steps[-1]) + 1 if steps.size else 0)
         return ok and stop_at_success
 
-    runner = Runner(config, stack, inference, source=SimObservationSource(driver, episode),
-                    driver=driver, clock=clock)
-    result = runner.run(episode={"seed": seed}, max_steps=steps_limit, duration_s=duration_s,
-                        until=until, stop=stop)
+    runner = Runner(
+        config,
+        stack,
+        inference,
+        source=SimObservationSource(driver, episode),
+        driver=driver,
+        clock=clock,
+    )
+    result = runner.run(
+        episode={"seed": seed}, max_steps=steps_limit, duration_s=duration_s, until=until, stop=stop
+    )
     steps = int(result.loop.action["step"][-1]) + 1 if len(result.loop.action) else 0
     return EpisodeResult(
         seed=seed,
@@ -173,8 +180,10 @@ def run_episode(
         servo_counters=stack.counters(),
         frames=tap.frames if tap is not None else [],
         rested=result.rested,
-        extra={"ik_unreachable": stack.action_stage.unreachable,
-               "ee_clipped": stack.action_stage.clipped},
+        extra={
+            "ik_unreachable": stack.action_stage.unreachable,
+            "ee_clipped": stack.action_stage.clipped,
+        },
     )
 
 
@@ -193,16 +202,22 @@ def write_episode(run_dir: Path, index: int, ep: EpisodeResult, config: Config) 
     log.write_arrays("servo", servo)
     log.write_chunks(ep.run.chunks)
     log.write_json("faults", [dataclasses.asdict(f) for f in loop.faults])
-    log.write_json("summary", ep.summary() | {
-        "servo_counters": dataclasses.asdict(ep.servo_counters),
-        "planner": dataclasses.asdict(ep.run.planner),
-        "history": {"added": ep.run.history.added,
-                    "rejected": dict(ep.run.history.rejected),
-                    "stale_predictions_dropped": ep.run.history.stale_predictions_dropped},
-        "action_jitter": loop.action_jitter(config.control.action_hz).to_dict(),
-        "servo_jitter": loop.servo_jitter(config.control.servo_hz).to_dict(),
-        "cpus": ep.run.cpus.to_dict() if ep.run.cpus else None,
-        "inference": ep.run.inference,
-        "realtime": ep.run.realtime.to_dict() if ep.run.realtime else None,
-    })
+    log.write_json(
+        "summary",
+        ep.summary()
+        | {
+            "servo_counters": dataclasses.asdict(ep.servo_counters),
+            "planner": dataclasses.asdict(ep.run.planner),
+            "history": {
+                "added": ep.run.history.added,
+                "rejected": dict(ep.run.history.rejected),
+                "stale_predictions_dropped": ep.run.history.stale_predictions_dropped,
+            },
+            "action_jitter": loop.action_jitter(config.control.action_hz).to_dict(),
+            "servo_jitter": loop.servo_jitter(config.control.servo_hz).to_dict(),
+            "cpus": ep.run.cpus.to_dict() if ep.run.cpus else None,
+            "inference": ep.run.inference,
+            "realtime": ep.run.realtime.to_dict() if ep.run.realtime else None,
+        },
+    )
     return log.path

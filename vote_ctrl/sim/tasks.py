@@ -262,9 +262,11 @@ def _instructions(templates: list[str], err: _Err) -> tuple[str, ...]:
         except ValueError as exc:
             raise err("task.instructions", f"bad template {template!r}: {exc}") from None
         if fields != [COLOR_FIELD]:
-            raise err("task.instructions",
-                      f"template {template!r} must contain the field {{{COLOR_FIELD}}} exactly "
-                      f"once and no other field, found {fields}")
+            raise err(
+                "task.instructions",
+                f"template {template!r} must contain the field {{{COLOR_FIELD}}} exactly "
+                f"once and no other field, found {fields}",
+            )
     return tuple(templates)
 
 
@@ -284,30 +286,48 @@ def _cubes(t: _CubesTable, err: _Err) -> CubeSetSpec:
     cubes: list[CubeSpec] = []
     for word, rgba in t.colors.items():
         if not word.isidentifier() or not word.islower():
-            raise err(f"task.cubes.colors.{word}",
-                      "a colour word must be a lower-case identifier (it names the cube body)")
+            raise err(
+                f"task.cubes.colors.{word}",
+                "a colour word must be a lower-case identifier (it names the cube body)",
+            )
         cubes.append(CubeSpec(color=word, rgba=_rgba(rgba)))
     if not cubes:
         raise err("task.cubes.colors", "expected at least one colour")
-    return CubeSetSpec(cubes=tuple(cubes), half_size_m=t.half_size_m, mass_kg=t.mass_kg,
-                       friction=_friction(t.friction, "task.cubes.friction", err))
+    return CubeSetSpec(
+        cubes=tuple(cubes),
+        half_size_m=t.half_size_m,
+        mass_kg=t.mass_kg,
+        friction=_friction(t.friction, "task.cubes.friction", err),
+    )
 
 
 def _bowl(t: _BowlTable, cubes: CubeSetSpec, err: _Err) -> BowlSpec:
-    spec = BowlSpec(inner_radius_m=t.inner_radius_m, wall_m=t.wall_m, height_m=t.height_m,
-                    floor_m=t.floor_m, segments=t.segments, rgba=_rgba(t.rgba),
-                    friction=_friction(t.friction, "task.bowl.friction", err))
+    spec = BowlSpec(
+        inner_radius_m=t.inner_radius_m,
+        wall_m=t.wall_m,
+        height_m=t.height_m,
+        floor_m=t.floor_m,
+        segments=t.segments,
+        rgba=_rgba(t.rgba),
+        friction=_friction(t.friction, "task.bowl.friction", err),
+    )
     if spec.floor_m >= spec.height_m:
-        raise err("task.bowl.floor_m",
-                  f"floor {spec.floor_m} m must be thinner than the rim height {spec.height_m}")
+        raise err(
+            "task.bowl.floor_m",
+            f"floor {spec.floor_m} m must be thinner than the rim height {spec.height_m}",
+        )
     if spec.inner_radius_m <= cubes.footprint_radius_m:
-        raise err("task.bowl.inner_radius_m",
-                  f"inner radius {spec.inner_radius_m} m leaves no room for a cube (footprint "
-                  f"radius {cubes.footprint_radius_m:.4f} m)")
+        raise err(
+            "task.bowl.inner_radius_m",
+            f"inner radius {spec.inner_radius_m} m leaves no room for a cube (footprint "
+            f"radius {cubes.footprint_radius_m:.4f} m)",
+        )
     if spec.floor_m + cubes.half_size_m >= spec.height_m:
-        raise err("task.bowl.height_m",
-                  f"rim height {spec.height_m} m: a cube resting on the floor has its centre at "
-                  f"{spec.floor_m + cubes.half_size_m:.4f} m, not below the rim")
+        raise err(
+            "task.bowl.height_m",
+            f"rim height {spec.height_m} m: a cube resting on the floor has its centre at "
+            f"{spec.floor_m + cubes.half_size_m:.4f} m, not below the rim",
+        )
     return spec
 
 
@@ -315,13 +335,16 @@ def _placement(t: _PlacementTable, err: _Err) -> PlacementSpec:
     for key in ("x_m", "y_m", "yaw_rad"):
         lo, hi = getattr(t, key)
         if lo > hi:
-            raise err(f"task.placement.{key}",
-                      f"expected [lo, hi] with lo <= hi, got [{lo}, {hi}]")
+            raise err(f"task.placement.{key}", f"expected [lo, hi] with lo <= hi, got [{lo}, {hi}]")
     if abs(t.yaw_rad[0]) > math.pi or abs(t.yaw_rad[1]) > math.pi:
         raise err("task.placement.yaw_rad", f"expected values in [-pi, pi], got {t.yaw_rad}")
-    return PlacementSpec(x_m=(t.x_m[0], t.x_m[1]), y_m=(t.y_m[0], t.y_m[1]),
-                         yaw_rad=(t.yaw_rad[0], t.yaw_rad[1]), min_gap_m=t.min_gap_m,
-                         max_attempts=t.max_attempts)
+    return PlacementSpec(
+        x_m=(t.x_m[0], t.x_m[1]),
+        y_m=(t.y_m[0], t.y_m[1]),
+        yaw_rad=(t.yaw_rad[0], t.yaw_rad[1]),
+        min_gap_m=t.min_gap_m,
+        max_attempts=t.max_attempts,
+    )
 
 
 def parse_task(data: Mapping[str, Any], source: str | Path) -> TaskSpec:

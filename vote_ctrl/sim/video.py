@@ -73,15 +73,15 @@ def write_video(path: Path, s: SimSetup, ep: EpisodeResult, config: Config) -> P
     w, h = config.sim.video_width, config.sim.video_height
     renderer = SnapshotRenderer(s.scene, w, h)
     try:
-        writer = imageio.get_writer(str(path), fps=config.sim.video_fps, codec="libx264",
-                                    quality=7, macro_block_size=8)
+        writer = imageio.get_writer(
+            str(path), fps=config.sim.video_fps, codec="libx264", quality=7, macro_block_size=8
+        )
     except Exception as exc:
         raise VideoError(f"{path}: cannot open the video writer: {exc}") from None
     try:
         for snap in ep.frames:
             frame = renderer.render(snap)
-            writer.append_data(overlay(frame, frame_lines(ep, snap.t_s,
-                                                          config.control.action_hz)))
+            writer.append_data(overlay(frame, frame_lines(ep, snap.t_s, config.control.action_hz)))
     finally:
         writer.close()
         renderer.close()

@@ -84,8 +84,11 @@ class WallClock:
         self.wake_switch_interval_s = wake_switch_interval_s
         self.hold_switch_interval_s = hold_switch_interval_s
         self._switch: tuple[float, float] | None = None  # (while sleeping, while spinning)
-        if (wake_switch_interval_s is not None and hold_switch_interval_s is not None
-                and wake_switch_interval_s != hold_switch_interval_s):
+        if (
+            wake_switch_interval_s is not None
+            and hold_switch_interval_s is not None
+            and wake_switch_interval_s != hold_switch_interval_s
+        ):
             self._switch = (wake_switch_interval_s, hold_switch_interval_s)
 
     def now(self) -> float:
@@ -113,8 +116,9 @@ class WallClock:
         hold = getattr(rt, "hold_switch_interval_s", None)
         if wake is None or hold is None:
             wake = hold = None
-        return cls(getattr(rt, "spin_s", None), wake_switch_interval_s=wake,
-                   hold_switch_interval_s=hold)
+        return cls(
+            getattr(rt, "spin_s", None), wake_switch_interval_s=wake, hold_switch_interval_s=hold
+        )
 
 
 class SimClock:

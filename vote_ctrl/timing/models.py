@@ -93,8 +93,9 @@ class LogNormal(_Seeded):
     def __init__(self, median_s: float, sigma: float, seed: int, floor_s: float = 0.0) -> None:
         super().__init__(seed)
         if not (median_s > 0 and sigma >= 0):
-            raise ValueError(f"lognormal model needs median > 0, sigma >= 0, got {median_s}, "
-                             f"{sigma}")
+            raise ValueError(
+                f"lognormal model needs median > 0, sigma >= 0, got {median_s}, {sigma}"
+            )
         self.mu, self.sigma, self.floor_s = math.log(median_s), sigma, floor_s
 
     def sample(self) -> float:
@@ -110,8 +111,9 @@ class LogNormal(_Seeded):
 class Trace:
     """Replays recorded durations in order, cycling; ``shuffle`` draws them at random instead."""
 
-    def __init__(self, values_s: Sequence[float], seed: int = 0, shuffle: bool = False,
-                 floor_s: float = 0.0) -> None:
+    def __init__(
+        self, values_s: Sequence[float], seed: int = 0, shuffle: bool = False, floor_s: float = 0.0
+    ) -> None:
         arr = np.asarray(values_s, dtype=np.float64)
         if arr.ndim != 1 or arr.size == 0:
             raise ValueError("a latency trace needs at least one value")
@@ -158,8 +160,9 @@ def load_trace(path: str | Path) -> list[float]:
         if not isinstance(data, list) or not all(
             isinstance(v, int | float) and not isinstance(v, bool) for v in data
         ):
-            raise TraceFileError(f"{p}: expected a list of latencies in seconds "
-                                 "(or an object with key 'latency_s')")
+            raise TraceFileError(
+                f"{p}: expected a list of latencies in seconds (or an object with key 'latency_s')"
+            )
         values = [float(v) for v in data]
     else:
         values = []

@@ -79,14 +79,14 @@ def sha256_file(path: str | os.PathLike[str]) -> str:
 # -- saving ------------------------------------------------------------------------------------
 
 
-def _optimizer_tensors(model: VoteModel, optimizer: torch.optim.Optimizer
-                       ) -> tuple[dict[str, torch.Tensor], list[dict[str, Any]]]:
+def _optimizer_tensors(
+    model: VoteModel, optimizer: torch.optim.Optimizer
+) -> tuple[dict[str, torch.Tensor], list[dict[str, Any]]]:
     names = {id(p): n for n, p in model.named_parameters()}
     tensors: dict[str, torch.Tensor] = {}
     groups: list[dict[str, Any]] = []
     for g in optimizer.param_groups:
-        hyper = {k: (list(v) if isinstance(v, tuple) else v) for k, v in g.items()
-                 if k != "params"}
+        hyper = {k: (list(v) if isinstance(v, tuple) else v) for k, v in g.items() if k != "params"}
         hyper["params"] = [names[id(p)] for p in g["params"]]
         groups.append(hyper)
         for p in g["params"]:
@@ -95,10 +95,16 @@ def _optimizer_tensors(model: VoteModel, optimizer: torch.optim.Optimizer
     return tensors, groups
 
 
-def save_checkpoint(path: str | os.PathLike[str], model: VoteModel, tokenizer: Tokenizer,
-                    stats: NormStats, *, training: dict[str, Any] | None = None,
-                    optimizer: torch.optim.Optimizer | None = None,
-                    train_state: dict[str, Any] | None = None) -> Path:
+def save_checkpoint(
+    path: str | os.PathLike[str],
+    model: VoteModel,
+    tokenizer: Tokenizer,
+    stats: NormStats,
+    *,
+    training: dict[str, Any] | None = None,
+    optimizer: torch.optim.Optimizer | None = None,
+    train_state: dict[str, Any] | None = None,
+) -> Path:
     """Write the checkpoint directory ``path`` (replacing an existing one as a whole).
 
     ``training``: provenance stored in ``config.json`` (command line, args, step, metrics).
@@ -108,8 +114,9 @@ def save_checkpoint(path: str | os.PathLike[str], model: VoteModel, tokenizer: T
     path = Path(path)
     cfg = model.cfg
     if tokenizer.size > cfg.text_vocab_limit:
-        raise ValueError(f"tokenizer has {tokenizer.size} tokens, model text vocabulary "
-                         f"{cfg.text_vocab_limit}")
+        raise ValueError(
+            f"tokenizer has {tokenizer.size} tokens, model text vocabulary {cfg.text_vocab_limit}"
+        )
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.parent / f".{path.name}.tmp-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
@@ -131,16 +138,24 @@ def save_checkpoint(path: str | os.PathLike[str], model: VoteModel, tokenizer: T
         "tokenizer": tokenizer.to_dict(),
         "normalization": {"method": "bounds_q99", **stats.to_dict()},
         "training": training or {},
-        "weights": {"file": WEIGHTS_FILE, "sha256": sha256_file(tmp / WEIGHTS_FILE),
-                    "num_params": sum(v.numel() for v in state.values())},
+        "weights": {
+            "file": WEIGHTS_FILE,
+            "sha256": sha256_file(tmp / WEIGHTS_FILE),
+            "num_params": sum(v.numel() for v in state.values()),
+        },
     }
     (tmp / CONFIG_FILE).write_text(json.dumps(config, indent=1), encoding="utf-8")
     if optimizer is not None:
         tensors, groups = _optimizer_tensors(model, optimizer)
         tensors[_RNG_KEY] = torch.get_rng_state()
         save_file(tensors, str(tmp / OPTIMIZER_FILE), metadata={"format": FORMAT})
-        ts = {"format": FORMAT, "version": VERSION, **(train_state or {}),
-              "param_groups": groups, "optimizer_sha256": sha256_file(tmp / OPTIMIZER_FILE)}
+        ts = {
+            "format": FORMAT,
+            "version": VERSION,
+            **(train_state or {}),
+            "param_groups": groups,
+            "optimizer_sha256": sha256_file(tmp / OPTIMIZER_FILE),
+        }
         (tmp / TRAIN_STATE_FILE).write_text(json.dumps(ts, indent=1), encoding="utf-8")
     old = path.parent / f".{path.name}.old-{os.getpid()}"
     if path.exists():
@@ -166,21 +181,33 @@ def load_checkpoint(path: str | os.PathLike[str]) -> Checkpoint:
         raise CheckpointError(cfg_path, str(e)) from None
     expected_sha = str(d["weights"]["sha256"])
     if tokenizer.size > cfg.text_vocab_limit:
-        raise CheckpointError(cfg_path, f"tokenizer has {tokenizer.size} tokens but the model's "
-                              f"text vocabulary holds {cfg.text_vocab_limit}")
+        raise CheckpointError(
+            cfg_path,
+            f"tokenizer has {tokenizer.size} tokens but the model's "
+            f"text vocabulary holds {cfg.text_vocab_limit}",
+        )
     if cfg.proprio_dim and stats.proprio_mean.shape != (cfg.proprio_dim,):
-        raise CheckpointError(cfg_path, f"proprio statistics have {stats.proprio_mean.shape} "
-                              f"entries, model expects {cfg.proprio_dim}")
+        raise CheckpointError(
+            cfg_path,
+            f"proprio statistics have {stats.proprio_mean.shape} "
+            f"entries, model expects {cfg.proprio_dim}",
+        )
     if tokenizer.max_len > cfg.max_text_len:
-        raise CheckpointError(cfg_path, f"tokenizer max_len {tokenizer.max_len} exceeds the "
-                              f"model's max_text_len {cfg.max_text_len}")
+        raise CheckpointError(
+            cfg_path,
+            f"tokenizer max_len {tokenizer.max_len} exceeds the "
+            f"model's max_text_len {cfg.max_text_len}",
+        )
     w_path = root / WEIGHTS_FILE
     if not w_path.is_file():
         raise CheckpointError(w_path, "missing")
     actual_sha = sha256_file(w_path)
     if actual_sha != expected_sha:
-        raise CheckpointError(w_path, f"sha256 mismatch: file has {actual_sha[:16]}..., "
-                              f"config.json expects {expected_sha[:16]}... (corrupt or replaced)")
+        raise CheckpointError(
+            w_path,
+            f"sha256 mismatch: file has {actual_sha[:16]}..., "
+            f"config.json expects {expected_sha[:16]}... (corrupt or replaced)",
+        )
     try:
         state = load_file(str(w_path))
     except (SafetensorError, OSError, ValueError) as e:
@@ -189,12 +216,19 @@ def load_checkpoint(path: str | os.PathLike[str]) -> Checkpoint:
     check_state_dict(w_path, model.state_dict(), state)
     model.load_state_dict(state, strict=True)
     model.eval()
-    return Checkpoint(path=root, model=model, config=cfg, tokenizer=tokenizer, stats=stats,
-                      training=dict(d.get("training") or {}))
+    return Checkpoint(
+        path=root,
+        model=model,
+        config=cfg,
+        tokenizer=tokenizer,
+        stats=stats,
+        training=dict(d.get("training") or {}),
+    )
 
 
-def check_state_dict(where: Path, expected: dict[str, torch.Tensor],
-                     got: dict[str, torch.Tensor]) -> None:
+def check_state_dict(
+    where: Path, expected: dict[str, torch.Tensor], got: dict[str, torch.Tensor]
+) -> None:
     """Raise :class:`CheckpointError` unless ``got`` has exactly ``expected``'s keys, shapes
     and dtypes (the message lists up to 5 offending keys)."""
     missing = sorted(set(expected) - set(got))
@@ -204,17 +238,20 @@ def check_state_dict(where: Path, expected: dict[str, torch.Tensor],
         if missing:
             parts.append(f"missing keys {missing[:5]}{' ...' if len(missing) > 5 else ''}")
         if unexpected:
-            parts.append(f"unexpected keys {unexpected[:5]}"
-                         f"{' ...' if len(unexpected) > 5 else ''}")
+            parts.append(f"unexpected keys {unexpected[:5]}{' ...' if len(unexpected) > 5 else ''}")
         raise CheckpointError(where, "; ".join(parts) + " (architecture does not match)")
-    bad = [f"{k}: {tuple(got[k].shape)} {got[k].dtype}, expected {tuple(v.shape)} {v.dtype}"
-           for k, v in expected.items() if got[k].shape != v.shape or got[k].dtype != v.dtype]
+    bad = [
+        f"{k}: {tuple(got[k].shape)} {got[k].dtype}, expected {tuple(v.shape)} {v.dtype}"
+        for k, v in expected.items()
+        if got[k].shape != v.shape or got[k].dtype != v.dtype
+    ]
     if bad:
         raise CheckpointError(where, "shape/dtype mismatch: " + "; ".join(bad[:5]))
 
 
-def load_training_state(path: str | os.PathLike[str], model: VoteModel,
-                        optimizer: torch.optim.Optimizer) -> dict[str, Any]:
+def load_training_state(
+    path: str | os.PathLike[str], model: VoteModel, optimizer: torch.optim.Optimizer
+) -> dict[str, Any]:
     """Restore the optimizer (moments, hyper-parameters) and the torch RNG from ``path``.
 
     ``model`` must already hold the checkpoint's weights. Returns ``train_state.json``.
@@ -248,9 +285,16 @@ def load_training_state(path: str | os.PathLike[str], model: VoteModel,
             if name not in index:
                 raise CheckpointError(o_path, f"state for unknown parameter {name!r}")
             state.setdefault(index[name], {})[slot] = v
-        sd = {"state": state, "param_groups": [
-            {**{k: (tuple(v) if k == "betas" else v) for k, v in g.items() if k != "params"},
-             "params": [index[n] for n in g["params"]]} for g in groups]}
+        sd = {
+            "state": state,
+            "param_groups": [
+                {
+                    **{k: (tuple(v) if k == "betas" else v) for k, v in g.items() if k != "params"},
+                    "params": [index[n] for n in g["params"]],
+                }
+                for g in groups
+            ],
+        }
         optimizer.load_state_dict(sd)
     except (KeyError, TypeError, ValueError, RuntimeError) as e:
         raise CheckpointError(ts_path, f"cannot restore the optimizer: {e!r}") from None

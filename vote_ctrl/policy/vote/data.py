@@ -148,14 +148,18 @@ class DatasetMeta:
 
     def to_dict(self) -> dict[str, Any]:
         return {
-            "format": FORMAT, "version": VERSION,
+            "format": FORMAT,
+            "version": VERSION,
             "image_size": list(self.image_size),
-            "wrist_image_size": (None if self.wrist_image_size is None
-                                 else list(self.wrist_image_size)),
-            "proprio_dim": self.proprio_dim, "action_dim": self.action_dim,
+            "wrist_image_size": (
+                None if self.wrist_image_size is None else list(self.wrist_image_size)
+            ),
+            "proprio_dim": self.proprio_dim,
+            "action_dim": self.action_dim,
             "action_convention": "bridge",
             "control_hz": self.control_hz,
-            "num_episodes": len(self.episodes), "num_steps": self.num_steps,
+            "num_episodes": len(self.episodes),
+            "num_steps": self.num_steps,
             "info": self.info,
             "episodes": [e.model_dump() for e in self.episodes],
         }
@@ -180,14 +184,25 @@ class DatasetWriter:
         info: free-form JSON-serializable provenance stored in ``meta.json``.
     """
 
-    def __init__(self, root: str | os.PathLike[str], *, image_size: tuple[int, int] = (64, 64),
-                 proprio_dim: int = 7, control_hz: float | None = None,
-                 info: dict[str, Any] | None = None, overwrite: bool = False,
-                 append: bool = False, wrist_image_size: tuple[int, int] | None = None) -> None:
+    def __init__(
+        self,
+        root: str | os.PathLike[str],
+        *,
+        image_size: tuple[int, int] = (64, 64),
+        proprio_dim: int = 7,
+        control_hz: float | None = None,
+        info: dict[str, Any] | None = None,
+        overwrite: bool = False,
+        append: bool = False,
+        wrist_image_size: tuple[int, int] | None = None,
+    ) -> None:
         self.root = Path(root)
         self.image_size = (int(image_size[0]), int(image_size[1]))
-        self.wrist_image_size = (None if wrist_image_size is None
-                                 else (int(wrist_image_size[0]), int(wrist_image_size[1])))
+        self.wrist_image_size = (
+            None
+            if wrist_image_size is None
+            else (int(wrist_image_size[0]), int(wrist_image_size[1]))
+        )
         self.proprio_dim = int(proprio_dim)
         self.control_hz = control_hz
         self.info = dict(info or {})
@@ -195,13 +210,19 @@ class DatasetWriter:
         if self.root.exists() and any(self.root.iterdir()):
             if append:
                 meta = read_meta(self.root)
-                if (meta.image_size != self.image_size or meta.proprio_dim != self.proprio_dim
-                        or meta.wrist_image_size != self.wrist_image_size):
-                    raise DatasetError(self.root, f"cannot append: dataset has images "
-                                       f"{meta.image_size}, wrist images "
-                                       f"{meta.wrist_image_size} and proprio "
-                                       f"{meta.proprio_dim}, writer has {self.image_size}, "
-                                       f"{self.wrist_image_size} and {self.proprio_dim}")
+                if (
+                    meta.image_size != self.image_size
+                    or meta.proprio_dim != self.proprio_dim
+                    or meta.wrist_image_size != self.wrist_image_size
+                ):
+                    raise DatasetError(
+                        self.root,
+                        f"cannot append: dataset has images "
+                        f"{meta.image_size}, wrist images "
+                        f"{meta.wrist_image_size} and proprio "
+                        f"{meta.proprio_dim}, writer has {self.image_size}, "
+                        f"{self.wrist_image_size} and {self.proprio_dim}",
+                    )
                 self.episodes = list(meta.episodes)
                 self.info = {**meta.info, **self.info}
             elif overwrite:
@@ -209,8 +230,10 @@ class DatasetWriter:
                     p.unlink()
                 (self.root / "meta.json").unlink(missing_ok=True)
             else:
-                raise DatasetError(self.root, "directory exists and is not empty "
-                                   "(pass overwrite=True or append=True)")
+                raise DatasetError(
+                    self.root,
+                    "directory exists and is not empty (pass overwrite=True or append=True)",
+                )
         self.root.mkdir(parents=True, exist_ok=True)
         json.dumps(self.info)  # fail now, not after the first episode, if info is not JSON
         self._write_meta()
@@ -221,10 +244,19 @@ class DatasetWriter:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def add_episode(self, images: np.ndarray, proprio: np.ndarray, actions: np.ndarray, *,
-                    instruction: str, task: str, seed: int, success: bool = True,
-                    extras: dict[str, np.ndarray] | None = None,
-                    wrist_images: np.ndarray | None = None) -> int:
+    def add_episode(
+        self,
+        images: np.ndarray,
+        proprio: np.ndarray,
+        actions: np.ndarray,
+        *,
+        instruction: str,
+        task: str,
+        seed: int,
+        success: bool = True,
+        extras: dict[str, np.ndarray] | None = None,
+        wrist_images: np.ndarray | None = None,
+    ) -> int:
         """Validate and write one episode; returns its index.
 
         ``images`` uint8 ``[T, H, W, 3]``, ``proprio`` ``[T, P]``, ``actions`` ``[T, 7]``;
@@ -239,8 +271,9 @@ class DatasetWriter:
         if actions.ndim != 2 or actions.shape[1] != ACTION_DIM or t < 1:
             problems.append(f"actions must be [T>=1, 7], got {actions.shape}")
         if images.dtype != np.uint8 or images.shape != (t, h, w, 3):
-            problems.append(f"images must be uint8 [{t}, {h}, {w}, 3], got {images.dtype} "
-                            f"{images.shape}")
+            problems.append(
+                f"images must be uint8 [{t}, {h}, {w}, 3], got {images.dtype} {images.shape}"
+            )
         arrays: dict[str, np.ndarray] = {}
         if self.wrist_image_size is None:
             if wrist_images is not None:
@@ -268,14 +301,27 @@ class DatasetWriter:
         name = f"episode_{index:05d}.npz"
         tmp = self.root / f".{name}.tmp.npz"
         record: dict[str, Any] = {
-            "images": images, "proprio": proprio, "actions": actions,
-            "instruction": np.array(instruction), "task": np.array(task),
-            "seed": np.array(int(seed), dtype=np.int64), "success": np.array(bool(success)),
-            **arrays}
+            "images": images,
+            "proprio": proprio,
+            "actions": actions,
+            "instruction": np.array(instruction),
+            "task": np.array(task),
+            "seed": np.array(int(seed), dtype=np.int64),
+            "success": np.array(bool(success)),
+            **arrays,
+        }
         np.savez_compressed(tmp, **record)
         os.replace(tmp, self.root / name)
-        self.episodes.append(EpisodeInfo(file=name, length=t, task=task, instruction=instruction,
-                                         seed=int(seed), success=bool(success)))
+        self.episodes.append(
+            EpisodeInfo(
+                file=name,
+                length=t,
+                task=task,
+                instruction=instruction,
+                seed=int(seed),
+                success=bool(success),
+            )
+        )
         self._write_meta()
         return index
 
@@ -291,9 +337,14 @@ class DatasetWriter:
         return index
 
     def _write_meta(self) -> None:
-        meta = DatasetMeta(image_size=self.image_size, proprio_dim=self.proprio_dim,
-                           control_hz=self.control_hz, episodes=tuple(self.episodes),
-                           info=self.info, wrist_image_size=self.wrist_image_size)
+        meta = DatasetMeta(
+            image_size=self.image_size,
+            proprio_dim=self.proprio_dim,
+            control_hz=self.control_hz,
+            episodes=tuple(self.episodes),
+            info=self.info,
+            wrist_image_size=self.wrist_image_size,
+        )
         _atomic_write_text(self.root / "meta.json", json.dumps(meta.to_dict(), indent=1))
 
     def close(self) -> None:
@@ -308,17 +359,27 @@ def read_meta(root: str | os.PathLike[str]) -> DatasetMeta:
     if d.get("format") != FORMAT:
         raise DatasetError(path, f"not a {FORMAT} file (format={d.get('format')!r})")
     if d.get("version") != VERSION:
-        raise DatasetError(path, f"unsupported version {d.get('version')!r} "
-                           f"(this build reads {VERSION})")
+        raise DatasetError(
+            path, f"unsupported version {d.get('version')!r} (this build reads {VERSION})"
+        )
     m = validate(_MetaFile, d, source=str(path), prefix="", error=_meta_error)
     if m.num_episodes != len(m.episodes):
-        raise DatasetError(path, f"num_episodes {m.num_episodes} does not match the "
-                           f"{len(m.episodes)} episodes listed (truncated?)", "num_episodes")
+        raise DatasetError(
+            path,
+            f"num_episodes {m.num_episodes} does not match the "
+            f"{len(m.episodes)} episodes listed (truncated?)",
+            "num_episodes",
+        )
     wrist = m.wrist_image_size
-    return DatasetMeta(image_size=(m.image_size[0], m.image_size[1]),
-                       wrist_image_size=None if wrist is None else (wrist[0], wrist[1]),
-                       proprio_dim=m.proprio_dim, control_hz=m.control_hz,
-                       episodes=tuple(m.episodes), info=dict(m.info), action_dim=m.action_dim)
+    return DatasetMeta(
+        image_size=(m.image_size[0], m.image_size[1]),
+        wrist_image_size=None if wrist is None else (wrist[0], wrist[1]),
+        proprio_dim=m.proprio_dim,
+        control_hz=m.control_hz,
+        episodes=tuple(m.episodes),
+        info=dict(m.info),
+        action_dim=m.action_dim,
+    )
 
 
 class _MetaFile(Schema):
@@ -364,11 +425,17 @@ class DemoDataset:
         missing = {"images", "proprio", "actions"} - set(arrays)
         if missing:
             raise DatasetError(path, f"missing arrays {sorted(missing)}")
-        ep = Demonstration(images=arrays["images"], proprio=arrays["proprio"],
-                     actions=arrays["actions"], instruction=info.instruction, task=info.task,
-                     seed=info.seed, success=info.success,
-                     extras={k[6:]: v for k, v in arrays.items() if k.startswith("extra_")},
-                     wrist_images=arrays.get("wrist_images"))
+        ep = Demonstration(
+            images=arrays["images"],
+            proprio=arrays["proprio"],
+            actions=arrays["actions"],
+            instruction=info.instruction,
+            task=info.task,
+            seed=info.seed,
+            success=info.success,
+            extras={k[6:]: v for k, v in arrays.items() if k.startswith("extra_")},
+            wrist_images=arrays.get("wrist_images"),
+        )
         t = info.length
         h, w = self.meta.image_size
         if self.meta.wrist_image_size is not None:
@@ -376,13 +443,23 @@ class DemoDataset:
             wi = ep.wrist_images
             if wi is None or wi.dtype != np.uint8 or wi.shape != (t, wh, ww, 3):
                 got = "missing" if wi is None else f"{wi.dtype} {wi.shape}"
-                raise DatasetError(path, f"wrist_images must be uint8 [{t}, {wh}, {ww}, 3] "
-                                   f"(meta.json wrist_image_size), got {got}")
-        if (ep.actions.shape != (t, ACTION_DIM) or ep.images.shape != (t, h, w, 3)
-                or ep.images.dtype != np.uint8 or ep.proprio.shape != (t, self.meta.proprio_dim)):
-            raise DatasetError(path, f"arrays do not match meta.json (T={t}, image {h}x{w}, "
-                               f"P={self.meta.proprio_dim}): images {ep.images.shape}, "
-                               f"proprio {ep.proprio.shape}, actions {ep.actions.shape}")
+                raise DatasetError(
+                    path,
+                    f"wrist_images must be uint8 [{t}, {wh}, {ww}, 3] "
+                    f"(meta.json wrist_image_size), got {got}",
+                )
+        if (
+            ep.actions.shape != (t, ACTION_DIM)
+            or ep.images.shape != (t, h, w, 3)
+            or ep.images.dtype != np.uint8
+            or ep.proprio.shape != (t, self.meta.proprio_dim)
+        ):
+            raise DatasetError(
+                path,
+                f"arrays do not match meta.json (T={t}, image {h}x{w}, "
+                f"P={self.meta.proprio_dim}): images {ep.images.shape}, "
+                f"proprio {ep.proprio.shape}, actions {ep.actions.shape}",
+            )
         return ep
 
     def episodes(self, indices: Sequence[int] | None = None) -> list[Demonstration]:
@@ -419,12 +496,15 @@ class NormStats:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> NormStats:
         """Inverse of :meth:`to_dict` (``KeyError``/``ValueError`` on a bad entry)."""
-        vals = {k: np.asarray(d[k], dtype=bool if k == "mask" else np.float64)
-                for k in cls.__dataclass_fields__}
+        vals = {
+            k: np.asarray(d[k], dtype=bool if k == "mask" else np.float64)
+            for k in cls.__dataclass_fields__
+        }
         for k in ("q01", "q99", "mean", "std", "min", "max", "mask"):
             if vals[k].shape != (ACTION_DIM,):
-                raise ValueError(f"normalization {k} must have {ACTION_DIM} entries, "
-                                 f"got shape {vals[k].shape}")
+                raise ValueError(
+                    f"normalization {k} must have {ACTION_DIM} entries, got shape {vals[k].shape}"
+                )
         if vals["proprio_mean"].shape != vals["proprio_std"].shape:
             raise ValueError("proprio_mean and proprio_std differ in shape")
         return cls(**vals)
@@ -435,8 +515,13 @@ def compute_stats(actions: np.ndarray, proprio: np.ndarray) -> NormStats:
     a = np.asarray(actions, dtype=np.float64)
     p = np.asarray(proprio, dtype=np.float64)
     return NormStats(
-        q01=np.quantile(a, 0.01, axis=0), q99=np.quantile(a, 0.99, axis=0),
-        mean=a.mean(0), std=a.std(0), min=a.min(0), max=a.max(0), mask=NORMALIZE_MASK.copy(),
+        q01=np.quantile(a, 0.01, axis=0),
+        q99=np.quantile(a, 0.99, axis=0),
+        mean=a.mean(0),
+        std=a.std(0),
+        min=a.min(0),
+        max=a.max(0),
+        mask=NORMALIZE_MASK.copy(),
         proprio_mean=p.mean(0) if p.shape[1] else np.zeros(0),
         proprio_std=p.std(0) if p.shape[1] else np.zeros(0),
     )
@@ -444,8 +529,9 @@ def compute_stats(actions: np.ndarray, proprio: np.ndarray) -> NormStats:
 
 def dataset_stats(episodes: Sequence[Demonstration]) -> NormStats:
     """:func:`compute_stats` over every step of ``episodes``."""
-    return compute_stats(np.concatenate([e.actions for e in episodes]),
-                         np.concatenate([e.proprio for e in episodes]))
+    return compute_stats(
+        np.concatenate([e.actions for e in episodes]), np.concatenate([e.proprio for e in episodes])
+    )
 
 
 def normalize_actions(a: np.ndarray, stats: NormStats) -> np.ndarray:
@@ -511,10 +597,18 @@ class ChunkDataset(torch.utils.data.Dataset):
     ``wrist=True`` stacks each step's camera and wrist images: images ``[2, H, W, 3]``.
     """
 
-    def __init__(self, episodes: Sequence[Demonstration], tokenizer: Tokenizer, stats: NormStats,
-                 chunk_size: int, *, pad: PadMode = "mask", aux_key: str | None = None,
-                 aux_norm: tuple[np.ndarray, np.ndarray] | None = None,
-                 wrist: bool = False) -> None:
+    def __init__(
+        self,
+        episodes: Sequence[Demonstration],
+        tokenizer: Tokenizer,
+        stats: NormStats,
+        chunk_size: int,
+        *,
+        pad: PadMode = "mask",
+        aux_key: str | None = None,
+        aux_norm: tuple[np.ndarray, np.ndarray] | None = None,
+        wrist: bool = False,
+    ) -> None:
         if pad not in ("mask", "repeat"):
             raise ValueError(f"pad must be 'mask' or 'repeat', got {pad!r}")
         if not episodes:
@@ -563,16 +657,26 @@ class ChunkDataset(torch.utils.data.Dataset):
         return int(self.actions.shape[0])
 
     def __getitem__(self, i: int) -> tuple[torch.Tensor, ...]:
-        return (self.images[i], self.prompts[self.prompt_of[i]], self.proprio[i],
-                self.actions[i], self.action_mask[i])
+        return (
+            self.images[i],
+            self.prompts[self.prompt_of[i]],
+            self.proprio[i],
+            self.actions[i],
+            self.action_mask[i],
+        )
 
     def batch(self, indices: Sequence[int] | np.ndarray) -> Batch:
         """Collate the samples ``indices`` (faster than collating ``__getitem__`` items)."""
         idx = torch.as_tensor(np.asarray(indices, dtype=np.int64))
         prompts = [self.prompts[j] for j in self.prompt_of[idx.numpy()]]
-        return Batch(images=self.images[idx], proprio=self.proprio[idx],
-                     actions=self.actions[idx], action_mask=self.action_mask[idx],
-                     aux=None if self.aux is None else self.aux[idx], **pad_prompts(prompts))
+        return Batch(
+            images=self.images[idx],
+            proprio=self.proprio[idx],
+            actions=self.actions[idx],
+            action_mask=self.action_mask[idx],
+            aux=None if self.aux is None else self.aux[idx],
+            **pad_prompts(prompts),
+        )
 
 
 def aux_targets(episodes: Sequence[Demonstration], keys: str) -> np.ndarray:
@@ -592,9 +696,12 @@ def aux_targets(episodes: Sequence[Demonstration], keys: str) -> np.ndarray:
         for key in names:
             a = ep.extras.get(key)
             if a is None:
-                raise DatasetError(where, f"no extra_{key} array (recollect with this version "
-                                          "of `vote-ctrl collect`, or train without "
-                                          "--aux-weight)")
+                raise DatasetError(
+                    where,
+                    f"no extra_{key} array (recollect with this version "
+                    "of `vote-ctrl collect`, or train without "
+                    "--aux-weight)",
+                )
             a = np.asarray(a, dtype=np.float64)
             if a.ndim == 1:
                 a = a[:, None]
@@ -605,8 +712,10 @@ def aux_targets(episodes: Sequence[Demonstration], keys: str) -> np.ndarray:
             parts.append(a)
         row = np.concatenate(parts, axis=1)
         if rows and row.shape[1] != rows[0].shape[1]:
-            raise DatasetError(where, f"extra_{keys} have width {row.shape[1]}, earlier "
-                                      f"episodes {rows[0].shape[1]}")
+            raise DatasetError(
+                where,
+                f"extra_{keys} have width {row.shape[1]}, earlier episodes {rows[0].shape[1]}",
+            )
         rows.append(row)
     return np.concatenate(rows)
 
@@ -623,13 +732,18 @@ def pad_prompts(prompts: Sequence[torch.Tensor]) -> dict[str, torch.Tensor]:
 def collate(items: Sequence[tuple[torch.Tensor, ...]]) -> Batch:
     """``collate_fn`` for a ``torch.utils.data.DataLoader`` over :class:`ChunkDataset`."""
     images, prompts, proprio, actions, masks = zip(*items, strict=True)
-    return Batch(images=torch.stack(images), proprio=torch.stack(proprio),
-                 actions=torch.stack(actions), action_mask=torch.stack(masks),
-                 **pad_prompts(prompts))
+    return Batch(
+        images=torch.stack(images),
+        proprio=torch.stack(proprio),
+        actions=torch.stack(actions),
+        action_mask=torch.stack(masks),
+        **pad_prompts(prompts),
+    )
 
 
-def split_episodes(num_episodes: int, val_fraction: float, seed: int) -> tuple[list[int],
-                                                                                list[int]]:
+def split_episodes(
+    num_episodes: int, val_fraction: float, seed: int
+) -> tuple[list[int], list[int]]:
     """Seeded split by episode: ``(train, val)`` index lists (val has >= 1 episode when
     ``val_fraction > 0`` and there are at least 2 episodes)."""
     perm = np.random.default_rng(seed).permutation(num_episodes)

@@ -56,8 +56,15 @@ class KVCache:
     its T new positions at ``length .. length + T - 1`` and then advances ``length``.
     """
 
-    def __init__(self, num_layers: int, batch: int, num_heads: int, max_len: int,
-                 head_dim: int, dtype: torch.dtype = torch.float32) -> None:
+    def __init__(
+        self,
+        num_layers: int,
+        batch: int,
+        num_heads: int,
+        max_len: int,
+        head_dim: int,
+        dtype: torch.dtype = torch.float32,
+    ) -> None:
         shape = (batch, num_heads, max_len, head_dim)
         self.k = [torch.zeros(shape, dtype=dtype) for _ in range(num_layers)]
         self.v = [torch.zeros(shape, dtype=dtype) for _ in range(num_layers)]
@@ -77,8 +84,15 @@ class Attention(nn.Module):
         self.wv = nn.Linear(hidden, hidden, bias=False)
         self.wo = nn.Linear(hidden, hidden, bias=False)
 
-    def forward(self, x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor,
-                cache: KVCache | None, layer: int, start: int) -> torch.Tensor:
+    def forward(
+        self,
+        x: torch.Tensor,
+        cos: torch.Tensor,
+        sin: torch.Tensor,
+        cache: KVCache | None,
+        layer: int,
+        start: int,
+    ) -> torch.Tensor:
         """``x [B, T, H]`` at positions ``start..start+T-1``; returns ``[B, T, H]``."""
         b, t, h = x.shape
         q = self.wq(x).view(b, t, self.nh, self.hd).transpose(1, 2)
@@ -86,10 +100,10 @@ class Attention(nn.Module):
         v = self.wv(x).view(b, t, self.nh, self.hd).transpose(1, 2)
         q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
         if cache is not None:
-            cache.k[layer][:, :, start:start + t] = k
-            cache.v[layer][:, :, start:start + t] = v
-            k = cache.k[layer][:, :, :start + t]
-            v = cache.v[layer][:, :, :start + t]
+            cache.k[layer][:, :, start : start + t] = k
+            cache.v[layer][:, :, start : start + t] = v
+            k = cache.k[layer][:, :, : start + t]
+            v = cache.v[layer][:, :, : start + t]
         if start == 0:
             # prefill: square causal mask
             y = F.scaled_dot_product_attention(q, k, v, is_causal=True)
@@ -127,8 +141,15 @@ class DecoderLayer(nn.Module):
         self.mlp_norm = RMSNorm(hidden, eps)
         self.mlp = SwiGLU(hidden, mlp_inner)
 
-    def forward(self, x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor,
-                cache: KVCache | None, layer: int, start: int) -> torch.Tensor:
+    def forward(
+        self,
+        x: torch.Tensor,
+        cos: torch.Tensor,
+        sin: torch.Tensor,
+        cache: KVCache | None,
+        layer: int,
+        start: int,
+    ) -> torch.Tensor:
         x = x + self.attn(self.attn_norm(x), cos, sin, cache, layer, start)
         return x + self.mlp(self.mlp_norm(x))
 
@@ -148,8 +169,16 @@ class Decoder(nn.Module):
     rope_cos: torch.Tensor  # buffers [max_len, head_dim]
     rope_sin: torch.Tensor
 
-    def __init__(self, hidden: int, num_layers: int, num_heads: int, mlp_inner: int,
-                 max_len: int, rope_theta: float = 10000.0, eps: float = 1e-5) -> None:
+    def __init__(
+        self,
+        hidden: int,
+        num_layers: int,
+        num_heads: int,
+        mlp_inner: int,
+        max_len: int,
+        rope_theta: float = 10000.0,
+        eps: float = 1e-5,
+    ) -> None:
         super().__init__()
         if hidden % num_heads or (hidden // num_heads) % 2:
             raise ValueError(f"hidden {hidden} must split into {num_heads} heads of even width")
@@ -157,7 +186,8 @@ class Decoder(nn.Module):
         self.head_dim = hidden // num_heads
         self.max_len = max_len
         self.layers = nn.ModuleList(
-            DecoderLayer(hidden, num_heads, mlp_inner, eps) for _ in range(num_layers))
+            DecoderLayer(hidden, num_heads, mlp_inner, eps) for _ in range(num_layers)
+        )
         self.norm = RMSNorm(hidden, eps)
         cos, sin = rope_tables(max_len, self.head_dim, rope_theta)
         self.register_buffer("rope_cos", cos, persistent=False)
@@ -166,8 +196,14 @@ class Decoder(nn.Module):
 
     def new_cache(self, batch: int, max_len: int | None = None) -> KVCache:
         """An empty cache for ``batch`` sequences of at most ``max_len`` positions."""
-        return KVCache(self.num_layers, batch, self.num_heads, max_len or self.max_len,
-                       self.head_dim, self.rope_cos.dtype)
+        return KVCache(
+            self.num_layers,
+            batch,
+            self.num_heads,
+            max_len or self.max_len,
+            self.head_dim,
+            self.rope_cos.dtype,
+        )
 
     def forward(self, x: torch.Tensor, cache: KVCache | None = None) -> torch.Tensor:
         """``x [B, T, H]`` embeddings -> ``[B, T, H]`` last-layer hidden states (normed).

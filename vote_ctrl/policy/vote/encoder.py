@@ -44,20 +44,29 @@ class PatchEncoder(nn.Module):
     coords: torch.Tensor  # buffer [1, 2, S, S] (with stem layers)
     kp_grid: torch.Tensor  # buffer [side*side, 2] (with keypoints)
 
-    def __init__(self, image_size: int, patch_size: int, hidden_size: int,
-                 stem_channels: int = 32, stem_layers: int = 0, keypoints: int = 0) -> None:
+    def __init__(
+        self,
+        image_size: int,
+        patch_size: int,
+        hidden_size: int,
+        stem_channels: int = 32,
+        stem_layers: int = 0,
+        keypoints: int = 0,
+    ) -> None:
         super().__init__()
         if image_size % patch_size:
             raise ValueError(f"image_size {image_size} is not a multiple of patch {patch_size}")
         shrink = 2**stem_layers
         if stem_layers < 0 or patch_size % shrink:
-            raise ValueError(f"patch_size {patch_size} is not a multiple of 2**stem_layers "
-                             f"({shrink})")
+            raise ValueError(
+                f"patch_size {patch_size} is not a multiple of 2**stem_layers ({shrink})"
+            )
         self.image_size = image_size
         self.grid = image_size // patch_size
         self.stem_layers = stem_layers
-        self.stem = nn.Conv2d(3 + (2 if stem_layers else 0), stem_channels, kernel_size=3,
-                              padding=1)
+        self.stem = nn.Conv2d(
+            3 + (2 if stem_layers else 0), stem_channels, kernel_size=3, padding=1
+        )
         layers: list[nn.Module] = []
         ch = stem_channels
         for _ in range(stem_layers):
@@ -74,8 +83,9 @@ class PatchEncoder(nn.Module):
             raise ValueError(f"keypoints must be >= 0, got {keypoints}")
         self.keypoints = keypoints
         if keypoints:
-            self.register_buffer("kp_grid", _xy_grid(image_size // shrink).flatten(1).T,
-                                 persistent=False)  # [side*side, 2]
+            self.register_buffer(
+                "kp_grid", _xy_grid(image_size // shrink).flatten(1).T, persistent=False
+            )  # [side*side, 2]
             self.kp_maps = nn.Conv2d(ch, keypoints, kernel_size=1)
             self.kp_log_temp = nn.Parameter(torch.zeros(()))
             self.kp_proj = nn.Linear(2 * keypoints, hidden_size)
@@ -90,7 +100,8 @@ class PatchEncoder(nn.Module):
         if image.dim() != 4 or image.shape[1:] != (self.image_size, self.image_size, 3):
             raise ValueError(
                 f"expected image [B, {self.image_size}, {self.image_size}, 3], "
-                f"got {tuple(image.shape)}")
+                f"got {tuple(image.shape)}"
+            )
         x = image.permute(0, 3, 1, 2).to(self.pos.dtype) * (2.0 / 255.0) - 1.0  # [-1, 1]
         if self.stem_layers:
             x = torch.cat([x, self.coords.expand(x.shape[0], -1, -1, -1)], dim=1)

@@ -50,8 +50,9 @@ class ResidualMLPHead(nn.Module):
         chunk_size: N.  num_blocks: residual blocks.  dropout: inside the blocks only.
     """
 
-    def __init__(self, hidden: int, width: int, chunk_size: int, num_blocks: int,
-                 dropout: float = 0.1) -> None:
+    def __init__(
+        self, hidden: int, width: int, chunk_size: int, num_blocks: int, dropout: float = 0.1
+    ) -> None:
         super().__init__()
         self.chunk_size = chunk_size
         self.in_norm = nn.LayerNorm(hidden)
@@ -68,16 +69,18 @@ class ResidualMLPHead(nn.Module):
         return self.out_proj(self.out_norm(x)).view(h.shape[0], self.chunk_size, ACTION_DIM)
 
 
-def bottleneck_head(hidden: int, chunk_size: int, num_blocks: int,
-                    dropout: float = 0.1) -> ResidualMLPHead:
+def bottleneck_head(
+    hidden: int, chunk_size: int, num_blocks: int, dropout: float = 0.1
+) -> ResidualMLPHead:
     """The paper's head: width W = H / 4."""
     if hidden % 4:
         raise ValueError(f"bottleneck head needs H divisible by 4, got {hidden}")
     return ResidualMLPHead(hidden, hidden // 4, chunk_size, num_blocks, dropout)
 
 
-def isotropic_head(hidden: int, chunk_size: int, num_blocks: int,
-                   dropout: float = 0.1) -> ResidualMLPHead:
+def isotropic_head(
+    hidden: int, chunk_size: int, num_blocks: int, dropout: float = 0.1
+) -> ResidualMLPHead:
     """The ablation: every layer at width H."""
     return ResidualMLPHead(hidden, hidden, chunk_size, num_blocks, dropout)
 
@@ -86,8 +89,15 @@ def head_param_count(hidden: int, width: int, chunk_size: int, num_blocks: int) 
     """Closed-form parameter count of :class:`ResidualMLPHead` (see the module docstring)."""
     w = width
     block = 2 * w + (w * 4 * w + 4 * w) + (4 * w * w + w)
-    return (2 * hidden + hidden * w + w + num_blocks * block + 2 * w
-            + ACTION_DIM * chunk_size * w + ACTION_DIM * chunk_size)
+    return (
+        2 * hidden
+        + hidden * w
+        + w
+        + num_blocks * block
+        + 2 * w
+        + ACTION_DIM * chunk_size * w
+        + ACTION_DIM * chunk_size
+    )
 
 
 # -- the autoregressive baseline's action tokens ---------------------------------------------

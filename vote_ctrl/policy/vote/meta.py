@@ -103,15 +103,21 @@ def read_config(path: str | os.PathLike[str]) -> dict[str, Any]:
     cfg_path = root / CONFIG_FILE
     if not cfg_path.is_file():
         hints = [s for s in ("best", "last") if (root / s / CONFIG_FILE).is_file()]
-        hint = (f"; this looks like a training output directory, pass {root / hints[0]}"
-                if hints else "")
+        hint = (
+            f"; this looks like a training output directory, pass {root / hints[0]}"
+            if hints
+            else ""
+        )
         raise CheckpointError(cfg_path, f"missing{hint}")
     d = _read_json(cfg_path)
     if d.get("format") != FORMAT:
         raise CheckpointError(cfg_path, f"not a {FORMAT} config (format={d.get('format')!r})")
     if d.get("version") != VERSION:
-        raise CheckpointError(cfg_path, f"unsupported checkpoint version {d.get('version')!r} "
-                              f"(this build reads version {VERSION})")
+        raise CheckpointError(
+            cfg_path,
+            f"unsupported checkpoint version {d.get('version')!r} "
+            f"(this build reads version {VERSION})",
+        )
     validate(CheckpointFile, d, source=str(cfg_path), prefix="", error=_config_error)
     return d
 
@@ -154,5 +160,11 @@ def read_policy_info(path: str | os.PathLike[str]) -> PolicyInfo:
         raise CheckpointError(cfg_path, f"malformed entry: {e!r}") from None
     if chunk < 1 or size < 1:
         raise CheckpointError(cfg_path, f"chunk_size {chunk} and image_size {size} must be >= 1")
-    return PolicyInfo(root, chunk, (size, size), (size, size) if wrist else None,
-                      str(camera) if camera is not None else None, proprio)
+    return PolicyInfo(
+        root,
+        chunk,
+        (size, size),
+        (size, size) if wrist else None,
+        str(camera) if camera is not None else None,
+        proprio,
+    )

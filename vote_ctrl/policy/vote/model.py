@@ -88,19 +88,38 @@ class VoteModel(nn.Module):
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         if cfg.vocab_size == 0:
-            raise ValueError("model.vocab_size is 0: set it from the tokenizer (text ids + "
-                             f"{cfg.num_action_bins} action bins) before building a model")
+            raise ValueError(
+                "model.vocab_size is 0: set it from the tokenizer (text ids + "
+                f"{cfg.num_action_bins} action bins) before building a model"
+            )
         self.cfg = cfg
         h = cfg.hidden_size
-        self.encoder = PatchEncoder(cfg.image_size, cfg.patch_size, h, cfg.stem_channels,
-                                    cfg.stem_layers, cfg.keypoints)
-        self.wrist_encoder = (PatchEncoder(cfg.image_size, cfg.wrist_patch_size, h,
-                                           cfg.stem_channels, cfg.stem_layers, cfg.keypoints)
-                              if cfg.wrist_patch_size else None)
+        self.encoder = PatchEncoder(
+            cfg.image_size, cfg.patch_size, h, cfg.stem_channels, cfg.stem_layers, cfg.keypoints
+        )
+        self.wrist_encoder = (
+            PatchEncoder(
+                cfg.image_size,
+                cfg.wrist_patch_size,
+                h,
+                cfg.stem_channels,
+                cfg.stem_layers,
+                cfg.keypoints,
+            )
+            if cfg.wrist_patch_size
+            else None
+        )
         self.proprio_proj = nn.Linear(cfg.proprio_dim, h) if cfg.proprio_dim > 0 else None
         self.tok_emb = nn.Embedding(cfg.vocab_size, h)
-        self.decoder = Decoder(h, cfg.num_layers, cfg.num_heads, cfg.mlp_width,
-                               cfg.max_seq_len, cfg.rope_theta, cfg.norm_eps)
+        self.decoder = Decoder(
+            h,
+            cfg.num_layers,
+            cfg.num_heads,
+            cfg.mlp_width,
+            cfg.max_seq_len,
+            cfg.rope_theta,
+            cfg.norm_eps,
+        )
         self.lm_head = nn.Linear(h, cfg.vocab_size, bias=False)
         self.head: nn.Module | None = None
         if cfg.head == "bottleneck":
@@ -108,8 +127,9 @@ class VoteModel(nn.Module):
         elif cfg.head == "isotropic":
             self.head = isotropic_head(h, cfg.chunk_size, cfg.head_blocks, cfg.head_dropout)
         self.aux_head = nn.Linear(h, cfg.aux_dim) if cfg.aux_dim > 0 else None
-        self.aux_kp_head = (nn.Linear(h, cfg.aux_dim) if cfg.aux_dim > 0 and cfg.keypoints > 0
-                            else None)
+        self.aux_kp_head = (
+            nn.Linear(h, cfg.aux_dim) if cfg.aux_dim > 0 and cfg.keypoints > 0 else None
+        )
         self._init_backbone()
 
     def _init_backbone(self) -> None:
@@ -124,16 +144,19 @@ class VoteModel(nn.Module):
 
     # -- the shared forward --------------------------------------------------------------------
 
-    def embed(self, images: torch.Tensor, proprio: torch.Tensor | None,
-              prompt_ids: torch.Tensor) -> torch.Tensor:
+    def embed(
+        self, images: torch.Tensor, proprio: torch.Tensor | None, prompt_ids: torch.Tensor
+    ) -> torch.Tensor:
         """Input embeddings ``[B, prefix_len + L, H]``."""
         if self.wrist_encoder is None:
             parts = [self.encoder(images)]
         else:
             s = self.cfg.image_size
             if images.dim() != 5 or images.shape[1:] != (2, s, s, 3):
-                raise ValueError(f"a model with a wrist view expects images [B, 2, {s}, {s}, 3] "
-                                 f"(policy camera, wrist), got {tuple(images.shape)}")
+                raise ValueError(
+                    f"a model with a wrist view expects images [B, 2, {s}, {s}, 3] "
+                    f"(policy camera, wrist), got {tuple(images.shape)}"
+                )
             parts = [self.encoder(images[:, 0]), self.wrist_encoder(images[:, 1])]
         if self.proprio_proj is not None:
             if proprio is None or proprio.shape[-1] != self.cfg.proprio_dim:
@@ -143,15 +166,20 @@ class VoteModel(nn.Module):
         parts.append(self.tok_emb(prompt_ids))
         return torch.cat(parts, dim=1)
 
-    def _act_positions(self, prompt_ids: torch.Tensor,
-                       act_index: torch.Tensor | None) -> torch.Tensor:
+    def _act_positions(
+        self, prompt_ids: torch.Tensor, act_index: torch.Tensor | None
+    ) -> torch.Tensor:
         if act_index is None:
             act_index = torch.full((prompt_ids.shape[0],), prompt_ids.shape[1] - 1)
         return act_index.long() + self.cfg.prefix_len
 
-    def act_hidden(self, images: torch.Tensor, proprio: torch.Tensor | None,
-                   prompt_ids: torch.Tensor,
-                   act_index: torch.Tensor | None = None) -> torch.Tensor:
+    def act_hidden(
+        self,
+        images: torch.Tensor,
+        proprio: torch.Tensor | None,
+        prompt_ids: torch.Tensor,
+        act_index: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Last-layer hidden state at the ``<ACT>`` position, ``[B, H]`` (see module doc)."""
         hs = self.decoder(self.embed(images, proprio, prompt_ids))
         pos = self._act_positions(prompt_ids, act_index)
@@ -159,9 +187,13 @@ class VoteModel(nn.Module):
 
     # -- VOTE heads ----------------------------------------------------------------------------
 
-    def predict_chunk(self, images: torch.Tensor, proprio: torch.Tensor | None,
-                      prompt_ids: torch.Tensor,
-                      act_index: torch.Tensor | None = None) -> torch.Tensor:
+    def predict_chunk(
+        self,
+        images: torch.Tensor,
+        proprio: torch.Tensor | None,
+        prompt_ids: torch.Tensor,
+        act_index: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """One forward pass -> normalized chunk ``[B, N, 7]`` (VOTE heads only)."""
         if self.head is None:
             raise TypeError("predict_chunk needs a VOTE head; use generate_actions for 'ar'")
@@ -171,10 +203,11 @@ class VoteModel(nn.Module):
 
     def _bin_argmax(self, logits: torch.Tensor) -> torch.Tensor:
         """``[B, V]`` full-vocabulary logits -> bin index ``[B]`` (argmax over the bin ids)."""
-        return logits[:, self.cfg.action_token_start:].argmax(dim=-1)
+        return logits[:, self.cfg.action_token_start :].argmax(dim=-1)
 
-    def generate_bins(self, images: torch.Tensor, proprio: torch.Tensor | None,
-                      prompt_ids: torch.Tensor) -> tuple[torch.Tensor, KVCache]:
+    def generate_bins(
+        self, images: torch.Tensor, proprio: torch.Tensor | None, prompt_ids: torch.Tensor
+    ) -> tuple[torch.Tensor, KVCache]:
         """Greedy decode of 7 action-bin tokens: prefill + 6 cached steps = 7 forward passes.
 
         ``prompt_ids [B, L]`` must end with ``<ACT>`` in every row (no padding; see
@@ -194,9 +227,13 @@ class VoteModel(nn.Module):
                 h = self.decoder(self.tok_emb(tok), cache)
         return torch.stack(bins, dim=1), cache
 
-    def generate_actions(self, images: torch.Tensor, proprio: torch.Tensor | None,
-                         prompt_ids: torch.Tensor,
-                         act_index: torch.Tensor | None = None) -> torch.Tensor:
+    def generate_actions(
+        self,
+        images: torch.Tensor,
+        proprio: torch.Tensor | None,
+        prompt_ids: torch.Tensor,
+        act_index: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Greedy AR decode -> normalized action ``[B, 1, 7]`` at the bin centres.
 
         Rows with different prompt lengths are decoded in groups of equal length.
@@ -215,11 +252,20 @@ class VoteModel(nn.Module):
 
     # -- training ------------------------------------------------------------------------------
 
-    def losses(self, images: torch.Tensor, proprio: torch.Tensor | None,
-               prompt_ids: torch.Tensor, act_index: torch.Tensor, actions: torch.Tensor,
-               action_mask: torch.Tensor | None = None, *, lambda_token: float = 0.01,
-               lambda_action: float = 0.99, aux_target: torch.Tensor | None = None,
-               lambda_aux: float = 0.0) -> LossTerms:
+    def losses(
+        self,
+        images: torch.Tensor,
+        proprio: torch.Tensor | None,
+        prompt_ids: torch.Tensor,
+        act_index: torch.Tensor,
+        actions: torch.Tensor,
+        action_mask: torch.Tensor | None = None,
+        *,
+        lambda_token: float = 0.01,
+        lambda_action: float = 0.99,
+        aux_target: torch.Tensor | None = None,
+        lambda_aux: float = 0.0,
+    ) -> LossTerms:
         """Training losses of one batch (vote-method.md section 3).
 
         ``actions [B, N', 7]`` normalized targets (N' >= chunk_size; the first chunk_size are
@@ -262,8 +308,9 @@ class VoteModel(nn.Module):
             kp_token = x[:, cfg.num_main_tokens - 1] if cfg.keypoints else None
             hs = self.decoder(x)[:, p0:]
             logits = self.lm_head(hs[:, :-1])
-            token = F.cross_entropy(logits.reshape(-1, cfg.vocab_size),
-                                    tgt_text[:, :-1].flatten(), ignore_index=IGNORE)
+            token = F.cross_entropy(
+                logits.reshape(-1, cfg.vocab_size), tgt_text[:, :-1].flatten(), ignore_index=IGNORE
+            )
             act_h = hs[torch.arange(b), act_index]
             # errors in float32 even under bf16 autocast (targets keep their precision)
             pred = self.head(act_h).float()  # [B, N, 7]
@@ -279,8 +326,10 @@ class VoteModel(nn.Module):
         aux = torch.zeros(())
         if aux_target is not None:
             if self.aux_head is None or aux_target.shape != (b, cfg.aux_dim):
-                raise ValueError(f"aux_target {tuple(aux_target.shape)} needs a model with "
-                                 f"aux_dim = {aux_target.shape[-1]} (this one: {cfg.aux_dim})")
+                raise ValueError(
+                    f"aux_target {tuple(aux_target.shape)} needs a model with "
+                    f"aux_dim = {aux_target.shape[-1]} (this one: {cfg.aux_dim})"
+                )
             tgt = aux_target.float()
             aux = (self.aux_head(act_h).float() - tgt).abs().mean()
             if self.aux_kp_head is not None and kp_token is not None:
@@ -300,6 +349,7 @@ def build_model(cfg: ModelConfig, *, seed: int | None = 0) -> VoteModel:
 
 def parameter_counts(model: VoteModel) -> dict[str, int]:
     """Parameters per part: encoder (+ proprio), embedding, decoder, lm_head, head, total."""
+
     def n(m: nn.Module | None) -> int:
         return 0 if m is None else sum(p.numel() for p in m.parameters())
 
@@ -315,5 +365,14 @@ def parameter_counts(model: VoteModel) -> dict[str, int]:
     return counts
 
 
-__all__ = ["ACT_ID", "AR_STEPS", "HEAD_TYPES", "HeadType", "LossTerms", "ModelConfig",
-           "VoteModel", "build_model", "parameter_counts"]
+__all__ = [
+    "ACT_ID",
+    "AR_STEPS",
+    "HEAD_TYPES",
+    "HeadType",
+    "LossTerms",
+    "ModelConfig",
+    "VoteModel",
+    "build_model",
+    "parameter_counts",
+]

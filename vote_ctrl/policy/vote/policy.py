@@ -50,8 +50,7 @@ class VotePolicy:
         path: the checkpoint directory (None when built from a model in memory).
     """
 
-    def __init__(self, ckpt_dir: str | os.PathLike[str], *, num_threads: int | None = 1
-                 ) -> None:
+    def __init__(self, ckpt_dir: str | os.PathLike[str], *, num_threads: int | None = 1) -> None:
         if num_threads is not None:
             torch.set_num_threads(num_threads)
         ckpt = load_checkpoint(ckpt_dir)
@@ -60,8 +59,14 @@ class VotePolicy:
         self.training = ckpt.training
 
     @classmethod
-    def from_model(cls, model: VoteModel, tokenizer: Tokenizer, stats: NormStats, *,
-                   num_threads: int | None = None) -> VotePolicy:
+    def from_model(
+        cls,
+        model: VoteModel,
+        tokenizer: Tokenizer,
+        stats: NormStats,
+        *,
+        num_threads: int | None = None,
+    ) -> VotePolicy:
         """Wrap a model in memory (benchmarks, tests); the model is put in eval mode."""
         if num_threads is not None:
             torch.set_num_threads(num_threads)
@@ -93,28 +98,33 @@ class VotePolicy:
     def _image(self, img: object, what: str) -> np.ndarray:
         s = self.image_size[0]
         if img is None:
-            raise PolicyInputError(f"observation has no {what} (the VOTE policy needs an RGB "
-                                   f"image of {s}x{s})")
+            raise PolicyInputError(
+                f"observation has no {what} (the VOTE policy needs an RGB image of {s}x{s})"
+            )
         if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.shape != (s, s, 3):
-            got = (f"{img.dtype} {img.shape}" if isinstance(img, np.ndarray)
-                   else type(img).__name__)
-            raise PolicyInputError(f"{what} must be uint8 [{s}, {s}, 3] (render at the "
-                                   f"policy's image_size {s}x{s}), got {got}")
+            got = f"{img.dtype} {img.shape}" if isinstance(img, np.ndarray) else type(img).__name__
+            raise PolicyInputError(
+                f"{what} must be uint8 [{s}, {s}, 3] (render at the "
+                f"policy's image_size {s}x{s}), got {got}"
+            )
         return np.ascontiguousarray(img)
 
     def _inputs(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor | None]:
         img = self._image(obs.image, "camera image")
         if self.wrist_size is not None:
-            wrist = self._image(obs.images.get(WRIST_CAMERA), "wrist image "
-                                f"(images[{WRIST_CAMERA!r}])")
+            wrist = self._image(
+                obs.images.get(WRIST_CAMERA), f"wrist image (images[{WRIST_CAMERA!r}])"
+            )
             img = np.stack([img, wrist])
         image = torch.from_numpy(img)[None]
         if self.proprio_dim == 0:
             return image, None
         p = np.asarray(obs.proprio, dtype=np.float64)
         if p.shape != (self.proprio_dim,) or not np.isfinite(p).all():
-            raise PolicyInputError(f"proprio must be {self.proprio_dim} finite values (joint "
-                                   f"angles, rad, and gripper opening), got shape {p.shape}")
+            raise PolicyInputError(
+                f"proprio must be {self.proprio_dim} finite values (joint "
+                f"angles, rad, and gripper opening), got shape {p.shape}"
+            )
         return image, torch.from_numpy(normalize_proprio(p, self.stats)).float()[None]
 
     def predict_normalized(self, obs: Observation) -> torch.Tensor:

@@ -62,38 +62,59 @@ class ModelConfig:
             short path into the encoder). Training only: inference never runs them.
     """
 
-    vocab_size: Annotated[int, Field(ge=0, description="embedding rows: text ids, padding, "
-                                                       "action bins (from the tokenizer)")] = 0
-    head: Annotated[HeadType, Field(description="bottleneck (paper) | isotropic (ablation) | "
-                                                "ar (OpenVLA-style baseline)")] = "bottleneck"
+    vocab_size: Annotated[
+        int,
+        Field(
+            ge=0, description="embedding rows: text ids, padding, action bins (from the tokenizer)"
+        ),
+    ] = 0
+    head: Annotated[
+        HeadType,
+        Field(
+            description="bottleneck (paper) | isotropic (ablation) | ar (OpenVLA-style baseline)"
+        ),
+    ] = "bottleneck"
     chunk_size: Annotated[int, Field(ge=1, description="actions per chunk (1 for ar)")] = 8
     hidden_size: Annotated[int, Field(ge=4, description="decoder width H")] = 256
     num_layers: Annotated[int, Field(ge=1, description="decoder layers")] = 4
     num_heads: Annotated[int, Field(ge=1, description="attention heads")] = 4
-    mlp_inner: Annotated[int, Field(ge=0, description="SwiGLU width (0: 8H/3 rounded up to 32)")
-                         ] = 0
-    image_size: Annotated[int, Field(ge=1, description="side of the square camera image, px "
-                                                       "(from the dataset)")] = 64
+    mlp_inner: Annotated[
+        int, Field(ge=0, description="SwiGLU width (0: 8H/3 rounded up to 32)")
+    ] = 0
+    image_size: Annotated[
+        int, Field(ge=1, description="side of the square camera image, px (from the dataset)")
+    ] = 64
     patch_size: Annotated[int, Field(ge=1, description="px per patch side")] = 8
     stem_channels: Annotated[int, Field(ge=1, description="channels of the encoder's stem")] = 32
-    stem_layers: Annotated[int, Field(ge=0, description="stride-2 conv layers (CoordConv) "
-                                                        "before the patchify")] = 0
-    keypoints: Annotated[int, Field(ge=0, description="spatial soft-argmax keypoints as one "
-                                                      "extra visual token (0 = none)")] = 0
-    proprio_dim: Annotated[int, Field(ge=0, description="proprio vector length (from the "
-                                                        "dataset; 0 = none)")] = 7
+    stem_layers: Annotated[
+        int, Field(ge=0, description="stride-2 conv layers (CoordConv) before the patchify")
+    ] = 0
+    keypoints: Annotated[
+        int,
+        Field(
+            ge=0, description="spatial soft-argmax keypoints as one extra visual token (0 = none)"
+        ),
+    ] = 0
+    proprio_dim: Annotated[
+        int, Field(ge=0, description="proprio vector length (from the dataset; 0 = none)")
+    ] = 7
     max_text_len: Annotated[int, Field(ge=3, description="longest prompt in tokens")] = 32
-    num_action_bins: Annotated[int, Field(ge=2, description="action-bin tokens at the end of "
-                                                            "the vocabulary")] = NUM_BINS
+    num_action_bins: Annotated[
+        int, Field(ge=2, description="action-bin tokens at the end of the vocabulary")
+    ] = NUM_BINS
     head_blocks: Annotated[int, Field(ge=1, description="residual blocks of the action head")] = 4
-    head_dropout: Annotated[float, Field(ge=0, lt=1, description="dropout of the action head")
-                            ] = 0.1
+    head_dropout: Annotated[float, Field(ge=0, lt=1, description="dropout of the action head")] = (
+        0.1
+    )
     rope_theta: Annotated[float, Field(gt=0, description="rotary base")] = 10000.0
     norm_eps: Annotated[float, Field(gt=0, description="RMSNorm epsilon")] = 1e-5
-    aux_dim: Annotated[int, Field(ge=0, description="auxiliary probe outputs (from the "
-                                                    "dataset's targets; 0 = none)")] = 0
-    wrist_patch_size: Annotated[int, Field(ge=0, description="px per patch of a wrist view's "
-                                                             "encoder (0 = no wrist view)")] = 0
+    aux_dim: Annotated[
+        int,
+        Field(ge=0, description="auxiliary probe outputs (from the dataset's targets; 0 = none)"),
+    ] = 0
+    wrist_patch_size: Annotated[
+        int, Field(ge=0, description="px per patch of a wrist view's encoder (0 = no wrist view)")
+    ] = 0
 
     def __post_init__(self) -> None:
         if self.head not in HEAD_TYPES:
@@ -103,26 +124,34 @@ class ModelConfig:
         if self.chunk_size < 1:
             raise ValueError(f"chunk_size must be >= 1, got {self.chunk_size}")
         if self.hidden_size % self.num_heads or (self.hidden_size // self.num_heads) % 2:
-            raise ValueError(f"hidden_size {self.hidden_size} must split into "
-                             f"{self.num_heads} heads of even width")
+            raise ValueError(
+                f"hidden_size {self.hidden_size} must split into "
+                f"{self.num_heads} heads of even width"
+            )
         if self.hidden_size % 4:
             raise ValueError(f"hidden_size must be divisible by 4, got {self.hidden_size}")
         if self.image_size % self.patch_size:
-            raise ValueError(f"image_size {self.image_size} is not a multiple of patch_size "
-                             f"{self.patch_size}")
+            raise ValueError(
+                f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}"
+            )
         if self.head == "ar" and self.num_action_bins != NUM_BINS:
             raise ValueError(f"the autoregressive head needs {NUM_BINS} action bins")
         if self.vocab_size and self.vocab_size < 4 + self.num_action_bins:
-            raise ValueError(f"vocab_size {self.vocab_size} leaves no room for the 4 special "
-                             f"tokens and {self.num_action_bins} action bins")
+            raise ValueError(
+                f"vocab_size {self.vocab_size} leaves no room for the 4 special "
+                f"tokens and {self.num_action_bins} action bins"
+            )
         if self.max_text_len < 3:
             raise ValueError("max_text_len must be >= 3")
         if self.aux_dim < 0:
             raise ValueError(f"aux_dim must be >= 0, got {self.aux_dim}")
-        if self.wrist_patch_size < 0 or (self.wrist_patch_size
-                                         and self.image_size % self.wrist_patch_size):
-            raise ValueError(f"wrist_patch_size {self.wrist_patch_size} must be 0 (no wrist "
-                             f"view) or divide image_size {self.image_size}")
+        if self.wrist_patch_size < 0 or (
+            self.wrist_patch_size and self.image_size % self.wrist_patch_size
+        ):
+            raise ValueError(
+                f"wrist_patch_size {self.wrist_patch_size} must be 0 (no wrist "
+                f"view) or divide image_size {self.image_size}"
+            )
 
     @property
     def mlp_width(self) -> int:
@@ -201,41 +230,51 @@ class TrainConfig:
     """
 
     dataset: Annotated[str, Field(description="dataset written by `vote-ctrl collect`")] = ""
-    out_dir: Annotated[str, Field(description="training directory (checkpoints in DIR/best and "
-                                              "DIR/last)")] = ""
+    out_dir: Annotated[
+        str, Field(description="training directory (checkpoints in DIR/best and DIR/last)")
+    ] = ""
     model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
     steps: Annotated[int, Field(ge=1, description="optimizer steps")] = 3000
     batch_size: Annotated[int, Field(ge=1, description="samples per step")] = 32
     lr: Annotated[float, Field(gt=0, description="AdamW peak learning rate")] = 3e-4
     weight_decay: Annotated[float, Field(ge=0, description="AdamW weight decay")] = 0.01
     warmup_steps: Annotated[int, Field(ge=0, description="linear warm-up steps")] = 100
-    min_lr_fraction: Annotated[float, Field(ge=0, le=1, description="the cosine ends at this "
-                                                                    "fraction of lr")] = 0.1
+    min_lr_fraction: Annotated[
+        float, Field(ge=0, le=1, description="the cosine ends at this fraction of lr")
+    ] = 0.1
     grad_clip: Annotated[float, Field(gt=0, description="gradient norm clip")] = 10.0
     lambda_token: Annotated[float, Field(ge=0, description="weight of the token loss")] = 0.01
     lambda_action: Annotated[float, Field(ge=0, description="weight of the action loss")] = 0.99
-    val_fraction: Annotated[float, Field(ge=0, lt=1, description="episodes held out for "
-                                                                 "validation")] = 0.1
+    val_fraction: Annotated[
+        float, Field(ge=0, lt=1, description="episodes held out for validation")
+    ] = 0.1
     val_every: Annotated[int, Field(ge=1, description="steps between validations")] = 250
     val_max_samples: Annotated[int, Field(ge=1, description="validation samples used")] = 1024
     save_every: Annotated[int, Field(ge=1, description="steps between saves")] = 500
     log_every: Annotated[int, Field(ge=1, description="steps between log lines")] = 10
-    seed: Annotated[int, Field(description="seed of the initialization, the split and the "
-                                           "batches")] = 0
-    pad: Annotated[PadMode, Field(description="chunks past an episode's end: mask or repeat "
-                                              "the last action")] = "mask"
-    use_proprio: Annotated[bool, Field(description="feed the joints and gripper as a proprio "
-                                                   "token")] = True
-    num_threads: Annotated[int | None, Field(ge=1, description="torch threads (none: all)")] = (
-        None)
-    text_vocab_size: Annotated[int, Field(ge=0, description="pad the text vocabulary to this "
-                                                            "(0: the tokenizer's size)")] = 0
-    aux_weight: Annotated[float, Field(ge=0, description="weight of the auxiliary "
-                                                         "cube-localization probe (0 = off)")] = 0.0
-    aux_key: Annotated[str, Field(description="dataset extra_<key> arrays the probe predicts, "
-                                              "comma-separated")] = "target,cubes"
-    precision: Annotated[Precision, Field(description="forward-pass precision; bf16 autocast "
-                                                      "is faster on a CPU with AMX")] = "fp32"
+    seed: Annotated[
+        int, Field(description="seed of the initialization, the split and the batches")
+    ] = 0
+    pad: Annotated[
+        PadMode, Field(description="chunks past an episode's end: mask or repeat the last action")
+    ] = "mask"
+    use_proprio: Annotated[
+        bool, Field(description="feed the joints and gripper as a proprio token")
+    ] = True
+    num_threads: Annotated[int | None, Field(ge=1, description="torch threads (none: all)")] = None
+    text_vocab_size: Annotated[
+        int, Field(ge=0, description="pad the text vocabulary to this (0: the tokenizer's size)")
+    ] = 0
+    aux_weight: Annotated[
+        float, Field(ge=0, description="weight of the auxiliary cube-localization probe (0 = off)")
+    ] = 0.0
+    aux_key: Annotated[
+        str, Field(description="dataset extra_<key> arrays the probe predicts, comma-separated")
+    ] = "target,cubes"
+    precision: Annotated[
+        Precision,
+        Field(description="forward-pass precision; bf16 autocast is faster on a CPU with AMX"),
+    ] = "fp32"
 
     @classmethod
     def from_flat(cls, **values: Any) -> TrainConfig:
@@ -251,14 +290,18 @@ class TrainConfig:
             model["chunk_size"] = 1  # one action per call, whatever the chunk flag says
         return cls(**run, model=ModelConfig(**model))
 
-    def model_config(self, tokenizer: Tokenizer, image_size: int, proprio_dim: int,
-                     aux_dim: int = 0) -> ModelConfig:
+    def model_config(
+        self, tokenizer: Tokenizer, image_size: int, proprio_dim: int, aux_dim: int = 0
+    ) -> ModelConfig:
         """The model of this run: the architecture with the data's sizes."""
         text = max(tokenizer.size, self.text_vocab_size)
         try:
             return dataclasses.replace(
-                self.model, vocab_size=text + self.model.num_action_bins, image_size=image_size,
+                self.model,
+                vocab_size=text + self.model.num_action_bins,
+                image_size=image_size,
                 proprio_dim=proprio_dim if self.use_proprio else 0,
-                aux_dim=aux_dim if self.aux_weight > 0 else 0)
+                aux_dim=aux_dim if self.aux_weight > 0 else 0,
+            )
         except ValueError as e:
             raise TrainError(f"train config: {e}") from None

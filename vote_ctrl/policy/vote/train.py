@@ -154,14 +154,21 @@ class TextProgress:
         if self.bar is None:
             self.bar = TextProgressBar(ev.total_steps, label=self.label, stream=self.stream)
         if ev.kind == "step":
-            self.bar.update(ev.step, rate=ev.it_per_s, eta_s=ev.eta_s,
-                            force=ev.step == ev.total_steps,
-                            loss_token=ev.loss_token_avg, loss_action=ev.loss_action_avg)
+            self.bar.update(
+                ev.step,
+                rate=ev.it_per_s,
+                eta_s=ev.eta_s,
+                force=ev.step == ev.total_steps,
+                loss_token=ev.loss_token_avg,
+                loss_action=ev.loss_action_avg,
+            )
         elif ev.kind == "val" and ev.val is not None:
             v = ev.val
             aux = "" if v.loss_aux is None else f"  aux {v.loss_aux:.4f}"
-            self.bar.note(f"step {ev.step}: val loss_token {v.loss_token:.4f}  loss_action "
-                          f"{v.loss_action:.4f}  l1 {v.l1:.4f}{aux}  ({v.num_samples} samples)")
+            self.bar.note(
+                f"step {ev.step}: val loss_token {v.loss_token:.4f}  loss_action "
+                f"{v.loss_action:.4f}  l1 {v.l1:.4f}{aux}  ({v.num_samples} samples)"
+            )
         elif ev.kind == "done":
             self.bar.close()
 
@@ -185,7 +192,7 @@ def batch_indices(step: int, n: int, batch_size: int, seed: int) -> np.ndarray:
         epoch, offset = divmod(start + filled, n)
         perm = np.random.default_rng([seed, epoch]).permutation(n)
         take = min(batch_size - filled, n - offset)
-        out[filled:filled + take] = perm[offset:offset + take]
+        out[filled : filled + take] = perm[offset : offset + take]
         filled += take
     return out
 
@@ -193,23 +200,31 @@ def batch_indices(step: int, n: int, batch_size: int, seed: int) -> np.ndarray:
 def compute_losses(model: VoteModel, batch: Batch, cfg: TrainConfig) -> Any:
     """:meth:`VoteModel.losses` on a collated batch."""
     use_aux = batch.aux is not None and cfg.aux_weight > 0
-    return model.losses(batch.images, batch.proprio, batch.prompt_ids, batch.act_index,
-                        batch.actions, batch.action_mask, lambda_token=cfg.lambda_token,
-                        lambda_action=cfg.lambda_action,
-                        aux_target=batch.aux if use_aux else None,
-                        lambda_aux=cfg.aux_weight if use_aux else 0.0)
+    return model.losses(
+        batch.images,
+        batch.proprio,
+        batch.prompt_ids,
+        batch.act_index,
+        batch.actions,
+        batch.action_mask,
+        lambda_token=cfg.lambda_token,
+        lambda_action=cfg.lambda_action,
+        aux_target=batch.aux if use_aux else None,
+        lambda_aux=cfg.aux_weight if use_aux else 0.0,
+    )
 
 
 @torch.no_grad()
-def validate(model: VoteModel, ds: ChunkDataset, cfg: TrainConfig,
-             indices: np.ndarray) -> ValMetrics:
+def validate(
+    model: VoteModel, ds: ChunkDataset, cfg: TrainConfig, indices: np.ndarray
+) -> ValMetrics:
     """Mean losses and prediction L1 (normalized) over the samples ``indices`` of ``ds``."""
     was_training = model.training
     model.eval()
     tok = act = l1 = aux = 0.0
     n = 0
     for i in range(0, len(indices), cfg.batch_size):
-        b = ds.batch(indices[i:i + cfg.batch_size])
+        b = ds.batch(indices[i : i + cfg.batch_size])
         k = len(b)
         terms = compute_losses(model, b, cfg)
         tok += float(terms.token) * k
@@ -226,17 +241,24 @@ def validate(model: VoteModel, ds: ChunkDataset, cfg: TrainConfig,
         n += k
     model.train(was_training)
     has_aux = ds.aux is not None and cfg.aux_weight > 0
-    return ValMetrics(loss_token=tok / max(n, 1), loss_action=act / max(n, 1),
-                      l1=l1 / max(n, 1), num_samples=n,
-                      loss_aux=aux / max(n, 1) if has_aux else None)
+    return ValMetrics(
+        loss_token=tok / max(n, 1),
+        loss_action=act / max(n, 1),
+        l1=l1 / max(n, 1),
+        num_samples=n,
+        loss_aux=aux / max(n, 1) if has_aux else None,
+    )
 
 
 def _check_resume(ckpt_cfg: ModelConfig, want: ModelConfig, path: Path) -> None:
     if ckpt_cfg != want:
-        diff = {k: (v, getattr(want, k)) for k, v in ckpt_cfg.to_dict().items()
-                if getattr(want, k) != v}
-        raise TrainError(f"{path}: cannot resume, the architecture differs from the arguments "
-                         f"(checkpoint vs now: {diff})")
+        diff = {
+            k: (v, getattr(want, k)) for k, v in ckpt_cfg.to_dict().items() if getattr(want, k) != v
+        }
+        raise TrainError(
+            f"{path}: cannot resume, the architecture differs from the arguments "
+            f"(checkpoint vs now: {diff})"
+        )
 
 
 @dataclass(frozen=True)
@@ -259,11 +281,19 @@ class _Data:
     def aux_dim(self) -> int:
         return 0 if self.aux_norm is None else int(self.aux_norm[0].shape[0])
 
-    def chunks(self, which: list[int], tokenizer: Tokenizer, stats: NormStats, chunk: int,
-               cfg: TrainConfig) -> ChunkDataset:
-        return ChunkDataset([self.episodes[i] for i in which], tokenizer, stats, chunk,
-                            pad=cfg.pad, aux_key=self.aux_key, aux_norm=self.aux_norm,
-                            wrist=cfg.model.wrist_patch_size > 0)
+    def chunks(
+        self, which: list[int], tokenizer: Tokenizer, stats: NormStats, chunk: int, cfg: TrainConfig
+    ) -> ChunkDataset:
+        return ChunkDataset(
+            [self.episodes[i] for i in which],
+            tokenizer,
+            stats,
+            chunk,
+            pad=cfg.pad,
+            aux_key=self.aux_key,
+            aux_norm=self.aux_norm,
+            wrist=cfg.model.wrist_patch_size > 0,
+        )
 
 
 def _load_data(cfg: TrainConfig) -> _Data:
@@ -275,23 +305,29 @@ def _load_data(cfg: TrainConfig) -> _Data:
     if h != w:
         raise TrainError(f"{cfg.dataset}: images are {h}x{w}; the model needs square images")
     if cfg.model.wrist_patch_size > 0 and demos.meta.wrist_image_size != demos.meta.image_size:
-        raise TrainError(f"{cfg.dataset}: --wrist-patch needs wrist images of the camera's size "
-                         f"{demos.meta.image_size} (record with `vote-ctrl collect --wrist`); "
-                         f"the dataset has {demos.meta.wrist_image_size or 'none'}")
+        raise TrainError(
+            f"{cfg.dataset}: --wrist-patch needs wrist images of the camera's size "
+            f"{demos.meta.image_size} (record with `vote-ctrl collect --wrist`); "
+            f"the dataset has {demos.meta.wrist_image_size or 'none'}"
+        )
     train_eps, val_eps = split_episodes(len(demos), cfg.val_fraction, cfg.seed)
     episodes = demos.episodes()
     aux_key: str | None = None
     aux_norm: tuple[np.ndarray, np.ndarray] | None = None
     if cfg.aux_weight > 0:
         if cfg.model.head == "ar":
-            raise TrainError("train config: the auxiliary probe is for the VOTE heads "
-                             "(aux_weight must be 0 with head 'ar')")
+            raise TrainError(
+                "train config: the auxiliary probe is for the VOTE heads "
+                "(aux_weight must be 0 with head 'ar')"
+            )
         aux_key = cfg.aux_key
         try:
             raw = aux_targets([episodes[i] for i in train_eps], aux_key)
         except DatasetError as e:
-            raise TrainError(f"{cfg.dataset}: --aux-weight needs extra_{aux_key} in every "
-                             f"episode ({aux_key!r} names extra_<key> arrays): {e}") from None
+            raise TrainError(
+                f"{cfg.dataset}: --aux-weight needs extra_{aux_key} in every "
+                f"episode ({aux_key!r} names extra_<key> arrays): {e}"
+            ) from None
         aux_norm = (raw.mean(0), raw.std(0))
     return _Data(demos, episodes, train_eps, val_eps, aux_key, aux_norm)
 
@@ -322,8 +358,7 @@ def _start(cfg: TrainConfig, data: _Data, last_dir: Path, resume: bool) -> _Star
         _check_resume(ckpt.config, mcfg, last_dir)
         model = ckpt.model
     else:
-        tokenizer = Tokenizer.from_texts(data.demos.instructions,
-                                         max_len=cfg.model.max_text_len)
+        tokenizer = Tokenizer.from_texts(data.demos.instructions, max_len=cfg.model.max_text_len)
         stats = dataset_stats(data.episodes)
         mcfg = cfg.model_config(tokenizer, data.image_side, proprio_dim, data.aux_dim)
         model = build_model(mcfg, seed=cfg.seed)
@@ -339,20 +374,28 @@ def _start(cfg: TrainConfig, data: _Data, last_dir: Path, resume: bool) -> _Star
     return start
 
 
-def _provenance(cfg: TrainConfig, data: _Data, mcfg: ModelConfig, train_samples: int,
-                command: str | None) -> dict[str, Any]:
+def _provenance(
+    cfg: TrainConfig, data: _Data, mcfg: ModelConfig, train_samples: int, command: str | None
+) -> dict[str, Any]:
     """What every checkpoint records about how it was trained."""
     aux = data.aux_norm
     return {
         "command": command if command is not None else shlex.join(sys.argv),
         "args": asdict(dataclasses.replace(cfg, model=mcfg)),
         "dataset": str(Path(cfg.dataset).resolve()),
-        "dataset_episodes": len(data.demos), "train_episodes": data.train_eps,
-        "val_episodes": data.val_eps, "train_samples": train_samples,
+        "dataset_episodes": len(data.demos),
+        "train_episodes": data.train_eps,
+        "val_episodes": data.val_eps,
+        "train_samples": train_samples,
         "dataset_info": data.demos.meta.info,
-        "aux": None if aux is None else {
-            "key": data.aux_key, "weight": cfg.aux_weight, "mean": aux[0].tolist(),
-            "std": aux[1].tolist()},
+        "aux": None
+        if aux is None
+        else {
+            "key": data.aux_key,
+            "weight": cfg.aux_weight,
+            "mean": aux[0].tolist(),
+            "std": aux[1].tolist(),
+        },
     }
 
 
@@ -361,9 +404,15 @@ class _Run:
     checkpoints. :meth:`run` does the steps; each step is :meth:`optimize` then the
     log / validate / save that falls due."""
 
-    def __init__(self, cfg: TrainConfig, start: _Start, train_ds: ChunkDataset,
-                 val_ds: ChunkDataset | None, provenance: dict[str, Any],
-                 progress: TrainCallback | None) -> None:
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        start: _Start,
+        train_ds: ChunkDataset,
+        val_ds: ChunkDataset | None,
+        provenance: dict[str, Any],
+        progress: TrainCallback | None,
+    ) -> None:
         self.cfg, self.s = cfg, start
         self.train_ds, self.val_ds = train_ds, val_ds
         self.provenance, self.progress = provenance, progress
@@ -395,12 +444,23 @@ class _Run:
         if self.progress is None:
             return
         cfg, rate = self.cfg, self.meter.rate
-        self.progress(TrainEvent(
-            kind=kind, step=self.step, total_steps=cfg.steps, loss_token=self.last_terms[0],
-            loss_action=self.last_terms[1], loss_total=self.last_terms[2],
-            loss_token_avg=self.tok_avg or 0.0, loss_action_avg=self.act_avg or 0.0,
-            lr=self.lr, it_per_s=rate, samples_per_s=rate * cfg.batch_size,
-            eta_s=self.meter.eta_s(self.step, cfg.steps), **kw))
+        self.progress(
+            TrainEvent(
+                kind=kind,
+                step=self.step,
+                total_steps=cfg.steps,
+                loss_token=self.last_terms[0],
+                loss_action=self.last_terms[1],
+                loss_total=self.last_terms[2],
+                loss_token_avg=self.tok_avg or 0.0,
+                loss_action_avg=self.act_avg or 0.0,
+                lr=self.lr,
+                it_per_s=rate,
+                samples_per_s=rate * cfg.batch_size,
+                eta_s=self.meter.eta_s(self.step, cfg.steps),
+                **kw,
+            )
+        )
 
     def optimize(self) -> None:
         """One optimizer step (``self.step``, 1-based) on its seeded batch; logs it when due."""
@@ -408,8 +468,9 @@ class _Run:
         self.lr = lr_at(self.step - 1, cfg)
         for g in opt.param_groups:
             g["lr"] = self.lr
-        batch = self.train_ds.batch(batch_indices(self.step - 1, len(self.train_ds),
-                                                  cfg.batch_size, cfg.seed))
+        batch = self.train_ds.batch(
+            batch_indices(self.step - 1, len(self.train_ds), cfg.batch_size, cfg.seed)
+        )
         with autocast(cfg.precision):
             terms = compute_losses(model, batch, cfg)
         opt.zero_grad(set_to_none=True)
@@ -423,9 +484,19 @@ class _Run:
         self.meter.update(self.step)
         if self.step % cfg.log_every == 0 or self.step == cfg.steps:
             aux = {"loss_aux": terms.aux.item()} if self.train_ds.aux is not None else {}
-            self.log({"kind": "step", "step": self.step, "loss_token": tok, "loss_action": act,
-                      "loss_total": self.last_terms[2], **aux, "lr": self.lr,
-                      "grad_norm": gnorm, "it_per_s": self.meter.rate})
+            self.log(
+                {
+                    "kind": "step",
+                    "step": self.step,
+                    "loss_token": tok,
+                    "loss_action": act,
+                    "loss_total": self.last_terms[2],
+                    **aux,
+                    "lr": self.lr,
+                    "grad_norm": gnorm,
+                    "it_per_s": self.meter.rate,
+                }
+            )
         self.emit("step")
 
     def validate(self) -> bool:
@@ -443,11 +514,20 @@ class _Run:
     def save(self, best: bool) -> None:
         """``last/`` (resumable) and, when ``best``, ``best/``."""
         s = self.s
-        training = {**self.provenance, "step": self.step,
-                    "val": asdict(self.val) if self.val is not None else None}
-        save_checkpoint(self.last_dir, s.model, s.tokenizer, s.stats, training=training,
-                        optimizer=s.optimizer,
-                        train_state={"step": self.step, "best_val_l1": s.best_l1})
+        training = {
+            **self.provenance,
+            "step": self.step,
+            "val": asdict(self.val) if self.val is not None else None,
+        }
+        save_checkpoint(
+            self.last_dir,
+            s.model,
+            s.tokenizer,
+            s.stats,
+            training=training,
+            optimizer=s.optimizer,
+            train_state={"step": self.step, "best_val_l1": s.best_l1},
+        )
         self.emit("save", path=str(self.last_dir))
         if best:
             save_checkpoint(self.best_dir, s.model, s.tokenizer, s.stats, training=training)
@@ -468,13 +548,25 @@ class _Run:
             training = load_checkpoint(self.last_dir).training
             save_checkpoint(self.best_dir, s.model, s.tokenizer, s.stats, training=training)
         self.emit("done", val=self.val)
-        return TrainResult(out_dir=Path(cfg.out_dir), last=self.last_dir, best=self.best_dir,
-                           step=self.step, val=self.val, best_val_l1=s.best_l1,
-                           model_config=s.model_config, history=self.history)
+        return TrainResult(
+            out_dir=Path(cfg.out_dir),
+            last=self.last_dir,
+            best=self.best_dir,
+            step=self.step,
+            val=self.val,
+            best_val_l1=s.best_l1,
+            model_config=s.model_config,
+            history=self.history,
+        )
 
 
-def train(cfg: TrainConfig, *, progress: TrainCallback | None = None, resume: bool = False,
-          command: str | None = None) -> TrainResult:
+def train(
+    cfg: TrainConfig,
+    *,
+    progress: TrainCallback | None = None,
+    resume: bool = False,
+    command: str | None = None,
+) -> TrainResult:
     """Train per ``cfg``; ``resume=True`` continues from ``<out_dir>/last`` if it exists.
 
     ``progress`` receives :class:`TrainEvent` values (``TextProgress()`` draws a bar on
@@ -488,8 +580,11 @@ def train(cfg: TrainConfig, *, progress: TrainCallback | None = None, resume: bo
     start = _start(cfg, data, Path(cfg.out_dir) / "last", resume)
     chunk = start.model_config.chunk_size
     train_ds = data.chunks(data.train_eps, start.tokenizer, start.stats, chunk, cfg)
-    val_ds = (data.chunks(data.val_eps, start.tokenizer, start.stats, chunk, cfg)
-              if data.val_eps else None)
+    val_ds = (
+        data.chunks(data.val_eps, start.tokenizer, start.stats, chunk, cfg)
+        if data.val_eps
+        else None
+    )
     provenance = _provenance(cfg, data, start.model_config, len(train_ds), command)
     return _Run(cfg, start, train_ds, val_ds, provenance, progress).run()
 
