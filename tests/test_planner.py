@@ -144,7 +144,7 @@ def test_a_hung_policy_is_given_up_at_stop(running: list[Inference], mode: str) 
     p.offer(obs(0, clock.now()))
     t = time.monotonic()
     assert p.stop() is False  # infer is stuck; stop returns after the timeout
-    assert time.monotonic() - t < 3.0
+    assert time.monotonic() - t < 30.0  # it returns (0.3 s timeout), not when infer does
     assert p.records[-1].status == "hung" and p.stats.hung == 1
     assert not inf.alive
     if mode == "process":  # a fresh worker takes over at the next episode

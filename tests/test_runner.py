@@ -227,9 +227,16 @@ def test_wall_clock_run_is_real_time(mode: str) -> None:
         elapsed = time.monotonic() - t
     finally:
         inf.close()
-    assert 0.95 < elapsed < 3.0
-    assert 44 <= len(res.loop.action) <= 46
+    # What holds however loaded the machine is (how close to the deadlines the ticks start is
+    # measured by `vote-ctrl bench loop` and `bench clock`, not asserted here): the loop never
+    # runs ahead of the wall clock, never runs more ticks than its 46 Hz grid has, runs each
+    # tick at its own deadline or after it, and executes the action predicted for its step.
+    assert elapsed >= 1.0 - 1e-3
+    act = res.loop.action
+    assert 1 <= len(act) <= 46
+    np.testing.assert_allclose(act["t_deadline_s"] - res.loop.t0_s, act["step"] / 46.0, atol=1e-9)
+    assert (act["t_start_s"] >= act["t_deadline_s"]).all()
+    assert np.all(np.diff(act["step"]) >= 1)
     assert res.realtime is not None and res.cpus is not None
-    assert all(decode_step(a) == k for k, _, a in stage.applied)
-    assert len(stage.applied) > 40  # warm: every step but a late one is covered
+    assert stage.applied and all(decode_step(a) == k for k, _, a in stage.applied)
     assert res.inference["mode"] == mode

@@ -12,9 +12,12 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from vote_ctrl.policy.vote.data import DemoDataset
 from vote_ctrl.runlog import read_arrays
+
+pytestmark = pytest.mark.slow
 
 
 def launch(*args: str, cwd: Path) -> subprocess.Popen[str]:

@@ -191,6 +191,7 @@ class Checker:
 # -- tests -------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_seeded_hostile_joint_streams_daqp_100k_ticks(
     robot: Robot, paths: dict[SafetyBackend, ServoPath]
 ) -> None:

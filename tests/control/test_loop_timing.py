@@ -95,6 +95,7 @@ def assert_never_stale(result: LoopResult, planner: Planner, stage: RecordingSta
     assert len(applied) == int(np.sum(rec["committee"] > 0))
 
 
+@pytest.mark.slow
 def test_no_jitter_exactly_46_ticks_per_second_for_600_s() -> None:
     result, planner, _, stage = run_loop(seconds=600.0)
     rec = result.action
@@ -112,6 +113,7 @@ def test_no_jitter_exactly_46_ticks_per_second_for_600_s() -> None:
     assert_never_stale(result, planner, stage)
 
 
+@pytest.mark.slow
 def test_normal_lateness_reported_p99_matches_the_injected_distribution() -> None:
     model = Normal(0.0, 0.002, seed=7)
     result, planner, _, stage = run_loop(seconds=600.0, lateness=model)
@@ -277,6 +279,7 @@ def result_steps(stage: RecordingStage) -> list[tuple[int, float]]:
     return [*stage.held, *((k, t) for k, t, _ in stage.applied)]
 
 
+@pytest.mark.slow
 def test_records_grow_past_their_initial_capacity_without_losing_rows() -> None:
     # An open-ended run (no duration or step limit: it stops when `until` says so) starts with a
     # record for 60 s and grows.

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 import torch
 
 from vote_ctrl.bench.policy import build_variants, format_table, run_policy_bench
@@ -46,6 +47,7 @@ def test_bench_structure_both_configurations() -> None:
     assert "openvla_shaped" in format_table(res)
 
 
+@pytest.mark.slow
 def test_bench_memory_in_subprocesses() -> None:
     res = run_policy_bench(
         configs=("default",),

@@ -46,6 +46,7 @@ def observations(s, seed: int, n: int) -> list[Observation]:  # type: ignore[no-
     return out
 
 
+@pytest.mark.slow
 def test_thread_and_process_modes_give_the_same_chunks_for_the_same_observations() -> None:
     # The shipped learned policy: two 64x64 cameras rendered from each snapshot, then torch.
     resolved = load_config(robot="widowx", task="pick_cube")
@@ -87,6 +88,7 @@ def scripted(*overrides: str):  # type: ignore[no-untyped-def]
     )
 
 
+@pytest.mark.slow
 def test_a_killed_worker_is_held_counted_recorded_and_replaced_next_episode() -> None:
     s = scripted("watchdog.stale_timeout_s=0.5")
     with policy_inference(s) as inf:
@@ -138,6 +140,7 @@ def test_a_hung_worker_leaves_the_policy_stale_and_the_arm_held() -> None:
         inf.close()
 
 
+@pytest.mark.slow
 def test_the_control_process_never_imports_torch_in_process_mode() -> None:
     code = (
         "import sys\n"

@@ -4,9 +4,10 @@ and it picks the cube (robots/widowx/policies/pick_cube/, see its README.md)."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
+
+import pytest
+from cli_runner import run_cli
 
 from vote_ctrl.config import load_config
 from vote_ctrl.policy.vote.checkpoint import OPTIMIZER_FILE, WEIGHTS_FILE, load_checkpoint
@@ -48,25 +49,18 @@ def test_sim_uses_the_shipped_checkpoint_by_default_and_scripted_on_request() ->
     assert policy('sim.policy="scripted"') == "scripted"
 
 
+@pytest.mark.slow
 def test_shipped_policy_picks_the_cube_by_default(tmp_path: Path) -> None:
-    p = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "vote_ctrl.cli",
-            "sim",
-            "--robot",
-            "widowx",
-            "--seed",
-            "7",
-            "--episodes",
-            "2",
-            "--json",
-            "--quiet",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
+    p = run_cli(
+        "sim",
+        "--robot",
+        "widowx",
+        "--seed",
+        "7",
+        "--episodes",
+        "2",
+        "--json",
+        "--quiet",
         cwd=tmp_path,
     )
     assert p.returncode == 0, p.stderr

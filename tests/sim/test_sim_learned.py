@@ -7,24 +7,15 @@ Tiny sizes (16 px images, a 2-layer model, a few training steps): this checks th
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from cli_runner import run_cli
 from vote_fixtures import TINY_ARCH
 
 from vote_ctrl.policy.vote.train import TrainConfig, train
 
-
-def run_cli(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "vote_ctrl.cli", *args],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=cwd,
-    )
+pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")

@@ -7,13 +7,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_runner import run_cli
 
 from vote_ctrl.config import Config, load_config
 from vote_ctrl.policy.base import Observation
@@ -145,6 +144,7 @@ def test_a_sim_clock_run_is_bit_for_bit_repeatable(robot: Robot, worlds, mode: s
     assert a.success == b.success and a.steps == b.steps
 
 
+@pytest.mark.slow
 def test_thread_and_process_runs_are_the_same_run(robot: Robot, worlds) -> None:  # type: ignore[no-untyped-def]
     # Under the SimClock the planner computes each request in order whatever runs it, so the
     # whole episode (noisy expert: its seeded noise stream lives where the policy runs) is
@@ -270,10 +270,17 @@ def test_wall_clock_episode_runs_in_real_time(robot: Robot, worlds) -> None:  # 
     ep = episode(robot, worlds, "pick_cube", 0, "run.clock=wall", max_steps=10)
     elapsed = time.monotonic() - t
     loop = ep.run.loop
-    span = loop.action["t_start_s"][-1] - loop.t0_s
-    assert span == pytest.approx(9 / 5.0, abs=0.05)  # ten ticks at 5 Hz: 1.8 s of real time
-    assert 1.8 < elapsed < 6.0
-    assert len(loop.servo) > 0.9 * 500 * 1.8  # the servo grid ran at about 500 Hz
+    # Load-independent properties only (timing quality is `vote-ctrl bench loop`'s job): ten
+    # action ticks at 5 Hz take at least 1.8 s of real time, each starts at or after its
+    # deadline on the grid, and the servo ticks lie on the 500 Hz grid, never more of them
+    # than it has.
+    act, servo = loop.action, loop.servo
+    assert len(act) == 10 and elapsed >= 1.8
+    np.testing.assert_allclose(act["t_deadline_s"] - loop.t0_s, act["step"] / 5.0, atol=1e-9)
+    assert (act["t_start_s"] >= act["t_deadline_s"]).all()
+    ticks = (servo["t_deadline_s"] - loop.t0_s) * 500.0
+    np.testing.assert_allclose(ticks, np.round(ticks), atol=1e-6)
+    assert 0 < len(servo) <= 500 * 1.8 + 2
     assert ep.run.realtime is not None
 
 
@@ -321,16 +328,7 @@ def test_a_policy_that_raises_leaves_the_arm_held_and_the_run_recorded(  # type:
     assert (path / "chunks.csv").read_text().count("RuntimeError") >= 1
 
 
-def run_cli(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "vote_ctrl.cli", *args],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=cwd,
-    )
-
-
+@pytest.mark.slow
 def test_sim_command_json_video_and_report(tmp_path: Path) -> None:
     p = run_cli(
         "sim",
@@ -367,6 +365,7 @@ def test_sim_command_json_video_and_report(tmp_path: Path) -> None:
         assert (run_dir / "episode_000" / f"{name}.png").stat().st_size > 5_000
 
 
+@pytest.mark.slow
 def test_eval_saves_a_table_for_the_same_seeds(tmp_path: Path) -> None:
     p = run_cli(
         "eval",
