@@ -266,15 +266,10 @@ def expected(tp: Any, meta: Sequence[Any] = ()) -> str:
     ):
         return "a table"
     if inner in (int, float):
-        kind = "an integer" if inner is int else "a number"
-        lo, lo_open, hi, hi_open = _bounds(meta)
-        if lo is not None and hi is not None:
-            return f"{kind} in {'(' if lo_open else '['}{_g(lo)}, {_g(hi)}{')' if hi_open else ']'}"
-        if lo is not None:
-            return f"{kind} {'>' if lo_open else '>='} {_g(lo)}"
-        if hi is not None:
-            return f"{kind} {'<' if hi_open else '<='} {_g(hi)}"
-        return "an integer" if inner is int else "a finite number"
+        bounds = _range_words(meta)
+        if bounds is None:
+            return "an integer" if inner is int else "a finite number"
+        return f"{'an integer' if inner is int else 'a number'} {bounds}"
     return f"a {getattr(inner, '__name__', inner)}"
 
 
@@ -395,7 +390,8 @@ def problem(
         if kind in _RANGE_ERRORS:
             args = typing.get_args(_split(parent_tp)[0])
             inner_meta = _split(args[0])[1] if args else []
-            return key, f"expected every value {_range_words(inner_meta)}, got {shown!r}"
+            bounds = _range_words(inner_meta) or "in range"
+            return key, f"expected every value {bounds}, got {shown!r}"
         return key, f"expected {expected(parent_tp, parent_meta)}, got {describe(shown)}"
     if kind in _LENGTH_ERRORS and isinstance(value, list | tuple):
         n_lo, n_hi = _length(meta)
@@ -412,7 +408,8 @@ def problem(
     return key, f"expected {expected(tp, meta)}, got {describe(value)}"
 
 
-def _range_words(meta: Sequence[Any]) -> str:
+def _range_words(meta: Sequence[Any]) -> str | None:
+    """``in [lo, hi]``, ``>= lo``, ... of the bounds in ``meta`` (None without one)."""
     lo, lo_open, hi, hi_open = _bounds(meta)
     if lo is not None and hi is not None:
         return f"in {'(' if lo_open else '['}{_g(lo)}, {_g(hi)}{')' if hi_open else ']'}"
@@ -420,7 +417,7 @@ def _range_words(meta: Sequence[Any]) -> str:
         return f"{'>' if lo_open else '>='} {_g(lo)}"
     if hi is not None:
         return f"{'<' if hi_open else '<='} {_g(hi)}"
-    return "in range"
+    return None
 
 
 def validate(

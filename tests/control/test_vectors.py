@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vote_ctrl.control.vectors import BrakingBound, joint_vector
+from vote_ctrl.control.vectors import BrakingBound, joint_vector, rigid_transform
 
 
 def test_joint_vector_checks_shape_and_finiteness() -> None:
@@ -17,6 +17,25 @@ def test_joint_vector_checks_shape_and_finiteness() -> None:
     with pytest.raises(ValueError, match=r"qd contains NaN or inf: \[0\.0, nan, 0\.0\]"):
         joint_vector("qd", [0.0, np.nan, 0.0], 3)
     assert np.isinf(joint_vector("q", [0.0, np.inf, 0.0], 3, finite=False)[1])
+
+
+def test_rigid_transform_checks_a_pose() -> None:
+    pose = np.eye(4)
+    pose[:3, 3] = [0.3, 0.0, 0.1]
+    assert rigid_transform("pose", pose) is pose
+    with pytest.raises(ValueError, match=r"target must have shape \(4, 4\), got \(3, 3\)"):
+        rigid_transform("target", np.eye(3))
+    bad = pose.copy()
+    bad[0, 3] = np.nan
+    with pytest.raises(ValueError, match="pose contains NaN or inf"):
+        rigid_transform("pose", bad)
+    for broken in (np.diag([1.0, 1.0, -1.0, 1.0]), np.diag([1.0, 1.1, 1.0, 1.0])):
+        with pytest.raises(ValueError, match="pose is not a rigid transform"):
+            rigid_transform("pose", broken)  # a reflection, a scaled axis
+    last = pose.copy()
+    last[3, 0] = 1e-9
+    with pytest.raises(ValueError, match="last row"):
+        rigid_transform("pose", last)
 
 
 def test_braking_bound_inverts_the_stopping_distance() -> None:

@@ -20,7 +20,7 @@ from vote_ctrl.robot import Robot, load_robot
 from vote_ctrl.runlog import read_arrays
 from vote_ctrl.runtime.inference import start_inference
 from vote_ctrl.sim.app import expert_noise
-from vote_ctrl.sim.expert import ExpertConfig, ScriptedExpert
+from vote_ctrl.sim.expert import ScriptedExpert
 from vote_ctrl.sim.host import SimPolicyHost, host_spec
 from vote_ctrl.sim.scene import SimScene, build_scene
 from vote_ctrl.sim.session import EpisodeResult, run_episode, write_episode
@@ -61,17 +61,7 @@ def episode(
     task, scene = worlds[task_name]
     cfg = config(task_name, f"planner.mode={mode}", *overrides)
     if policy is None:
-        host = host_spec(
-            robot=robot.name,
-            task=task.name,
-            policy="scripted",
-            camera="policy",
-            image_size=None,
-            wrist_size=None,
-            chunk=chunk,
-            expert=ExpertConfig(),
-            noise=None,
-        )
+        host = host_spec(robot=robot.name, task=task.name, chunk=chunk)
     else:
         host = SimPolicyHost(build_scene(robot, task), task, policy)
     inference = start_inference(cfg, host)
@@ -158,17 +148,7 @@ def test_thread_and_process_runs_are_the_same_run(robot: Robot, worlds) -> None:
     for mode in ("thread", "process"):
         task, scene = worlds["pick_cube"]
         cfg = config("pick_cube", f"planner.mode={mode}", *noisy)
-        host = host_spec(
-            robot=robot.name,
-            task=task.name,
-            policy="scripted",
-            camera="policy",
-            image_size=None,
-            wrist_size=None,
-            chunk=8,
-            expert=ExpertConfig(),
-            noise=expert_noise(cfg),
-        )
+        host = host_spec(robot=robot.name, task=task.name, chunk=8, noise=expert_noise(cfg))
         inference = start_inference(cfg, host)
         try:
             runs.append(run_episode(cfg, robot, scene, task, inference, 9))

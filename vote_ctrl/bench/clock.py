@@ -28,7 +28,7 @@ from vote_ctrl.bench.load import BackgroundLoad, LoadKind
 from vote_ctrl.config import RealtimeConfig
 from vote_ctrl.timing.clock import WallClock, step_at, step_time
 from vote_ctrl.timing.jitter import Percentiles
-from vote_ctrl.timing.realtime import realtime_thread
+from vote_ctrl.timing.realtime import realtime_from_config
 
 
 class Work:
@@ -102,14 +102,7 @@ def wall_loop(
     """The WallClock scheduler alone at ``hz`` for ``seconds`` (``work`` per tick), with the
     real-time measures of ``rt`` (and pinned to ``cpus``); fills ``out`` with ``starts``,
     ``deadlines``, ``misses`` and the real-time report ``rt``."""
-    with realtime_thread(
-        sched_fifo=rt.sched_fifo,
-        fifo_priority=rt.fifo_priority,
-        timer_slack_ns=rt.timer_slack_ns,
-        switch_interval_s=rt.hold_switch_interval_s,
-        spin_s=rt.spin_s,
-        cpus=cpus,
-    ) as report:
+    with realtime_from_config(rt, cpus) as report:
         clock = WallClock.from_config(rt)
         report.switch_interval_s = rt.switch_interval_s
         report.hold_switch_interval_s = rt.hold_switch_interval_s

@@ -56,7 +56,6 @@ def record_trajectory(config: Config, robot: Robot, episodes: int) -> list[np.nd
     """The per-step actions the expert commanded in ``episodes`` pick_cube episodes (run
     through the whole stack, the expert on a thread: only its actions are kept)."""
     from vote_ctrl.runtime.inference import start_inference
-    from vote_ctrl.sim.expert import ExpertConfig
     from vote_ctrl.sim.host import host_spec
     from vote_ctrl.sim.scene import build_scene
     from vote_ctrl.sim.session import run_episode
@@ -65,17 +64,7 @@ def record_trajectory(config: Config, robot: Robot, episodes: int) -> list[np.nd
     task = load_task(DEFAULT_TASK)
     scene = build_scene(robot, task)
     config = dataclasses.replace(config, planner=dataclasses.replace(config.planner, mode="thread"))
-    spec = host_spec(
-        robot=robot.name,
-        task=task.name,
-        policy="scripted",
-        camera="policy",
-        image_size=None,
-        wrist_size=None,
-        chunk=config.sim.chunk,
-        expert=ExpertConfig(),
-        noise=None,
-    )
+    spec = host_spec(robot=robot.name, task=task.name, chunk=config.sim.chunk)
     inference = start_inference(config, spec)
     out = []
     try:

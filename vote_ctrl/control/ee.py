@@ -33,11 +33,11 @@ import numpy.typing as npt
 import pinocchio as pin
 
 from vote_ctrl.chunks import ACTION_DIM
+from vote_ctrl.control.vectors import rigid_transform
 from vote_ctrl.robot.description import ActionSpec, Box, GripperSpec, StepClip
 from vote_ctrl.robot.model import Robot
 
 FloatArray = npt.NDArray[np.float64]
-_ORTHONORMAL_TOLERANCE = 1e-6
 
 
 @dataclass(slots=True)
@@ -164,22 +164,7 @@ class EndEffectorStage:
         The pose is taken as is (not clamped); a pose outside the workspace box is pulled into
         it by the next :meth:`apply` (flagged ``workspace_clamped``).
         """
-        t = np.asarray(pose, dtype=np.float64)
-        if t.shape != (4, 4):
-            raise ValueError(f"pose must have shape (4, 4), got {t.shape}")
-        if not np.isfinite(t).all():
-            raise ValueError("pose contains NaN or inf")
-        r = t[:3, :3]
-        if (
-            np.abs(r.T @ r - np.eye(3)).max() > _ORTHONORMAL_TOLERANCE
-            or np.linalg.det(r) <= 0.0
-            or np.abs(t[3] - [0.0, 0.0, 0.0, 1.0]).max() > 0.0
-        ):
-            raise ValueError(
-                "pose is not a rigid transform (rotation not orthonormal, or last "
-                "row not [0, 0, 0, 1])"
-            )
-        self._target[:] = t
+        self._target[:] = rigid_transform("pose", pose)
         self._has_target = True
 
     def apply(self, action: npt.ArrayLike) -> EETarget:

@@ -50,7 +50,7 @@ import pinocchio as pin
 from qpsolvers.warnings import SparseConversionWarning
 
 from vote_ctrl.config import IKConfig
-from vote_ctrl.control.vectors import joint_vector
+from vote_ctrl.control.vectors import joint_vector, rigid_transform
 from vote_ctrl.robot.model import Robot
 
 FloatArray = npt.NDArray[np.float64]
@@ -61,7 +61,6 @@ _STALL_RELATIVE_DECREASE = 1e-3
 # retry adds _REJECT_DAMPING, each further one 10x more; after _MAX_REJECTED_STEPS it stalls.
 _REJECT_DAMPING = 1e-4
 _MAX_REJECTED_STEPS = 3
-_ORTHONORMAL_TOLERANCE = 1e-6
 
 
 @dataclass(frozen=True)
@@ -108,18 +107,6 @@ def rotation_angle(r_a: FloatArray, r_b: FloatArray) -> float:
     """Angle (rad, in [0, pi]) of the relative rotation ``r_a^T r_b``: ``|log3(r_a^T r_b)|``."""
     w = pin.log3(r_a.T @ r_b)
     return math.sqrt(float(w @ w))
-
-
-def _check_target(target: npt.ArrayLike) -> FloatArray:
-    t = np.asarray(target, dtype=np.float64)
-    if t.shape != (4, 4):
-        raise ValueError(f"target must have shape (4, 4), got {t.shape}")
-    if not np.isfinite(t).all():
-        raise ValueError("target contains NaN or inf")
-    r = t[:3, :3]
-    if np.abs(r.T @ r - np.eye(3)).max() > _ORTHONORMAL_TOLERANCE or np.linalg.det(r) <= 0.0:
-        raise ValueError("target rotation is not a rotation matrix")
-    return t
 
 
 def _reach_bound(robot: Robot) -> tuple[FloatArray, float]:
@@ -220,7 +207,7 @@ class _IKBase:
             ValueError: target is not a finite 4x4 rigid transform, or q_start is invalid. The
                 commanded configuration is unchanged then.
         """
-        t = _check_target(target)
+        t = rigid_transform("target", target)
         if q_start is not None:
             self.reset(q_start)
         self._q_start[:] = self._q

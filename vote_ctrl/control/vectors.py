@@ -2,6 +2,8 @@
 
 - :func:`joint_vector`: the one shape / finiteness check for joint vectors handed to the IK,
   the smoother, the safety filter and the servo path.
+- :func:`rigid_transform`: the one check for a (4, 4) pose (the EE stage's start, the IK's
+  target).
 - :class:`BrakingBound`: the braking (stopping) speed bound of the smoother's target
   velocities and of the filter's position barriers.
 """
@@ -30,6 +32,37 @@ def joint_vector(name: str, value: npt.ArrayLike, n: int, *, finite: bool = True
     if finite and not np.isfinite(arr).all():
         raise ValueError(f"{name} contains NaN or inf: {arr.tolist()}")
     return arr
+
+
+ORTHONORMAL_TOLERANCE = 1e-6
+"""Largest entry of ``|R^T R - I|`` accepted in a rotation matrix."""
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+
+
+def rigid_transform(name: str, value: npt.ArrayLike) -> FloatArray:
+    """``value`` as a float64 (4, 4) homogeneous transform (no copy when it already is one).
+
+    Raises:
+        ValueError: ``"<name> must have shape (4, 4), got <shape>"``, ``"<name> contains NaN
+            or inf"``, or ``"<name> is not a rigid transform ..."`` when the rotation block is
+            not orthonormal with determinant +1 or the last row is not exactly [0, 0, 0, 1].
+    """
+    t = np.asarray(value, dtype=np.float64)
+    if t.shape != (4, 4):
+        raise ValueError(f"{name} must have shape (4, 4), got {t.shape}")
+    if not np.isfinite(t).all():
+        raise ValueError(f"{name} contains NaN or inf")
+    r = t[:3, :3]
+    if (
+        np.abs(r.T @ r - np.eye(3)).max() > ORTHONORMAL_TOLERANCE
+        or np.linalg.det(r) <= 0.0
+        or not np.array_equal(t[3], _LAST_ROW)
+    ):
+        raise ValueError(
+            f"{name} is not a rigid transform (rotation not orthonormal with determinant +1, "
+            "or last row not [0, 0, 0, 1])"
+        )
+    return t
 
 
 class BrakingBound:

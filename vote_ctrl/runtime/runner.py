@@ -51,7 +51,7 @@ from vote_ctrl.runtime.planner import ChunkRecord, Planner, PlannerStats
 from vote_ctrl.runtime.signals import EmergencyStop, StopRequest
 from vote_ctrl.runtime.stack import Stack
 from vote_ctrl.timing.clock import Clock
-from vote_ctrl.timing.realtime import RealtimeReport, realtime_thread
+from vote_ctrl.timing.realtime import RealtimeReport, realtime_from_config
 
 log = logging.getLogger(__name__)
 
@@ -174,15 +174,7 @@ class Runner:
     def _realtime(self, plan: CpuPlan) -> contextlib.AbstractContextManager[Any]:
         if self.clock.is_virtual:
             return contextlib.nullcontext(None)
-        rt = self.config.realtime
-        return realtime_thread(
-            sched_fifo=rt.sched_fifo,
-            fifo_priority=rt.fifo_priority,
-            timer_slack_ns=rt.timer_slack_ns,
-            switch_interval_s=rt.hold_switch_interval_s,
-            spin_s=rt.spin_s,
-            cpus=plan.control,
-        )
+        return realtime_from_config(self.config.realtime, plan.control)
 
     def run(
         self,

@@ -132,16 +132,17 @@ def host_spec(
     *,
     robot: str,
     task: str,
-    policy: str,
-    camera: str,
-    image_size: tuple[int, int] | None,
-    wrist_size: tuple[int, int] | None,
     chunk: int,
-    expert: ExpertConfig,
-    noise: ExpertNoise | None,
+    policy: str = SCRIPTED,
+    camera: str = "policy",
+    image_size: tuple[int, int] | None = None,
+    wrist_size: tuple[int, int] | None = None,
+    expert: ExpertConfig | None = None,
+    noise: ExpertNoise | None = None,
     torch_threads: int = 1,
 ) -> HostSpec:
-    """The JSON description of a :class:`SimPolicyHost` (sizes are ``(height, width)``)."""
+    """The JSON description of a :class:`SimPolicyHost` (sizes are ``(height, width)``; the
+    defaults: the scripted expert with its default motion, no noise, no images)."""
     noise_args = None
     if noise is not None:
         noise_args = asdict(noise)
@@ -156,7 +157,7 @@ def host_spec(
             "image_size": list(image_size) if image_size else None,
             "wrist_size": list(wrist_size) if wrist_size else None,
             "chunk": chunk,
-            "expert": asdict(expert),
+            "expert": asdict(expert or ExpertConfig()),
             "noise": noise_args,
             "torch_threads": torch_threads,
         },

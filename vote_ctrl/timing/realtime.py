@@ -18,7 +18,10 @@ import os
 import sys
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from vote_ctrl.config import RealtimeConfig
 
 _PR_SET_TIMERSLACK = 29
 _PR_GET_TIMERSLACK = 30
@@ -131,3 +134,18 @@ def realtime_thread(**kwargs: Any) -> Iterator[RealtimeReport]:
         if old_cpus is not None and kwargs.get("cpus"):
             with contextlib.suppress(OSError):
                 os.sched_setaffinity(0, old_cpus)
+
+
+def realtime_from_config(
+    rt: RealtimeConfig, cpus: list[int] | None
+) -> contextlib.AbstractContextManager[RealtimeReport]:
+    """:func:`realtime_thread` with the measures of a ``[realtime]`` section (the loop holds
+    the GIL switch interval ``hold_switch_interval_s``), pinned to ``cpus``."""
+    return realtime_thread(
+        sched_fifo=rt.sched_fifo,
+        fifo_priority=rt.fifo_priority,
+        timer_slack_ns=rt.timer_slack_ns,
+        switch_interval_s=rt.hold_switch_interval_s,
+        spin_s=rt.spin_s,
+        cpus=cpus,
+    )
