@@ -16,12 +16,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 from vote_ctrl import __version__
-from vote_ctrl.config import DEFAULT_ROBOT, DEFAULT_TASK, ClockKind
+from vote_ctrl.config import DEFAULT_ROBOT, DEFAULT_TASK, ClockKind, ResolvedConfig, load_config
 from vote_ctrl.ensemble import ENSEMBLES
 from vote_ctrl.errors import VoteCtrlError
-
-if typing.TYPE_CHECKING:
-    from vote_ctrl.config import ResolvedConfig
 
 # Headless rendering: MuJoCo picks its GL back end at import time (GLFW needs a display).
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -47,8 +44,6 @@ def _add_config_args(p: argparse.ArgumentParser, *, robot: bool = True) -> None:
 
 
 def _resolve(args: argparse.Namespace) -> ResolvedConfig:
-    from vote_ctrl.config import load_config
-
     return load_config(
         robot=getattr(args, "robot", None),
         task=getattr(args, "task", None),

@@ -106,10 +106,15 @@ class RecordingHost:
             scene, image_size=image_size, camera=camera, wrist_size=image_size if wrist else None
         )
         self.n_cubes = len(task.cubes.cubes)
-        self.chunk, self.noise, self.motion = chunk, noise, motion
         self.chunk_size = chunk
-        self.expert = self._expert(noise)
-        self.labeller = self._expert(None) if noise is not None else None
+
+        def expert(noise: ExpertNoise | None) -> ScriptedExpert:
+            return ScriptedExpert.from_robot(
+                task, robot, chunk_size=chunk, config=motion, noise=noise
+            )
+
+        self.expert = expert(noise)  # drives the arm (noisy with DART)
+        self.labeller = expert(None) if noise is not None else None  # labels it (clean)
         self._clear()
 
     def _clear(self) -> None:
@@ -118,11 +123,6 @@ class RecordingHost:
         self.labels: dict[int, np.ndarray] = {}
         self.targets: dict[int, np.ndarray] = {}
         self.cubes: dict[int, np.ndarray] = {}
-
-    def _expert(self, noise: ExpertNoise | None) -> ScriptedExpert:
-        return ScriptedExpert.from_robot(
-            self.task, self.robot, chunk_size=self.chunk, config=self.motion, noise=noise
-        )
 
     def reset(self, episode: Mapping[str, Any]) -> None:
         seed = int(episode["seed"])
