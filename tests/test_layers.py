@@ -33,8 +33,10 @@ LAYERS: dict[str, int] = {
     "runlog": 4,
     "sim": 5,
     "report": 5,
-    "bench": 6,
-    "cli": 7,
+    "emulate": 6,
+    "hw": 7,
+    "bench": 8,
+    "cli": 9,
 }
 
 

@@ -158,6 +158,85 @@ def _cmd_bench_policy(args: argparse.Namespace) -> int:
     return _print_bench(res, format_table, as_json=args.json)
 
 
+# -- CAN arms: hw, emulate ---------------------------------------------------------------------
+
+
+def _can_overrides(args: argparse.Namespace) -> list[str]:
+    """--set flags for --can/--channel and --interface (they beat the files, like --set)."""
+    extra: list[str] = []
+    channel = getattr(args, "can", None) or getattr(args, "channel", None)
+    if channel:
+        extra.append(f'can.channel="{channel}"')
+    if getattr(args, "interface", None):
+        extra.append(f'can.interface="{args.interface}"')
+    return extra
+
+
+def _cmd_hw(args: argparse.Namespace) -> int:
+    from vote_ctrl.hw.app import HwOptions, check_command, hw_command
+
+    args.overrides = [*_can_overrides(args), *_sim_overrides(args), *args.overrides]
+    resolved = _resolve(args)
+    if not resolved.config.run.robot:
+        raise VoteCtrlError("hw needs --robot (piper or openarm)")
+    opts = HwOptions(check=args.check, yes=args.yes, json=args.json, scene_port=args.scene_port)
+    return check_command(resolved, opts) if args.check else hw_command(resolved, opts)
+
+
+def _cmd_emulate(args: argparse.Namespace) -> int:
+    from vote_ctrl.emulate.app import EmulateOptions, emulate_command
+
+    args.overrides = [*_can_overrides(args), *_sim_overrides(args), *args.overrides]
+    opts = EmulateOptions(
+        faults=tuple(args.fault),
+        scene_port=args.scene_port,
+        duration_s=args.duration,
+        json=args.json,
+    )
+    return emulate_command(_resolve(args), opts)
+
+
+def _can_parsers(sub: Any) -> None:
+    from vote_ctrl.config import CanInterface
+    from vote_ctrl.emulate.scene_link import DEFAULT_PORT
+
+    interfaces = typing.get_args(CanInterface)
+    hw = sub.add_parser("hw", help="run the stack on a CAN-bus arm (PiPER, OpenArm)")
+    _add_config_args(hw)
+    hw.add_argument("--can", metavar="CHANNEL", help="bus channel, e.g. can0 (can.channel)")
+    hw.add_argument("--interface", choices=interfaces, help="python-can interface (can.interface)")
+    hw.add_argument("--policy", metavar="scripted|PATH", help="policy (sim.policy)")
+    hw.add_argument("--seed", type=int, help=argparse.SUPPRESS)
+    hw.add_argument(
+        "--check", action="store_true", help="bring-up: read the joints, enable nothing"
+    )
+    hw.add_argument("--yes", action="store_true", help="do not ask before energizing the arm")
+    hw.add_argument(
+        "--scene-port", type=int, default=DEFAULT_PORT, help="an emulator's scene service port"
+    )
+    _json_flag(hw)
+    hw.set_defaults(handler=_cmd_hw)
+    em = sub.add_parser("emulate", help="an arm's firmware on a CAN bus (MuJoCo physics)")
+    _add_config_args(em)
+    em.add_argument("--interface", choices=interfaces, help="python-can interface (can.interface)")
+    em.add_argument("--channel", metavar="NAME", help="bus channel (can.channel)")
+    em.add_argument("--seed", type=int, help="seed of the task's object placement (run.seed)")
+    em.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="KIND[:ARG][@T]",
+        help="inject a fault (repeatable): drop:P delay:S silent:ID busoff@T overtemp:ID@T "
+        "overcurrent:ID@T freeze:ID@T garbage:RATE stuck:ID@T",
+    )
+    em.add_argument(
+        "--scene-port", type=int, default=DEFAULT_PORT, help="loopback port of the scene service"
+    )
+    em.add_argument("--duration", type=float, help="stop after this many seconds")
+    _json_flag(em)
+    em.set_defaults(handler=_cmd_emulate)
+
+
 # -- simulation --------------------------------------------------------------------------------
 
 
@@ -553,6 +632,7 @@ def build_parser() -> argparse.ArgumentParser:
     rep.set_defaults(handler=_cmd_report)
     _collect_parser(sub)
     _train_parser(sub)
+    _can_parsers(sub)
     parser.set_defaults(handler=lambda a: _usage(parser))
     return parser
 

@@ -24,6 +24,7 @@ import numpy.typing as npt
 from pydantic import AfterValidator, Field
 
 from vote_ctrl.robot.errors import RobotDescriptionError
+from vote_ctrl.robot.motors import MotorsSpec, MotorsTable, parse_motors
 from vote_ctrl.schema import (
     Fraction,
     Names,
@@ -171,6 +172,9 @@ class RobotDescription:
     poses: Mapping[str, FloatArray]
     workspace: Workspace
     action: ActionSpec
+    motors: MotorsSpec | None = None
+    """The ``[robot.motors]`` table (bus protocol, motor per joint); None for robots with no
+    bus driver."""
 
     def pose(self, name: str) -> FloatArray:
         """Joint angles (rad) of the named pose; ValueError naming the known poses."""
@@ -244,6 +248,7 @@ class _RobotTable(Schema):
     poses: dict[str, list[float]]
     workspace: _WorkspaceTable
     action: _ActionTable
+    motors: MotorsTable | None = None
 
 
 # -- from the table to the description (checks across keys) -----------------------------------
@@ -409,4 +414,5 @@ def load_description(path: str | Path) -> RobotDescription:
         poses=_poses(t.poses, joints, err),
         workspace=_workspace(t.workspace, err),
         action=_action(t.action),
+        motors=parse_motors(t.motors, joints.names, err) if t.motors is not None else None,
     )

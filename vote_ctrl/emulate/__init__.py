@@ -1,0 +1,1 @@
+"""Arm firmware emulators on a CAN bus, backed by MuJoCo physics of the robot's own MJCF."""
