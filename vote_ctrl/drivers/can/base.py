@@ -142,7 +142,11 @@ class CanDriver:
         self._keeper: threading.Thread | None = None
         self.garbage = 0
         self.unknown_frames = 0
+        self._setup()
         self.bus = CanBus(cfg, self._on_frame, record_path=record_path, name="driver")
+
+    def _setup(self) -> None:
+        """The subclass's own state, made before the bus opens (frames may arrive at once)."""
 
     def tick_frames(self, motors: MotorsSpec) -> int:
         """Frames on the bus per servo tick (both directions), for the bus-load check."""

@@ -14,8 +14,8 @@
   ``torque_limit_nm``; the gripper motor gets its stroke target in the same tick.
 - a reply with an error status (over-voltage ... overload), or status 0 / 0xD while enabled,
   marks that joint faulted (the servo stage e-stops); replies that do not decode are counted.
-- ``estop()``: zero stiffness with damping (``kd`` of each motor, at least
-  :data:`ESTOP_KD`) at the servo rate for :data:`ESTOP_DAMP_S`, then disable;
+- ``estop()``: zero stiffness with the most damping the MIT range allows (KD max, 5 N.m.s/rad
+  on Damiao motors) at the servo rate for :data:`ESTOP_DAMP_S`, then disable;
   ``close()`` disables.
 
 Routing: replies are matched to motors by arbitration id (the master id); a reply whose D0
@@ -25,12 +25,9 @@ low nibble names another motor is counted as garbage.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 
-from vote_ctrl.config import CanConfig
 from vote_ctrl.drivers.base import JointState
 from vote_ctrl.drivers.can import damiao as dm
 from vote_ctrl.drivers.can.base import (
@@ -40,12 +37,8 @@ from vote_ctrl.drivers.can.base import (
     MotorFeedback,
 )
 from vote_ctrl.drivers.can.frames import Frame, Garbage
-from vote_ctrl.robot.model import Robot
 from vote_ctrl.robot.motors import MitRange, MotorSpec, MotorsSpec, mit_range
-from vote_ctrl.timing.clock import Clock
 
-ESTOP_KD = 1.0
-"""Least damping of the e-stop's damped phase, N.m.s/rad."""
 ESTOP_DAMP_S = 1.0
 """Duration of the damped phase before the motors are disabled, s."""
 _RANGE_RIDS = (dm.Rid.PMAX, dm.Rid.VMAX, dm.Rid.TMAX)
@@ -54,17 +47,8 @@ _RANGE_RIDS = (dm.Rid.PMAX, dm.Rid.VMAX, dm.Rid.TMAX)
 class DamiaoDriver(CanDriver):
     """An arm of Damiao motors in MIT mode (see the module docstring for the protocol)."""
 
-    def __init__(
-        self,
-        robot: Robot,
-        cfg: CanConfig,
-        servo_hz: float,
-        clock: Clock,
-        *,
-        record_path: Path | None = None,
-        log: Callable[[str], None] | None = None,
-    ) -> None:
-        super().__init__(robot, cfg, servo_hz, clock, record_path=record_path, log=log)
+    def _setup(self) -> None:
+        """Codec ranges, reply routing and round-trip bookkeeping."""
         self.ranges: dict[int, MitRange] = {m.motor_id: mit_range(m.model) for m in self.motors.all}
         self._by_reply = {m.reply_id: m for m in self.motors.all}
         self._index = {m.motor_id: j for j, m in enumerate(self.motors.joints)}
@@ -329,7 +313,8 @@ class DamiaoDriver(CanDriver):
 
     def _estop_frames(self) -> None:
         frames = [
-            (m, self._frame(m, 0.0, 0.0, 0.0, max(m.kd, ESTOP_KD), 0.0)) for m in self.motors.joints
+            (m, self._frame(m, 0.0, 0.0, 0.0, self.ranges[m.motor_id].kd_max, 0.0))
+            for m in self.motors.joints
         ]
         self._send_tick(frames + self._gripper_frames())  # the gripper keeps its grip
 
