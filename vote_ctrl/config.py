@@ -602,7 +602,7 @@ class CanConfig:
             le=10.0,
             description="motor command timeout set at enable (Damiao register 9; 0 = never)",
         ),
-    ] = 0.05
+    ] = 0.1
     stale_s: Annotated[
         float,
         Field(gt=0.0, le=5.0, description="feedback older than this is a fault, per joint, s"),

@@ -162,7 +162,7 @@ class Emulator:
             return
         end = self.timeline.arrive(t_rx, len(data))
         with self._fw_lock:
-            replies = self.firmware.handle(arbitration_id, data, time.time())
+            replies = self.firmware.handle(arbitration_id, data, t_rx)
         delay = self.faults.value("delay", now)
         for frame in replies:
             due = self.timeline.book(end + TURNAROUND_S, len(frame.data)) + delay

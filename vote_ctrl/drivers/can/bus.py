@@ -6,10 +6,12 @@ every received frame to one handler on the Notifier's thread. What it guarantees
 handler:
 
 - **Its own frames never come back.** udp_multicast delivers a bus's own frames to itself even
-  with ``receive_own_messages=False`` (can-arms.md section 3); every frame sent here carries the
-  wall-clock send time as its timestamp, and a received frame whose (timestamp, id, data) is
-  one this bus sent is dropped and counted (``echoes``). Frames flagged ``is_rx = False`` are
-  dropped too (local loopback of some interfaces).
+  with ``receive_own_messages=False`` (can-arms.md section 3), stamped anew on receipt; on that
+  interface every sent (id, data) is remembered (a multiset) and the first received frame
+  equal to one remembered is dropped as its echo and counted (``echoes``). The arms'
+  protocols send host and arm frames on different ids or with different payloads (PiPER's
+  firmware query 0x4AF: the request differs from the answer), so an echo is never mistaken
+  for a peer's frame. Frames flagged ``is_rx = False`` (local loopback) are dropped too.
 - **Error frames are not data.** Error frames are counted (``error_frames``); a bus-off
   (SocketCAN error class ``CAN_ERR_BUSOFF``), a bus state of ERROR (interfaces that report it)
   or ``send_failures_to_fault`` consecutive failed sends mark the bus off
@@ -31,7 +33,7 @@ import hashlib
 import ipaddress
 import threading
 import time
-from collections import deque
+from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -47,10 +49,11 @@ CAN_ERR_BUSOFF = 0x00000040
 CAN_ERR_CRTL = 0x00000004
 """SocketCAN error class bit of a controller problem (error passive / warning in data[1])."""
 _ECHO_MEMORY = 8192
-"""Sent frames remembered for echo suppression (a few seconds of an 8-motor arm at 500 Hz)."""
+"""Distinct sent frames awaiting their echo before the memory is cleared (lost echoes)."""
 
 Handler = Callable[[float, int, bytes], None]
-"""Receives (receive time in wall-clock epoch s, arbitration id, data) on the Notifier thread."""
+"""Receives (the frame's timestamp, wall-clock epoch s; arbitration id; data) on the Notifier
+thread."""
 
 
 class BusError(VoteCtrlError):
@@ -115,8 +118,8 @@ class CanBus:
         self.name = name
         self._handler = handler
         self._lock = threading.Lock()
-        self._sent: set[tuple[float, int, bytes]] = set()
-        self._sent_order: deque[tuple[float, int, bytes]] = deque()
+        self._echoes = cfg.interface == "udp_multicast"
+        self._sent: Counter[tuple[int, bytes]] = Counter()
         self._send_failures = 0
         self._send_failures_to_fault = send_failures_to_fault
         self.frames_sent = 0
@@ -170,12 +173,12 @@ class CanBus:
         msg = self.message(frame)
         msg.timestamp = time.time()
         msg.is_rx = False
-        key = (msg.timestamp, frame.arbitration_id, bytes(frame.data))
-        with self._lock:
-            self._sent.add(key)
-            self._sent_order.append(key)
-            if len(self._sent_order) > _ECHO_MEMORY:
-                self._sent.discard(self._sent_order.popleft())
+        if self._echoes:
+            key = (frame.arbitration_id, bytes(frame.data))
+            with self._lock:
+                if len(self._sent) > _ECHO_MEMORY:
+                    self._sent.clear()  # echoes lost on the way (UDP): start afresh
+                self._sent[key] += 1
         try:
             self._bus.send(msg, timeout=0.01)
         except (can.CanError, OSError, ValueError) as exc:
@@ -220,18 +223,25 @@ class CanBus:
         if not msg.is_rx:
             self.echoes += 1
             return
-        key = (msg.timestamp, msg.arbitration_id, bytes(msg.data))
-        with self._lock:
-            if key in self._sent:
-                self._sent.discard(key)
-                self.echoes += 1
-                return
+        if self._echoes:
+            key = (msg.arbitration_id, bytes(msg.data))
+            with self._lock:
+                if self._sent[key] > 0:
+                    self._sent[key] -= 1
+                    if self._sent[key] == 0:
+                        del self._sent[key]
+                    self.echoes += 1
+                    return
         self._record(msg)
         if msg.is_extended_id or msg.is_remote_frame:
             self.foreign_frames += 1  # neither protocol uses them
             return
         self.frames_received += 1
-        self._handler(time.time(), msg.arbitration_id, bytes(msg.data))
+        # The message's own stamp (the kernel's receive time on SocketCAN, the send time on
+        # virtual and udp_multicast): the time the frame was on the wire, not the moment this
+        # thread got to it.
+        stamp = msg.timestamp if msg.timestamp else time.time()
+        self._handler(stamp, msg.arbitration_id, bytes(msg.data))
 
     def _record(self, msg: can.Message) -> None:
         if self._writer is not None:
