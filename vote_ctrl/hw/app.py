@@ -204,6 +204,7 @@ def hw_command(resolved: ResolvedConfig, opts: HwOptions) -> int:
             homed = move_to(
                 driver, clock, robot.home_q, cfg.control.servo_hz, opts.home_speed_rad_s, stop=stop
             )
+            driver.hold()  # the keeper holds home while the runner primes the policy
             steps_limit = task.step_limit
             stack = ArmStack.build(cfg, robot, driver, max_steps=steps_limit)
 
