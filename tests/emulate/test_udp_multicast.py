@@ -66,5 +66,5 @@ def test_driver_and_emulator_in_two_processes() -> None:
         if drv is not None:
             drv.close()
         emu.terminate()
-        out, err = emu.communicate(timeout=20)
+        _, err = emu.communicate(timeout=20)
     assert emu.returncode == 0, err

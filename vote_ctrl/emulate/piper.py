@@ -24,7 +24,8 @@ section 1 "Firmware behaviour worth emulating"):
 - **0x159** gripper: status 0x01/0x03 enables, 0x00/0x02 disables (the jaw stays where it is);
   while enabled the finger target is ``stroke / 2`` (the stroke is the total jaw opening).
 - **0x150** ``01`` quick stop: arm status ESTOP; every powered joint is damped (physics
-  ``mit`` with kp = 0, kd = :data:`ESTOP_KD`, no gravity compensation: the arm sinks slowly);
+  ``mit`` with kp = 0, kd = :data:`ESTOP_KD` per joint, no gravity compensation: the arm sinks
+  slowly);
   targets and gripper commands are ignored, enables too. ``02`` reset: errors and over-limit
   bits cleared, e-stop left, status normal, standby, every joint and the gripper unpowered
   until enabled again.
@@ -69,8 +70,10 @@ ENABLE_DELAY_S = 0.03
 """From the enable frame to a powered, holding joint (brake release, driver start), s."""
 MAX_JOINT_SPEED_RAD_S = 3.0
 """Joint speed of the internal setpoint at 100 %, rad/s (the 0x474 maximum)."""
-ESTOP_KD = 2.0
-"""Damping of every powered joint after a quick stop, N.m.s/rad."""
+ESTOP_KD: tuple[float, ...] = (10.0, 10.0, 10.0, 2.0, 2.0, 2.0)
+"""Damping of each powered joint J1..J6 after a quick stop, N.m.s/rad. The arm sinks at
+``gravity torque / kd``: J2/J3 carry up to ~5.6/4.7 N.m (arm stretched), so kd 10 keeps them
+under ~0.6 rad/s; the wrist joints carry < 1 N.m, so kd 2 gives < 0.5 rad/s."""
 JOINT_LIMITS_DEG: tuple[tuple[float, float], ...] = (
     (-150.0, 150.0),
     (0.0, 180.0),
@@ -267,7 +270,8 @@ class PiperArm:
         for jt in self.joints:
             jt.enable_at = None
             if jt.powered:
-                self.physics.set_command(jt.index, JointCommand(mode="mit", kp=0.0, kd=ESTOP_KD))
+                kd = ESTOP_KD[jt.index]
+                self.physics.set_command(jt.index, JointCommand(mode="mit", kp=0.0, kd=kd))
 
     def _reset(self) -> None:
         self.estopped = False
