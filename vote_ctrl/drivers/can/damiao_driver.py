@@ -25,6 +25,7 @@ low nibble names another motor is counted as garbage.
 from __future__ import annotations
 
 import time
+from collections import deque
 
 import numpy as np
 
@@ -55,8 +56,10 @@ class DamiaoDriver(CanDriver):
         self._registers: dict[tuple[int, int], int | float] = {}
         self._kin = self.robot.new_kinematics()
         self._gripper_target = 1.0
-        self._sent_t: dict[int, float] = {}
-        self._awaiting: dict[int, bool] = {}
+        # Send times of the commands still awaiting their reply, per motor, oldest first: a
+        # reply answers the oldest command (one reply per command, in order); a command
+        # unanswered after reply_timeout_s counts as a missing reply.
+        self._pending: dict[int, deque[float]] = {m.motor_id: deque() for m in self.motors.all}
         self.missing_replies = 0
         self.round_trips_s: list[float] = []
 
@@ -103,11 +106,12 @@ class DamiaoDriver(CanDriver):
             fb.fault = r.status
         elif self.mode == "enabled" and r.status == dm.Status.DISABLED and not fb.fault:
             fb.fault = FAULT_DISABLED
-        sent = self._sent_t.get(motor.motor_id)
-        if sent is not None and self._awaiting.get(motor.motor_id):
-            self._awaiting[motor.motor_id] = False
-            if len(self.round_trips_s) < 1_000_000:
-                self.round_trips_s.append(t_rx - sent)
+        pending = self._pending[motor.motor_id]
+        while pending and t_rx - pending[0] > self.cfg.reply_timeout_s:
+            pending.popleft()
+            self.missing_replies += 1
+        if pending and pending[0] <= t_rx and len(self.round_trips_s) < 1_000_000:
+            self.round_trips_s.append(t_rx - pending.popleft())
 
     def describe_fault(self, fb: MotorFeedback) -> str:
         if fb.fault < 0x10:
@@ -237,12 +241,14 @@ class DamiaoDriver(CanDriver):
         )
 
     def _send_tick(self, frames: list[tuple[MotorSpec, Frame]]) -> None:
-        now = time.time()
         for m, frame in frames:
-            if self._awaiting.get(m.motor_id):
-                self.missing_replies += 1
-            self._sent_t[m.motor_id] = now
-            self._awaiting[m.motor_id] = True
+            pending = self._pending[m.motor_id]
+            with self._lock:
+                now = time.time()
+                while pending and now - pending[0] > self.cfg.reply_timeout_s:
+                    pending.popleft()
+                    self.missing_replies += 1
+                pending.append(now)
             self.bus.send(frame)
 
     def command(self, q: np.ndarray, qd: np.ndarray, tau_ff: np.ndarray | None = None) -> None:
