@@ -115,6 +115,25 @@ def _cmd_bench_clock(args: argparse.Namespace) -> int:
     return _print_bench(res, format_table, as_json=args.json)
 
 
+def _cmd_bench_can(args: argparse.Namespace) -> int:
+    from vote_ctrl.bench.can import format_table, run_can_bench
+
+    res = run_can_bench(args.robot, args.rates, args.seconds, _resolve(args).config)
+    return _print_bench(res, format_table, as_json=args.json)
+
+
+def _rates(text: str) -> list[float]:
+    try:
+        rates = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated rates in Hz, got {text!r}"
+        ) from None
+    if not rates or any(not (0 < r <= 20000) for r in rates):
+        raise argparse.ArgumentTypeError(f"rates must lie in (0, 20000] Hz, got {text!r}")
+    return rates
+
+
 def _cmd_bench_pipeline(args: argparse.Namespace) -> int:
     from vote_ctrl.bench.pipeline import format_table, run_pipeline_bench
 
@@ -453,6 +472,19 @@ def _bench_parsers(sub: Any) -> None:
     _json_flag(clock)
     _add_config_args(clock)
     clock.set_defaults(handler=_cmd_bench_clock)
+    bcan = bench_sub.add_parser(
+        "can", help="CAN driver vs the emulated arm in another process (udp_multicast)"
+    )
+    bcan.add_argument("--robot", default="openarm", help="openarm or piper (openarm)")
+    bcan.add_argument(
+        "--rates",
+        type=_rates,
+        default=[250.0, 500.0, 1000.0],
+        help="servo rates, Hz (250,500,1000)",
+    )
+    bcan.add_argument("--seconds", type=_positive(float), default=3.0, help="seconds per rate (3)")
+    _json_flag(bcan)
+    bcan.set_defaults(handler=_cmd_bench_can, preset=None, config_file=None, overrides=[])
     pipe = bench_sub.add_parser(
         "pipeline", help="per-stage cost: EE, IK (mink, Pinocchio), Ruckig, filter (OSQP, daqp)"
     )

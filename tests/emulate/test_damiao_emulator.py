@@ -151,7 +151,9 @@ def test_a_trajectory_is_tracked_through_the_emulator(
         drv.connect()
         drv.enable()
         q0 = drv.read().q.copy()
-        amp = 0.3  # rad on the elbow (joint4), a cosine blend over 1 s
+        lo, hi = robot.joints.lower_rad[3], robot.joints.upper_rad[3]
+        # 0.3 rad on the elbow (joint4), toward the middle of its range, a cosine blend over 1 s
+        amp = 0.3 if q0[3] < 0.5 * (lo + hi) else -0.3
 
         def q_of_t(t: float) -> np.ndarray:
             q = q0.copy()

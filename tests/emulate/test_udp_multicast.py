@@ -48,16 +48,18 @@ def test_driver_and_emulator_in_two_processes() -> None:
                 time.sleep(0.3)
         drv.enable()
         q0 = state.q.copy()
+        lo, hi = robot.joints.lower_rad[3], robot.joints.upper_rad[3]
+        step = 0.2 if q0[3] < 0.5 * (lo + hi) else -0.2  # toward the middle of the range
         period = 1.0 / 500.0
         t0 = time.monotonic()
         for k in range(500):
             q = q0.copy()
-            q[3] += 0.2 * 0.5 * (1 - np.cos(np.pi * min(k * period, 0.8) / 0.8))
+            q[3] += step * 0.5 * (1 - np.cos(np.pi * min(k * period, 0.8) / 0.8))
             drv.command(q, np.zeros_like(q))
             time.sleep(max(0.0, t0 + (k + 1) * period - time.monotonic()))
         final = drv.read()
         assert not final.faults.any()
-        assert abs(final.q[3] - (q0[3] + 0.2)) < 0.03
+        assert abs(final.q[3] - (q0[3] + step)) < 0.03
         stats = drv.stats()
         assert int(stats["echoes_ignored"]) >= int(stats["frames_sent"]) * 0.9  # type: ignore[call-overload]
         replies = stats["replies"]
@@ -68,3 +70,19 @@ def test_driver_and_emulator_in_two_processes() -> None:
         emu.terminate()
         _, err = emu.communicate(timeout=20)
     assert emu.returncode == 0, err
+
+
+@pytest.mark.slow
+def test_bench_can_plumbing() -> None:
+    """The bench's plumbing (figures are the bench's job, never asserted): one slow rate and
+    one the classic bus cannot carry."""
+    from vote_ctrl.bench.can import run_can_bench
+    from vote_ctrl.config import Config
+
+    res = run_can_bench(ROBOT, [100.0, 2000.0], 0.5, Config())
+    for name, c in res["configs"].items():
+        slow, fast = c["rates"]
+        assert slow["servo_hz"] == 100.0 and slow["ticks"] == 50, name
+        assert slow["replies"] > 0 and slow["frames_sent_per_s"] > 0
+        assert "refused" in fast and "2000 Hz" in fast["refused"]
+        assert c["wire_ceiling_hz"] < 2000
