@@ -21,6 +21,7 @@ from vote_ctrl.drivers.can import damiao as dm
 from vote_ctrl.drivers.can.base import FAULT_BUS_OFF, DriverError
 from vote_ctrl.drivers.can.bus import BusError, CanBus
 from vote_ctrl.drivers.can.damiao_driver import DamiaoDriver
+from vote_ctrl.emulate.damiao import QUIET_S
 from vote_ctrl.emulate.emulator import Emulator
 from vote_ctrl.emulate.faults import parse_fault
 from vote_ctrl.robot import load_robot
@@ -224,7 +225,9 @@ def test_the_motor_command_timeout_fires_when_the_driver_stops(
     drv.enable()
     q0 = drv.read().q.copy()
     run_ticks(drv, lambda t: q0, 0.05)
-    time.sleep(bus_cfg.motor_timeout_s * 4)  # the driver goes quiet (no close, no hold)
+    # The driver goes quiet (no close, no hold): after QUIET_S of silence the motors measure
+    # their timeout on the wall clock.
+    time.sleep(QUIET_S + bus_cfg.motor_timeout_s * 2)
     motors = emulator.firmware.motors  # type: ignore[attr-defined]
     assert all(m.status == dm.Status.COMM_LOST for m in motors.values())
     assert emulator.firmware.timeouts >= len(motors)  # type: ignore[attr-defined]

@@ -29,6 +29,8 @@ from vote_ctrl.drivers.can.frames import Frame, Garbage
 from vote_ctrl.emulate.physics import ArmPhysics, JointCommand
 from vote_ctrl.robot.motors import GripperMotorSpec, MitRange, MotorSpec, mit_range
 
+QUIET_S = 0.3
+"""Seconds without any frame after which command timeouts run on the wall clock, s."""
 MOS_TEMP_C = 36.0
 ROTOR_TEMP_C = 33.0
 HOT_C = 95.0
@@ -95,11 +97,14 @@ class DamiaoArm:
         self.garbage = 0
         self.commands = 0
         self.timeouts = 0
+        self.bus_time_s = time.time()
 
     # -- frames in ----------------------------------------------------------------------------
 
     def handle(self, arbitration_id: int, data: bytes, now_s: float) -> list[Frame]:
-        """React to one host frame; the replies it causes (0 or 1 frame)."""
+        """React to one host frame (``now_s``: its bus timestamp, epoch s); the replies it
+        causes (0 or 1 frame)."""
+        self.bus_time_s = max(self.bus_time_s, now_s)
         decoded = dm.classify_host_frame(arbitration_id, data, self.ranges)
         if decoded is None:
             return []
@@ -127,7 +132,7 @@ class DamiaoArm:
                 return  # an error must be cleared first
             motor.enabled = True
             motor.status = dm.Status.ENABLED
-            motor.last_command_s = time.time()
+            motor.last_command_s = self.bus_time_s
             motor.cmd = dm.MitCommand(0.0, 0.0, 0.0, 0.0, 0.0)
             self._drive(motor)
         elif kind == "disable":
@@ -166,11 +171,19 @@ class DamiaoArm:
     # -- time ---------------------------------------------------------------------------------
 
     def tick(self, now_s: float) -> None:
-        """Command timeouts (call at ~1 kHz)."""
+        """Command timeouts (call at ~1 kHz with the wall time, epoch s).
+
+        A motor measures its timeout on the bus's time: the stamp of the newest frame the
+        emulator has processed. A real motor never lags the bus; an emulator process starved of
+        CPU does, and measuring against the wall clock would then time out motors whose
+        commands are merely waiting in the receive queue. When the bus has been quiet for
+        :data:`QUIET_S` (nothing processed at all: the driver stopped), the wall clock counts.
+        """
+        t = self.bus_time_s if now_s - self.bus_time_s < QUIET_S else now_s
         for motor in self.motors.values():
             if motor.status != dm.Status.ENABLED or motor.timeout_units == 0:
                 continue
-            if now_s - motor.last_command_s > dm.timeout_seconds(motor.timeout_units):
+            if t - motor.last_command_s > dm.timeout_seconds(motor.timeout_units):
                 self.timeouts += 1
                 self._stop(motor, dm.Status.COMM_LOST)
 

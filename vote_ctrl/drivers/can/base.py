@@ -332,6 +332,7 @@ class CanDriver:
         if self._keeper is not None:
             self._keeper.join(timeout=1.0)
         if self.mode in ("enabled", "estopped"):
+            self.mode = "closing"  # the disable's replies (status 0) are not faults
             self._disable_frames()
             time.sleep(0.01)  # let the replies land in the record
         self.mode = "closed"

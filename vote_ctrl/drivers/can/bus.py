@@ -29,8 +29,10 @@ two processes given the same name meet on the same group.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import ipaddress
+import socket
 import threading
 import time
 from collections import Counter
@@ -69,6 +71,26 @@ def multicast_group(channel: str) -> str:
     except ValueError:
         digest = hashlib.sha256(channel.encode()).digest()
         return f"239.{digest[0]}.{digest[1]}.{max(1, digest[2])}"
+
+
+UDP_RECEIVE_BUFFER_BYTES = 4 << 20
+"""Receive buffer asked for on udp_multicast: the 208 KiB default holds about 250 frames, so a
+process stalled for 30 ms at 8,000 frames/s drops frames; 4 MiB holds several seconds' worth
+(the kernel caps it at net.core.rmem_max)."""
+
+
+def _enlarge_udp_buffer(bus: can.BusABC) -> int | None:
+    """Enlarge a udp_multicast bus's receive buffer (python-can exposes no option: its socket
+    is reached through the bus's internals, best effort); the size granted, None if unknown."""
+    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
+    if not isinstance(sock, socket.socket):
+        return None
+    with contextlib.suppress(OSError):
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RECEIVE_BUFFER_BYTES)
+    try:
+        return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+    except OSError:
+        return None
 
 
 def bus_kwargs(cfg: CanConfig) -> dict[str, Any]:
@@ -129,6 +151,7 @@ class CanBus:
         self.foreign_frames = 0
         self.send_errors = 0
         self.bus_off_reason: str | None = None
+        self.receive_buffer_bytes: int | None = None
         self.last_send_error: str | None = None
         try:
             self._bus = can.Bus(**bus_kwargs(cfg))
@@ -136,6 +159,8 @@ class CanBus:
             raise BusError(
                 f"cannot open CAN interface {cfg.interface!r} channel {cfg.channel!r}: {exc}"
             ) from exc
+        if cfg.interface == "udp_multicast":
+            self.receive_buffer_bytes = _enlarge_udp_buffer(self._bus)
         self._writer: can.Listener | None = None
         self._record_lock = threading.Lock()
         if record_path is not None:
