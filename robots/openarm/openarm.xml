@@ -11,8 +11,10 @@
   q = 0 the arm points horizontally to the right (-y): the J2 origin carries rpy (pi/2, 0, 0)
   (quat 0.70710678 0.70710678 0 0), every other origin has rpy 0. Axes: J1 +z, J2 -x, J3 +z,
   J4 +y, J5 +z, J6 +x, J7 +y of their own frames. The hand hangs off link7 through two fixed
-  frames: link8 at (1e-6, 0.0205, 0), the hand at (0, -0.025, 0.1001) from link8; the TCP
-  ("hand_tcp") lies 0.08 m further along the hand's z axis (the approach axis).
+  frames: link8 at (1e-6, 0.0205, 0), the hand at (0, -0.025, 0.1001) from link8 (folded into
+  one body offset here: Pinocchio's MJCF parser loses the offset of a joint-less body nested
+  in another, 20.5 mm of TCP error); the TCP ("hand_tcp") lies 0.08 m further along the
+  hand's z axis (the approach axis).
 
   Modelling choices (not in the reference):
   - Inertias. The reference gives link masses only. Centres of mass and principal inertias are
@@ -138,39 +140,40 @@
                     <geom name="link7_col" type="capsule" fromto="0 -0.0045 0.035 0 -0.0045 0.075"
                           size="0.03"/>
 
-                    <!-- link8 and the hand: fixed frames (bodies without joints). -->
-                    <body name="link8" pos="1e-6 0.0205 0">
-                      <body name="hand" pos="0 -0.025 0.1001" gravcomp="1">
-                        <inertial pos="0 0.002 0.01" mass="0.15"
-                                  diaginertia="0.0001 0.00025 0.00017"/>
-                        <geom name="hand_col" type="box" pos="0 0 0.0" size="0.025 0.052 0.014"
-                              material="openarm_silver"/>
-                        <!-- TCP: the vendor's hand_tcp, between the pads. -->
-                        <site name="hand_tcp" pos="0 0 0.08" quat="0.70710678 0 -0.70710678 0"/>
-                        <!-- Wrist camera on the hand's -x face (forward at the home pose),
-                             looking along the approach axis, tilted 23 deg toward the
-                             fingertips; image up = away from the gripper axis. -->
-                        <site name="camera_mount" pos="-0.04 0 0.02"/>
-                        <camera name="wrist_cam" pos="-0.04 0 0.02"
-                                xyaxes="0 -1 0 -0.9205 0 0.3907" fovy="75"/>
+                    <!-- The hand: a fixed child of link7 (a body without joints) at link8
+                         (1e-6, 0.0205, 0) + hand (0, -0.025, 0.1001) = (1e-6, -0.0045, 0.1001).
+                         link8 (massless, no geometry) is folded into this offset: Pinocchio's
+                         MJCF parser drops the offset of a nested joint-less body. -->
+                    <body name="hand" pos="1e-6 -0.0045 0.1001" gravcomp="1">
+                      <inertial pos="0 0.002 0.01" mass="0.15"
+                                diaginertia="0.0001 0.00025 0.00017"/>
+                      <geom name="hand_col" type="box" pos="0 0 0.0" size="0.025 0.052 0.014"
+                            material="openarm_silver"/>
+                      <!-- TCP: the vendor's hand_tcp, between the pads. -->
+                      <site name="hand_tcp" pos="0 0 0.08" quat="0.70710678 0 -0.70710678 0"/>
+                      <!-- Wrist camera on the hand's -x face (forward at the home pose),
+                           looking along the approach axis, tilted 23 deg toward the
+                           fingertips; image up = away from the gripper axis. -->
+                      <site name="camera_mount" pos="-0.04 0 0.02"/>
+                      <camera name="wrist_cam" pos="-0.04 0 0.02"
+                              xyaxes="0 -1 0 -0.9205 0 0.3907" fovy="75"/>
 
-                        <body name="left_finger" pos="0 0 0.015" gravcomp="1">
-                          <inertial pos="0 0.003 0.0385" mass="0.036"
-                                    diaginertia="2.375e-6 2.375e-6 7.5e-7"/>
-                          <joint name="finger_joint1" type="slide" axis="0 1 0" range="0 0.044"
-                                 actuatorgravcomp="false"/>
-                          <geom name="left_pad" class="openarm_pad" pos="0 0.003 0.0385"
-                                size="0.01 0.003 0.0385"/>
-                        </body>
+                      <body name="left_finger" pos="0 0 0.015" gravcomp="1">
+                        <inertial pos="0 0.003 0.0385" mass="0.036"
+                                  diaginertia="2.375e-6 2.375e-6 7.5e-7"/>
+                        <joint name="finger_joint1" type="slide" axis="0 1 0" range="0 0.044"
+                               actuatorgravcomp="false"/>
+                        <geom name="left_pad" class="openarm_pad" pos="0 0.003 0.0385"
+                              size="0.01 0.003 0.0385"/>
+                      </body>
 
-                        <body name="right_finger" pos="0 0 0.015" gravcomp="1">
-                          <inertial pos="0 -0.003 0.0385" mass="0.036"
-                                    diaginertia="2.375e-6 2.375e-6 7.5e-7"/>
-                          <joint name="finger_joint2" type="slide" axis="0 1 0"
-                                 range="-0.044 0" actuatorgravcomp="false"/>
-                          <geom name="right_pad" class="openarm_pad" pos="0 -0.003 0.0385"
-                                size="0.01 0.003 0.0385"/>
-                        </body>
+                      <body name="right_finger" pos="0 0 0.015" gravcomp="1">
+                        <inertial pos="0 -0.003 0.0385" mass="0.036"
+                                  diaginertia="2.375e-6 2.375e-6 7.5e-7"/>
+                        <joint name="finger_joint2" type="slide" axis="0 1 0"
+                               range="-0.044 0" actuatorgravcomp="false"/>
+                        <geom name="right_pad" class="openarm_pad" pos="0 -0.003 0.0385"
+                              size="0.01 0.003 0.0385"/>
                       </body>
                     </body>
                   </body>

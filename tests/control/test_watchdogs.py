@@ -16,8 +16,19 @@ from vote_ctrl.control.watchdog import (
 def test_feedback_watchdog() -> None:
     w = FeedbackWatchdog(0.05)
     assert w.check(1.0, 1.04) is None
-    msg = w.check(1.0, 1.2)
+    assert w.check(1.1, 1.12) is None
+    msg = w.check(1.1, 1.3)
     assert msg is not None and "200.0 ms old" in msg
+
+
+def test_feedback_age_counts_from_the_first_check() -> None:
+    """Replies the runner's pre-loop collection kept a receive thread from taking are not
+    stale at tick 0; a bus that stays quiet is caught one timeout after the first check."""
+    w = FeedbackWatchdog(0.05)
+    assert w.check(1.0, 1.3) is None  # tick 0: the measurement predates the loop
+    assert w.check(1.0, 1.34) is None
+    msg = w.check(1.0, 1.36)
+    assert msg is not None and "60.0 ms old" in msg
     with pytest.raises(ValueError):
         FeedbackWatchdog(0.0)
 

@@ -109,7 +109,7 @@ def hold_at_rate(drv: CanDriver, hz: float, seconds: float) -> dict[str, Any]:
     round_trips = np.array(getattr(drv, "round_trips_s", [])[rt0:])
     missing = int(getattr(drv, "missing_replies", 0)) - miss0
     replies_expected = n * len(drv.motors.all)
-    out = {
+    out: dict[str, Any] = {
         "servo_hz": hz,
         "ticks": n,
         "round_trip_us": _stats_us(round_trips),
@@ -159,7 +159,7 @@ def run_can_bench(
             data_bitrate=can.data_bitrate,
             max_load=can.max_bus_load,
         )
-        rows = []
+        rows: list[dict[str, Any]] = []
         with emulator_process(robot_name, can, 60 + len(rates) * (seconds + 5)):
             for hz in rates:
                 cfg_hz = dataclasses.replace(
@@ -174,7 +174,7 @@ def run_can_bench(
                     rows.append(hold_at_rate(drv, hz, seconds))
                 finally:
                     drv.close()
-        sustained = [r["servo_hz"] for r in rows if r.get("sustained")]
+        sustained = [float(r["servo_hz"]) for r in rows if r.get("sustained")]
         results[name] = {
             "bitrate": can.bitrate,
             "fd": can.fd,

@@ -87,6 +87,11 @@ class FeedbackWatchdog:
 
     A driver whose bus went quiet keeps returning its last frame; commanding on that state is
     flying blind, so the run e-stops.
+
+    Age counts from the first check at the earliest: the runner's collection and set-up just
+    before tick 0 hold the GIL, and a bus driver's receive thread could not take the replies
+    that arrived meanwhile; they are taken within a tick, and a bus that is really quiet is
+    caught ``timeout_s`` after the loop started.
     """
 
     timeout_s: float
@@ -94,10 +99,13 @@ class FeedbackWatchdog:
     def __post_init__(self) -> None:
         if not self.timeout_s > 0:
             raise ValueError("feedback timeout must be > 0 s")
+        self._since_s: float | None = None
 
     def check(self, t_measured_s: float, now_s: float) -> str | None:
         """None if fresh, else a message."""
-        age = now_s - t_measured_s
+        if self._since_s is None:
+            self._since_s = now_s
+        age = now_s - max(t_measured_s, self._since_s)
         if age > self.timeout_s:
             return f"joint feedback is {age * 1e3:.1f} ms old (limit {self.timeout_s * 1e3:.1f} ms)"
         return None

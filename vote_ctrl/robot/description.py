@@ -150,6 +150,20 @@ class ActionSpec:
     gripper_open_value: float
 
 
+@dataclass(frozen=True)
+class RobotPlacement:
+    """The robot's own object-placement rectangle for the simulated tasks (base frame, m).
+
+    ``x_m``, ``y_m``: closed ranges (lo, hi) that replace a task's ``task.placement.x_m`` /
+    ``y_m`` for this robot (a task file's rectangle is sized for the WidowX's reach); yaw,
+    gap and attempts stay the task's. Applied where episodes are drawn
+    (:func:`vote_ctrl.sim.scene.task_for_robot`).
+    """
+
+    x_m: tuple[float, float]
+    y_m: tuple[float, float]
+
+
 @dataclass(frozen=True, eq=False)
 class RobotDescription:
     """A validated robot description (the ``[robot]`` table of robot.toml).
@@ -175,6 +189,9 @@ class RobotDescription:
     motors: MotorsSpec | None = None
     """The ``[robot.motors]`` table (bus protocol, motor per joint); None for robots with no
     bus driver."""
+    placement: RobotPlacement | None = None
+    """The optional ``[robot.placement]`` table: the robot's placement rectangle for the
+    simulated tasks; None keeps each task's own."""
 
     def pose(self, name: str) -> FloatArray:
         """Joint angles (rad) of the named pose; ValueError naming the known poses."""
@@ -213,6 +230,14 @@ class _BoxTable(Schema):
     hi_m: Vec3
 
 
+Interval = Annotated[list[float], Field(min_length=2, max_length=2)]
+
+
+class _PlacementTable(Schema):
+    x_m: Interval
+    y_m: Interval
+
+
 class _WorkspaceTable(Schema):
     tcp: _BoxTable
     wrist: _BoxTable
@@ -249,6 +274,7 @@ class _RobotTable(Schema):
     workspace: _WorkspaceTable
     action: _ActionTable
     motors: MotorsTable | None = None
+    placement: _PlacementTable | None = None
 
 
 # -- from the table to the description (checks across keys) -----------------------------------
@@ -358,6 +384,16 @@ def _workspace(t: _WorkspaceTable, err: _Err) -> Workspace:
     return Workspace(tcp=tcp, wrist=wrist, table_z_m=t.table_z_m)
 
 
+def _placement(t: _PlacementTable, err: _Err) -> RobotPlacement:
+    for key in ("x_m", "y_m"):
+        lo, hi = getattr(t, key)
+        if lo > hi:
+            raise err(
+                f"robot.placement.{key}", f"expected [lo, hi] with lo <= hi, got [{lo}, {hi}]"
+            )
+    return RobotPlacement(x_m=(t.x_m[0], t.x_m[1]), y_m=(t.y_m[0], t.y_m[1]))
+
+
 def _action(t: _ActionTable) -> ActionSpec:
     return ActionSpec(
         convention=t.convention,
@@ -415,4 +451,5 @@ def load_description(path: str | Path) -> RobotDescription:
         workspace=_workspace(t.workspace, err),
         action=_action(t.action),
         motors=parse_motors(t.motors, joints.names, err) if t.motors is not None else None,
+        placement=_placement(t.placement, err) if t.placement is not None else None,
     )

@@ -64,7 +64,7 @@ from vote_ctrl.sim.expert import (
     square_up_offset,
 )
 from vote_ctrl.sim.observe import SimInputs, SimState
-from vote_ctrl.sim.scene import SimScene
+from vote_ctrl.sim.scene import SimScene, task_for_robot
 from vote_ctrl.sim.session import EpisodeResult, run_episode
 from vote_ctrl.sim.tasks import TaskSpec, sample_episode
 
@@ -101,7 +101,7 @@ class RecordingHost:
         noise: ExpertNoise | None,
         motion: ExpertConfig | None,
     ) -> None:
-        self.robot, self.task = robot, task
+        self.robot, self.task = robot, task_for_robot(task, robot)
         self.inputs = SimInputs(
             scene, image_size=image_size, camera=camera, wrist_size=image_size if wrist else None
         )

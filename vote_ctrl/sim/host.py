@@ -21,7 +21,7 @@ from vote_ctrl.robot import load_robot
 from vote_ctrl.runtime.host import HostSpec
 from vote_ctrl.sim.expert import ExpertConfig, ExpertNoise, ScriptedExpert
 from vote_ctrl.sim.observe import SimInputs
-from vote_ctrl.sim.scene import SimScene, build_scene
+from vote_ctrl.sim.scene import SimScene, build_scene, task_for_robot
 from vote_ctrl.sim.tasks import TaskSpec, load_task, sample_episode
 
 SCRIPTED = "scripted"
@@ -54,7 +54,7 @@ class SimPolicyHost:
         wrist_size: tuple[int, int] | None = None,
     ) -> None:
         self.scene = scene
-        self.task = task
+        self.task = task_for_robot(task, scene.robot)
         self.inputs = SimInputs(scene, camera=camera, image_size=image_size, wrist_size=wrist_size)
         self.policy = check_policy(policy)
         self.chunk_size = policy.chunk_size

@@ -26,7 +26,7 @@ import numpy.typing as npt
 from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.resources import data_dir
 from vote_ctrl.robot.model import Robot
-from vote_ctrl.sim.tasks import BOWL_NAME, Episode, TaskSpec, check_reachable
+from vote_ctrl.sim.tasks import BOWL_NAME, Episode, TaskSpec, check_reachable, with_placement
 
 FloatArray = npt.NDArray[np.float64]
 DEFAULT_SCENE = "tabletop"
@@ -347,6 +347,16 @@ def _indices(model: mujoco.MjModel, kind: mujoco.mjtObj, names: tuple[str, ...])
     return [int(mujoco.mj_name2id(model, kind, ROBOT_PREFIX + n)) for n in names]
 
 
+def task_for_robot(task: TaskSpec, robot: Robot) -> TaskSpec:
+    """``task`` as drawn for ``robot``: its placement rectangle replaced by the robot's
+    ``[robot.placement]`` (robot.toml) when it has one, else ``task`` itself (idempotent).
+
+    Every place that draws episodes for a robot goes through this (the scene, the episode
+    session, the policy host, collection), so all of them draw the same layouts."""
+    p = robot.description.placement
+    return task if p is None else with_placement(task, p.x_m, p.y_m)
+
+
 def build_scene(
     robot: Robot,
     task: TaskSpec | None = None,
@@ -359,7 +369,8 @@ def build_scene(
     Args:
         robot: the robot; its MJCF is attached with the prefix ``robot/``.
         task: adds one free cube per colour and, for put_in_bowl, the mocap bowl. Its
-            placement rectangle must lie inside the robot's TCP workspace box.
+            placement rectangle (the robot's own, see :func:`task_for_robot`; ``.task`` of
+            the scene is that version) must lie inside the robot's TCP workspace box.
         scene: a scene name (``sim/scenes/<name>.xml``) or an XML path.
         timestep_s: physics timestep override (s); default the scene's (0.002 s).
 
@@ -375,6 +386,7 @@ def build_scene(
     if timestep_s is not None and not (math.isfinite(timestep_s) and 0.0 < timestep_s <= 0.01):
         raise ValueError(f"timestep_s must be in (0, 0.01] s, got {timestep_s}")
     if task is not None:
+        task = task_for_robot(task, robot)
         ws = robot.workspace.tcp
         check_reachable(task, ws.lo_m, ws.hi_m)
     try:

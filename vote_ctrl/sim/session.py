@@ -29,7 +29,7 @@ from vote_ctrl.runtime.signals import StopRequest
 from vote_ctrl.runtime.stack import ArmStack
 from vote_ctrl.sim.driver import MujocoDriver
 from vote_ctrl.sim.observe import SimObservationSource
-from vote_ctrl.sim.scene import SimScene, SimSnapshot
+from vote_ctrl.sim.scene import SimScene, SimSnapshot, task_for_robot
 from vote_ctrl.sim.tasks import Episode, SuccessChecker, TaskSpec, sample_episode
 from vote_ctrl.timing.jitter import Percentiles
 
@@ -138,7 +138,7 @@ def run_episode(
         stop: the stop request of the command's signal handlers.
     """
     config = dataclasses.replace(config, run=dataclasses.replace(config.run, seed=seed))
-    episode = sample_episode(task, seed)
+    episode = sample_episode(task_for_robot(task, robot), seed)
     clock = build_clock(config)
     driver = MujocoDriver(scene, clock, episode=episode)
     steps_limit = max_steps or task.step_limit

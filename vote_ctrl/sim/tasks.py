@@ -21,6 +21,7 @@ Three parts:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import string
 import zlib
@@ -407,6 +408,25 @@ def load_task(name_or_path: str | Path) -> TaskSpec:
     else:
         path = task_file(name_or_path)
     return parse_task(read_toml(path, TaskError, source=str(path)), path)
+
+
+def with_placement(task: TaskSpec, x_m: tuple[float, float], y_m: tuple[float, float]) -> TaskSpec:
+    """``task`` with its placement rectangle replaced by ``x_m`` x ``y_m`` (base frame, m);
+    yaw range, gap and attempts stay. The same object when nothing changes.
+
+    Raises:
+        TaskError: naming ``task.placement.x_m`` / ``y_m`` when a range has lo > hi.
+    """
+    for key, (lo, hi) in (("x_m", x_m), ("y_m", y_m)):
+        if lo > hi:
+            raise task.error(
+                f"task.placement.{key}", f"expected [lo, hi] with lo <= hi, got [{lo}, {hi}]"
+            )
+    p = task.placement
+    xy = ((float(x_m[0]), float(x_m[1])), (float(y_m[0]), float(y_m[1])))
+    if (p.x_m, p.y_m) == xy:
+        return task
+    return dataclasses.replace(task, placement=dataclasses.replace(p, x_m=xy[0], y_m=xy[1]))
 
 
 def check_reachable(task: TaskSpec, lo_m: npt.ArrayLike, hi_m: npt.ArrayLike) -> None:

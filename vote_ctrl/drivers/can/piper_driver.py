@@ -151,7 +151,10 @@ class PiperDriver(CanDriver):
     ) -> None:
         super().__init__(robot, cfg, servo_hz, clock, record_path=record_path, log=log)
         if len(self.motors.joints) != pp.N_JOINTS:
-            raise DriverError(f"PiPER has {pp.N_JOINTS} joints, {robot.name!r} lists {self.n}")
+            self.bus.close()
+            raise DriverError(
+                f"PiPER has {pp.N_JOINTS} joints, {robot.name!r} lists {len(self.motors.joints)}"
+            )
         self._by_number: dict[int, tuple[int, MotorSpec]] = {
             m.motor_id: (j, m) for j, m in enumerate(self.motors.joints)
         }
@@ -563,7 +566,14 @@ class PiperDriver(CanDriver):
     # -- the end ------------------------------------------------------------------------------
 
     def _settled(self) -> bool:
-        return all(abs(self.feedback[m.motor_id].qd) < SETTLE_RAD_S for m in self.motors.joints)
+        """Every joint slower than SETTLE_RAD_S (joints whose speed cannot be trusted, frozen
+        or not communicating, are left out)."""
+        untrusted = (FAULT_FROZEN, FAULT_ARM_STATUS | pp.JOINT_COMM_ERROR)
+        return all(
+            abs(fb.qd) < SETTLE_RAD_S
+            for fb in (self.feedback[m.motor_id] for m in self.motors.joints)
+            if fb.fault not in untrusted
+        )
 
     def close(self) -> None:
         """Quick stop (when enabled), wait for the arm to rest, disable, release the bus (see

@@ -1,0 +1,182 @@
+"""``vote-ctrl hw`` and ``vote-ctrl emulate`` through the CLI.
+
+In-process (``tests/cli_runner.py``) on the virtual bus with the emulator in this process;
+across processes on udp_multicast where signals are the point.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import can
+import pytest
+
+from tests.cli_runner import run_cli
+from vote_ctrl.config import CanConfig
+from vote_ctrl.emulate.emulator import Emulator
+from vote_ctrl.robot import load_robot
+
+
+def test_check_reads_the_joints_and_enables_nothing(tmp_path: Path) -> None:
+    channel = f"hwcli-{uuid.uuid4().hex}"
+    with Emulator(load_robot("openarm"), CanConfig(interface="virtual", channel=channel)) as emu:
+        res = run_cli(
+            "hw",
+            "--robot",
+            "openarm",
+            "--interface",
+            "virtual",
+            "--can",
+            channel,
+            "--check",
+            "--json",
+            cwd=tmp_path,
+        )
+        assert res.returncode == 0, res.stderr
+        out = json.loads(res.stdout.strip().splitlines()[-1])
+        assert [j["joint"] for j in out["joints"]] == list(load_robot("openarm").joint_names)
+        assert all(j["error"] is None and len(j["temperature_c"]) == 2 for j in out["joints"])
+        assert not any(m.enabled for m in emu.firmware.motors.values())  # type: ignore[attr-defined]
+        text = run_cli(
+            "hw",
+            "--robot",
+            "openarm",
+            "--interface",
+            "virtual",
+            "--can",
+            channel,
+            "--check",
+            cwd=tmp_path,
+        )
+        assert "nothing enabled" in text.stdout and "joint1" in text.stdout
+
+
+def test_a_missing_arm_is_one_line_and_exit_2(tmp_path: Path) -> None:
+    res = run_cli(
+        "hw",
+        "--robot",
+        "openarm",
+        "--interface",
+        "virtual",
+        "--can",
+        "empty-bus",
+        "--check",
+        cwd=tmp_path,
+    )
+    assert res.returncode == 2
+    assert "no reply from motor 0x01" in res.stderr
+    assert "Traceback" not in res.stderr
+
+
+def test_a_bad_interface_or_channel_is_exit_2(tmp_path: Path) -> None:
+    res = run_cli("hw", "--robot", "openarm", "--can", "nocan9", "--check", cwd=tmp_path)
+    assert res.returncode == 2
+    assert "cannot open CAN interface 'socketcan' channel 'nocan9'" in res.stderr
+    res = run_cli("hw", "--robot", "widowx", "--check", cwd=tmp_path)
+    assert res.returncode == 2 and "no [robot.motors] table" in res.stderr
+
+
+def test_emulate_refuses_a_bad_fault(tmp_path: Path) -> None:
+    res = run_cli(
+        "emulate",
+        "--robot",
+        "openarm",
+        "--interface",
+        "virtual",
+        "--channel",
+        "x",
+        "--fault",
+        "melt:3",
+        "--duration",
+        "0.1",
+        cwd=tmp_path,
+    )
+    assert res.returncode == 2 and "unknown kind 'melt'" in res.stderr
+
+
+@pytest.mark.slow
+def test_sigint_during_a_hw_run_rests_disables_and_records(tmp_path: Path) -> None:
+    channel = f"sig-{uuid.uuid4().hex[:8]}"
+    base = [sys.executable, "-m", "vote_ctrl.cli"]
+    bus = ["--interface", "udp_multicast"]
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    port = str(47400 + os.getpid() % 500)
+    emu = subprocess.Popen(
+        [
+            *base,
+            "emulate",
+            "--robot",
+            "openarm",
+            *bus,
+            "--channel",
+            channel,
+            "--task",
+            "pick_cube",
+            "--scene-port",
+            port,
+            "--duration",
+            "60",
+            "--json",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+        env=env,
+    )
+    try:
+        time.sleep(4.0)
+        hw = subprocess.Popen(
+            [
+                *base,
+                "hw",
+                "--robot",
+                "openarm",
+                *bus,
+                "--can",
+                channel,
+                "--policy",
+                "scripted",
+                "--scene-port",
+                port,
+                "--yes",
+                "--json",
+                "--set",
+                "control.servo_hz=250",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=tmp_path,
+            env=env,
+        )
+        # Wait until the policy runs (the record directory exists and homing is done), then
+        # interrupt.
+        deadline = time.monotonic() + 40
+        while time.monotonic() < deadline and not list(tmp_path.glob("runs/*-hw/bus.log")):
+            time.sleep(0.2)
+        time.sleep(9.0)
+        hw.send_signal(signal.SIGINT)
+        out, err = hw.communicate(timeout=40)
+    finally:
+        emu.send_signal(signal.SIGINT)
+        emu.communicate(timeout=20)
+    assert hw.returncode == 130, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["interrupted"] and summary["stopped_by"] == "SIGINT", summary
+    run_dir = Path(summary["run_dir"])
+    if not run_dir.is_absolute():
+        run_dir = tmp_path / run_dir
+    assert (run_dir / "summary.json").is_file()
+    frames = list(can.LogReader(str(run_dir / "bus.log")))
+    sent = [m for m in frames if not m.is_rx]
+    disables = [m for m in sent if bytes(m.data) == bytes([0xFF] * 7 + [0xFD])]
+    assert len(disables) >= 8  # every motor disabled at the end
+    assert sent[-1].arbitration_id in range(0x01, 0x09)
