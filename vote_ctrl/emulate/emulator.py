@@ -31,7 +31,7 @@ from vote_ctrl.emulate.faults import Fault, FaultPlan
 from vote_ctrl.emulate.physics import ArmPhysics
 from vote_ctrl.emulate.timeline import TURNAROUND_S, FrameSender, WireTimeline
 from vote_ctrl.robot.model import Robot
-from vote_ctrl.sim.scene import SimScene, build_scene
+from vote_ctrl.sim.scene import SimScene, build_scene, task_for_robot
 from vote_ctrl.sim.tasks import Episode, TaskSpec, sample_episode
 
 TICK_S = 0.001
@@ -98,6 +98,8 @@ class Emulator:
             raise ValueError(f"robot {robot.name!r} has no [robot.motors] table: no bus to emulate")
         self.robot = robot
         self.cfg = can_cfg
+        if task is not None:
+            task = task_for_robot(task, robot)  # the robot's placement, as sim draws it
         self.task = task
         self.episode: Episode | None = sample_episode(task, seed) if task is not None else None
         self.scene: SimScene = build_scene(robot, task)

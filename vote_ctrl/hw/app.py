@@ -42,7 +42,7 @@ from vote_ctrl.runtime.stack import ArmStack
 from vote_ctrl.sim.app import expert_config, resolve_policy
 from vote_ctrl.sim.host import host_spec
 from vote_ctrl.sim.observe import snapshot_state
-from vote_ctrl.sim.scene import build_scene
+from vote_ctrl.sim.scene import build_scene, task_for_robot
 from vote_ctrl.sim.tasks import SuccessChecker, load_task, sample_episode
 from vote_ctrl.timing.clock import Clock
 
@@ -166,7 +166,7 @@ def hw_command(resolved: ResolvedConfig, opts: HwOptions) -> int:
         ) from None
     if info.get("robot") != robot.name:
         raise VoteCtrlError(f"the emulator emulates {info.get('robot')!r}, not {robot.name!r}")
-    task = load_task(str(info["task"]))
+    task = task_for_robot(load_task(str(info["task"])), robot)
     seed = int(info["seed"])
     episode = sample_episode(task, seed)
     cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, task=task.name, seed=seed))

@@ -369,7 +369,10 @@ class PiperDriver(CanDriver):
 
     def connect(self) -> JointState:
         """Listen for every joint's feedback and read the firmware version; sends nothing that
-        moves, enables or changes a mode (only the 0x4AF query)."""
+        moves, enables or changes a mode (only the 0x4AF query). Connected already: the
+        latest feedback."""
+        if self.mode in ("connected", "enabled", "estopped"):
+            return self.state()
         self._require("connect", "created")
         with self._lock:
             self._fw_buffer.clear()
@@ -407,7 +410,11 @@ class PiperDriver(CanDriver):
 
     def enable(self) -> None:
         """Power every joint (0x471 repeated until each reports enabled), enable the gripper,
-        select CAN joint mode, and at once target the measured pose."""
+        select CAN joint mode, and at once target the measured pose. Enabled already: the
+        next command is a first command again (it must equal the measured pose)."""
+        if self.mode == "enabled":
+            self._first_command = True
+            return
         self._require("enable", "connected", "estopped")
         self._stop_keeper()
         status = self.arm_status
