@@ -180,3 +180,73 @@ def test_sigint_during_a_hw_run_rests_disables_and_records(tmp_path: Path) -> No
     disables = [m for m in sent if bytes(m.data) == bytes([0xFF] * 7 + [0xFD])]
     assert len(disables) >= 8  # every motor disabled at the end
     assert sent[-1].arbitration_id in range(0x01, 0x09)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("robot", ["openarm", "piper"])
+def test_the_scripted_expert_picks_the_cube_through_the_can_path(
+    robot: str, tmp_path: Path
+) -> None:
+    """The issue's done criterion: ``vote-ctrl emulate ... --task pick_cube &`` then
+    ``vote-ctrl hw ... --policy scripted --yes``, each its own process on udp_multicast."""
+    channel = f"pick-{robot}-{uuid.uuid4().hex[:6]}"
+    base = [sys.executable, "-m", "vote_ctrl.cli"]
+    bus = ["--interface", "udp_multicast"]
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    port = str(47900 + os.getpid() % 97 + (0 if robot == "openarm" else 1))
+    emu = subprocess.Popen(
+        [
+            *base,
+            "emulate",
+            "--robot",
+            robot,
+            *bus,
+            "--channel",
+            channel,
+            "--task",
+            "pick_cube",
+            "--scene-port",
+            port,
+            "--duration",
+            "90",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+        env=env,
+    )
+    try:
+        time.sleep(4.0)
+        hw = subprocess.run(
+            [
+                *base,
+                "hw",
+                "--robot",
+                robot,
+                *bus,
+                "--can",
+                channel,
+                "--policy",
+                "scripted",
+                "--scene-port",
+                port,
+                "--yes",
+                "--json",
+            ],
+            capture_output=True,
+            text=True,
+            cwd=tmp_path,
+            env=env,
+            timeout=90,
+        )
+    finally:
+        emu.send_signal(signal.SIGINT)
+        emu.communicate(timeout=20)
+    summary = json.loads(hw.stdout.strip().splitlines()[-1])
+    assert hw.returncode == 0, hw.stderr
+    assert summary["success"] and summary["homed"] and not summary["faults"], summary
+    assert summary["stopped_by"] == "until"
+    run_dir = Path(summary["run_dir"])
+    run_dir = run_dir if run_dir.is_absolute() else tmp_path / run_dir
+    assert (run_dir / "bus.log").stat().st_size > 100_000  # the whole run's traffic
