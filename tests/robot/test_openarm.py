@@ -233,7 +233,7 @@ def test_motors_table(robot: Robot) -> None:
 
 def test_config_overrides() -> None:
     cfg = load_config(robot="openarm").config
-    assert cfg.control.servo_hz == 500.0
+    assert cfg.control.servo_hz == 250.0
     assert (cfg.can.bitrate, cfg.can.fd, cfg.can.data_bitrate) == (1_000_000, True, 5_000_000)
     assert cfg.safety.base == "commanded"
 
