@@ -273,5 +273,7 @@ def test_vote_commutes_with_scaling(c: np.ndarray, scale: float) -> None:
     s = cosine_to_reference(c)
     if np.any(np.abs(s - 0.5) < 1e-6):  # too close to the threshold to be scale-stable
         return
+    if np.any(np.linalg.norm(scale * c, axis=1) < 1e-2):  # the guard's premise, scaled too
+        return
     np.testing.assert_array_equal(e.agreeing(scale * c), base_mask)
     np.testing.assert_allclose(e.combine(scale * c), scale * e.combine(c), rtol=1e-9, atol=1e-12)
