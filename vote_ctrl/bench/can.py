@@ -8,8 +8,11 @@ for ``seconds`` on the wall clock (the command stream of a real run, without the
 - round trip: a command's send to its reply's time on the wire, per motor, p50/p99/max (us);
 - servo lateness: each tick's start past its deadline ``t0 + k / hz`` (us, p50/p99/max);
 - frames/s both ways, the bus load the wire model gives at that rate, replies missing;
-- ``sustained``: every motor answered every tick (no reply missing, none older than the
-  reply timeout) and the round trip p99 <= 1 ms.
+- ``answered_every_tick``: no reply missing (none older than the reply timeout);
+  ``sustained``: that, and the round trip p99 <= 1 ms. The wire sets a floor under the round
+  trip: a tick's commands go out back to back, so the last motor's reply comes at least
+  ``2 x motors`` frame times after the first command (``wire_floor_last_reply_us``: 1.8 ms
+  for 8 motors on classic 1 Mbit/s, 0.77 ms on FD 1/5 Mbit/s).
 
 A rate the driver refuses (the bus load would pass ``can.max_bus_load``) is reported as
 refused with the wire model's ceiling. The highest sustained rate of each configuration is
@@ -31,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from vote_ctrl.config import CanConfig, Config
-from vote_ctrl.drivers.can.airtime import max_rate_hz
+from vote_ctrl.drivers.can.airtime import frame_time_s, max_rate_hz
 from vote_ctrl.drivers.can.base import CanDriver, DriverError
 from vote_ctrl.hw.app import make_driver
 from vote_ctrl.robot import load_robot
@@ -124,10 +127,12 @@ def hold_at_rate(drv: CanDriver, hz: float, seconds: float) -> dict[str, Any]:
     rt = out["round_trip_us"]
     if not hasattr(drv, "round_trips_s"):  # PiPER: no request/response; its feedback streams
         out.update(replies=None, replies_expected=None, replies_missing=None)
-        out["sustained"] = not drv.read().faults.any()
+        out["answered_every_tick"] = None
+        out["sustained"] = not drv.read().faults.any()  # fresh feedback, no fault
         return out
+    out["answered_every_tick"] = out["replies_missing"] == 0
     out["sustained"] = bool(
-        out["replies_missing"] == 0 and rt is not None and rt["p99"] <= ROUND_TRIP_TARGET_US
+        out["answered_every_tick"] and rt is not None and rt["p99"] <= ROUND_TRIP_TARGET_US
     )
     return out
 
@@ -141,6 +146,10 @@ def run_can_bench(
     if motors is None:
         raise DriverError(f"robot {robot_name!r} has no [robot.motors] table")
     frames = 2 * len(motors.all)
+    # Damiao: one command and one reply per motor per tick. PiPER: 5 host frames a tick and a
+    # feedback stream at its own rate (~3,000 frames/s): no per-command reply, no such floor;
+    # its driver checks its own bus load.
+    request_response = motors.protocol == "damiao_mit"
     results: dict[str, Any] = {}
     for name, bus in CONFIGS.items():
         can = dataclasses.replace(
@@ -159,6 +168,7 @@ def run_can_bench(
             data_bitrate=can.data_bitrate,
             max_load=can.max_bus_load,
         )
+        floor_frame_s = frame_time_s(8, can.bitrate, fd=can.fd, data_bitrate=can.data_bitrate)
         rows: list[dict[str, Any]] = []
         with emulator_process(robot_name, can, 60 + len(rates) * (seconds + 5)):
             for hz in rates:
@@ -175,12 +185,19 @@ def run_can_bench(
                 finally:
                     drv.close()
         sustained = [float(r["servo_hz"]) for r in rows if r.get("sustained")]
+        answered = [float(r["servo_hz"]) for r in rows if r.get("answered_every_tick")]
         results[name] = {
             "bitrate": can.bitrate,
             "fd": can.fd,
             "data_bitrate": can.data_bitrate if can.fd else None,
-            "wire_ceiling_hz": round(ceiling, 1),
+            "wire_ceiling_hz": round(ceiling, 1) if request_response else None,
             "highest_sustained_hz": max(sustained) if sustained else None,
+            "highest_answered_every_tick_hz": max(answered) if answered else None,
+            # A tick's commands go out back to back and the replies follow them on the wire:
+            # the last motor's reply cannot come sooner than 2 x motors frame times.
+            "wire_floor_last_reply_us": round(1e6 * frames * floor_frame_s, 1)
+            if request_response
+            else None,
             "rates": rows,
         }
     return {
@@ -203,7 +220,9 @@ def format_table(res: dict[str, Any]) -> str:
     for name, c in res["configs"].items():
         lines.append(
             f"{name}: wire ceiling {c['wire_ceiling_hz']} Hz, highest sustained "
-            f"{c['highest_sustained_hz']} Hz"
+            f"{c['highest_sustained_hz']} Hz, every motor answered every tick up to "
+            f"{c['highest_answered_every_tick_hz']} Hz, wire floor of the last reply "
+            f"{c['wire_floor_last_reply_us']} us"
         )
         for r in c["rates"]:
             if "refused" in r:
