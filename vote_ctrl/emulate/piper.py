@@ -74,14 +74,7 @@ ESTOP_KD: tuple[float, ...] = (10.0, 10.0, 10.0, 2.0, 2.0, 2.0)
 """Damping of each powered joint J1..J6 after a quick stop, N.m.s/rad. The arm sinks at
 ``gravity torque / kd``: J2/J3 carry up to ~5.6/4.7 N.m (arm stretched), so kd 10 keeps them
 under ~0.6 rad/s; the wrist joints carry < 1 N.m, so kd 2 gives < 0.5 rad/s."""
-JOINT_LIMITS_DEG: tuple[tuple[float, float], ...] = (
-    (-150.0, 150.0),
-    (0.0, 180.0),
-    (-170.0, 0.0),
-    (-100.0, 100.0),
-    (-70.0, 70.0),
-    (-120.0, 120.0),
-)
+JOINT_LIMITS_DEG = pp.FIRMWARE_LIMITS_DEG
 """The firmware's joint limits J1..J6 (degrees, can-protocols.md), the same as robot.toml's."""
 BUS_VOLTAGE_V = 24.0
 DRIVER_TEMP_C = 38

@@ -231,6 +231,21 @@ class CanDriver:
             fb.fault, f"fault code 0x{fb.fault:X}"
         )
 
+    def command_vectors(self, q: npt.ArrayLike, qd: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """``q``, ``qd`` as float64 (n,); ValueError unless both are finite and of that shape.
+        A command the driver refuses never reaches the bus."""
+        self._require("command", "enabled")
+        q_arr = np.asarray(q, dtype=np.float64)
+        qd_arr = np.asarray(qd, dtype=np.float64)
+        if (
+            q_arr.shape != (self.n,)
+            or qd_arr.shape != (self.n,)
+            or not (np.isfinite(q_arr).all() and np.isfinite(qd_arr).all())
+        ):
+            raise ValueError(f"command needs finite q, qd of shape ({self.n},)")
+        self.check_first_command(q_arr)
+        return q_arr, qd_arr
+
     def check_first_command(self, q: np.ndarray) -> None:
         """The first command after enable must equal the measured pose (libfranka's rule)."""
         if not self._first_command:

@@ -253,16 +253,7 @@ class DamiaoDriver(CanDriver):
 
     def command(self, q: np.ndarray, qd: np.ndarray, tau_ff: np.ndarray | None = None) -> None:
         """One MIT command per motor (see the module docstring)."""
-        self._require("command", "enabled")
-        q = np.asarray(q, dtype=np.float64)
-        qd = np.asarray(qd, dtype=np.float64)
-        if (
-            q.shape != (self.n,)
-            or qd.shape != (self.n,)
-            or not (np.isfinite(q).all() and np.isfinite(qd).all())
-        ):
-            raise ValueError(f"command needs finite q, qd of shape ({self.n},)")
-        self.check_first_command(q)
+        q, qd = self.command_vectors(q, qd)
         self._stop_keeper()
         tau = self._kin.gravity(q) if tau_ff is None else np.asarray(tau_ff, dtype=np.float64)
         frames = []

@@ -76,6 +76,16 @@ HIGH_SPEED_FB: tuple[int, ...] = tuple(range(0x251, 0x257))
 LOW_SPEED_FB: tuple[int, ...] = tuple(range(0x261, 0x267))
 """Per-joint low-speed feedback, joint n on 0x260 + n."""
 
+FIRMWARE_LIMITS_DEG: tuple[tuple[float, float], ...] = (
+    (-150.0, 150.0),
+    (0.0, 180.0),
+    (-170.0, 0.0),
+    (-100.0, 100.0),
+    (-70.0, 70.0),
+    (-120.0, 120.0),
+)
+"""The arm firmware's joint limits J1..J6 (degrees, motor frame; can-protocols.md): a target
+outside is refused as "target over limit"."""
 JOINT_CTRL_IDS = (JOINT_CTRL_12, JOINT_CTRL_34, JOINT_CTRL_56)
 JOINT_FB_IDS = (JOINT_FB_12, JOINT_FB_34, JOINT_FB_56)
 N_JOINTS = 6

@@ -70,15 +70,7 @@ from vote_ctrl.robot.model import Robot
 from vote_ctrl.robot.motors import MotorSpec, MotorsSpec
 from vote_ctrl.timing.clock import Clock
 
-FIRMWARE_LIMITS_DEG: tuple[tuple[float, float], ...] = (
-    (-150.0, 150.0),
-    (0.0, 180.0),
-    (-170.0, 0.0),
-    (-100.0, 100.0),
-    (-70.0, 70.0),
-    (-120.0, 120.0),
-)
-"""The arm's own joint limits J1..J6 (degrees, motor frame; can-protocols.md)."""
+FIRMWARE_LIMITS_DEG = pp.FIRMWARE_LIMITS_DEG
 FEEDBACK_FRAMES_PER_S = 11 * 200 + 6 * 40
 """Frames the arm publishes per second: 0x2A1, 0x2A5-0x2A8, 0x251-0x256 at 200 Hz and
 0x261-0x266 at 40 Hz (the emulator's rates; can-arms.md puts the real total at ~3000/s)."""
@@ -500,16 +492,7 @@ class PiperDriver(CanDriver):
     def command(self, q: np.ndarray, qd: np.ndarray, tau_ff: np.ndarray | None = None) -> None:
         """Joint targets ``q`` (rad) for this tick; ``qd``/``tau_ff`` are checked, not sent
         (joint position mode)."""
-        self._require("command", "enabled")
-        q = np.asarray(q, dtype=np.float64)
-        qd = np.asarray(qd, dtype=np.float64)
-        if (
-            q.shape != (self.n,)
-            or qd.shape != (self.n,)
-            or not (np.isfinite(q).all() and np.isfinite(qd).all())
-        ):
-            raise ValueError(f"command needs finite q, qd of shape ({self.n},)")
-        self.check_first_command(q)
+        q, qd = self.command_vectors(q, qd)
         with self._tx_lock:
             self._stop_keeper()
             self._send_targets(q)
