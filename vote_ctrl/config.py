@@ -565,6 +565,40 @@ class SafetyConfig:
     ] = 1000
 
 
+@section("hw")
+class HwSection:
+    """`vote-ctrl hw`: the camera sources, the instruction, homing, the run's length."""
+
+    policy_camera: Annotated[
+        str,
+        Field(
+            min_length=1,
+            description=(
+                "the policy's main camera: emulator (an emulator's scene) | opencv:/dev/video0 "
+                "| opencv:INDEX | opencv:FILE.mp4 | none"
+            ),
+        ),
+    ] = "emulator"
+    wrist_camera: Annotated[
+        str,
+        Field(min_length=1, description="the wrist camera (same forms; none: no wrist view)"),
+    ] = "none"
+    instruction: Annotated[
+        str, Field(description="instruction given to the policy without an emulator scene")
+    ] = "pick up the red cube"
+    home_speed_rad_s: Annotated[
+        float, Field(gt=0.0, le=2.0, description="peak joint speed of the move to home, rad/s")
+    ] = 0.3
+    max_steps: Annotated[
+        int,
+        Field(
+            ge=0,
+            le=1_000_000,
+            description="action steps (0: the task's limit, or a replay's length)",
+        ),
+    ] = 0
+
+
 CanInterface = Literal[
     "socketcan", "virtual", "udp_multicast", "pcan", "slcan", "kvaser", "vector", "gs_usb"
 ]
@@ -697,6 +731,7 @@ class Config:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     sim: SimSection = field(default_factory=SimSection)
     can: CanConfig = field(default_factory=CanConfig)
+    hw: HwSection = field(default_factory=HwSection)
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         """Plain nested dict (section -> key -> value), e.g. for JSON or TOML."""

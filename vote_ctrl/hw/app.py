@@ -8,9 +8,9 @@
   the run directory (``bus.log``, candump format); the summary has the keys of ``sim``'s plus
   the bus counters.
 
-Policies: ``scripted`` and checkpoints need the scene of an emulator started with ``--task``
-(camera source ``emulator``: the policy worker renders its images from the emulated scene's
-state, read over loopback; emulator-only). Real cameras are not wired yet (see the README).
+What the policy sees is the run's plan (:mod:`vote_ctrl.hw.plans`): an emulator's scene
+(``scripted``, or a checkpoint with ``hw.policy_camera = "emulator"``), OpenCV cameras (a
+checkpoint with ``opencv:`` sources), or nothing but the joints (``replay:FILE``).
 """
 
 from __future__ import annotations
@@ -23,15 +23,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import mujoco
-import numpy as np
-
 from vote_ctrl.config import Config, ResolvedConfig
-from vote_ctrl.drivers.can.base import CanDriver, DriverError
-from vote_ctrl.emulate.scene_link import DEFAULT_PORT, SceneClient, SceneLinkError
+from vote_ctrl.drivers.can.base import CanDriver
+from vote_ctrl.emulate.scene_link import DEFAULT_PORT
 from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.hw.homing import move_to
-from vote_ctrl.policy.base import Observation
+from vote_ctrl.hw.plans import RunPlan, plan_for
 from vote_ctrl.robot import load_robot
 from vote_ctrl.robot.model import Robot
 from vote_ctrl.runlog import RunLog
@@ -39,11 +36,6 @@ from vote_ctrl.runtime.clocks import build_clock
 from vote_ctrl.runtime.runner import Runner
 from vote_ctrl.runtime.signals import stop_signals
 from vote_ctrl.runtime.stack import ArmStack
-from vote_ctrl.sim.app import expert_config, resolve_policy
-from vote_ctrl.sim.host import host_spec
-from vote_ctrl.sim.observe import snapshot_state
-from vote_ctrl.sim.scene import build_scene, task_for_robot
-from vote_ctrl.sim.tasks import SuccessChecker, load_task, sample_episode
 from vote_ctrl.timing.clock import Clock
 
 
@@ -55,7 +47,6 @@ class HwOptions:
     yes: bool = False
     json: bool = False
     scene_port: int = DEFAULT_PORT
-    home_speed_rad_s: float = 0.3
 
 
 def make_driver(robot: Robot, config: Config, clock: Clock, record_path: Path | None) -> CanDriver:
@@ -131,117 +122,88 @@ def _confirm(robot: Robot, cfg: Config, opts: HwOptions) -> None:
         raise VoteCtrlError("not confirmed: nothing was enabled")
 
 
-class EmulatorSource:
-    """Observations of a hw run against an emulator with a task: proprio from the CAN driver,
-    the scene state (for rendering and the scripted expert) from the emulator over loopback."""
-
-    def __init__(self, driver: CanDriver, client: SceneClient, instruction: str) -> None:
-        self.driver = driver
-        self.client = client
-        self.instruction = instruction
-
-    def observe(self, k: int, now_s: float) -> Observation:
-        state = self.driver.read()
-        snap = self.client.snapshot()
-        return Observation(
-            step=k,
-            t_obs_s=now_s,
-            instruction=self.instruction,
-            proprio=np.append(state.q, state.gripper),
-            state=snapshot_state(snap),
-        )
-
-
 def hw_command(resolved: ResolvedConfig, opts: HwOptions) -> int:
     """Run the policy on the CAN arm (see the module docstring)."""
     cfg = _wall(resolved.config)
     robot = load_robot(cfg.run.robot)
-    policy = resolve_policy(cfg)
+    plan = plan_for(cfg, robot, opts.scene_port)
     try:
-        client = SceneClient(opts.scene_port)
-        info = client.info()
-    except SceneLinkError as exc:
-        raise VoteCtrlError(
-            f"--policy {policy}: needs camera source 'emulator' (its scene): {exc}"
-        ) from None
-    if info.get("robot") != robot.name:
-        raise VoteCtrlError(f"the emulator emulates {info.get('robot')!r}, not {robot.name!r}")
-    task = task_for_robot(load_task(str(info["task"])), robot)
-    seed = int(info["seed"])
-    episode = sample_episode(task, seed)
-    cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, task=task.name, seed=seed))
+        return _run(resolved, cfg, robot, plan, opts)
+    finally:
+        plan.close()
+
+
+def _run(
+    resolved: ResolvedConfig, cfg: Config, robot: Robot, plan: RunPlan, opts: HwOptions
+) -> int:
+    if plan.task:
+        run = dataclasses.replace(cfg.run, task=plan.task, seed=plan.seed)
+        cfg = dataclasses.replace(cfg, run=run)
     _confirm(robot, cfg, opts)
     log = RunLog.create(cfg.run.runs_dir, "hw")
     log.write_config(dataclasses.replace(resolved, config=cfg))
     out = sys.stderr if opts.json else sys.stdout
     clock = build_clock(cfg)
     driver = make_driver(robot, cfg, clock, log.path / "bus.log" if cfg.can.record else None)
-    scene = build_scene(robot, task)
-    data = scene.new_data()
-    checker = SuccessChecker(episode)
-    host = host_spec(
-        robot=robot.name,
-        task=task.name,
-        policy=policy,
-        chunk=cfg.sim.chunk,
-        expert=expert_config(cfg),
-    )
     from vote_ctrl.runtime.inference import start_inference
 
     print(
-        f"vote-ctrl hw: {robot.name} on {driver.bus.label}, policy {policy}, task {task.name} "
-        f"(emulator scene, seed {seed}), {cfg.control.servo_hz:g} Hz servo, bus load "
+        f"vote-ctrl hw: {robot.name} on {driver.bus.label}, policy {cfg.sim.policy}, "
+        f"{plan.describe}, {cfg.control.servo_hz:g} Hz servo, bus load "
         f"{100 * driver.bus_load:.0f} %",
         file=out,
     )
     t0 = time.perf_counter()
-    summary: dict[str, Any] = {}
+    success: list[bool] = []
+    result = None
+    homed = False
     with stop_signals() as stop:
-        inference = start_inference(cfg, host)
+        inference = start_inference(cfg, plan.host)
         try:
             state = driver.connect()
             driver.enable()
             homed = move_to(
-                driver, clock, robot.home_q, cfg.control.servo_hz, opts.home_speed_rad_s, stop=stop
+                driver,
+                clock,
+                robot.home_q,
+                cfg.control.servo_hz,
+                cfg.hw.home_speed_rad_s,
+                stop=stop,
             )
             driver.hold()  # the keeper holds home while the runner primes the policy
-            steps_limit = task.step_limit
-            stack = ArmStack.build(cfg, robot, driver, max_steps=steps_limit)
+            stack = ArmStack.build(cfg, robot, driver, max_steps=plan.max_steps)
+            until = None
+            if plan.success is not None:
+                check = plan.success
 
-            def until() -> bool:
-                scene.load_snapshot(data, client.snapshot())
-                mujoco.mj_forward(scene.model, data)
-                return checker.update_from(clock.now(), scene, data)
+                def until() -> bool:
+                    ok = check(clock.now())
+                    if ok and not success:
+                        success.append(True)
+                    return ok
 
             runner = Runner(
-                cfg,
-                stack,
-                inference,
-                source=EmulatorSource(driver, client, episode.instruction),
-                driver=driver,
-                clock=clock,
+                cfg, stack, inference, source=plan.source(driver), driver=driver, clock=clock
             )
-            result = (
-                runner.run(episode={"seed": seed}, max_steps=steps_limit, until=until, stop=stop)
-                if homed
-                else None
-            )
-        except DriverError:
-            driver.close()
-            raise
+            if homed:
+                result = runner.run(
+                    episode={"seed": plan.seed}, max_steps=plan.max_steps, until=until, stop=stop
+                )
+            final = driver.state()  # the last feedback, from before close() let go
         finally:
             inference.close()
-            client.close()
-        driver.close()
+            driver.close()
         loop = result.loop if result is not None else None
-        summary = {
+        summary: dict[str, Any] = {
             "robot": robot.name,
-            "task": task.name,
-            "policy": policy,
-            "seed": seed,
-            "success": bool(checker.succeeded),
+            "task": plan.task or None,
+            "policy": cfg.sim.policy,
+            "inputs": plan.describe,
+            "seed": plan.seed,
+            "success": bool(success) if plan.success is not None else None,
             "homed": homed,
             "initial_q": [round(float(x), 4) for x in state.q],
+            "final_q": [round(float(x), 4) for x in final.q],
             "action_ticks": len(loop.action) if loop else 0,
             "servo_ticks": len(loop.servo) if loop else 0,
             "faults": [f"{f.kind}: {f.message}" for f in loop.faults] if loop else [],
@@ -256,12 +218,15 @@ def hw_command(resolved: ResolvedConfig, opts: HwOptions) -> int:
         if cfg.can.record:
             summary["bus_log"] = str(log.path / "bus.log")
         log.write_json("summary", summary)
+    verdict = {True: "success", False: "no success", None: "done"}[summary["success"]]
     print(
-        f"{'success' if summary['success'] else 'no success'}; stopped by "
-        f"{summary['stopped_by']}; {summary['servo_ticks']} servo ticks; "
+        f"{verdict}; stopped by {summary['stopped_by']}; {summary['servo_ticks']} servo ticks; "
         f"faults: {len(summary['faults'])}; record {log.path}",
         file=out,
     )
     if opts.json:
         print(json.dumps(summary))
-    return stop.exit_code or (0 if summary["success"] else 1)
+    if stop.exit_code:
+        return stop.exit_code
+    failed = summary["faults"] or summary["success"] is False or not homed
+    return 1 if failed else 0

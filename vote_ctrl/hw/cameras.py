@@ -1,0 +1,127 @@
+"""Camera sources of a hardware run: ``opencv:DEVICE`` (opencv-python-headless) or ``emulator``.
+
+``opencv:/dev/video0``, ``opencv:0`` (a device index) or ``opencv:/path/clip.mp4`` (a video
+file: for tests and dry runs). A grabber thread reads frames continuously so the newest frame
+is at hand when an observation is taken (latest wins; frames are never queued). Frames are
+converted to RGB uint8 and resized to the policy's image size (``cv2.INTER_AREA``); a video
+file loops. ``emulator`` means the policy worker renders the view from an emulator's scene
+(``vote-ctrl emulate --task``), so there is nothing to open here.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from vote_ctrl.errors import VoteCtrlError
+
+EMULATOR = "emulator"
+NONE = "none"
+OPENCV = "opencv:"
+
+
+class CameraError(VoteCtrlError):
+    """A camera source that cannot be parsed, opened or read."""
+
+
+@dataclass(frozen=True)
+class CameraSource:
+    """A parsed source: ``kind`` (opencv | emulator | none) and the OpenCV device or file."""
+
+    kind: str
+    device: str = ""
+
+    @property
+    def index_or_path(self) -> int | str:
+        return int(self.device) if self.device.isdigit() else self.device
+
+
+def parse_source(text: str, key: str) -> CameraSource:
+    """Parse a camera source (``key`` names the setting in errors)."""
+    if text in (EMULATOR, NONE):
+        return CameraSource(text)
+    if text.startswith(OPENCV) and len(text) > len(OPENCV):
+        return CameraSource("opencv", text[len(OPENCV) :])
+    raise CameraError(f"{key} = {text!r}: expected 'emulator', 'none' or 'opencv:DEVICE'")
+
+
+class OpenCVCamera:
+    """One OpenCV capture with a grabber thread (see the module docstring).
+
+    Args:
+        source: an ``opencv`` source.
+        size: ``(height, width)`` of the images handed out.
+        name: for messages.
+    """
+
+    def __init__(self, source: CameraSource, size: tuple[int, int], name: str) -> None:
+        try:
+            import cv2
+        except ImportError:
+            raise CameraError(
+                f"camera {name!r} ({OPENCV}{source.device}) needs opencv-python-headless: "
+                "pip install opencv-python-headless"
+            ) from None
+        self._cv2: Any = cv2
+        self.name = name
+        self.size = size
+        self.label = f"{OPENCV}{source.device}"
+        self._is_file = not source.device.isdigit() and not source.device.startswith("/dev/")
+        self._cap = cv2.VideoCapture(source.index_or_path)
+        if not self._cap.isOpened():
+            raise CameraError(f"camera {name!r}: cannot open {self.label}")
+        ok, frame = self._cap.read()
+        if not ok or frame is None:
+            self._cap.release()
+            raise CameraError(f"camera {name!r}: {self.label} opened but gave no frame")
+        self._lock = threading.Lock()
+        self._frame: npt.NDArray[np.uint8] = self._convert(frame)
+        self._t = time.monotonic()
+        self.frames = 1
+        self.read_failures = 0
+        fps = float(self._cap.get(cv2.CAP_PROP_FPS) or 0.0)
+        self._file_period = 1.0 / fps if self._is_file and fps > 0 else 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._grab, name=f"camera-{name}", daemon=True)
+        self._thread.start()
+
+    def _convert(self, frame: Any) -> npt.NDArray[np.uint8]:
+        cv2 = self._cv2
+        rgb = cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
+        h, w = self.size
+        if rgb.shape[:2] != (h, w):
+            rgb = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+        return np.ascontiguousarray(rgb, dtype=np.uint8)
+
+    def _grab(self) -> None:
+        while not self._stop.is_set():
+            ok, frame = self._cap.read()
+            if not ok or frame is None:
+                if self._is_file:  # a clip loops
+                    self._cap.set(self._cv2.CAP_PROP_POS_FRAMES, 0)
+                    continue
+                self.read_failures += 1
+                time.sleep(0.01)
+                continue
+            image = self._convert(frame)
+            with self._lock:
+                self._frame, self._t = image, time.monotonic()
+                self.frames += 1
+            if self._file_period:
+                time.sleep(self._file_period)  # a clip plays at its own rate
+
+    def latest(self) -> tuple[npt.NDArray[np.uint8], float]:
+        """The newest image ``[H, W, 3]`` uint8 RGB and its age, s."""
+        with self._lock:
+            return self._frame, time.monotonic() - self._t
+
+    def close(self) -> None:
+        """Stop grabbing and release the device."""
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+        self._cap.release()

@@ -1,0 +1,195 @@
+"""What a hw run feeds its policy, by policy and camera source: a :class:`RunPlan`.
+
+- ``scripted``, or a checkpoint with ``hw.policy_camera = "emulator"``: the emulator's scene
+  (``vote-ctrl emulate --task``) over loopback: proprio from the CAN driver, the scene state
+  for rendering and the scripted expert (emulator-only), success from the scene.
+- a checkpoint with ``opencv:`` cameras: proprio from the driver, images from the cameras
+  (:mod:`vote_ctrl.hw.cameras`), the instruction from ``hw.instruction``; no success check
+  (nothing knows the objects).
+- ``replay:FILE``: proprio only; the recorded actions; the run lasts the replay.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from vote_ctrl.config import Config
+from vote_ctrl.drivers.base import Driver
+from vote_ctrl.emulate.scene_link import SceneClient, SceneLinkError
+from vote_ctrl.errors import VoteCtrlError
+from vote_ctrl.hw.cameras import CameraSource, OpenCVCamera, parse_source
+from vote_ctrl.hw.host import checkpoint_spec, replay_spec
+from vote_ctrl.policy.base import MAIN_CAMERA, WRIST_CAMERA, Observation
+from vote_ctrl.policy.replay import load_actions
+from vote_ctrl.policy.vote.meta import read_policy_info
+from vote_ctrl.robot.model import Robot
+from vote_ctrl.runtime.host import HostSpec
+from vote_ctrl.sim.app import expert_config
+from vote_ctrl.sim.host import host_spec
+from vote_ctrl.sim.observe import snapshot_state
+from vote_ctrl.sim.scene import build_scene, task_for_robot
+from vote_ctrl.sim.tasks import SuccessChecker, load_task, sample_episode
+
+DEFAULT_STEPS = 60
+"""Action steps of a camera run without a task (12 s at 5 Hz), unless hw.max_steps says."""
+
+
+class Source:
+    """``observe(k, now_s)``: proprio from the driver plus what the plan adds."""
+
+    def __init__(self, driver: Driver, instruction: str, extra: Callable[[], dict[str, Any]]):
+        self.driver = driver
+        self.instruction = instruction
+        self.extra = extra
+
+    def observe(self, k: int, now_s: float) -> Observation:
+        state = self.driver.read()
+        return Observation(
+            step=k,
+            t_obs_s=now_s,
+            instruction=self.instruction,
+            proprio=np.append(state.q, state.gripper),
+            **self.extra(),
+        )
+
+
+@dataclass
+class RunPlan:
+    """What :func:`vote_ctrl.hw.app.hw_command` runs."""
+
+    describe: str
+    host: HostSpec
+    instruction: str
+    max_steps: int
+    seed: int = 0
+    task: str = ""
+    extra: Callable[[], dict[str, Any]] = field(default=lambda: {})
+    success: Callable[[float], bool] | None = None
+    closers: list[Callable[[], None]] = field(default_factory=list)
+
+    def source(self, driver: Driver) -> Source:
+        return Source(driver, self.instruction, self.extra)
+
+    def close(self) -> None:
+        for close in self.closers:
+            close()
+
+
+def emulator_plan(cfg: Config, robot: Robot, policy: str, scene_port: int) -> RunPlan:
+    """Scripted or a checkpoint against an emulator's scene (see the module docstring)."""
+    try:
+        client = SceneClient(scene_port)
+        info = client.info()
+    except SceneLinkError as exc:
+        raise VoteCtrlError(
+            f"--policy {policy} with camera source 'emulator' needs an emulator's scene: {exc}"
+        ) from None
+    if info.get("robot") != robot.name:
+        client.close()
+        raise VoteCtrlError(f"the emulator emulates {info.get('robot')!r}, not {robot.name!r}")
+    task = task_for_robot(load_task(str(info["task"])), robot)
+    seed = int(info["seed"])
+    episode = sample_episode(task, seed)
+    image_size = wrist_size = None
+    camera = cfg.sim.camera
+    if policy != "scripted":
+        pinfo = read_policy_info(policy)
+        image_size, wrist_size, camera = pinfo.image_size, pinfo.wrist_size, pinfo.camera or camera
+    host = host_spec(
+        robot=robot.name,
+        task=task.name,
+        policy=policy,
+        chunk=cfg.sim.chunk,
+        camera=camera,
+        image_size=image_size,
+        wrist_size=wrist_size,
+        expert=expert_config(cfg),
+    )
+    scene = build_scene(robot, task)
+    data = scene.new_data()
+    checker = SuccessChecker(episode)
+
+    def success(now_s: float) -> bool:
+        scene.load_snapshot(data, client.snapshot())
+        mujoco.mj_forward(scene.model, data)
+        return checker.update_from(now_s, scene, data)
+
+    return RunPlan(
+        describe=f"task {task.name} (emulator scene, seed {seed})",
+        host=host,
+        instruction=episode.instruction,
+        max_steps=cfg.hw.max_steps or task.step_limit,
+        seed=seed,
+        task=task.name,
+        extra=lambda: {"state": snapshot_state(client.snapshot())},
+        success=success,
+        closers=[client.close],
+    )
+
+
+def camera_plan(cfg: Config, policy: str, main: CameraSource, wrist: CameraSource) -> RunPlan:
+    """A checkpoint fed by OpenCV cameras (see the module docstring)."""
+    pinfo = read_policy_info(policy)
+    if pinfo.image_size is None:
+        raise VoteCtrlError(f"{policy}: the checkpoint takes no image; nothing to show it")
+    if main.kind != "opencv":
+        raise VoteCtrlError(f"hw.policy_camera = {main.kind!r}: a camera run needs opencv:DEVICE")
+    cams = {MAIN_CAMERA: OpenCVCamera(main, pinfo.image_size, MAIN_CAMERA)}
+    if pinfo.wrist_size is not None:
+        if wrist.kind != "opencv":
+            for c in cams.values():
+                c.close()
+            raise VoteCtrlError(
+                f"{policy}: the checkpoint also takes a wrist view: set hw.wrist_camera = "
+                '"opencv:DEVICE"'
+            )
+        cams[WRIST_CAMERA] = OpenCVCamera(wrist, pinfo.wrist_size, WRIST_CAMERA)
+
+    def images() -> dict[str, Any]:
+        return {"images": {name: cam.latest()[0] for name, cam in cams.items()}}
+
+    labels = ", ".join(f"{n} {c.label}" for n, c in cams.items())
+    return RunPlan(
+        describe=f"cameras {labels}",
+        host=checkpoint_spec(policy),
+        instruction=cfg.hw.instruction,
+        max_steps=cfg.hw.max_steps or DEFAULT_STEPS,
+        extra=images,
+        closers=[c.close for c in cams.values()],
+    )
+
+
+def replay_plan(cfg: Config, path: Path) -> RunPlan:
+    """``replay:FILE`` (see the module docstring)."""
+    actions = load_actions(path)  # checked before anything moves
+    return RunPlan(
+        describe=f"replay of {len(actions)} actions from {path}",
+        host=replay_spec(str(path), cfg.sim.chunk),
+        instruction="replay",
+        max_steps=cfg.hw.max_steps or len(actions),
+    )
+
+
+def plan_for(cfg: Config, robot: Robot, scene_port: int) -> RunPlan:
+    """The plan of ``cfg.sim.policy`` and the ``[hw]`` camera sources."""
+    from vote_ctrl.policy.replay import replay_path
+    from vote_ctrl.sim.app import resolve_policy
+
+    replay = replay_path(cfg.sim.policy)
+    if replay is not None:
+        return replay_plan(cfg, replay)
+    policy = resolve_policy(cfg)
+    main = parse_source(cfg.hw.policy_camera, "hw.policy_camera")
+    wrist = parse_source(cfg.hw.wrist_camera, "hw.wrist_camera")
+    if policy == "scripted" or main.kind == "emulator":
+        return emulator_plan(cfg, robot, policy, scene_port)
+    return camera_plan(cfg, policy, main, wrist)
+
+
+__all__ = ["RunPlan", "camera_plan", "emulator_plan", "plan_for", "replay_plan"]
