@@ -82,6 +82,7 @@ def test_bench_can_plumbing() -> None:
     res = run_can_bench(ROBOT, [100.0, 2000.0], 0.5, Config())
     for name, c in res["configs"].items():
         slow, fast = c["rates"]
+        assert "refused" not in slow, (name, slow)
         assert slow["servo_hz"] == 100.0 and slow["ticks"] == 50, name
         assert slow["replies"] > 0 and slow["frames_sent_per_s"] > 0
         assert "refused" in fast and "2000 Hz" in fast["refused"]

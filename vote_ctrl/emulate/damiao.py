@@ -29,6 +29,8 @@ from vote_ctrl.drivers.can.frames import Frame, Garbage
 from vote_ctrl.emulate.physics import ArmPhysics, JointCommand
 from vote_ctrl.robot.motors import GripperMotorSpec, MitRange, MotorSpec, mit_range
 
+STALL_S = 0.02
+"""A gap between timer ticks (called at 1 kHz) longer than this is the emulator stalling, s."""
 QUIET_S = 0.3
 """Seconds without any frame after which command timeouts run on the wall clock, s."""
 MOS_TEMP_C = 36.0
@@ -98,6 +100,7 @@ class DamiaoArm:
         self.commands = 0
         self.timeouts = 0
         self.bus_time_s = time.time()
+        self._last_tick_s = self.bus_time_s
 
     # -- frames in ----------------------------------------------------------------------------
 
@@ -118,7 +121,7 @@ class DamiaoArm:
             self._special(motor, decoded.kind)
         elif isinstance(decoded, dm.MitCommandFrame):
             self.commands += 1
-            motor.last_command_s = now_s
+            motor.last_command_s = self.bus_time_s  # the bus timeline (see tick)
             motor.cmd = decoded.cmd
             if motor.status == dm.Status.ENABLED:
                 self._drive(motor)
@@ -179,6 +182,14 @@ class DamiaoArm:
         commands are merely waiting in the receive queue. When the bus has been quiet for
         :data:`QUIET_S` (nothing processed at all: the driver stopped), the wall clock counts.
         """
+        gap = now_s - self._last_tick_s
+        self._last_tick_s = now_s
+        if gap > STALL_S:
+            # This process did not run for a while (a collection, the CPU given to others): a
+            # real motor would not have stalled, so the stall does not count against commands.
+            for motor in self.motors.values():
+                motor.last_command_s += gap
+            self.bus_time_s += gap
         t = self.bus_time_s if now_s - self.bus_time_s < QUIET_S else now_s
         for motor in self.motors.values():
             if motor.status != dm.Status.ENABLED or motor.timeout_units == 0:

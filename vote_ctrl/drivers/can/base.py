@@ -72,6 +72,8 @@ class MotorFeedback:
     tau: float = 0.0
     status: int = 0
     fault: int = 0
+    fault_t_s: float = np.inf
+    """Clock time the current fault was first seen (inf: none)."""
     temp_c: tuple[float, float] = (float("nan"), float("nan"))
     replies: int = 0
 

@@ -102,10 +102,13 @@ class DamiaoDriver(CanDriver):
         fb.tau = motor.direction * r.t_nm
         fb.status = r.status
         fb.temp_c = (float(r.t_mos_c), float(r.t_rotor_c))
+        was = fb.fault
         if dm.is_fault(r.status):
             fb.fault = r.status
         elif self.mode == "enabled" and r.status == dm.Status.DISABLED and not fb.fault:
             fb.fault = FAULT_DISABLED
+        if fb.fault and not was:
+            fb.fault_t_s = now
         pending = self._pending[motor.motor_id]
         while pending and t_rx - pending[0] > self.cfg.reply_timeout_s:
             pending.popleft()
@@ -201,7 +204,7 @@ class DamiaoDriver(CanDriver):
         with self._lock:
             for fb in self.feedback.values():
                 fb.status = -1
-                fb.fault = 0
+                fb.fault, fb.fault_t_s = 0, np.inf
         for m in self.motors.all:
             self.bus.send(dm.encode_special(m.motor_id, "clear_error"))
         time.sleep(0.002)
