@@ -22,9 +22,10 @@ handler:
 
 Frames are standard 11-bit ids (``is_extended_id=False``). With ``fd = true`` frames go out as
 CAN FD with bit-rate switching; payloads stay 8 bytes (the arms' protocols are classic-sized).
-On udp_multicast a channel that is not an IP address names a group: it maps to the IPv4
-administratively scoped group ``239.x.y.z`` given by the first three bytes of its SHA-256, so
-two processes given the same name meet on the same group.
+On udp_multicast a channel that is not an IP address names a bus: it maps to the IPv4
+administratively scoped group ``239.x.y.z`` given by the first three bytes of its SHA-256 and a
+port from the next two, so two processes given the same name meet, and two names do not hear
+each other.
 """
 
 from __future__ import annotations
@@ -93,11 +94,28 @@ def _enlarge_udp_buffer(bus: can.BusABC) -> int | None:
         return None
 
 
+UDP_PORT = 43113
+"""python-can's udp_multicast port, used for channels given as an address."""
+
+
+def multicast_port(channel: str) -> int:
+    """The UDP port of ``channel``: python-can's default for an address, else one derived from
+    the name (43200..45199). Linux delivers a group's datagrams to every socket bound to the
+    port that joined any group (IP_MULTICAST_ALL), so two named buses must not share a port."""
+    try:
+        ipaddress.ip_address(channel)
+        return UDP_PORT
+    except ValueError:
+        digest = hashlib.sha256(channel.encode()).digest()
+        return 43200 + int.from_bytes(digest[3:5], "big") % 2000
+
+
 def bus_kwargs(cfg: CanConfig) -> dict[str, Any]:
     """The ``can.Bus`` keyword arguments of ``cfg``: only those each interface understands."""
     kw: dict[str, Any] = {"interface": cfg.interface, "receive_own_messages": False}
     if cfg.interface == "udp_multicast":
         kw["channel"] = multicast_group(cfg.channel)
+        kw["port"] = multicast_port(cfg.channel)
         kw["fd"] = True  # carries classic and FD frames alike
     elif cfg.interface == "virtual":
         kw["channel"] = cfg.channel
