@@ -250,3 +250,68 @@ def test_the_scripted_expert_picks_the_cube_through_the_can_path(
     run_dir = Path(summary["run_dir"])
     run_dir = run_dir if run_dir.is_absolute() else tmp_path / run_dir
     assert (run_dir / "bus.log").stat().st_size > 100_000  # the whole run's traffic
+
+
+def _emulate(robot: str, channel: str, port: str, cwd: Path, *extra: str) -> subprocess.Popen[str]:
+    cmd = [sys.executable, "-m", "vote_ctrl.cli", "emulate", "--robot", robot]
+    cmd += ["--interface", "udp_multicast", "--channel", channel, "--scene-port", port]
+    cmd += ["--duration", "90", *extra]
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    return subprocess.Popen(
+        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=cwd, env=env
+    )
+
+
+@pytest.mark.slow
+def test_faults_by_flag_reach_a_hw_run(tmp_path: Path) -> None:
+    """``emulate --fault``: a silent motor fails the bring-up check with the motor named;
+    garbage on the bus is ignored and counted while the scripted pick still succeeds."""
+    hw = [sys.executable, "-m", "vote_ctrl.cli", "hw", "--robot", "openarm"]
+    hw += ["--interface", "udp_multicast"]
+    channel = f"silent-{uuid.uuid4().hex[:6]}"
+    emu = _emulate("openarm", channel, "47990", tmp_path, "--fault", "silent:3")
+    try:
+        time.sleep(4.0)
+        check = subprocess.run(
+            [*hw, "--can", channel, "--check"],
+            capture_output=True,
+            text=True,
+            cwd=tmp_path,
+            timeout=60,
+        )
+    finally:
+        emu.send_signal(signal.SIGINT)
+        emu.communicate(timeout=20)
+    assert check.returncode == 2
+    assert "no reply from motor 0x03" in check.stderr and "Traceback" not in check.stderr
+    channel = f"garbage-{uuid.uuid4().hex[:6]}"
+    emu = _emulate(
+        "openarm", channel, "47991", tmp_path, "--task", "pick_cube", "--fault", "garbage:300"
+    )
+    try:
+        time.sleep(4.0)
+        run = subprocess.run(
+            [
+                *hw,
+                "--can",
+                channel,
+                "--policy",
+                "scripted",
+                "--scene-port",
+                "47991",
+                "--yes",
+                "--json",
+            ],
+            capture_output=True,
+            text=True,
+            cwd=tmp_path,
+            timeout=90,
+        )
+    finally:
+        emu.send_signal(signal.SIGINT)
+        emu.communicate(timeout=20)
+    summary = json.loads(run.stdout.strip().splitlines()[-1])
+    assert run.returncode == 0, run.stderr
+    assert summary["success"] and not summary["faults"]
+    counted = summary["can"]["garbage_frames"] + summary["can"]["unknown_frames"]
+    assert counted > 100  # ~300 frames/s for the whole run, none taken for feedback

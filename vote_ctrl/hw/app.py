@@ -94,7 +94,8 @@ def check_command(resolved: ResolvedConfig, opts: HwOptions) -> int:
     if opts.json:
         print(json.dumps({"robot": robot.name, "bus": driver.bus.label, "joints": rows}))
         return 0
-    print(f"{robot.name} on {driver.bus.label}: {len(rows)} joints answered; nothing enabled")
+    grip = " and the gripper" if driver.motors.gripper is not None else ""
+    print(f"{robot.name} on {driver.bus.label}: {len(rows)} joints{grip} answered; nothing enabled")
     print(f"{'joint':<12} {'motor':>5} {'position':>10} {'temp C':>12}  state")
     for r in rows:
         temps = "/".join(f"{t:g}" for t in r["temperature_c"])
