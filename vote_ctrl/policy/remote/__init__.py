@@ -1,0 +1,1 @@
+"""Remote policies: the openpi (websocket + msgpack) and OpenVLA (HTTP + json-numpy) protocols."""
