@@ -101,6 +101,16 @@ def test_emulate_refuses_a_bad_fault(tmp_path: Path) -> None:
     assert res.returncode == 2 and "unknown kind 'melt'" in res.stderr
 
 
+def _emulate(robot: str, channel: str, port: str, cwd: Path, *extra: str) -> subprocess.Popen[str]:
+    cmd = [sys.executable, "-m", "vote_ctrl.cli", "emulate", "--robot", robot]
+    cmd += ["--interface", "udp_multicast", "--channel", channel, "--scene-port", port]
+    cmd += ["--duration", "90", *extra]
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    return subprocess.Popen(
+        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=cwd, env=env
+    )
+
+
 @pytest.mark.slow
 def test_sigint_during_a_hw_run_rests_disables_and_records(tmp_path: Path) -> None:
     channel = f"sig-{uuid.uuid4().hex[:8]}"
@@ -108,29 +118,7 @@ def test_sigint_during_a_hw_run_rests_disables_and_records(tmp_path: Path) -> No
     bus = ["--interface", "udp_multicast"]
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     port = str(47400 + os.getpid() % 500)
-    emu = subprocess.Popen(
-        [
-            *base,
-            "emulate",
-            "--robot",
-            "openarm",
-            *bus,
-            "--channel",
-            channel,
-            "--task",
-            "pick_cube",
-            "--scene-port",
-            port,
-            "--duration",
-            "60",
-            "--json",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        cwd=tmp_path,
-        env=env,
-    )
+    emu = _emulate("openarm", channel, port, tmp_path, "--task", "pick_cube")
     try:
         time.sleep(4.0)
         hw = subprocess.Popen(
@@ -194,28 +182,7 @@ def test_the_scripted_expert_picks_the_cube_through_the_can_path(
     bus = ["--interface", "udp_multicast"]
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     port = str(47900 + os.getpid() % 97 + (0 if robot == "openarm" else 1))
-    emu = subprocess.Popen(
-        [
-            *base,
-            "emulate",
-            "--robot",
-            robot,
-            *bus,
-            "--channel",
-            channel,
-            "--task",
-            "pick_cube",
-            "--scene-port",
-            port,
-            "--duration",
-            "90",
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-        cwd=tmp_path,
-        env=env,
-    )
+    emu = _emulate(robot, channel, port, tmp_path, "--task", "pick_cube")
     try:
         time.sleep(4.0)
         hw = subprocess.run(
@@ -250,16 +217,6 @@ def test_the_scripted_expert_picks_the_cube_through_the_can_path(
     run_dir = Path(summary["run_dir"])
     run_dir = run_dir if run_dir.is_absolute() else tmp_path / run_dir
     assert (run_dir / "bus.log").stat().st_size > 100_000  # the whole run's traffic
-
-
-def _emulate(robot: str, channel: str, port: str, cwd: Path, *extra: str) -> subprocess.Popen[str]:
-    cmd = [sys.executable, "-m", "vote_ctrl.cli", "emulate", "--robot", robot]
-    cmd += ["--interface", "udp_multicast", "--channel", channel, "--scene-port", port]
-    cmd += ["--duration", "90", *extra]
-    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    return subprocess.Popen(
-        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=cwd, env=env
-    )
 
 
 @pytest.mark.slow

@@ -33,6 +33,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import ipaddress
+import queue
 import socket
 import threading
 import time
@@ -61,6 +62,15 @@ thread."""
 
 class BusError(VoteCtrlError):
     """The CAN bus cannot be opened or used (a bad interface or channel, a missing driver)."""
+
+
+def _write_record(writer: can.Listener, messages: queue.SimpleQueue[can.Message | None]) -> None:
+    """Write queued messages until the None that ends the record, then close the file."""
+    try:
+        while (msg := messages.get()) is not None:
+            writer.on_message_received(msg)
+    finally:
+        writer.stop()
 
 
 def multicast_group(channel: str) -> str:
@@ -179,11 +189,18 @@ class CanBus:
             ) from exc
         if cfg.interface == "udp_multicast":
             self.receive_buffer_bytes = _enlarge_udp_buffer(self._bus)
-        self._writer: can.Listener | None = None
-        self._record_lock = threading.Lock()
+        # The record is written on a thread of its own: a send on the servo path only queues
+        # the message (no file I/O there).
+        self._record_q: queue.SimpleQueue[can.Message | None] | None = None
+        self._recorder: threading.Thread | None = None
         if record_path is not None:
             record_path.parent.mkdir(parents=True, exist_ok=True)
-            self._writer = can.Logger(str(record_path))
+            writer = can.Logger(str(record_path))
+            self._record_q = queue.SimpleQueue()
+            self._recorder = threading.Thread(
+                target=_write_record, args=(writer, self._record_q), name="can-record", daemon=True
+            )
+            self._recorder.start()
         self.record_path = record_path
         self._notifier = can.Notifier(self._bus, [self._on_message], timeout=0.05)
         self._closed = False
@@ -287,10 +304,8 @@ class CanBus:
         self._handler(stamp, msg.arbitration_id, bytes(msg.data))
 
     def _record(self, msg: can.Message) -> None:
-        if self._writer is not None:
-            with self._record_lock:
-                if self._writer is not None:
-                    self._writer.on_message_received(msg)
+        if self._record_q is not None:
+            self._record_q.put(msg)
 
     def check_state(self) -> None:
         """Poll the interface's bus state where it reports one (pcan, kvaser, ...)."""
@@ -318,10 +333,10 @@ class CanBus:
             return
         self._closed = True
         self._notifier.stop(timeout=1.0)
-        with self._record_lock:
-            if self._writer is not None:
-                self._writer.stop()
-                self._writer = None
+        if self._record_q is not None and self._recorder is not None:
+            self._record_q.put(None)  # after every frame queued so far
+            self._recorder.join(timeout=5.0)
+            self._record_q = None
         self._bus.shutdown()
 
     def __enter__(self) -> CanBus:

@@ -56,19 +56,15 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections.abc import Callable, Sequence
-from pathlib import Path
+from collections.abc import Sequence
 
 import numpy as np
 
-from vote_ctrl.config import CanConfig
 from vote_ctrl.drivers.base import JointState
 from vote_ctrl.drivers.can import piper as pp
 from vote_ctrl.drivers.can.base import FAULT_DISABLED, CanDriver, DriverError, MotorFeedback
 from vote_ctrl.drivers.can.frames import Frame, Garbage
-from vote_ctrl.robot.model import Robot
 from vote_ctrl.robot.motors import MotorSpec, MotorsSpec
-from vote_ctrl.timing.clock import Clock
 
 FIRMWARE_LIMITS_DEG = pp.FIRMWARE_LIMITS_DEG
 FEEDBACK_FRAMES_PER_S = 11 * 200 + 6 * 40
@@ -127,25 +123,13 @@ _MDEG_SLACK = 1
 class PiperDriver(CanDriver):
     """An AgileX PiPER arm in joint position mode (see the module docstring)."""
 
-    _ready = False
-    """The arm streams feedback from the moment the bus opens (in the base constructor):
-    frames are ignored until this driver's own state exists."""
-
-    def __init__(
-        self,
-        robot: Robot,
-        cfg: CanConfig,
-        servo_hz: float,
-        clock: Clock,
-        *,
-        record_path: Path | None = None,
-        log: Callable[[str], None] | None = None,
-    ) -> None:
-        super().__init__(robot, cfg, servo_hz, clock, record_path=record_path, log=log)
+    def _setup(self) -> None:
+        """The driver's state, made before the bus opens (the arm streams feedback at once);
+        a robot whose joint count is not PiPER's is refused before anything opens."""
         if len(self.motors.joints) != pp.N_JOINTS:
-            self.bus.close()
             raise DriverError(
-                f"PiPER has {pp.N_JOINTS} joints, {robot.name!r} lists {len(self.motors.joints)}"
+                f"PiPER has {pp.N_JOINTS} joints, {self.robot.name!r} lists "
+                f"{len(self.motors.joints)}"
             )
         self._by_number: dict[int, tuple[int, MotorSpec]] = {
             m.motor_id: (j, m) for j, m in enumerate(self.motors.joints)
@@ -170,7 +154,6 @@ class PiperDriver(CanDriver):
         self._last_raw = np.full(self.n, np.nan)
         self._changed_t = np.zeros(self.n)
         self._target_at_change = np.zeros(self.n)
-        self._ready = True
 
     @staticmethod
     def _limit_mdeg(side: int) -> list[int]:
@@ -186,8 +169,6 @@ class PiperDriver(CanDriver):
     # -- receiving ----------------------------------------------------------------------------
 
     def _on_frame(self, t_rx: float, arbitration_id: int, data: bytes) -> None:
-        if not self._ready:
-            return
         frame = pp.parse_arm_frame(arbitration_id, data)
         if frame is None:
             self.unknown_frames += 1
