@@ -33,6 +33,7 @@ LAYERS: dict[str, int] = {
     "runlog": 4,
     "sim": 5,
     "report": 5,
+    "serve": 5,
     "emulate": 6,
     "hw": 7,
     "bench": 8,

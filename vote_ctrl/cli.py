@@ -224,7 +224,12 @@ def _can_parsers(sub: Any) -> None:
     _add_config_args(hw)
     hw.add_argument("--can", metavar="CHANNEL", help="bus channel, e.g. can0 (can.channel)")
     hw.add_argument("--interface", choices=interfaces, help="python-can interface (can.interface)")
-    hw.add_argument("--policy", metavar="scripted|PATH", help="policy (sim.policy)")
+    hw.add_argument(
+        "--policy",
+        metavar="scripted|PATH|URL",
+        help="scripted, a checkpoint, replay:FILE, ws://HOST:PORT (openpi) or "
+        "http://HOST:PORT/act (OpenVLA) (sim.policy)",
+    )
     hw.add_argument("--seed", type=int, help=argparse.SUPPRESS)
     hw.add_argument(
         "--check", action="store_true", help="bring-up: read the joints, enable nothing"
@@ -541,7 +546,7 @@ def _bench_parsers(sub: Any) -> None:
 def _episode_args(p: argparse.ArgumentParser, *, policy_help: str) -> None:
     """The shortcuts sim and eval share (each a --set of its key)."""
     _add_config_args(p)
-    p.add_argument("--policy", metavar="scripted|PATH", help=policy_help)
+    p.add_argument("--policy", metavar="scripted|PATH|URL", help=policy_help)
     p.add_argument("--seed", type=int, help="seed of the first episode (run.seed)")
     p.add_argument(
         "--latency-ms",
@@ -558,8 +563,9 @@ def _sim_parser(sub: Any) -> None:
     sim = sub.add_parser("sim", help="run the whole stack on a MuJoCo tabletop task")
     _episode_args(
         sim,
-        policy_help="scripted expert or a checkpoint directory (default: the "
-        "shipped checkpoint of the robot and task, else scripted)",
+        policy_help="scripted expert, a checkpoint directory, or a policy server: "
+        "ws://HOST:PORT (openpi) or http://HOST:PORT/act (OpenVLA; remote.variant) (default: "
+        "the shipped checkpoint of the robot and task, else scripted)",
     )
     sim.add_argument(
         "--ensemble",
@@ -642,6 +648,65 @@ def _train_parser(sub: Any) -> None:
     tr.set_defaults(handler=_cmd_train)
 
 
+# -- serve -------------------------------------------------------------------------------------
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from vote_ctrl.serve.app import ServeOptions, serve_command
+
+    if args.variant:
+        args.overrides = [f"remote.variant={args.variant!r}", *args.overrides]
+    opts = ServeOptions(
+        policy=args.policy,
+        protocol=args.protocol,
+        host=args.host,
+        port=args.port,
+        token=args.token,
+        max_request_mb=args.max_request_mb,
+        json=args.json,
+    )
+    return serve_command(_resolve(args), opts)
+
+
+def _serve_parser(sub: Any) -> None:
+    sv = sub.add_parser(
+        "serve", help="serve a policy to other stacks (openpi websocket or OpenVLA HTTP)"
+    )
+    _add_config_args(sv)
+    sv.add_argument(
+        "--policy",
+        default="default",
+        metavar="default|CKPT",
+        help="the shipped policy of --robot/--task (default) or a checkpoint directory",
+    )
+    sv.add_argument(
+        "--protocol", choices=("openpi", "openvla"), default="openpi", help="wire (openpi)"
+    )
+    sv.add_argument(
+        "--variant",
+        choices=("openvla", "oft"),
+        help="openvla: one action per POST (openvla) or the chunk (oft) (remote.variant)",
+    )
+    sv.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="bind address (127.0.0.1; any other prints a warning: set a token)",
+    )
+    sv.add_argument("--port", type=int, default=8000, help="port (8000; 0 = any free one)")
+    sv.add_argument(
+        "--token",
+        help="bearer token clients must send (default: $VOTE_CTRL_TOKEN, else none)",
+    )
+    sv.add_argument(
+        "--max-request-mb",
+        type=float,
+        default=16.0,
+        help="largest request accepted, MiB (16)",
+    )
+    _json_flag(sv)
+    sv.set_defaults(handler=_cmd_serve)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="vote-ctrl",
@@ -665,6 +730,7 @@ def build_parser() -> argparse.ArgumentParser:
     _collect_parser(sub)
     _train_parser(sub)
     _can_parsers(sub)
+    _serve_parser(sub)
     parser.set_defaults(handler=lambda a: _usage(parser))
     return parser
 

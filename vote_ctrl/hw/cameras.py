@@ -55,11 +55,12 @@ class OpenCVCamera:
 
     Args:
         source: an ``opencv`` source.
-        size: ``(height, width)`` of the images handed out.
+        size: ``(height, width)`` of the images handed out; None: the camera's own (a remote
+            policy resizes with padding to its server's size).
         name: for messages.
     """
 
-    def __init__(self, source: CameraSource, size: tuple[int, int], name: str) -> None:
+    def __init__(self, source: CameraSource, size: tuple[int, int] | None, name: str) -> None:
         try:
             import cv2
         except ImportError:
@@ -93,6 +94,8 @@ class OpenCVCamera:
     def _convert(self, frame: Any) -> npt.NDArray[np.uint8]:
         cv2 = self._cv2
         rgb = cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
+        if self.size is None:
+            return np.ascontiguousarray(rgb, dtype=np.uint8)
         h, w = self.size
         if rgb.shape[:2] != (h, w):
             rgb = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)

@@ -7,7 +7,14 @@ HostSpec`, as every host is.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from dataclasses import asdict
+from typing import Any
+
+from vote_ctrl.config import RemoteConfig
+from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.policy.replay import ReplayPolicy, load_actions
+from vote_ctrl.robot import load_robot
 from vote_ctrl.runtime.host import HostSpec, PolicyAsHost
 
 
@@ -31,3 +38,23 @@ def replay_spec(path: str, chunk: int) -> HostSpec:
 def checkpoint_spec(path: str, torch_threads: int = 1) -> HostSpec:
     """The host description of :func:`checkpoint`."""
     return HostSpec(f"{__name__}:checkpoint", {"path": path, "torch_threads": torch_threads})
+
+
+def remote(url: str, remote: Mapping[str, Any], robot: str, wrist: bool) -> PolicyAsHost:
+    """A server (``ws://...``, ``http://...``) fed by the hw cameras; ``wrist``: a wrist camera
+    is there (a server that wants one and gets none is refused here, before the arm moves)."""
+    from vote_ctrl.policy.remote.connect import connect_remote
+
+    policy = connect_remote(url, RemoteConfig(**dict(remote)), robot=load_robot(robot))
+    if policy.wrist_size is not None and not wrist:
+        policy.close()
+        raise VoteCtrlError(f'{url} wants a wrist image: set hw.wrist_camera = "opencv:DEVICE"')
+    return PolicyAsHost(policy)
+
+
+def remote_spec(url: str, remote: RemoteConfig, robot: str, wrist: bool) -> HostSpec:
+    """The host description of :func:`remote`."""
+    return HostSpec(
+        f"{__name__}:remote",
+        {"url": url, "remote": asdict(remote), "robot": robot, "wrist": wrist},
+    )

@@ -24,8 +24,9 @@ from vote_ctrl.drivers.base import Driver
 from vote_ctrl.emulate.scene_link import SceneClient, SceneLinkError
 from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.hw.cameras import CameraSource, OpenCVCamera, parse_source
-from vote_ctrl.hw.host import checkpoint_spec, replay_spec
+from vote_ctrl.hw.host import checkpoint_spec, remote_spec, replay_spec
 from vote_ctrl.policy.base import MAIN_CAMERA, WRIST_CAMERA, Observation
+from vote_ctrl.policy.remote.client import is_remote
 from vote_ctrl.policy.replay import load_actions
 from vote_ctrl.policy.vote.meta import read_policy_info
 from vote_ctrl.robot.model import Robot
@@ -98,7 +99,8 @@ def emulator_plan(cfg: Config, robot: Robot, policy: str, scene_port: int) -> Ru
     episode = sample_episode(task, seed)
     image_size = wrist_size = None
     camera = cfg.sim.camera
-    if policy != "scripted":
+    remote = is_remote(policy)
+    if policy != "scripted" and not remote:  # a server's sizes: its metadata, in the worker
         pinfo = read_policy_info(policy)
         image_size, wrist_size, camera = pinfo.image_size, pinfo.wrist_size, pinfo.camera or camera
     host = host_spec(
@@ -110,6 +112,7 @@ def emulator_plan(cfg: Config, robot: Robot, policy: str, scene_port: int) -> Ru
         image_size=image_size,
         wrist_size=wrist_size,
         expert=expert_config(cfg),
+        remote=cfg.remote if remote else None,
     )
     scene = build_scene(robot, task)
     data = scene.new_data()
@@ -133,13 +136,23 @@ def emulator_plan(cfg: Config, robot: Robot, policy: str, scene_port: int) -> Ru
     )
 
 
-def camera_plan(cfg: Config, policy: str, main: CameraSource, wrist: CameraSource) -> RunPlan:
-    """A checkpoint fed by OpenCV cameras (see the module docstring)."""
+def camera_plan(
+    cfg: Config, robot: Robot, policy: str, main: CameraSource, wrist: CameraSource
+) -> RunPlan:
+    """A checkpoint or a server fed by OpenCV cameras (see the module docstring)."""
+    if main.kind != "opencv":
+        raise VoteCtrlError(f"hw.policy_camera = {main.kind!r}: a camera run needs opencv:DEVICE")
+    if is_remote(policy):
+        # The server's sizes are known once connected (in the worker): the cameras hand out
+        # their own frames and the client resizes them with padding.
+        cams = {MAIN_CAMERA: OpenCVCamera(main, None, MAIN_CAMERA)}
+        if wrist.kind == "opencv":
+            cams[WRIST_CAMERA] = OpenCVCamera(wrist, None, WRIST_CAMERA)
+        host = remote_spec(policy, cfg.remote, robot.name, WRIST_CAMERA in cams)
+        return _camera_run(cfg, cams, host)
     pinfo = read_policy_info(policy)
     if pinfo.image_size is None:
         raise VoteCtrlError(f"{policy}: the checkpoint takes no image; nothing to show it")
-    if main.kind != "opencv":
-        raise VoteCtrlError(f"hw.policy_camera = {main.kind!r}: a camera run needs opencv:DEVICE")
     cams = {MAIN_CAMERA: OpenCVCamera(main, pinfo.image_size, MAIN_CAMERA)}
     if pinfo.wrist_size is not None:
         if wrist.kind != "opencv":
@@ -150,14 +163,17 @@ def camera_plan(cfg: Config, policy: str, main: CameraSource, wrist: CameraSourc
                 '"opencv:DEVICE"'
             )
         cams[WRIST_CAMERA] = OpenCVCamera(wrist, pinfo.wrist_size, WRIST_CAMERA)
+    return _camera_run(cfg, cams, checkpoint_spec(policy))
 
+
+def _camera_run(cfg: Config, cams: dict[str, OpenCVCamera], host: HostSpec) -> RunPlan:
     def images() -> dict[str, Any]:
         return {"images": {name: cam.latest()[0] for name, cam in cams.items()}}
 
     labels = ", ".join(f"{n} {c.label}" for n, c in cams.items())
     return RunPlan(
         describe=f"cameras {labels}",
-        host=checkpoint_spec(policy),
+        host=host,
         instruction=cfg.hw.instruction,
         max_steps=cfg.hw.max_steps or DEFAULT_STEPS,
         extra=images,
@@ -189,7 +205,7 @@ def plan_for(cfg: Config, robot: Robot, scene_port: int) -> RunPlan:
     wrist = parse_source(cfg.hw.wrist_camera, "hw.wrist_camera")
     if policy == "scripted" or main.kind == "emulator":
         return emulator_plan(cfg, robot, policy, scene_port)
-    return camera_plan(cfg, policy, main, wrist)
+    return camera_plan(cfg, robot, policy, main, wrist)
 
 
 __all__ = ["RunPlan", "camera_plan", "emulator_plan", "plan_for", "replay_plan"]

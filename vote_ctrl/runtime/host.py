@@ -14,14 +14,18 @@ from __future__ import annotations
 
 import importlib
 import json
+import math
+import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from vote_ctrl.chunks import ChunkRejected
 from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.policy.base import Observation, Policy, check_policy
+from vote_ctrl.runtime.wire import Result, output_result
 
 
 class HostError(VoteCtrlError):
@@ -117,3 +121,35 @@ class PolicyAsHost:
         close = getattr(self.prepare, "close", None)
         if callable(close):
             close()
+
+
+def _error(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {exc}"
+
+
+def server_seconds(host: PolicyHost) -> float:
+    """The server's own time for the last inference of a host whose policy is remote (its
+    ``server_infer_s``), s; NaN for any other."""
+    value = getattr(getattr(host, "policy", host), "server_infer_s", math.nan)
+    return float(value) if isinstance(value, int | float) else math.nan
+
+
+def infer_result(host: PolicyHost, request_id: int, obs: Observation) -> Result:
+    """Run ``host.infer(obs)`` and make its :class:`~vote_ctrl.runtime.wire.Result` the same
+    way on the planner thread and in the worker: a raised exception is ``error`` (a policy bug,
+    or a remote request that failed, never takes the control loop down); a
+    :class:`~vote_ctrl.chunks.ChunkRejected` (a remote answer the action map cannot read) is
+    ``invalid`` with its reason; the output is checked by :func:`~vote_ctrl.runtime.wire.
+    output_result`."""
+    t0 = time.perf_counter()
+    try:
+        actions = host.infer(obs)
+    except ChunkRejected as exc:
+        t1 = time.perf_counter()
+        return Result(
+            request_id, "invalid", None, str(exc), t0, t1, t1 - t0, exc.reason, server_seconds(host)
+        )
+    except Exception as exc:
+        t1 = time.perf_counter()
+        return Result(request_id, "error", None, _error(exc), t0, t1, t1 - t0)
+    return output_result(request_id, actions, t0, time.perf_counter(), server_seconds(host))

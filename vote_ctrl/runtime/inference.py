@@ -36,7 +36,7 @@ from vote_ctrl.config import Config
 from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.policy.base import Observation
 from vote_ctrl.runtime.cpus import plan_cpus
-from vote_ctrl.runtime.host import HostSpec, PolicyHost
+from vote_ctrl.runtime.host import HostSpec, PolicyHost, infer_result
 from vote_ctrl.runtime.pipe import Channel, ChannelClosed
 from vote_ctrl.runtime.wire import (
     Message,
@@ -44,7 +44,6 @@ from vote_ctrl.runtime.wire import (
     WireError,
     encode,
     observation_message,
-    output_result,
     result_from,
 )
 
@@ -260,13 +259,7 @@ class ThreadInference:
 
     def _infer(self, rid: int, obs: Observation) -> Result:
         assert self.host is not None
-        t0 = time.perf_counter()
-        try:
-            actions = self.host.infer(obs)
-        except Exception as exc:  # a policy bug never takes the control loop down
-            t1 = time.perf_counter()
-            return Result(rid, "error", None, _error(exc), t0, t1, t1 - t0)
-        return output_result(rid, actions, t0, time.perf_counter())
+        return infer_result(self.host, rid, obs)
 
 
 # -- process -----------------------------------------------------------------------------------

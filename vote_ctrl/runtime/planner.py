@@ -73,6 +73,9 @@ class ChunkRecord:
     primed: bool = False
     t_received_s: float = math.nan
     """Clock time the control process took the answer in (wall clock; NaN under SimClock)."""
+    server_s: float = math.nan
+    """A remote policy's inference time as its server reports it, s (NaN: not remote, or the
+    server does not say); ``compute_s - server_s`` is the network and the encoding."""
 
 
 @dataclass
@@ -163,7 +166,15 @@ class Planner:
         self.stats.requests += 1
         self._primed = (obs, actions)
         self._primed_record = ChunkRecord(
-            rid, obs.step, obs.t_obs_s, t_start, math.nan, res.compute_s, "ok", primed=True
+            rid,
+            obs.step,
+            obs.t_obs_s,
+            t_start,
+            math.nan,
+            res.compute_s,
+            "ok",
+            primed=True,
+            server_s=res.server_s,
         )
 
     def begin(self, t0_s: float) -> None:
@@ -339,6 +350,7 @@ class Planner:
                 status,
                 detail,
                 t_received_s=received,
+                server_s=res.server_s,
             )
         )
 

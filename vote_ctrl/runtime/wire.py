@@ -268,12 +268,20 @@ class Result:
     t_done_s: float = math.nan
     compute_s: float = 0.0
     reason: str = ""
+    server_s: float = math.nan
+    """A remote policy's own inference time as its server reports it, s (NaN: none)."""
 
 
 RESULT_STATUSES = ("ok", "error", "invalid", "superseded")
 
 
-def output_result(request_id: int, actions: object, t_start_s: float, t_done_s: float) -> Result:
+def output_result(
+    request_id: int,
+    actions: object,
+    t_start_s: float,
+    t_done_s: float,
+    server_s: float = math.nan,
+) -> Result:
     """The result of a host's output, checked the same way wherever it ran: a real-valued
     numpy array is ``ok`` (shape and values are the planner's to judge), anything else is
     ``invalid`` (``not_array``) and never crosses the wire."""
@@ -295,8 +303,9 @@ def output_result(request_id: int, actions: object, t_start_s: float, t_done_s: 
             t_done_s,
             compute,
             "not_array",
+            server_s,
         )
-    return Result(request_id, "ok", actions, "", t_start_s, t_done_s, compute)
+    return Result(request_id, "ok", actions, "", t_start_s, t_done_s, compute, "", server_s)
 
 
 def result_message(res: Result) -> bytes:
@@ -311,6 +320,7 @@ def result_message(res: Result) -> bytes:
             "t_start_s": _finite(res.t_start_s),
             "t_done_s": _finite(res.t_done_s),
             "compute_s": _finite(res.compute_s),
+            "server_s": _finite(res.server_s),
         },
         arrays,
     )
@@ -348,4 +358,5 @@ def result_from(msg: Message) -> Result:
         _time(f.get("t_done_s")),
         _time(f.get("compute_s")),
         reason,
+        _time(f.get("server_s")),
     )

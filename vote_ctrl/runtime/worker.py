@@ -35,7 +35,7 @@ import time
 import traceback
 from typing import Any
 
-from vote_ctrl.runtime.host import HostSpec, PolicyHost
+from vote_ctrl.runtime.host import HostSpec, PolicyHost, infer_result
 from vote_ctrl.runtime.pipe import Channel, ChannelClosed
 from vote_ctrl.runtime.wire import (
     Message,
@@ -43,7 +43,6 @@ from vote_ctrl.runtime.wire import (
     WireError,
     encode,
     observation_from,
-    output_result,
     result_message,
 )
 
@@ -73,11 +72,10 @@ def _infer(host: PolicyHost, rid: int, msg: Message) -> Result:
     t0 = time.perf_counter()
     try:
         _, obs = observation_from(msg)
-        actions = host.infer(obs)
-    except Exception as exc:  # a policy bug is reported, the worker keeps serving
+    except Exception as exc:  # a bad frame is reported, the worker keeps serving
         t1 = time.perf_counter()
         return Result(rid, "error", None, _error(exc), t0, t1, t1 - t0)
-    return output_result(rid, actions, t0, time.perf_counter())
+    return infer_result(host, rid, obs)
 
 
 def _result_frame(res: Result) -> bytes:

@@ -19,6 +19,7 @@ import numpy as np
 
 from vote_ctrl.config import DEFAULT_ROBOT, DEFAULT_TASK, Config, ResolvedConfig
 from vote_ctrl.errors import VoteCtrlError
+from vote_ctrl.policy.remote.client import RemoteError, is_remote, parse_endpoint
 from vote_ctrl.policy.vote.meta import read_policy_info
 from vote_ctrl.progress import TextProgressBar
 from vote_ctrl.resources import robot_dir
@@ -68,8 +69,14 @@ def default_checkpoint(robot: str, task: str) -> Path | None:
 
 
 def resolve_policy(config: Config) -> str:
-    """``scripted`` or a checkpoint directory, from ``sim.policy``."""
+    """``scripted``, a server (``ws://...``, ``http://...``: checked, not yet connected) or a
+    checkpoint directory, from ``sim.policy``."""
     choice = config.sim.policy
+    if is_remote(choice):
+        try:
+            return parse_endpoint(choice).url
+        except RemoteError as exc:
+            raise PolicyChoiceError(str(exc)) from None
     if choice == "default":
         ckpt = default_checkpoint(config.run.robot, config.run.task or DEFAULT_TASK)
         return str(ckpt) if ckpt is not None else "scripted"
@@ -78,7 +85,8 @@ def resolve_policy(config: Config) -> str:
     path = Path(choice)
     if not path.is_dir():
         raise PolicyChoiceError(
-            f"--policy {choice!r}: expected 'scripted', 'default' or a checkpoint directory"
+            f"--policy {choice!r}: expected 'scripted', 'default', a checkpoint directory or a "
+            "server (ws://HOST:PORT for openpi, http://HOST:PORT/act for OpenVLA)"
         )
     return str(path)
 
@@ -114,7 +122,9 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
     wrist_size: tuple[int, int] | None = None
     camera = config.sim.camera
     chunk = config.sim.chunk
-    if policy_name != "scripted":
+    if is_remote(policy_name):
+        pass  # sizes and chunk size: the server's metadata, read where the policy runs
+    elif policy_name != "scripted":
         info = read_policy_info(policy_name)
         image_size = info.image_size
         wrist_size = info.wrist_size
@@ -139,6 +149,7 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
         chunk=config.sim.chunk,
         expert=expert_config(config),
         noise=expert_noise(config),
+        remote=config.remote if is_remote(policy_name) else None,
     )
     return SimSetup(
         config, robot, task, scene, policy_name, image_size, camera, wrist_size, host, chunk

@@ -18,6 +18,7 @@ from typing import Any
 from vote_ctrl.config import Config, ResolvedConfig
 from vote_ctrl.ensemble import ENSEMBLES
 from vote_ctrl.errors import VoteCtrlError
+from vote_ctrl.policy.remote.client import is_remote
 from vote_ctrl.runlog import RunLog
 from vote_ctrl.runtime.signals import StopRequest, stop_signals
 from vote_ctrl.sim.app import policy_inference, run_episodes, setup, summarize
@@ -160,7 +161,13 @@ def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
             cfg = _with(base, sim={"policy": policy})
             s = setup(dataclasses.replace(resolved, config=cfg))
             task_name = s.task.name
-            label = Path(s.policy_name).name if s.policy_name != "scripted" else "scripted expert"
+            label = (
+                "scripted expert"
+                if s.policy_name == "scripted"
+                else s.policy_name
+                if is_remote(s.policy_name)
+                else Path(s.policy_name).name
+            )
             row: dict[str, Any] = {
                 "policy": label,
                 "path": s.policy_name,

@@ -16,11 +16,14 @@ from typing import Any
 
 import numpy as np
 
+from vote_ctrl.config import RemoteConfig
 from vote_ctrl.policy.base import Observation, Policy, check_policy
+from vote_ctrl.policy.remote.client import RemoteError, is_remote
 from vote_ctrl.robot import load_robot
 from vote_ctrl.runtime.host import HostSpec
 from vote_ctrl.sim.expert import ExpertConfig, ExpertNoise, ScriptedExpert
 from vote_ctrl.sim.observe import SimInputs
+from vote_ctrl.sim.render import check_image_size
 from vote_ctrl.sim.scene import SimScene, build_scene, task_for_robot
 from vote_ctrl.sim.tasks import TaskSpec, load_task, sample_episode
 
@@ -83,6 +86,9 @@ class SimPolicyHost:
 
     def close(self) -> None:
         self.inputs.close()
+        close = getattr(self.policy, "close", None)
+        if callable(close):
+            close()
 
 
 def build(
@@ -97,17 +103,35 @@ def build(
     expert: Mapping[str, Any] | None = None,
     noise: Mapping[str, Any] | None = None,
     torch_threads: int = 1,
+    remote: Mapping[str, Any] | None = None,
 ) -> SimPolicyHost:
     """The host :func:`host_spec` describes, built in this process (the worker).
 
     ``policy``: ``"scripted"`` (the scripted expert, reseeded per episode; ``chunk``,
-    ``expert`` (ExpertConfig fields) and ``noise`` (ExpertNoise fields) apply) or a
-    checkpoint directory (loaded once; torch limited to ``torch_threads``)."""
+    ``expert`` (ExpertConfig fields) and ``noise`` (ExpertNoise fields) apply), a server
+    (``ws://...`` or ``http://...``: connected here with ``remote``, the ``[remote]`` fields;
+    its metadata sets the image sizes) or a checkpoint directory (loaded once; torch limited to
+    ``torch_threads``)."""
     r = load_robot(robot)
     t = load_task(task)
     scene = build_scene(r, t)
     source: Policy
-    if policy == SCRIPTED:
+    if is_remote(policy):
+        from vote_ctrl.policy.remote.connect import connect_remote
+
+        server = connect_remote(policy, RemoteConfig(**dict(remote or {})), robot=r)
+        image_size, wrist_size = list(server.image_size), None
+        if server.wrist_size is not None:
+            wrist_size = list(server.wrist_size)
+        for what, size in (("image", image_size), ("wrist image", wrist_size)):
+            if size is not None:
+                try:
+                    check_image_size(scene, width=size[1], height=size[0])
+                except ValueError as exc:
+                    server.close()
+                    raise RemoteError(f"{policy}: the server's {what} size: {exc}") from None
+        source = server
+    elif policy == SCRIPTED:
         motion = ExpertConfig(**dict(expert or {}))
         noise_model = None
         if noise:
@@ -140,6 +164,7 @@ def host_spec(
     expert: ExpertConfig | None = None,
     noise: ExpertNoise | None = None,
     torch_threads: int = 1,
+    remote: RemoteConfig | None = None,
 ) -> HostSpec:
     """The JSON description of a :class:`SimPolicyHost` (sizes are ``(height, width)``; the
     defaults: the scripted expert with its default motion, no noise, no images)."""
@@ -160,5 +185,6 @@ def host_spec(
             "expert": asdict(expert or ExpertConfig()),
             "noise": noise_args,
             "torch_threads": torch_threads,
+            "remote": asdict(remote) if remote is not None else None,
         },
     )

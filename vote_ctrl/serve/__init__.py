@@ -1,0 +1,1 @@
+"""vote-ctrl serve: our policies to other stacks over the openpi and OpenVLA protocols."""
