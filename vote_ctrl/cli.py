@@ -162,6 +162,21 @@ def _cmd_bench_loop(args: argparse.Namespace) -> int:
     return _print_bench(res, format_table, as_json=args.json)
 
 
+def _cmd_bench_remote(args: argparse.Namespace) -> int:
+    from vote_ctrl.bench.remote import PROTOCOLS, format_table, run_remote_bench
+
+    names = tuple(p.strip() for p in args.protocols.split(",") if p.strip())
+    unknown = [n for n in names if n not in PROTOCOLS]
+    if unknown or not names:
+        raise VoteCtrlError(
+            f"--protocols {args.protocols!r}: expected some of {', '.join(PROTOCOLS)}"
+        )
+    res = run_remote_bench(
+        robot=args.robot, task=args.task, calls=args.calls, warmup=args.warmup, protocols=names
+    )
+    return _print_bench(res, format_table, as_json=args.json)
+
+
 def _cmd_bench_policy(args: argparse.Namespace) -> int:
     from vote_ctrl.bench.policy import format_table, run_policy_bench
 
@@ -540,6 +555,20 @@ def _bench_parsers(sub: Any) -> None:
     pol.add_argument("--no-memory", action="store_true", help="skip the peak-memory subprocesses")
     _json_flag(pol)
     pol.set_defaults(handler=_cmd_bench_policy)
+    rem = bench_sub.add_parser(
+        "remote", help="loopback round trip of the openpi and OpenVLA protocols vs in-process"
+    )
+    rem.add_argument("--robot", default=DEFAULT_ROBOT, help=f"robot ({DEFAULT_ROBOT})")
+    rem.add_argument("--task", default=DEFAULT_TASK, help=f"task ({DEFAULT_TASK})")
+    rem.add_argument(
+        "--protocols",
+        default="openpi,openvla,openvla_oft",
+        help="comma-separated: openpi, openvla, openvla_oft (all)",
+    )
+    rem.add_argument("--calls", type=_positive(int), default=100, help="timed calls per row (100)")
+    rem.add_argument("--warmup", type=int, default=5, help="warm-up calls (5)")
+    _json_flag(rem)
+    rem.set_defaults(handler=_cmd_bench_remote)
     bench.set_defaults(handler=lambda a: _usage(bench))
 
 

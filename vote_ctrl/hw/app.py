@@ -4,13 +4,15 @@
   exit without enabling anything.
 - otherwise: a confirmation prompt (unless ``--yes``), connect, enable, a slow move from the
   measured pose to home (:mod:`vote_ctrl.hw.homing`), then the policy through
-  :class:`~vote_ctrl.runtime.runner.Runner` on the wall clock. The bus traffic is recorded in
-  the run directory (``bus.log``, candump format); the summary has the keys of ``sim``'s plus
-  the bus counters.
+  :class:`~vote_ctrl.runtime.runner.Runner` on the wall clock. The run directory holds the
+  bus traffic (``bus.log``, candump format), ``chunks.csv`` (every policy request: latency,
+  status, a remote server's own time), ``ticks.npz`` and ``faults.json``; the summary has
+  ``sim``'s policy counts plus the bus counters.
 
 What the policy sees is the run's plan (:mod:`vote_ctrl.hw.plans`): an emulator's scene
-(``scripted``, or a checkpoint with ``hw.policy_camera = "emulator"``), OpenCV cameras (a
-checkpoint with ``opencv:`` sources), or nothing but the joints (``replay:FILE``).
+(``scripted``, a checkpoint or a server with ``hw.policy_camera = "emulator"``), OpenCV
+cameras (a checkpoint or a server with ``opencv:`` sources), or nothing but the joints
+(``replay:FILE``).
 """
 
 from __future__ import annotations
@@ -23,6 +25,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from vote_ctrl.config import Config, ResolvedConfig
 from vote_ctrl.drivers.can.base import CanDriver
 from vote_ctrl.emulate.scene_link import DEFAULT_PORT
@@ -33,9 +37,10 @@ from vote_ctrl.robot import load_robot
 from vote_ctrl.robot.model import Robot
 from vote_ctrl.runlog import RunLog
 from vote_ctrl.runtime.clocks import build_clock
-from vote_ctrl.runtime.runner import Runner
+from vote_ctrl.runtime.runner import Runner, RunResult
 from vote_ctrl.runtime.signals import stop_signals
 from vote_ctrl.runtime.stack import ArmStack
+from vote_ctrl.sim.session import chunk_latencies_s
 from vote_ctrl.timing.clock import Clock
 
 
@@ -121,6 +126,23 @@ def _confirm(robot: Robot, cfg: Config, opts: HwOptions) -> None:
     )
     if answer.strip().lower() not in ("y", "yes"):
         raise VoteCtrlError("not confirmed: nothing was enabled")
+
+
+def _policy_counts(result: RunResult) -> dict[str, Any]:
+    """What the policy side did, as ``sim``'s summary counts it (chunks.csv has each request:
+    latency and, for a remote policy, the server's own time)."""
+    lat = chunk_latencies_s(result.chunks)
+    pl = result.planner
+    return {
+        "chunks": pl.chunks,
+        "policy_errors": pl.errors,
+        "invalid_chunks": int(sum(pl.invalid.values())),
+        "stale_dropped": result.history.stale_predictions_dropped,
+        "held_steps": result.loop.held_steps,
+        "latency_p50_ms": round(float(np.quantile(lat, 0.5)) * 1e3, 3) if lat.size else None,
+        "latency_p99_ms": round(float(np.quantile(lat, 0.99)) * 1e3, 3) if lat.size else None,
+        "last_policy_error": pl.last_error or None,
+    }
 
 
 def hw_command(resolved: ResolvedConfig, opts: HwOptions) -> int:
@@ -216,6 +238,13 @@ def _run(
             "wall_s": round(time.perf_counter() - t0, 2),
             "run_dir": str(log.path),
         }
+        if result is not None:
+            summary |= _policy_counts(result)
+            log.write_chunks(result.chunks)
+            log.write_arrays(
+                "ticks", {f"loop_{k}": v for k, v in result.loop.action.as_arrays().items()}
+            )
+            log.write_json("faults", [dataclasses.asdict(f) for f in result.loop.faults])
         if cfg.can.record:
             summary["bus_log"] = str(log.path / "bus.log")
         log.write_json("summary", summary)

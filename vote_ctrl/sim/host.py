@@ -123,10 +123,10 @@ def build(
         image_size, wrist_size = list(server.image_size), None
         if server.wrist_size is not None:
             wrist_size = list(server.wrist_size)
-        for what, size in (("image", image_size), ("wrist image", wrist_size)):
-            if size is not None:
+        for what, hw in (("image", image_size), ("wrist image", wrist_size)):
+            if hw is not None:
                 try:
-                    check_image_size(scene, width=size[1], height=size[0])
+                    check_image_size(scene, width=hw[1], height=hw[0])
                 except ValueError as exc:
                     server.close()
                     raise RemoteError(f"{policy}: the server's {what} size: {exc}") from None

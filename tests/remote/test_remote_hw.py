@@ -1,0 +1,112 @@
+"""``vote-ctrl hw --policy ws://...``: a remote policy drives an emulated CAN arm (PiPER),
+its images rendered from the emulator's scene at the server's size."""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+import websockets.exceptions
+import websockets.sync.server as ws_server
+from cli_runner import run_cli
+
+from vote_ctrl.policy.remote.msgpack_arrays import packb, unpackb
+
+pytestmark = pytest.mark.slow
+
+
+class RiseServer:
+    """An openpi-style server that asks for 48x64 images and answers "rise 2 mm a step"."""
+
+    def __init__(self) -> None:
+        self.images: list[tuple[int, ...]] = []
+
+        def handle(ws: ws_server.ServerConnection) -> None:
+            ws.send(packb({"chunk_size": 8, "image_size": [48, 64], "cameras": ["main"]}))
+            with contextlib.suppress(websockets.exceptions.ConnectionClosed):
+                while True:
+                    obs = unpackb(ws.recv())
+                    self.images.append(obs["observation/image"].shape)
+                    chunk = np.tile(np.array([0, 0, 0.002, 0, 0, 0, 1.0], np.float32), (8, 1))
+                    ws.send(packb({"actions": chunk, "server_timing": {"infer_ms": 1.0}}))
+
+        self.server = ws_server.serve(handle, "127.0.0.1", 0, compression=None)
+        self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
+        self.thread.start()
+        self.port = int(self.server.socket.getsockname()[1])
+
+
+def test_hw_runs_a_remote_policy_on_the_emulated_piper(tmp_path: Path) -> None:
+    channel = f"remote-{uuid.uuid4().hex[:8]}"
+    scene_port = str(46100 + os.getpid() % 500)
+    emu = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "vote_ctrl.cli",
+            "emulate",
+            "--robot",
+            "piper",
+            "--interface",
+            "udp_multicast",
+            "--channel",
+            channel,
+            "--scene-port",
+            scene_port,
+            "--duration",
+            "90",
+            "--task",
+            "pick_cube",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+    )
+    server = RiseServer()
+    try:
+        time.sleep(4.0)
+        res = run_cli(
+            "hw",
+            "--robot",
+            "piper",
+            "--interface",
+            "udp_multicast",
+            "--can",
+            channel,
+            "--policy",
+            f"ws://127.0.0.1:{server.port}",
+            "--scene-port",
+            scene_port,
+            "--yes",
+            "--json",
+            "--set",
+            "hw.max_steps=12",
+            cwd=tmp_path,
+        )
+    finally:
+        server.server.shutdown()
+        emu.send_signal(signal.SIGINT)
+        emu.communicate(timeout=20)
+    # rising in place lifts no cube: exit 1 ("no success"), the run itself clean
+    assert res.returncode == 1, res.stderr
+    summary = json.loads(res.stdout.strip().splitlines()[-1])
+    assert summary["stopped_by"] == "max_steps" and not summary["faults"], summary
+    assert summary["policy_errors"] == 0 and summary["chunks"] >= 3, summary
+    assert server.images and all(s == (48, 64, 3) for s in server.images)
+    run_dir = tmp_path / summary["run_dir"]
+    with open(run_dir / "chunks.csv") as f:
+        rows = [r for r in csv.DictReader(f) if r["status"] == "ok"]
+    assert len(rows) == summary["chunks"]
+    assert all(float(r["server_s"]) == pytest.approx(0.001) for r in rows)
