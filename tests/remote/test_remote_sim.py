@@ -287,3 +287,58 @@ def test_serve_refuses_what_it_cannot_serve_and_warns_off_loopback(tmp_path: Pat
     assert proc.returncode == 0
     assert "not loopback" in err and "ANYONE" in err
     assert "stopped by SIGINT" in out
+
+
+@pytest.mark.parametrize("variant", ["oft", "openvla"])
+def test_sim_over_openvla_http(variant: str, tmp_path: Path) -> None:
+    """``vote-ctrl serve --protocol openvla`` and ``sim --policy http://.../act``: the OFT
+    variant carries the whole chunk (the same episodes as the local policy); the OpenVLA
+    variant one action per request (chunks of one, voted over as they come)."""
+    port = free_port()
+    offset = ["--set", "control.step_offset=1"] if variant == "openvla" else []
+    url = f"http://127.0.0.1:{port}/act"
+    with serve(port, tmp_path, "--protocol", "openvla", "--variant", variant):
+        remote = sim(
+            tmp_path,
+            "--policy",
+            url,
+            "--episodes",
+            "2",
+            "--set",
+            f"remote.variant={variant!r}",
+            *offset,
+        )
+        if variant == "openvla":  # without the offset: a warning before the first tick
+            res = run_cli("sim", "--robot", "widowx", "--quiet", "--policy", url, cwd=tmp_path)
+            assert "every action would be dropped as stale" in res.stderr
+    assert remote["policy_errors"] == 0
+    rows = [r for r in chunk_rows(remote["run_dir"]) if r["status"] == "ok"]
+    assert rows and all(0 < float(r["server_s"]) < float(r["compute_s"]) for r in rows)
+    if variant == "oft":
+        local = sim(tmp_path, "--episodes", "2")
+        pick = ("seed", "success", "steps_to_success")
+        assert [[r[k] for k in pick] for r in remote["per_episode"]] == [
+            [r[k] for k in pick] for r in local["per_episode"]
+        ]
+    else:
+        ep = remote["per_episode"][0]
+        assert ep["invalid_chunks"] == 0 and ep["chunks"] > 10
+        assert ep["held_steps"] <= 2  # each action executed at the next step
+
+
+def test_bench_remote_reports_each_protocol_side_by_side() -> None:
+    from vote_ctrl.bench.remote import format_table, run_remote_bench
+
+    res = run_remote_bench(calls=3, warmup=1)
+    assert set(res["protocols"]) == {"openpi", "openvla", "openvla_oft"}
+    assert res["protocols"]["openvla"]["chunk_size"] == 1
+    assert res["protocols"]["openvla_oft"]["chunk_size"] == 8
+    for rows in res["protocols"].values():
+        for label in ("server_size", "224x224"):
+            r = rows[label]
+            assert r["calls"] == 3 and r["round_trip_ms"]["p50"] > 0
+            assert r["in_process_ms"]["p50"] > 0 and r["bytes_sent"] > 0
+            assert r["server_infer_ms"] is not None
+        assert rows["224x224"]["bytes_sent"] > 5 * rows["server_size"]["bytes_sent"]
+    json.dumps(res)
+    assert "openvla_oft" in format_table(res)

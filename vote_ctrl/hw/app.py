@@ -40,6 +40,7 @@ from vote_ctrl.runtime.clocks import build_clock
 from vote_ctrl.runtime.runner import Runner, RunResult
 from vote_ctrl.runtime.signals import stop_signals
 from vote_ctrl.runtime.stack import ArmStack
+from vote_ctrl.sim.app import one_action_warning
 from vote_ctrl.sim.session import chunk_latencies_s
 from vote_ctrl.timing.clock import Clock
 
@@ -182,6 +183,9 @@ def _run(
     homed = False
     with stop_signals() as stop:
         inference = start_inference(cfg, plan.host)
+        warning = one_action_warning(cfg, inference.chunk_size)
+        if warning:
+            print(f"vote-ctrl hw: warning: {warning}", file=sys.stderr)
         try:
             state = driver.connect()
             driver.enable()

@@ -263,6 +263,19 @@ def run_episodes(
     return results, rows
 
 
+def one_action_warning(config: Config, chunk_size: int) -> str | None:
+    """A policy answering one action per request (OpenVLA's server) predicts the action of the
+    observation's own step, which is past once the answer arrives: with ``control.step_offset
+    = 0`` every such action would be dropped as stale. The warning, or None."""
+    if chunk_size == 1 and config.control.step_offset == 0:
+        return (
+            "the policy answers one action per request, for the step of its observation: that "
+            "step is past when the answer arrives, so every action would be dropped as stale; "
+            "set control.step_offset=1 to execute each at the next step"
+        )
+    return None
+
+
 @contextlib.contextmanager
 def policy_inference(s: SimSetup) -> Iterator[Inference]:
     """The command's inference (worker process or thread, ``planner.mode``), started and
@@ -272,6 +285,9 @@ def policy_inference(s: SimSetup) -> Iterator[Inference]:
         inference = start_inference(s.config, s.host)
     except PolicyStartError as exc:
         raise VoteCtrlError(f"the policy could not start: {exc}") from None
+    warning = one_action_warning(s.config, inference.chunk_size)
+    if warning:
+        print(f"vote-ctrl: warning: {warning}", file=sys.stderr)
     try:
         yield inference
     finally:
