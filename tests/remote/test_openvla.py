@@ -16,7 +16,6 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
-from pathlib import Path
 from typing import Any
 
 import json_numpy
@@ -38,17 +37,15 @@ from vote_ctrl.policy.remote.openvla import OpenvlaTransport
 from vote_ctrl.serve.openvla import OpenvlaServer
 from vote_ctrl.serve.policy import Busy, PolicyRequest, ServedPolicy
 
-CHECKPOINT = Path(__file__).resolve().parents[2] / "robots" / "widowx" / "policies" / "pick_cube"
 INSTRUCTION = "pick up the red cube"
 TIMEOUT_S = 10.0  # socket timeouts of the tests: a hang fails a test instead of the suite
 
 
 # -- fixtures -----------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def policy() -> ServedPolicy:
-    p = ServedPolicy(CHECKPOINT, robot="widowx", task="pick_cube")
-    p.warm_up()
-    return p
+def policy(served: ServedPolicy) -> ServedPolicy:
+    """The session's served policy (tests/remote/conftest.py), loaded once for every file."""
+    return served
 
 
 @contextlib.contextmanager
