@@ -342,3 +342,27 @@ def test_bench_remote_reports_each_protocol_side_by_side() -> None:
         assert rows["224x224"]["bytes_sent"] > 5 * rows["server_size"]["bytes_sent"]
     json.dumps(res)
     assert "openvla_oft" in format_table(res)
+
+
+def test_eval_compares_ensembles_on_a_remote_policy(tmp_path: Path, openpi_server: Any) -> None:
+    url = f"ws://127.0.0.1:{openpi_server.port}"
+    res = run_cli(
+        "eval",
+        "--robot",
+        "widowx",
+        "--policy",
+        url,
+        "--ensembles",
+        "none,vote",
+        "--episodes",
+        "2",
+        "--quiet",
+        "--json",
+        cwd=tmp_path,
+    )
+    assert res.returncode == 0, res.stderr
+    table = json.loads(res.stdout.strip().splitlines()[-1])
+    (row,) = table["rows"]
+    assert row["policy"] == url + "/"
+    assert row["episodes"] == {"none": 2, "vote": 2}
+    assert row["success"] == {"none": 1.0, "vote": 1.0}  # seeds 0 and 1, as the local policy
