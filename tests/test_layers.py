@@ -25,6 +25,7 @@ LAYERS: dict[str, int] = {
     "chunks": 0,
     "ensemble": 0,
     "progress": 0,
+    "paths": 0,
     "robot": 1,
     "control": 2,
     "policy": 2,

@@ -19,6 +19,7 @@ from vote_ctrl import __version__
 from vote_ctrl.config import DEFAULT_ROBOT, DEFAULT_TASK, ClockKind, ResolvedConfig, load_config
 from vote_ctrl.ensemble import ENSEMBLES
 from vote_ctrl.errors import VoteCtrlError
+from vote_ctrl.schema import SchemaError
 
 # Headless rendering: MuJoCo picks its GL back end at import time (GLFW needs a display).
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -74,6 +75,19 @@ def _cmd_config_keys(args: argparse.Namespace) -> int:
 
 
 # -- bench -------------------------------------------------------------------------------------
+
+
+def _image_side(text: str) -> int:
+    """An image side for ``--image-size``, px (8..640: what the renderers take)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected a whole number of pixels, got {text!r}"
+        ) from None
+    if not 8 <= value <= 640:
+        raise argparse.ArgumentTypeError(f"an image side must lie in 8..640 px, got {value}")
+    return value
 
 
 def _positive(kind: type) -> Callable[[str], float]:
@@ -415,6 +429,22 @@ def _cmd_train(args: argparse.Namespace) -> int:
     given = {
         name: getattr(args, name) for name, _ in _train_fields() if getattr(args, name) is not None
     }
+    from vote_ctrl.paths import check_output_dir
+
+    if args.resume and args.overwrite:
+        raise VoteCtrlError("train: --resume continues DIR, --overwrite starts afresh: pick one")
+    check_output_dir(
+        args.out,
+        "train --out",
+        may_exist=args.resume or args.overwrite,
+        hint="add --resume to continue it or --overwrite to start afresh",
+    )
+    if args.overwrite:  # what a fresh run writes; nothing else of the folder is touched
+        import shutil
+
+        for name in ("best", "last"):
+            shutil.rmtree(Path(args.out) / name, ignore_errors=True)
+        (Path(args.out) / "train_log.jsonl").unlink(missing_ok=True)
     if args.resume:
         cfg = resume_config(args.out)
         changeable = {"steps", "precision", "num_threads", "val_every", "save_every", "log_every"}
@@ -636,13 +666,15 @@ def _eval_parser(sub: Any) -> None:
 def _collect_parser(sub: Any) -> None:
     col = sub.add_parser("collect", help="record scripted-expert demonstrations in simulation")
     _add_config_args(col)
-    col.add_argument("--episodes", type=int, default=100, help="successful episodes to keep")
+    col.add_argument(
+        "--episodes", type=_positive(int), default=100, help="successful episodes to keep (100)"
+    )
     col.add_argument("--out", metavar="DIR", required=True, help="dataset directory")
-    col.add_argument("--seed", type=int, default=None, help="first episode seed (run.seed)")
+    col.add_argument("--seed", type=int, default=None, help="first episode seed (run.seed; 0)")
     col.add_argument("--chunk", type=int, default=None, help="expert chunk size (sim.chunk)")
     col.add_argument(
         "--image-size",
-        type=int,
+        type=_image_side,
         nargs=2,
         metavar=("H", "W"),
         default=(64, 64),
@@ -656,7 +688,7 @@ def _collect_parser(sub: Any) -> None:
     )
     col.add_argument(
         "--workers",
-        type=int,
+        type=_positive(int),
         default=1,
         help="parallel collector processes (1); seeds interleave, merged in order",
     )
@@ -674,7 +706,19 @@ def _train_parser(sub: Any) -> None:
     )
     _add_train_args(tr)
     tr.add_argument("--resume", action="store_true", help="continue DIR/last where it stopped")
+    tr.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="start afresh in an existing training directory (its best/, last/ and log go)",
+    )
     tr.set_defaults(handler=_cmd_train)
+
+
+def _cmd_list(args: argparse.Namespace) -> int:
+    from vote_ctrl.sim.catalog import listing
+
+    print(listing(args.kind))
+    return 0
 
 
 # -- serve -------------------------------------------------------------------------------------
@@ -760,6 +804,9 @@ def build_parser() -> argparse.ArgumentParser:
     _train_parser(sub)
     _can_parsers(sub)
     _serve_parser(sub)
+    ls = sub.add_parser("list", help="what can be named: robots, tasks or policies, a line each")
+    ls.add_argument("kind", choices=("robots", "tasks", "policies"), help="what to list")
+    ls.set_defaults(handler=_cmd_list)
     parser.set_defaults(handler=lambda a: _usage(parser))
     return parser
 
@@ -783,6 +830,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return handler(args)
     except VoteCtrlError as exc:
         print(f"vote-ctrl: error: {exc}", file=sys.stderr)
+        return 2
+    except SchemaError as exc:  # a value refused by a section, from a flag's own parsing
+        print(f"vote-ctrl: error: {exc.key}: {exc.problem}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("vote-ctrl: interrupted", file=sys.stderr)

@@ -26,8 +26,22 @@ def data_dir(kind: str) -> Path:
     )
 
 
+def is_path(text: str) -> bool:
+    """Whether a ``--robot`` / ``--task`` value is a path (``./myrobot``, ``~/arms/x``,
+    ``tasks/mine.toml``, an absolute path) rather than the name of a shipped one."""
+    return "/" in text or text.startswith((".", "~")) or text.endswith(".toml")
+
+
 def robot_dir(name: str) -> Path:
-    """Folder of robot ``name`` (``robots/<name>/`` holding robot.toml and its MJCF)."""
+    """Folder of robot ``name``: ``robots/<name>/`` holding robot.toml and its MJCF, or, for a
+    path (:func:`is_path`, relative to the working directory), that folder, resolved."""
+    if is_path(name):
+        path = Path(name).expanduser().resolve()
+        if path.is_file() and path.name == "robot.toml":
+            path = path.parent
+        if not (path / "robot.toml").is_file():
+            raise ResourceError(f"robot folder {name!r} ({path}) has no robot.toml")
+        return path
     root = data_dir("robots")
     path = root / name
     if not (path / "robot.toml").is_file():
@@ -37,7 +51,13 @@ def robot_dir(name: str) -> Path:
 
 
 def task_file(name: str) -> Path:
-    """TOML file of task ``name`` (``sim/tasks/<name>.toml``)."""
+    """TOML file of task ``name`` (``sim/tasks/<name>.toml``), or, for a path (:func:`is_path`,
+    relative to the working directory), that file, resolved."""
+    if is_path(name):
+        path = Path(name).expanduser().resolve()
+        if not path.is_file():
+            raise ResourceError(f"task file {name!r} ({path}) not found")
+        return path
     root = data_dir("sim") / "tasks"
     path = root / f"{name}.toml"
     if not path.is_file():

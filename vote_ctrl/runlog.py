@@ -15,6 +15,7 @@ a half-written file in place of a good one.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import io
@@ -22,7 +23,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -114,6 +115,20 @@ class RunLog:
             w.writerow([*(row[f] for f in fields[:-1]), r.t_ready_s - r.t_obs_s])
         _atomic_write_bytes(out, buf.getvalue().encode())
         return out
+
+    @contextlib.contextmanager
+    def failed_on_error(self) -> Iterator[None]:
+        """Mark the run failed if the block raises (``summary.json``: ``"status": "failed"``
+        and the error), so a directory never holds only a config that looks like a run; the
+        exception goes on."""
+        try:
+            yield
+        except BaseException as exc:
+            if not (self.path / "summary.json").exists():
+                why = str(exc) or type(exc).__name__
+                with contextlib.suppress(OSError):
+                    self.write_json("summary", {"status": "failed", "error": why})
+            raise
 
     def write_json(self, name: str, data: Any) -> Path:
         out = self.path / f"{name}.json"

@@ -166,101 +166,105 @@ def _run(
     _confirm(robot, cfg, opts)
     log = RunLog.create(cfg.run.runs_dir, "hw")
     log.write_config(dataclasses.replace(resolved, config=cfg))
-    out = sys.stderr if opts.json else sys.stdout
-    clock = build_clock(cfg)
-    driver = make_driver(robot, cfg, clock, log.path / "bus.log" if cfg.can.record else None)
-    from vote_ctrl.runtime.inference import start_inference
+    with log.failed_on_error():
+        out = sys.stderr if opts.json else sys.stdout
+        clock = build_clock(cfg)
+        driver = make_driver(robot, cfg, clock, log.path / "bus.log" if cfg.can.record else None)
+        from vote_ctrl.runtime.inference import start_inference
 
-    print(
-        f"vote-ctrl hw: {robot.name} on {driver.bus.label}, policy {cfg.sim.policy}, "
-        f"{plan.describe}, {cfg.control.servo_hz:g} Hz servo, bus load "
-        f"{100 * driver.bus_load:.0f} %",
-        file=out,
-    )
-    t0 = time.perf_counter()
-    success: list[bool] = []
-    result = None
-    homed = False
-    with stop_signals() as stop:
-        inference = start_inference(cfg, plan.host)
-        warning = one_action_warning(cfg, inference.chunk_size)
-        if warning:
-            print(f"vote-ctrl hw: warning: {warning}", file=sys.stderr)
-        try:
-            state = driver.connect()
-            driver.enable()
-            homed = move_to(
-                driver,
-                clock,
-                robot.home_q,
-                cfg.control.servo_hz,
-                cfg.hw.home_speed_rad_s,
-                stop=stop,
-            )
-            driver.hold()  # the keeper holds home while the runner primes the policy
-            stack = ArmStack.build(cfg, robot, driver, max_steps=plan.max_steps)
-            until = None
-            if plan.success is not None:
-                check = plan.success
-
-                def until() -> bool:
-                    ok = check(clock.now())
-                    if ok and not success:
-                        success.append(True)
-                    return ok
-
-            runner = Runner(
-                cfg, stack, inference, source=plan.source(driver), driver=driver, clock=clock
-            )
-            if homed:
-                result = runner.run(
-                    episode={"seed": plan.seed}, max_steps=plan.max_steps, until=until, stop=stop
+        print(
+            f"vote-ctrl hw: {robot.name} on {driver.bus.label}, policy {cfg.sim.policy}, "
+            f"{plan.describe}, {cfg.control.servo_hz:g} Hz servo, bus load "
+            f"{100 * driver.bus_load:.0f} %",
+            file=out,
+        )
+        t0 = time.perf_counter()
+        success: list[bool] = []
+        result = None
+        homed = False
+        with stop_signals() as stop:
+            inference = start_inference(cfg, plan.host)
+            warning = one_action_warning(cfg, inference.chunk_size)
+            if warning:
+                print(f"vote-ctrl hw: warning: {warning}", file=sys.stderr)
+            try:
+                state = driver.connect()
+                driver.enable()
+                homed = move_to(
+                    driver,
+                    clock,
+                    robot.home_q,
+                    cfg.control.servo_hz,
+                    cfg.hw.home_speed_rad_s,
+                    stop=stop,
                 )
-            final = driver.state()  # the last feedback, from before close() let go
-        finally:
-            inference.close()
-            driver.close()
-        loop = result.loop if result is not None else None
-        summary: dict[str, Any] = {
-            "robot": robot.name,
-            "task": plan.task or None,
-            "policy": cfg.sim.policy,
-            "inputs": plan.describe,
-            "seed": plan.seed,
-            "success": bool(success) if plan.success is not None else None,
-            "homed": homed,
-            "initial_q": [round(float(x), 4) for x in state.q],
-            "final_q": [round(float(x), 4) for x in final.q],
-            "action_ticks": len(loop.action) if loop else 0,
-            "servo_ticks": len(loop.servo) if loop else 0,
-            "faults": [f"{f.kind}: {f.message}" for f in loop.faults] if loop else [],
-            "motor_faults": driver.fault_messages(),
-            "stopped_by": (loop.stopped_by if loop else None) or stop.reason or "completed",
-            "interrupted": bool(loop.interrupted) if loop else stop.requested,
-            "rested": bool(result.rested) if result else False,
-            "can": driver.stats(),
-            "wall_s": round(time.perf_counter() - t0, 2),
-            "run_dir": str(log.path),
-        }
-        if result is not None:
-            summary |= _policy_counts(result)
-            log.write_chunks(result.chunks)
-            log.write_arrays(
-                "ticks", {f"loop_{k}": v for k, v in result.loop.action.as_arrays().items()}
-            )
-            log.write_json("faults", [dataclasses.asdict(f) for f in result.loop.faults])
-        if cfg.can.record:
-            summary["bus_log"] = str(log.path / "bus.log")
-        log.write_json("summary", summary)
-    verdict = {True: "success", False: "no success", None: "done"}[summary["success"]]
-    print(
-        f"{verdict}; stopped by {summary['stopped_by']}; {summary['servo_ticks']} servo ticks; "
-        f"faults: {len(summary['faults'])}; record {log.path}",
-        file=out,
-    )
-    if opts.json:
-        print(json.dumps(summary))
-    if stop.exit_code:
-        return stop.exit_code
-    failed = summary["faults"] or summary["success"] is False or not homed
-    return 1 if failed else 0
+                driver.hold()  # the keeper holds home while the runner primes the policy
+                stack = ArmStack.build(cfg, robot, driver, max_steps=plan.max_steps)
+                until = None
+                if plan.success is not None:
+                    check = plan.success
+
+                    def until() -> bool:
+                        ok = check(clock.now())
+                        if ok and not success:
+                            success.append(True)
+                        return ok
+
+                runner = Runner(
+                    cfg, stack, inference, source=plan.source(driver), driver=driver, clock=clock
+                )
+                if homed:
+                    result = runner.run(
+                        episode={"seed": plan.seed},
+                        max_steps=plan.max_steps,
+                        until=until,
+                        stop=stop,
+                    )
+                final = driver.state()  # the last feedback, from before close() let go
+            finally:
+                inference.close()
+                driver.close()
+            loop = result.loop if result is not None else None
+            summary: dict[str, Any] = {
+                "robot": robot.name,
+                "task": plan.task or None,
+                "policy": cfg.sim.policy,
+                "inputs": plan.describe,
+                "seed": plan.seed,
+                "success": bool(success) if plan.success is not None else None,
+                "homed": homed,
+                "initial_q": [round(float(x), 4) for x in state.q],
+                "final_q": [round(float(x), 4) for x in final.q],
+                "action_ticks": len(loop.action) if loop else 0,
+                "servo_ticks": len(loop.servo) if loop else 0,
+                "faults": [f"{f.kind}: {f.message}" for f in loop.faults] if loop else [],
+                "motor_faults": driver.fault_messages(),
+                "stopped_by": (loop.stopped_by if loop else None) or stop.reason or "completed",
+                "interrupted": bool(loop.interrupted) if loop else stop.requested,
+                "rested": bool(result.rested) if result else False,
+                "can": driver.stats(),
+                "wall_s": round(time.perf_counter() - t0, 2),
+                "run_dir": str(log.path),
+            }
+            if result is not None:
+                summary |= _policy_counts(result)
+                log.write_chunks(result.chunks)
+                log.write_arrays(
+                    "ticks", {f"loop_{k}": v for k, v in result.loop.action.as_arrays().items()}
+                )
+                log.write_json("faults", [dataclasses.asdict(f) for f in result.loop.faults])
+            if cfg.can.record:
+                summary["bus_log"] = str(log.path / "bus.log")
+            log.write_json("summary", summary)
+        verdict = {True: "success", False: "no success", None: "done"}[summary["success"]]
+        print(
+            f"{verdict}; stopped by {summary['stopped_by']}; {summary['servo_ticks']} servo ticks; "
+            f"faults: {len(summary['faults'])}; record {log.path}",
+            file=out,
+        )
+        if opts.json:
+            print(json.dumps(summary))
+        if stop.exit_code:
+            return stop.exit_code
+        failed = summary["faults"] or summary["success"] is False or not homed
+        return 1 if failed else 0

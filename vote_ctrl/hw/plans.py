@@ -104,8 +104,8 @@ def emulator_plan(cfg: Config, robot: Robot, policy: str, scene_port: int) -> Ru
         pinfo = read_policy_info(policy)
         image_size, wrist_size, camera = pinfo.image_size, pinfo.wrist_size, pinfo.camera or camera
     host = host_spec(
-        robot=robot.name,
-        task=task.name,
+        robot=robot.ref,
+        task=task.ref,
         policy=policy,
         chunk=cfg.sim.chunk,
         camera=camera,
@@ -148,7 +148,7 @@ def camera_plan(
         cams = {MAIN_CAMERA: OpenCVCamera(main, None, MAIN_CAMERA)}
         if wrist.kind == "opencv":
             cams[WRIST_CAMERA] = OpenCVCamera(wrist, None, WRIST_CAMERA)
-        host = remote_spec(policy, cfg.remote, robot.name, WRIST_CAMERA in cams)
+        host = remote_spec(policy, cfg.remote, robot.ref, WRIST_CAMERA in cams)
         return _camera_run(cfg, cams, host)
     pinfo = read_policy_info(policy)
     if pinfo.image_size is None:

@@ -20,6 +20,7 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
+from vote_ctrl.errors import ResourceError
 from vote_ctrl.resources import robot_dir
 from vote_ctrl.robot.description import (
     ActionSpec,
@@ -185,6 +186,17 @@ class Robot:
     @property
     def name(self) -> str:
         return self.description.name
+
+    @property
+    def ref(self) -> str:
+        """How another process loads this robot: its name when it is the shipped robot of
+        that name, else its folder (absolute): a robot of the user's own, ``--robot ./mine``."""
+        try:
+            if robot_dir(self.name).resolve() == self.description.source.parent.resolve():
+                return self.name
+        except ResourceError:
+            pass
+        return str(self.description.source.parent.resolve())
 
     @property
     def joints(self) -> JointSpec:

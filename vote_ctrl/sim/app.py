@@ -7,6 +7,7 @@ run them, print progress and tables, and leave a run directory (DESIGN.md sectio
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import sys
 import time
@@ -17,8 +18,9 @@ from typing import Any
 
 import numpy as np
 
-from vote_ctrl.config import DEFAULT_ROBOT, DEFAULT_TASK, Config, ResolvedConfig
+from vote_ctrl.config import DEFAULT_ROBOT, DEFAULT_TASK, DEFAULTS, Config, ResolvedConfig
 from vote_ctrl.errors import VoteCtrlError
+from vote_ctrl.paths import check_output_dir
 from vote_ctrl.policy.remote.client import RemoteError, is_remote, parse_endpoint
 from vote_ctrl.policy.vote.meta import read_policy_info
 from vote_ctrl.progress import TextProgressBar
@@ -59,7 +61,9 @@ class SimSetup:
     host: HostSpec | None = None
     """How the policy side is built (in the worker, or on the planner thread)."""
     chunk_size: int = 0
-    """Actions per chunk of the policy."""
+    """Actions per chunk of the policy (0: a server's, known once connected)."""
+    resolved: ResolvedConfig | None = None
+    """The configuration that runs, with where each value came from (what the record keeps)."""
 
 
 def default_checkpoint(robot: str, task: str) -> Path | None:
@@ -107,9 +111,73 @@ def expert_config(config: Config) -> ExpertConfig:
     return ExpertConfig(square_up=config.sim.expert_square_up)
 
 
+def _given(resolved: ResolvedConfig, key: str) -> str | None:
+    """Where ``key`` was set (``--chunk``, a file), or None when it is the default."""
+    origin = resolved.origin.get(key, DEFAULTS)
+    return None if origin == DEFAULTS else origin
+
+
+def in_effect(resolved: ResolvedConfig, values: dict[str, Any], why: str) -> ResolvedConfig:
+    """``resolved`` with ``values`` (dotted keys) replacing what was asked: a key the user set
+    to something else gets a warning naming where it was set, and the record says ``why``
+    (``config.toml`` in the run directory is the configuration that ran)."""
+    config, origin = resolved.config, dict(resolved.origin)
+    for key, value in values.items():
+        section, name = key.split(".")
+        asked = getattr(getattr(config, section), name)
+        if asked == value:
+            continue
+        where = _given(resolved, key)
+        if where is not None:
+            print(
+                f"vote-ctrl: warning: {key} = {asked!r} (from {where}) does not apply: {why} "
+                f"gives {value!r}, which is what runs and is recorded",
+                file=sys.stderr,
+            )
+        part = dataclasses.replace(getattr(config, section), **{name: value})
+        config = dataclasses.replace(config, **{section: part})
+        origin[key] = why
+    return dataclasses.replace(resolved, config=config, origin=origin)
+
+
+def check_latency(resolved: ResolvedConfig, chunk: int | None) -> None:
+    """The simulated policy latency (``--latency-ms``, ``[latency]``) applies to the simulated
+    clock only: set on the wall clock it is refused (the latency there is the real one). A
+    latency that outlives every chunk's horizon is warned about: no action could execute."""
+    config = resolved.config
+    keys = [f"latency.{f.name}" for f in dataclasses.fields(config.latency) if f.name != "model"]
+    keys.append("latency.model")  # named last: a value is the clearer culprit
+    given = [(k, w) for k in keys if (w := _given(resolved, k)) is not None]
+    if config.run.clock == "wall" and given:
+        key, where = given[0]
+        raise VoteCtrlError(
+            f"{key} (from {where}) models the policy's latency on the simulated clock; with "
+            "--clock wall the latency is the real one: drop it, or run with --clock sim"
+        )
+    if config.run.clock != "sim" or not chunk:
+        return
+    lat = config.latency
+    typical = {
+        "constant": lat.constant_s,
+        "normal": lat.mean_s,
+        "lognormal": lat.median_s,
+    }.get(lat.model)
+    horizon = (chunk + config.control.step_offset) / config.control.action_hz
+    if typical is not None and max(typical, lat.min_s) >= horizon:
+        print(
+            f"vote-ctrl: warning: the policy latency ({max(typical, lat.min_s):g} s, "
+            f"latency.{lat.model}) is not shorter than a chunk's horizon ({chunk} actions at "
+            f"{config.control.action_hz:g} Hz = {horizon:g} s): every chunk arrives after its "
+            "last step, so no action can ever be executed",
+            file=sys.stderr,
+        )
+
+
 def setup(resolved: ResolvedConfig) -> SimSetup:
     """Load the robot, the task and the scene, read what the policy needs (a checkpoint's
-    config.json only: its weights load where the policy runs) and describe the policy host."""
+    config.json only: its weights load where the policy runs) and describe the policy host.
+    ``SimSetup.resolved`` is the configuration that runs: a checkpoint's own chunk size,
+    image size and camera replace what was asked (with a warning when it was asked)."""
     config = resolved.config
     if not config.run.robot:
         raise VoteCtrlError("sim needs --robot (e.g. --robot widowx)")
@@ -121,15 +189,27 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
     image_size: tuple[int, int] | None = None
     wrist_size: tuple[int, int] | None = None
     camera = config.sim.camera
-    chunk = config.sim.chunk
+    chunk: int | None = config.sim.chunk
     if is_remote(policy_name):
-        pass  # sizes and chunk size: the server's metadata, read where the policy runs
+        chunk = None  # sizes and chunk size: the server's metadata, read where the policy runs
     elif policy_name != "scripted":
         info = read_policy_info(policy_name)
         image_size = info.image_size
         wrist_size = info.wrist_size
         camera = info.camera or camera  # the camera the checkpoint was trained on wins
         chunk = info.chunk_size
+        resolved = in_effect(
+            resolved,
+            {
+                "sim.chunk": info.chunk_size,
+                "sim.camera": camera,
+                "sim.image_width": image_size[1],
+                "sim.image_height": image_size[0],
+            },
+            f"the checkpoint {Path(policy_name).name}",
+        )
+        config = resolved.config
+    check_latency(resolved, chunk)
     try:
         scene.camera_id(camera)
     except ValueError as exc:
@@ -140,8 +220,8 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
         except ValueError as exc:
             raise VoteCtrlError(f"{policy_name}: {exc}") from None
     host = host_spec(
-        robot=robot.name,
-        task=task.name,
+        robot=robot.ref,
+        task=task.ref,
         policy=policy_name,
         camera=camera,
         image_size=image_size,
@@ -152,7 +232,17 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
         remote=config.remote if is_remote(policy_name) else None,
     )
     return SimSetup(
-        config, robot, task, scene, policy_name, image_size, camera, wrist_size, host, chunk
+        config,
+        robot,
+        task,
+        scene,
+        policy_name,
+        image_size,
+        camera,
+        wrist_size,
+        host,
+        chunk or 0,
+        resolved,
     )
 
 
@@ -173,22 +263,58 @@ EPISODE_COLUMNS = (
     ("seed", "seed"),
     ("success", "success"),
     ("steps_to_success", "steps"),
-    ("action_ticks", "ticks"),
-    ("deadline_misses", "misses"),
+    ("action_ticks", "act ticks"),
+    ("action_misses", "act miss"),
+    ("servo_ticks", "servo ticks"),
+    ("servo_misses", "servo miss"),
     ("safety_interventions", "filter"),
     ("stale_dropped", "stale"),
     ("committee_mean", "committee"),
     ("latency_p50_ms", "lat p50 ms"),
     ("latency_p99_ms", "lat p99 ms"),
 )
+EPISODE_LEGEND = (
+    "act ticks: action steps run ({action_hz:g} Hz); servo ticks: {servo_hz:g} Hz commands; "
+    "miss: ticks that started after their deadline; filter: servo ticks the safety filter "
+    "changed; stale: predictions dropped because their step was past; lat: chunk latency, "
+    "observation to ready"
+)
 
 
-def episode_table(rows: list[dict[str, Any]]) -> str:
-    head = "  ".join(f"{title:>10}" for _, title in EPISODE_COLUMNS)
+def episode_table(rows: list[dict[str, Any]], config: Config | None = None) -> str:
+    """The per-episode table, with a legend of its units when ``config`` is given."""
+    head = "  ".join(f"{title:>11}" for _, title in EPISODE_COLUMNS)
     lines = [head]
     for r in rows:
-        lines.append("  ".join(f"{_fmt(r[key]):>10}" for key, _ in EPISODE_COLUMNS))
+        lines.append("  ".join(f"{_fmt(r.get(key)):>11}" for key, _ in EPISODE_COLUMNS))
+    if config is not None:
+        c = config.control
+        lines.append(EPISODE_LEGEND.format(action_hz=c.action_hz, servo_hz=c.servo_hz))
     return "\n".join(lines)
+
+
+UNITS = {
+    "action_ticks": "action steps run (control.action_hz)",
+    "servo_ticks": "servo commands (control.servo_hz)",
+    "deadline_misses": "action_misses + servo_misses",
+    "action_misses": "action ticks that started after their deadline",
+    "servo_misses": "servo ticks that started after their deadline",
+    "safety_interventions": "servo ticks the safety filter changed",
+    "stale_dropped": "predictions (one action for one step) dropped: their step was past",
+    "chunks": "chunks that entered the history",
+    "invalid_chunks": "chunks rejected by the validation (invalid_reasons says why)",
+    "policy_errors": "requests whose policy call failed (last_policy_error says why)",
+    "latency_p50_ms": "chunk latency, observation to ready, ms",
+}
+"""What each count of a summary counts (``summary.json`` carries it as ``units``)."""
+
+
+def _merged(counts: Iterator[dict[str, int]]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for c in counts:
+        for k, v in c.items():
+            out[k] = out.get(k, 0) + int(v)
+    return out
 
 
 def summarize(rows: list[dict[str, Any]], results: list[EpisodeResult]) -> dict[str, Any]:
@@ -209,7 +335,16 @@ def summarize(rows: list[dict[str, Any]], results: list[EpisodeResult]) -> dict[
             float(np.mean([r["steps_to_success"] for r in succ])) if succ else None
         ),
         "action_ticks": int(sum(r["action_ticks"] for r in rows)),
+        "servo_ticks": int(sum(r["servo_ticks"] for r in rows)),
         "deadline_misses": int(sum(r["deadline_misses"] for r in rows)),
+        "action_misses": int(sum(r["action_misses"] for r in rows)),
+        "servo_misses": int(sum(r["servo_misses"] for r in rows)),
+        "chunks": int(sum(r["chunks"] for r in rows)),
+        "invalid_chunks": int(sum(r["invalid_chunks"] for r in rows)),
+        "invalid_reasons": _merged(r["invalid_reasons"] for r in rows),
+        "last_policy_error": next(
+            (r["last_policy_error"] for r in reversed(rows) if r["last_policy_error"]), None
+        ),
         "safety_interventions": int(sum(r["safety_interventions"] for r in rows)),
         "stale_dropped": int(sum(r["stale_dropped"] for r in rows)),
         "policy_errors": int(sum(r["policy_errors"] for r in rows)),
@@ -323,62 +458,72 @@ def sim_command(resolved: ResolvedConfig, args: SimOptions) -> int:
     s = setup(resolved)
     cfg = s.config
     log = RunLog.create(cfg.run.runs_dir, "sim")
-    log.write_config(resolved)
-    seeds = [cfg.run.seed + i for i in range(cfg.sim.episodes)]
-    out = sys.stderr if args.json else sys.stdout
-    print(
-        f"vote-ctrl sim: robot {cfg.run.robot}, task {s.task.name}, policy "
-        f"{s.policy_name}, ensemble {cfg.ensemble.kind}, clock {cfg.run.clock}, "
-        f"{cfg.control.action_hz:g} Hz actions / {cfg.control.servo_hz:g} Hz servo, "
-        f"planner {cfg.planner.mode}, {len(seeds)} episode(s)",
-        file=out,
-    )
-    t0 = time.perf_counter()
-    video_fps = cfg.sim.video_fps if args.video else None
-    with stop_signals() as stop:
-        with policy_inference(s) as inference:
-            results, rows = run_episodes(
-                s,
-                seeds,
-                inference,
-                run_dir=log.path,
-                stop=stop,
-                video_fps=video_fps,
-                quiet=args.quiet,
-            )
-            worker = inference.info()
-        summary = summarize(rows, results) | {
-            "robot": cfg.run.robot,
-            "task": s.task.name,
-            "policy": s.policy_name,
-            "ensemble": cfg.ensemble.kind,
-            "clock": cfg.run.clock,
-            "planner": cfg.planner.mode,
-            "inference": worker,
-            "stopped_by": stop.reason or "completed",
-            "rested": bool(results[-1].rested) if results else True,
-            "wall_s": round(time.perf_counter() - t0, 2),
-            "run_dir": str(log.path),
-        }
-        if args.video and results and not stop.requested:
-            from vote_ctrl.sim.video import write_video
+    log.write_config(s.resolved or resolved)
+    with log.failed_on_error():
+        seeds = [cfg.run.seed + i for i in range(cfg.sim.episodes)]
+        out = sys.stderr if args.json else sys.stdout
+        print(
+            f"vote-ctrl sim: robot {cfg.run.robot}, task {s.task.name}, policy "
+            f"{s.policy_name}, ensemble {cfg.ensemble.kind}, clock {cfg.run.clock}, "
+            f"{cfg.control.action_hz:g} Hz actions / {cfg.control.servo_hz:g} Hz servo, "
+            f"planner {cfg.planner.mode}, {len(seeds)} episode(s)",
+            file=out,
+        )
+        t0 = time.perf_counter()
+        video_fps = cfg.sim.video_fps if args.video else None
+        with stop_signals() as stop:
+            with policy_inference(s) as inference:
+                results, rows = run_episodes(
+                    s,
+                    seeds,
+                    inference,
+                    run_dir=log.path,
+                    stop=stop,
+                    video_fps=video_fps,
+                    quiet=args.quiet,
+                )
+                worker = inference.info()
+            summary = summarize(rows, results) | {
+                "robot": cfg.run.robot,
+                "task": s.task.name,
+                "policy": s.policy_name,
+                "ensemble": cfg.ensemble.kind,
+                "clock": cfg.run.clock,
+                "planner": cfg.planner.mode,
+                "inference": worker,
+                "stopped_by": stop.reason or "completed",
+                "interrupted": stop.requested,
+                "rested": bool(results[-1].rested) if results else True,
+                "wall_s": round(time.perf_counter() - t0, 2),
+                "run_dir": str(log.path),
+            }
+            if args.video and results and not stop.requested:
+                from vote_ctrl.sim.video import write_video
 
-            video = write_video(args.video, s, results[0], cfg)
-            summary["video"] = str(video)
-        log.write_json("summary", summary | {"per_episode": rows})
-        print(episode_table(rows), file=out)
-        print(_summary_text(summary), file=out)
-        if args.json:
-            print(json.dumps(summary))
-    return stop.exit_code or 0
+                video = write_video(args.video, s, results[0], cfg)
+                summary["video"] = str(video)
+            log.write_json("summary", summary | {"units": UNITS, "per_episode": rows})
+            print(episode_table(rows, cfg), file=out)
+            print(_summary_text(summary), file=out)
+            if args.json:
+                print(json.dumps(summary))
+        return stop.exit_code or 0
 
 
 def _summary_text(sm: dict[str, Any]) -> str:
-    lat = (
-        f"chunk latency p50 {sm['latency_p50_ms']} ms, p99 {sm['latency_p99_ms']} ms"
-        if sm["latency_p50_ms"] is not None
-        else "no chunks"
-    )
+    if sm["latency_p50_ms"] is not None:
+        lat = f"chunk latency p50 {sm['latency_p50_ms']} ms, p99 {sm['latency_p99_ms']} ms"
+    else:
+        lat = "no chunk arrived"
+    rejected = ""
+    if sm.get("invalid_chunks") or sm.get("policy_errors"):
+        reasons = ", ".join(f"{k} {v}" for k, v in sorted(sm.get("invalid_reasons", {}).items()))
+        rejected = (
+            f"; {sm['invalid_chunks']} chunks rejected{f' ({reasons})' if reasons else ''}, "
+            f"{sm['policy_errors']} policy errors"
+        )
+        if sm.get("last_policy_error"):
+            rejected += f" (last: {sm['last_policy_error']})"
     steps = f"{sm['steps_to_success_mean']:.1f}" if sm["steps_to_success_mean"] is not None else "-"
     stopped = (
         f" ({sm['interrupted_episodes']} interrupted by {sm['stopped_by']}, not counted)"
@@ -387,9 +532,10 @@ def _summary_text(sm: dict[str, Any]) -> str:
     )
     return (
         f"success {sm['success_rate'] * 100:.1f}% of {sm['episodes']}{stopped}; steps to success "
-        f"{steps}; {sm['action_ticks']} action ticks; {sm['deadline_misses']} deadline misses; "
+        f"{steps}; {sm['action_ticks']} action ticks ({sm['action_misses']} late), "
+        f"{sm['servo_ticks']} servo ticks ({sm['servo_misses']} late); "
         f"{sm['safety_interventions']} safety-filter interventions; {sm['stale_dropped']} "
-        f"stale predictions dropped; {lat}\nrun: {sm['run_dir']}"
+        f"stale predictions dropped; {sm['chunks']} chunks{rejected}; {lat}\nrun: {sm['run_dir']}"
     )
 
 
@@ -400,6 +546,12 @@ def collect_command(resolved: ResolvedConfig, args: CollectOptions) -> int:
     from vote_ctrl.sim.collect import CollectJob, collect_parallel
 
     cfg = resolved.config
+    check_output_dir(
+        args.out,
+        "collect --out",
+        may_exist=args.overwrite,
+        hint="add --overwrite to replace the dataset there",
+    )
     robot = load_robot(cfg.run.robot or DEFAULT_ROBOT)
     task = load_task(cfg.run.task or DEFAULT_TASK)
     scene = build_scene(robot, task)
@@ -415,8 +567,8 @@ def collect_command(resolved: ResolvedConfig, args: CollectOptions) -> int:
         raise VoteCtrlError(f"sim.camera: {exc}") from None
     job = CollectJob(
         config=cfg,
-        robot=robot.name,
-        task=task.name,
+        robot=robot.ref,
+        task=task.ref,
         episodes=args.episodes,
         seed0=cfg.run.seed,
         seed_step=1,

@@ -18,9 +18,11 @@ from typing import Any
 from vote_ctrl.config import Config, ResolvedConfig
 from vote_ctrl.ensemble import ENSEMBLES
 from vote_ctrl.errors import VoteCtrlError
+from vote_ctrl.paths import check_output_dir
 from vote_ctrl.policy.remote.client import is_remote
 from vote_ctrl.runlog import RunLog
 from vote_ctrl.runtime.signals import StopRequest, stop_signals
+from vote_ctrl.schema import SchemaError
 from vote_ctrl.sim.app import policy_inference, run_episodes, setup, summarize
 from vote_ctrl.sim.session import write_episode
 
@@ -144,94 +146,100 @@ def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
             "(vote:paper / vote:upstream pick the tie rule)"
         )
     noise = parse_noise(args.noise)
+    if args.out is not None:
+        check_output_dir(args.out, "eval --out", may_exist=True)
     policies = [p.strip() for p in (resolved.config.sim.policy).split(",") if p.strip()]
-    base = _with(resolved.config, sim=noise) if noise else resolved.config
+    try:
+        base = _with(resolved.config, sim=noise) if noise else resolved.config
+    except SchemaError as exc:
+        raise VoteCtrlError(f"--noise {args.noise}: {exc.problem} ({exc.key})") from None
     log = RunLog.create(base.run.runs_dir, "eval")
     log.write_config(dataclasses.replace(resolved, config=base))
-    seeds = [base.run.seed + i for i in range(args.episodes)]
-    out = sys.stderr if args.json else sys.stdout
-    rows: list[dict[str, Any]] = []
-    t0 = time.perf_counter()
-    task_name = ""
-    stop = StopRequest()
-    with stop_signals(stop):
-        for policy in policies:
-            if stop.requested:
-                break
-            cfg = _with(base, sim={"policy": policy})
-            s = setup(dataclasses.replace(resolved, config=cfg))
-            task_name = s.task.name
-            label = (
-                "scripted expert"
-                if s.policy_name == "scripted"
-                else s.policy_name
-                if is_remote(s.policy_name)
-                else Path(s.policy_name).name
-            )
-            row: dict[str, Any] = {
-                "policy": label,
-                "path": s.policy_name,
-                "success": {},
-                "steps_to_success": {},
-                "stale_dropped": {},
-                "safety_interventions": {},
-                "episodes": {},
-            }
-            with policy_inference(s) as inference:
-                for ens in ensembles:
-                    if stop.requested:
-                        break
-                    s.config = _with(cfg, ensemble=settings[ens] or {})
-                    sub = log.path / f"{label.replace(' ', '_')}-{ens.replace(':', '_')}"
-                    results, ep_rows = run_episodes(
-                        s,
-                        seeds,
-                        inference,
-                        run_dir=None,
-                        stop=stop,
-                        label=f"{label} {ens}",
-                        quiet=args.quiet,
-                    )
-                    sm = summarize(ep_rows, results)
-                    sub.mkdir(parents=True, exist_ok=True)
-                    for i, ep in enumerate(results):
-                        if not ep.success:  # keep the failures (and an interrupted one)
-                            write_episode(sub, i, ep, s.config)
-                    RunLog(sub).write_json("summary", sm | {"per_episode": ep_rows})
-                    row["success"][ens] = sm["success_rate"]
-                    row["episodes"][ens] = sm["episodes"]
-                    row["steps_to_success"][ens] = sm["steps_to_success_mean"]
-                    row["stale_dropped"][ens] = sm["stale_dropped"]
-                    row["safety_interventions"][ens] = sm["safety_interventions"]
-                    print(
-                        f"{label:>24} {ens:>9}: success {sm['success_rate'] * 100:5.1f}% "
-                        f"of {sm['episodes']}",
-                        file=out,
-                    )
-            rows.append(row)
-    lat = base.latency
-    table = {
-        "task": task_name,
-        "ensembles": ensembles,
-        "episodes": len(seeds),
-        "seeds": seeds,
-        "noise": args.noise or "none",
-        "latency": (f"{lat.constant_s * 1e3:g} ms" if lat.model == "constant" else lat.model),
-        "rows": rows,
-        "stopped_by": stop.reason or "completed",
-        "wall_s": round(time.perf_counter() - t0, 1),
-        "run_dir": str(log.path),
-    }
-    md = markdown_table(table)
-    dest = args.out or log.path
-    dest.mkdir(parents=True, exist_ok=True)
-    (dest / "table.md").write_text(md + "\n")
-    (dest / "table.json").write_text(json.dumps(table, indent=2) + "\n")
-    if dest != log.path:
-        (log.path / "table.md").write_text(md + "\n")
-        (log.path / "table.json").write_text(json.dumps(table, indent=2) + "\n")
-    print(md, file=out)
-    print(f"saved {dest / 'table.md'} and table.json; run: {log.path}", file=out)
-    if args.json:
-        print(json.dumps(table))
-    return stop.exit_code or 0
+    with log.failed_on_error():
+        seeds = [base.run.seed + i for i in range(args.episodes)]
+        out = sys.stderr if args.json else sys.stdout
+        rows: list[dict[str, Any]] = []
+        t0 = time.perf_counter()
+        task_name = ""
+        stop = StopRequest()
+        with stop_signals(stop):
+            for policy in policies:
+                if stop.requested:
+                    break
+                cfg = _with(base, sim={"policy": policy})
+                s = setup(dataclasses.replace(resolved, config=cfg))
+                task_name = s.task.name
+                label = (
+                    "scripted expert"
+                    if s.policy_name == "scripted"
+                    else s.policy_name
+                    if is_remote(s.policy_name)
+                    else Path(s.policy_name).name
+                )
+                row: dict[str, Any] = {
+                    "policy": label,
+                    "path": s.policy_name,
+                    "success": {},
+                    "steps_to_success": {},
+                    "stale_dropped": {},
+                    "safety_interventions": {},
+                    "episodes": {},
+                }
+                with policy_inference(s) as inference:
+                    for ens in ensembles:
+                        if stop.requested:
+                            break
+                        s.config = _with(cfg, ensemble=settings[ens] or {})
+                        sub = log.path / f"{label.replace(' ', '_')}-{ens.replace(':', '_')}"
+                        results, ep_rows = run_episodes(
+                            s,
+                            seeds,
+                            inference,
+                            run_dir=None,
+                            stop=stop,
+                            label=f"{label} {ens}",
+                            quiet=args.quiet,
+                        )
+                        sm = summarize(ep_rows, results)
+                        sub.mkdir(parents=True, exist_ok=True)
+                        for i, ep in enumerate(results):
+                            if not ep.success:  # keep the failures (and an interrupted one)
+                                write_episode(sub, i, ep, s.config)
+                        RunLog(sub).write_json("summary", sm | {"per_episode": ep_rows})
+                        row["success"][ens] = sm["success_rate"]
+                        row["episodes"][ens] = sm["episodes"]
+                        row["steps_to_success"][ens] = sm["steps_to_success_mean"]
+                        row["stale_dropped"][ens] = sm["stale_dropped"]
+                        row["safety_interventions"][ens] = sm["safety_interventions"]
+                        print(
+                            f"{label:>24} {ens:>9}: success {sm['success_rate'] * 100:5.1f}% "
+                            f"of {sm['episodes']}",
+                            file=out,
+                        )
+                rows.append(row)
+        lat = base.latency
+        table = {
+            "task": task_name,
+            "ensembles": ensembles,
+            "episodes": len(seeds),
+            "seeds": seeds,
+            "noise": args.noise or "none",
+            "latency": (f"{lat.constant_s * 1e3:g} ms" if lat.model == "constant" else lat.model),
+            "rows": rows,
+            "stopped_by": stop.reason or "completed",
+            "wall_s": round(time.perf_counter() - t0, 1),
+            "run_dir": str(log.path),
+        }
+        md = markdown_table(table)
+        dest = args.out or log.path
+        dest.mkdir(parents=True, exist_ok=True)
+        (dest / "table.md").write_text(md + "\n")
+        (dest / "table.json").write_text(json.dumps(table, indent=2) + "\n")
+        if dest != log.path:
+            (log.path / "table.md").write_text(md + "\n")
+            (log.path / "table.json").write_text(json.dumps(table, indent=2) + "\n")
+        print(md, file=out)
+        print(f"saved {dest / 'table.md'} and table.json; run: {log.path}", file=out)
+        if args.json:
+            print(json.dumps(table))
+        return stop.exit_code or 0

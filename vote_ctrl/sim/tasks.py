@@ -34,7 +34,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import ConfigDict, Field
 
-from vote_ctrl.errors import FileError
+from vote_ctrl.errors import FileError, ResourceError
 from vote_ctrl.resources import task_file
 from vote_ctrl.schema import (
     Fraction,
@@ -178,6 +178,17 @@ class TaskSpec:
     bowl: BowlSpec | None
     placement: PlacementSpec
     success: SuccessSpec
+
+    @property
+    def ref(self) -> str:
+        """How another process loads this task: its name when it is the shipped task of that
+        name, else its file (absolute): a task file of the user's own, ``--task ./mine.toml``."""
+        try:
+            if task_file(self.name).resolve() == Path(self.source).resolve():
+                return self.name
+        except ResourceError:
+            pass
+        return str(Path(self.source).resolve())
 
     @property
     def object_names(self) -> tuple[str, ...]:

@@ -232,7 +232,7 @@ class DatasetWriter:
             else:
                 raise DatasetError(
                     self.root,
-                    "directory exists and is not empty (pass overwrite=True or append=True)",
+                    "directory exists and is not empty (vote-ctrl collect --overwrite replaces it)",
                 )
         self.root.mkdir(parents=True, exist_ok=True)
         json.dumps(self.info)  # fail now, not after the first episode, if info is not JSON
@@ -507,6 +507,9 @@ class NormStats:
                 )
         if vals["proprio_mean"].shape != vals["proprio_std"].shape:
             raise ValueError("proprio_mean and proprio_std differ in shape")
+        for k, v in vals.items():
+            if k != "mask" and not np.isfinite(v).all():
+                raise ValueError(f"normalization {k} holds a non-finite value: {v.tolist()}")
         return cls(**vals)
 
 

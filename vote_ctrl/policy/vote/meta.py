@@ -45,7 +45,9 @@ class _Tokenizer(Schema):
     max_len: Annotated[int, Field(ge=3)]
 
 
-_PerDim = Annotated[list[float], Field(min_length=ACTION_DIM, max_length=ACTION_DIM)]
+_Finite = Annotated[float, Field(allow_inf_nan=False)]
+"""A statistic must be a real number: a NaN scale would turn every chunk into NaN."""
+_PerDim = Annotated[list[_Finite], Field(min_length=ACTION_DIM, max_length=ACTION_DIM)]
 """One number per action dimension."""
 _MaskPerDim = Annotated[list[bool], Field(min_length=ACTION_DIM, max_length=ACTION_DIM)]
 
@@ -59,8 +61,8 @@ class _Normalization(Schema):
     min: _PerDim
     max: _PerDim
     mask: _MaskPerDim
-    proprio_mean: list[float]
-    proprio_std: list[float]
+    proprio_mean: list[_Finite]
+    proprio_std: list[_Finite]
 
 
 class _Weights(Schema):
