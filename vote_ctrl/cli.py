@@ -77,6 +77,25 @@ def _cmd_config_keys(args: argparse.Namespace) -> int:
 # -- bench -------------------------------------------------------------------------------------
 
 
+def _count(text: str) -> int:
+    """A whole number >= 0."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {value}")
+    return value
+
+
+def _port(text: str) -> int:
+    """A TCP port, 0..65535 (0: any free one, where a command allows it)."""
+    value = _count(text)
+    if value > 65535:
+        raise argparse.ArgumentTypeError(f"a port lies in 0..65535, got {value}")
+    return value
+
+
 def _image_side(text: str) -> int:
     """An image side for ``--image-size``, px (8..640: what the renderers take)."""
     try:
@@ -265,7 +284,7 @@ def _can_parsers(sub: Any) -> None:
     )
     hw.add_argument("--yes", action="store_true", help="do not ask before energizing the arm")
     hw.add_argument(
-        "--scene-port", type=int, default=DEFAULT_PORT, help="an emulator's scene service port"
+        "--scene-port", type=_port, default=DEFAULT_PORT, help="an emulator's scene service port"
     )
     _json_flag(hw)
     hw.set_defaults(handler=_cmd_hw)
@@ -283,9 +302,9 @@ def _can_parsers(sub: Any) -> None:
         "overcurrent:ID@T freeze:ID@T garbage:RATE stuck:ID@T",
     )
     em.add_argument(
-        "--scene-port", type=int, default=DEFAULT_PORT, help="loopback port of the scene service"
+        "--scene-port", type=_port, default=DEFAULT_PORT, help="loopback port of the scene service"
     )
-    em.add_argument("--duration", type=float, help="stop after this many seconds")
+    em.add_argument("--duration", type=_positive(float), help="stop after this many seconds")
     _json_flag(em)
     em.set_defaults(handler=_cmd_emulate)
 
@@ -341,7 +360,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 def _cmd_report(args: argparse.Namespace) -> int:
     from vote_ctrl.report import report_command
 
-    return report_command(Path(args.run_dir), episode=args.episode)
+    out = Path(args.out) if args.out else None
+    return report_command(Path(args.run_dir), episode=args.episode, out=out)
 
 
 def _cmd_collect(args: argparse.Namespace) -> int:
@@ -540,9 +560,14 @@ def _bench_parsers(sub: Any) -> None:
     )
     pipe.add_argument("--robot", default=DEFAULT_ROBOT, help=f"robot ({DEFAULT_ROBOT})")
     pipe.add_argument(
-        "--episodes", type=int, default=6, help="expert episodes recorded as the trajectory (6)"
+        "--episodes",
+        type=_positive(int),
+        default=6,
+        help="expert episodes recorded as the trajectory (6)",
     )
-    pipe.add_argument("--repeats", type=int, default=3, help="replays of the trajectory (3)")
+    pipe.add_argument(
+        "--repeats", type=_positive(int), default=3, help="replays of the trajectory (3)"
+    )
     pipe.add_argument("--no-gc", action="store_true", help="disable the garbage collector")
     _json_flag(pipe)
     pipe.set_defaults(handler=_cmd_bench_pipeline)
@@ -576,9 +601,11 @@ def _bench_parsers(sub: Any) -> None:
         default="default,openvla_shaped",
         help="comma-separated: default, openvla_shaped",
     )
-    pol.add_argument("--calls", type=int, default=100, help="timed calls per variant (100)")
-    pol.add_argument("--warmup", type=int, default=5, help="warm-up calls (5)")
-    pol.add_argument("--threads", type=int, default=1, help="torch threads (1)")
+    pol.add_argument(
+        "--calls", type=_positive(int), default=100, help="timed calls per variant (100)"
+    )
+    pol.add_argument("--warmup", type=_count, default=5, help="warm-up calls (5)")
+    pol.add_argument("--threads", type=_positive(int), default=1, help="torch threads (1)")
     pol.add_argument(
         "--train-steps", type=int, default=10, help="training steps timed per head (0 = skip)"
     )
@@ -596,7 +623,7 @@ def _bench_parsers(sub: Any) -> None:
         help="comma-separated: openpi, openvla, openvla_oft (all)",
     )
     rem.add_argument("--calls", type=_positive(int), default=100, help="timed calls per row (100)")
-    rem.add_argument("--warmup", type=int, default=5, help="warm-up calls (5)")
+    rem.add_argument("--warmup", type=_count, default=5, help="warm-up calls (5)")
     _json_flag(rem)
     rem.set_defaults(handler=_cmd_bench_remote)
     bench.set_defaults(handler=lambda a: _usage(bench))
@@ -765,7 +792,7 @@ def _serve_parser(sub: Any) -> None:
         default="127.0.0.1",
         help="bind address (127.0.0.1; any other prints a warning: set a token)",
     )
-    sv.add_argument("--port", type=int, default=8000, help="port (8000; 0 = any free one)")
+    sv.add_argument("--port", type=_port, default=8000, help="port (8000; 0 = any free one)")
     sv.add_argument(
         "--token",
         help="bearer token clients must send (default: $VOTE_CTRL_TOKEN, else none)",
@@ -798,7 +825,12 @@ def build_parser() -> argparse.ArgumentParser:
     _eval_parser(sub)
     rep = sub.add_parser("report", help="write PNG plots of a run directory")
     rep.add_argument("run_dir", metavar="RUN_DIR", help="a directory under runs/")
-    rep.add_argument("--episode", type=int, default=0, help="episode to plot (0)")
+    rep.add_argument("--episode", type=_count, default=0, help="episode to plot (0)")
+    rep.add_argument(
+        "--out",
+        metavar="DIR",
+        help="write the plots here (default: the episode's folder of the run directory)",
+    )
     rep.set_defaults(handler=_cmd_report)
     _collect_parser(sub)
     _train_parser(sub)

@@ -78,5 +78,16 @@
          ~5 px, where third_person gives ~3 px. Optical axis through (0.29, 0.04, 0.04). -->
     <camera name="policy" pos="-0.05 -0.26 0.40" fovy="44"
             xyaxes="0.66162 -0.74984 0 0.46625 0.41140 0.78318"/>
+
+    <!-- The --video camera (vote_ctrl/sim/video.py; no policy sees it): the whole task from
+         the side and a little in front, at a distance, so that the arm (black, which from
+         behind it fills the foreground) stands beside the cubes rather than in front of them.
+         1.1 m from its optical axis point (0.185, -0.009, 0.171), 70 degrees to the right of
+         the x axis (azimuth -70) and 24 degrees above the table. In a 4:3 image it frames the
+         base, every robot's whole reach (WidowX, PiPER, OpenArm: their bodies over a scripted
+         pick_cube episode) and the placement rectangles of all three from the table to 0.15 m
+         above it (room for the lift); tests/sim/test_video.py checks the workspace corners. -->
+    <camera name="video" pos="0.529 -0.953 0.618" fovy="30.7"
+            xyaxes="0.93969 0.34202 0 -0.13911 0.38221 0.91355"/>
   </worldbody>
 </mujoco>

@@ -455,6 +455,9 @@ class CollectOptions:
 
 
 def sim_command(resolved: ResolvedConfig, args: SimOptions) -> int:
+    from vote_ctrl.sim.video import VideoError, check_video_path, write_video
+
+    video_path = check_video_path(args.video) if args.video else None  # before anything runs
     s = setup(resolved)
     cfg = s.config
     log = RunLog.create(cfg.run.runs_dir, "sim")
@@ -497,16 +500,25 @@ def sim_command(resolved: ResolvedConfig, args: SimOptions) -> int:
                 "wall_s": round(time.perf_counter() - t0, 2),
                 "run_dir": str(log.path),
             }
-            if args.video and results and not stop.requested:
-                from vote_ctrl.sim.video import write_video
-
-                video = write_video(args.video, s, results[0], cfg)
-                summary["video"] = str(video)
-            log.write_json("summary", summary | {"units": UNITS, "per_episode": rows})
+            record = {"units": UNITS, "per_episode": rows}
+            log.write_json("summary", summary | record)  # kept whatever the video does
+            video_error = None
+            if video_path is not None and results and not stop.requested:
+                try:
+                    summary["video"] = str(write_video(video_path, s, results[0], cfg))
+                except VideoError as exc:
+                    video_error = str(exc)
+                    summary["video_error"] = video_error
+                log.write_json("summary", summary | record)
             print(episode_table(rows, cfg), file=out)
             print(_summary_text(summary), file=out)
+            if "video" in summary:
+                print(f"video: {summary['video']}", file=out)
             if args.json:
                 print(json.dumps(summary))
+            if video_error is not None:
+                print(f"vote-ctrl: error: {video_error} (the run is recorded)", file=sys.stderr)
+                return stop.exit_code or 2
         return stop.exit_code or 0
 
 

@@ -1,48 +1,191 @@
-"""``--video``: an MP4 of the third-person camera with an overlay of step, committee size and
-gripper state.
+"""``--video FILE.mp4``: an H.264 MP4 of the first episode, seen by the scene's ``video``
+camera, with a text band below the image (step, time, committee size, gripper, seed, result,
+instruction).
 
 Frames are state snapshots taken on the control thread during the episode (a copy of
 qpos/qvel, see :class:`~vote_ctrl.sim.session.FrameTap`); they are rendered here, after the
 episode, on the calling thread, never on the control thread.
+
+Camera: ``video`` when the scene has one (sim/scenes/tabletop.xml: the whole workspace from
+the side, at a distance), else ``third_person``.
+
+Frame layout (:func:`frame_size`): the camera image of ``sim.video_width`` x
+``sim.video_height`` px fills the top left, pixel for pixel as rendered; below it a dark band
+of :data:`BAND_HEIGHT_PX` (40) px holds the text, so no text covers the scene. H.264 (yuv420p)
+needs even dimensions: an odd width gains one band-coloured column on the right, an odd height
+one more band row. The default 320 x 240 image gives 320 x 280 frames. Text that does not fit
+a narrow frame is clipped at its right edge.
+
+Paths: :func:`check_video_path` refuses a path that cannot be written (wrong extension, a
+missing or read-only folder, a directory) before anything runs; it never creates a directory.
+An existing file is replaced. :func:`write_video` turns every failure to render or encode into
+a :class:`VideoError` naming the path, and removes what it wrote of an unfinished file.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
+import struct
+import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import mujoco
 import numpy as np
 
 from vote_ctrl.config import Config
 from vote_ctrl.errors import VoteCtrlError
-from vote_ctrl.sim.render import SnapshotRenderer
+from vote_ctrl.sim.render import ImageArray, SnapshotRenderer
+from vote_ctrl.sim.scene import THIRD_PERSON_CAMERA, SimScene
 from vote_ctrl.sim.session import EpisodeResult
 
 if TYPE_CHECKING:
     from vote_ctrl.sim.app import SimSetup
 
+VIDEO_CAMERA = "video"
+"""The scene camera the video uses when the scene has it (else ``third_person``)."""
+VIDEO_SUFFIX = ".mp4"
+"""The only file name extension accepted (any case)."""
+BAND_HEIGHT_PX = 40
+"""Height of the text band below the camera image, px (3 lines of 12 px + 2 px margins)."""
+BAND_RGB = (24, 24, 24)
+"""Colour of the text band."""
+TEXT_RGB = (255, 255, 255)
+_LINE_PX = 12
+_MARGIN_PX = 2
+_TEXT_X_PX = 5
+
 
 class VideoError(VoteCtrlError):
-    """The video cannot be written."""
+    """The video cannot be written (names the path and the problem)."""
 
 
-def overlay(frame: np.ndarray, lines: list[str]) -> np.ndarray:
-    """Draw text lines in a dark box at the top left of an RGB uint8 frame."""
+# -- paths -------------------------------------------------------------------------------------
+
+
+def check_video_path(path: str | Path) -> Path:
+    """``path`` as the ``--video`` output, checked before anything runs; the absolute path
+    (symbolic links resolved, ``~`` expanded).
+
+    Refused (:class:`VideoError` naming the path and the problem): a name not ending in
+    ``.mp4``; an existing directory or other non-file; a parent folder that does not exist
+    (it is never created) or is not a folder; a folder where no file can be created (probed
+    by creating and removing a temporary file: permission bits say nothing to root, and
+    ``/proc`` or a read-only mount refuse whatever the bits say); an existing file that cannot
+    be opened for writing. An existing regular file is allowed: :func:`write_video` replaces
+    it. Nothing is left behind.
+    """
+    shown = f"--video {path}"
+    p = Path(path).expanduser()
+    if p.suffix.lower() != VIDEO_SUFFIX:
+        got = f"{p.suffix!r}" if p.suffix else "none"
+        if p.name.lower() == VIDEO_SUFFIX:  # ".mp4" alone is a hidden name without extension
+            got = f"none, {p.name!r} is a name without one"
+        raise VideoError(
+            f"{shown}: expected a file name ending in {VIDEO_SUFFIX} (an H.264 MP4 is "
+            f"written; extension given: {got})"
+        )
+    try:
+        p = p.resolve()
+    except (OSError, RuntimeError) as exc:  # a symbolic-link loop (RuntimeError in 3.11)
+        raise VideoError(f"{shown}: cannot resolve the path ({exc})") from None
+    if p.is_dir():
+        raise VideoError(f"{shown}: is a directory (give a file name ending in .mp4)")
+    if p.exists() and not p.is_file():
+        raise VideoError(f"{shown}: exists and is not a regular file")
+    parent = p.parent
+    if not parent.is_dir():
+        raise VideoError(f"{shown}: {_missing_parent(parent)}")
+    _probe_create(parent, shown)
+    if p.exists():
+        try:
+            with open(p, "ab"):  # appends nothing: the file is left as it is
+                pass
+        except OSError as exc:
+            raise VideoError(
+                f"{shown}: the existing file cannot be written ({exc.strerror or exc})"
+            ) from None
+    return p
+
+
+def _missing_parent(parent: Path) -> str:
+    """Why ``parent`` (not a directory) cannot hold the file."""
+    if parent.exists():
+        return f"its parent {parent} is not a directory"
+    for above in parent.parents:
+        if above.exists():
+            if not above.is_dir():
+                return f"its parent {parent} does not exist ({above} is not a directory)"
+            break
+    return f"its parent {parent} does not exist (create it first; --video creates no folders)"
+
+
+def _probe_create(directory: Path, shown: str) -> None:
+    """VideoError unless a file can be created (and is removed again) in ``directory``."""
+    try:
+        fd, name = tempfile.mkstemp(prefix=".vote-ctrl-probe-", suffix=".mp4", dir=directory)
+    except OSError as exc:
+        raise VideoError(
+            f"{shown}: cannot create a file in {directory} ({exc.strerror or exc})"
+        ) from None
+    os.close(fd)
+    with contextlib.suppress(OSError):
+        os.unlink(name)
+
+
+# -- frames ------------------------------------------------------------------------------------
+
+
+def video_camera(scene: SimScene) -> str:
+    """The camera the video uses: ``video`` when the scene has it, else ``third_person``."""
+    found = mujoco.mj_name2id(scene.model, mujoco.mjtObj.mjOBJ_CAMERA, VIDEO_CAMERA)
+    return VIDEO_CAMERA if found >= 0 else THIRD_PERSON_CAMERA
+
+
+def frame_size(width: int, height: int) -> tuple[int, int]:
+    """(width, height) in px of the video frames for a ``width`` x ``height`` camera image:
+    the image plus the text band below it, each rounded up to even (H.264)."""
+    return width + width % 2, height + BAND_HEIGHT_PX + height % 2
+
+
+def add_text_band(image: ImageArray, lines: list[str]) -> ImageArray:
+    """A new frame: ``image`` (RGB uint8 [h, w, 3]) unchanged at the top left, the text band
+    with up to three ``lines`` below it; size :func:`frame_size` (w, h). No pixel of the image
+    is drawn on."""
     from PIL import Image, ImageDraw
 
-    img = Image.fromarray(frame)
-    draw = ImageDraw.Draw(img)
-    h = 12 * len(lines) + 6
-    w = max(6 * len(s) for s in lines) + 10
-    draw.rectangle((0, 0, w, h), fill=(0, 0, 0))
-    for i, text in enumerate(lines):
-        draw.text((5, 3 + 12 * i), text, fill=(255, 255, 255))
-    return np.asarray(img)
+    h, w = image.shape[:2]
+    out_w, out_h = frame_size(w, h)
+    frame = np.empty((out_h, out_w, 3), dtype=np.uint8)
+    frame[:] = BAND_RGB
+    frame[:h, :w] = image
+    band = Image.new("RGB", (out_w, out_h - h), BAND_RGB)
+    draw = ImageDraw.Draw(band)
+    for i, text in enumerate(lines[: BAND_HEIGHT_PX // _LINE_PX]):
+        draw.text((_TEXT_X_PX, _MARGIN_PX + _LINE_PX * i), text, fill=TEXT_RGB)
+    frame[h:] = np.asarray(band)
+    return frame
+
+
+def result_text(ep: EpisodeResult) -> str:
+    """The episode's seed and outcome (known: the video is rendered after the episode)."""
+    loop = ep.run.loop
+    if ep.success:
+        at = f" at step {ep.steps_to_success}" if ep.steps_to_success is not None else ""
+        outcome = f"success{at}"
+    elif loop.interrupted:
+        outcome = f"interrupted ({loop.stopped_by}) at step {ep.steps}"
+    else:
+        outcome = f"no success in {ep.steps} steps"
+    return f"seed {ep.seed}   result: {outcome}"
 
 
 def frame_lines(ep: EpisodeResult, t_s: float, action_hz: float) -> list[str]:
-    """Overlay text for clock time ``t_s``: step, committee size, gripper, success so far."""
+    """Band text for clock time ``t_s`` (s): step, time since the loop start (s), committee
+    size (HOLD when the arm held its pose), commanded gripper; the seed and result; the
+    instruction."""
     loop = ep.run.loop
     k = math.floor((t_s - loop.t0_s) * action_hz + 1e-9)
     steps = loop.action["step"]
@@ -54,35 +197,108 @@ def frame_lines(ep: EpisodeResult, t_s: float, action_hz: float) -> list[str]:
     grip = float(arm["gripper_open"][j]) if j >= 0 else float("nan")
     gtext = "open" if grip >= 0.5 else ("closed" if grip == grip else "-")
     return [
-        f"step {max(k, 0)}  t {t_s - loop.t0_s:5.2f} s",
-        f"committee {committee}{'  HOLD' if held else ''}",
-        f"gripper {gtext}",
+        f"step {max(k, 0)}   t {t_s - loop.t0_s:5.2f} s   committee {committee}"
+        f"{'  HOLD' if held else ''}   gripper {gtext}",
+        result_text(ep),
         ep.episode.instruction,
     ]
 
 
-def write_video(path: Path, s: SimSetup, ep: EpisodeResult, config: Config) -> Path:
-    """Render ``ep``'s frames to an MP4 at ``config.sim.video_fps``."""
-    import imageio.v2 as imageio
+# -- writing -----------------------------------------------------------------------------------
 
+
+def _has_movie_box(path: Path) -> bool:
+    """True when the MP4 at ``path`` has its top-level ``moov`` box (written last, when the
+    encoder finishes: without it no player opens the file)."""
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            pos = 0
+            while pos + 8 <= size:
+                f.seek(pos)
+                n, kind = struct.unpack(">I4s", f.read(8))
+                if kind == b"moov":
+                    return True
+                if n == 1:  # 64-bit size follows
+                    n = struct.unpack(">Q", f.read(8))[0]
+                if n < 8:  # 0: "to the end of the file"; < 8: not an MP4 box
+                    return False
+                pos += n
+    except OSError:
+        return False
+    return False
+
+
+def _first_line(exc: BaseException) -> str:
+    """``exc`` in one line (imageio-ffmpeg appends the ffmpeg command on further lines)."""
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
+
+
+def write_video(path: str | Path, s: SimSetup, ep: EpisodeResult, config: Config) -> Path:
+    """Render ``ep``'s frames to an H.264 MP4 at ``config.sim.video_fps`` (frames per second
+    of simulated time) and return its absolute path.
+
+    The path is checked again (:func:`check_video_path`; the folder may have changed while
+    the episodes ran); an existing file is replaced. Frames: :func:`frame_size` of
+    ``sim.video_width`` x ``sim.video_height`` (the camera image, then the text band).
+
+    Raises:
+        VideoError: the path is refused, the episode recorded no frames, or rendering or
+            encoding failed (an OSError, the encoder quitting, an unfinished file); what was
+            written of the file is removed. The message names the path; never a traceback.
+    """
+    target = check_video_path(path)
+    shown = f"--video {path}"
     if not ep.frames:
-        raise VideoError(f"{path}: the episode recorded no frames")
-    if path.suffix.lower() != ".mp4":
-        raise VideoError(f"{path}: --video expects a .mp4 file name")
-    path.parent.mkdir(parents=True, exist_ok=True)
+        raise VideoError(f"{shown}: the episode recorded no frames")
     w, h = config.sim.video_width, config.sim.video_height
-    renderer = SnapshotRenderer(s.scene, w, h)
     try:
-        writer = imageio.get_writer(
-            str(path), fps=config.sim.video_fps, codec="libx264", quality=7, macro_block_size=8
-        )
-    except Exception as exc:
-        raise VideoError(f"{path}: cannot open the video writer: {exc}") from None
+        renderer = SnapshotRenderer(s.scene, w, h, camera=video_camera(s.scene))
+    except ValueError as exc:
+        raise VideoError(f"{shown}: {exc}") from None
+    finished = False
     try:
-        for snap in ep.frames:
-            frame = renderer.render(snap)
-            writer.append_data(overlay(frame, frame_lines(ep, snap.t_s, config.control.action_hz)))
+        _encode(target, renderer, ep, config)
+        if not _has_movie_box(target):
+            raise VideoError(
+                f"{shown}: the encoder did not finish the file (see ffmpeg's messages above)"
+            )
+        finished = True
+    except (OSError, RuntimeError, ValueError) as exc:
+        why = _first_line(exc)
+        if "Broken pipe" in why:  # ffmpeg quit (it printed why, above)
+            why += "; the encoder quit, see its messages above"
+        raise VideoError(f"{shown}: cannot write the video ({why})") from None
     finally:
-        writer.close()
         renderer.close()
-    return path
+        if not finished:
+            with contextlib.suppress(OSError):
+                target.unlink()
+    return target
+
+
+def _encode(target: Path, renderer: SnapshotRenderer, ep: EpisodeResult, config: Config) -> None:
+    """Render and encode every frame of ``ep`` into ``target`` (errors propagate)."""
+    import imageio_ffmpeg  # type: ignore[import-untyped]  # no stubs, no py.typed
+
+    out_w, out_h = frame_size(renderer.width, renderer.height)
+    writer = imageio_ffmpeg.write_frames(
+        f"file:{target}",  # "file:": no ffmpeg protocol is read from a name like "a:b.mp4"
+        (out_w, out_h),
+        fps=config.sim.video_fps,
+        codec="libx264",
+        pix_fmt_in="rgb24",
+        pix_fmt_out="yuv420p",
+        quality=7,
+        macro_block_size=1,  # the size is already even; never let ffmpeg rescale
+        ffmpeg_log_level="error",
+    )
+    try:
+        writer.send(None)  # starts ffmpeg
+        for snap in ep.frames:
+            image = renderer.render(snap)
+            frame = add_text_band(image, frame_lines(ep, snap.t_s, config.control.action_hz))
+            writer.send(np.ascontiguousarray(frame))
+    finally:
+        writer.close()  # waits for ffmpeg to write the file's end
