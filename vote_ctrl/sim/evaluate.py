@@ -168,6 +168,9 @@ def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
                     break
                 cfg = _with(base, sim={"policy": policy})
                 s = setup(dataclasses.replace(resolved, config=cfg))
+                if len(policies) == 1 and s.resolved is not None:
+                    # what ran: a checkpoint's own chunk size, image size and camera
+                    log.write_config(s.resolved)
                 task_name = s.task.name
                 label = (
                     "scripted expert"
