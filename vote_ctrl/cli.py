@@ -482,6 +482,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
     else:
         if args.data is None:
             raise VoteCtrlError("train: --data DIR is required (or --resume)")
+        if given.get("aux_key") and not given.get("aux_weight"):
+            print(
+                "vote-ctrl train: warning: --aux-keys has no effect without --aux-weight W > 0",
+                file=sys.stderr,
+            )
         try:
             cfg = TrainConfig.from_flat(
                 dataset=args.data,
