@@ -273,3 +273,58 @@ def test_messages_use_the_cli_words() -> None:
     text = (ROOT / "vote_ctrl" / "policy" / "vote" / "data.py").read_text()
     assert "pass overwrite=True" not in text
     assert "vote-ctrl collect --overwrite" in text
+
+
+# -- output paths of sim and report; the sweep of the other commands -----------------------------
+
+
+@pytest.mark.parametrize(
+    ("video", "words"),
+    [
+        ("/etc/passwd/x.mp4", "is not a directory"),
+        ("/proc/x.mp4", "cannot create a file"),
+        ("nonexistent_dir/x.mp4", "does not exist"),
+        ("x.avi", "ending in .mp4"),
+    ],
+)
+def test_a_bad_video_path_is_refused_before_the_first_tick(
+    video: str, words: str, tmp_path: Path
+) -> None:
+    refused(run_cli("sim", "--robot", "widowx", "--video", video, cwd=tmp_path), words)
+    no_runs(tmp_path)
+    assert not (tmp_path / "nonexistent_dir").exists()
+
+
+def test_report_out_writes_the_plots_elsewhere(tmp_path: Path) -> None:
+    res = run_cli(
+        "sim", "--robot", "widowx", "--policy", "scripted", "--json", "--quiet", cwd=tmp_path
+    )
+    run_dir = tmp_path / json.loads(res.stdout.strip().splitlines()[-1])["run_dir"]
+    res = run_cli("report", str(run_dir), "--out", str(tmp_path / "plots"))
+    assert res.returncode == 0, res.stderr
+    written = [Path(p) for p in res.stdout.split()]
+    assert written and all(p.parent == tmp_path / "plots" and p.is_file() for p in written)
+    assert not list((run_dir / "episode_000").glob("*.png"))
+    refused(run_cli("report", str(run_dir), "--out", str(tmp_path / "no" / "plots")), "no")
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["bench", "policy", "--calls", "0"],
+        ["bench", "policy", "--threads", "0"],
+        ["bench", "policy", "--warmup", "-1"],
+        ["bench", "pipeline", "--episodes", "0"],
+        ["bench", "pipeline", "--repeats", "0"],
+        ["bench", "remote", "--warmup", "-1"],
+        ["bench", "remote", "--protocols", "carrier-pigeon"],
+        ["emulate", "--robot", "piper", "--duration", "-1"],
+        ["serve", "--port", "70000"],
+        ["hw", "--robot", "piper", "--scene-port", "-3"],
+        ["report", "runs", "--episode", "-1"],
+    ],
+)
+def test_the_other_commands_range_check_their_flags(args: list[str], tmp_path: Path) -> None:
+    res = run_cli(*args, cwd=tmp_path)
+    assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr
+    assert "error:" in res.stderr.strip().splitlines()[-1]
