@@ -648,6 +648,47 @@ class CanConfig:
     record: Annotated[bool, Field(description="record the bus traffic as candump .log")] = True
 
 
+Range = Annotated[
+    list[Annotated[float, Field(allow_inf_nan=False)]], Field(min_length=2, max_length=2)
+]
+
+
+@section("scene")
+class SceneVariationConfig:
+    """How each episode's scene differs from the scene file, drawn from the episode's seed
+    (the same draw wherever the episode runs). Each key is a range ``[lo, hi]``: a value is
+    drawn uniformly in it per episode; ``[v, v]`` fixes it (``vote-ctrl eval --shift
+    KEY=V``). The defaults change nothing (the scene as written). Magnitudes are drawn, their
+    directions (camera shift and rotation axis, light tilt axis, tint) from the same stream.
+    """
+
+    light_scale: Annotated[
+        Range, Field(description="factor on every light's diffuse and on the headlight")
+    ] = dataclasses.field(default_factory=lambda: [1.0, 1.0])
+    light_tilt_deg: Annotated[
+        Range, Field(description="directional lights tilted by this angle, deg (random axis)")
+    ] = dataclasses.field(default_factory=lambda: [0.0, 0.0])
+    light_tint: Annotated[
+        Range, Field(description="light colour: each channel scaled by 1 +- this (random signs)")
+    ] = dataclasses.field(default_factory=lambda: [0.0, 0.0])
+    camera_shift_m: Annotated[
+        Range, Field(description="policy camera moved by this distance, m (random direction)")
+    ] = dataclasses.field(default_factory=lambda: [0.0, 0.0])
+    camera_rotate_deg: Annotated[
+        Range, Field(description="policy camera turned by this angle, deg (random axis)")
+    ] = dataclasses.field(default_factory=lambda: [0.0, 0.0])
+    camera_fovy_deg: Annotated[
+        Range, Field(description="added to the policy camera's field of view, deg")
+    ] = dataclasses.field(default_factory=lambda: [0.0, 0.0])
+    table_tint: Annotated[
+        Range, Field(description="table colour: each channel scaled by 1 +- this (random signs)")
+    ] = dataclasses.field(default_factory=lambda: [0.0, 0.0])
+    placement_scale: Annotated[
+        Range,
+        Field(description="the task's placement rectangle scaled about its centre (fixed: lo)"),
+    ] = dataclasses.field(default_factory=lambda: [1.0, 1.0])
+
+
 RemoteVariant = Literal["openvla", "oft"]
 GripperConvention = Literal["bridge", "inverted", "signed"]
 DeltaFrame = Literal["base", "tool"]
@@ -856,6 +897,7 @@ class Config:
     can: CanConfig = field(default_factory=CanConfig)
     hw: HwSection = field(default_factory=HwSection)
     remote: RemoteConfig = field(default_factory=RemoteConfig)
+    scene: SceneVariationConfig = field(default_factory=SceneVariationConfig)
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         """Plain nested dict (section -> key -> value), e.g. for JSON or TOML."""

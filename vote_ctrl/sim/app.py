@@ -36,6 +36,7 @@ from vote_ctrl.sim.render import check_image_size
 from vote_ctrl.sim.scene import SimScene, build_scene
 from vote_ctrl.sim.session import EpisodeResult, chunk_latencies_s, run_episode, write_episode
 from vote_ctrl.sim.tasks import TaskSpec, load_task
+from vote_ctrl.sim.variation import SceneVariation, varied_task
 
 
 class PolicyChoiceError(VoteCtrlError):
@@ -183,7 +184,8 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
         raise VoteCtrlError("sim needs --robot (e.g. --robot widowx)")
     task_name = config.run.task or DEFAULT_TASK
     robot = load_robot(config.run.robot)
-    task = load_task(task_name)
+    variation = SceneVariation(config.scene)  # checked before anything is built
+    task = varied_task(load_task(task_name), config.scene)
     scene = build_scene(robot, task)
     policy_name = resolve_policy(config)
     image_size: tuple[int, int] | None = None
@@ -230,6 +232,7 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
         expert=expert_config(config),
         noise=expert_noise(config),
         remote=config.remote if is_remote(policy_name) else None,
+        scene_variation=None if variation.is_identity else config.scene,
     )
     return SimSetup(
         config,

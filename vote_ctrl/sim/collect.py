@@ -67,6 +67,7 @@ from vote_ctrl.sim.observe import SimInputs, SimState
 from vote_ctrl.sim.scene import SimScene, task_for_robot
 from vote_ctrl.sim.session import EpisodeResult, run_episode
 from vote_ctrl.sim.tasks import TaskSpec, sample_episode
+from vote_ctrl.sim.variation import SceneVariation, varied_task
 
 
 def target_features(state: SimState) -> np.ndarray:
@@ -100,10 +101,15 @@ class RecordingHost:
         chunk: int,
         noise: ExpertNoise | None,
         motion: ExpertConfig | None,
+        variation: SceneVariation | None = None,
     ) -> None:
         self.robot, self.task = robot, task_for_robot(task, robot)
         self.inputs = SimInputs(
-            scene, image_size=image_size, camera=camera, wrist_size=image_size if wrist else None
+            scene,
+            image_size=image_size,
+            camera=camera,
+            wrist_size=image_size if wrist else None,
+            variation=variation,
         )
         self.n_cubes = len(task.cubes.cubes)
         self.chunk_size = chunk
@@ -240,6 +246,7 @@ def collect(
             chunk=chunk,
             noise=noise,
             motion=motion,
+            variation=SceneVariation(config.scene),
         )
         inference = ThreadInference(host).start()
         try:
@@ -343,7 +350,7 @@ def collect_job(
     from vote_ctrl.sim.tasks import load_task
 
     robot = load_robot(job.robot)
-    task = load_task(job.task)
+    task = varied_task(load_task(job.task), job.config.scene)
     scene = build_scene(robot, task)
     return collect(
         job.config,

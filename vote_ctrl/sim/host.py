@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from vote_ctrl.config import RemoteConfig
+from vote_ctrl.config import RemoteConfig, SceneVariationConfig
 from vote_ctrl.policy.base import Observation, Policy, check_policy
 from vote_ctrl.policy.remote.client import RemoteError, is_remote
 from vote_ctrl.robot import load_robot
@@ -26,6 +26,7 @@ from vote_ctrl.sim.observe import SimInputs
 from vote_ctrl.sim.render import check_image_size
 from vote_ctrl.sim.scene import SimScene, build_scene, task_for_robot
 from vote_ctrl.sim.tasks import TaskSpec, load_task, sample_episode
+from vote_ctrl.sim.variation import SceneVariation, varied_task
 
 SCRIPTED = "scripted"
 
@@ -55,10 +56,17 @@ class SimPolicyHost:
         camera: str = "policy",
         image_size: tuple[int, int] | None = None,
         wrist_size: tuple[int, int] | None = None,
+        variation: SceneVariation | None = None,
     ) -> None:
         self.scene = scene
         self.task = task_for_robot(task, scene.robot)
-        self.inputs = SimInputs(scene, camera=camera, image_size=image_size, wrist_size=wrist_size)
+        self.inputs = SimInputs(
+            scene,
+            camera=camera,
+            image_size=image_size,
+            wrist_size=wrist_size,
+            variation=variation,
+        )
         self.policy = check_policy(policy)
         self.chunk_size = policy.chunk_size
 
@@ -104,6 +112,7 @@ def build(
     noise: Mapping[str, Any] | None = None,
     torch_threads: int = 1,
     remote: Mapping[str, Any] | None = None,
+    scene_variation: Mapping[str, Any] | None = None,
 ) -> SimPolicyHost:
     """The host :func:`host_spec` describes, built in this process (the worker).
 
@@ -113,7 +122,8 @@ def build(
     its metadata sets the image sizes) or a checkpoint directory (loaded once; torch limited to
     ``torch_threads``)."""
     r = load_robot(robot)
-    t = load_task(task)
+    variation = SceneVariation(SceneVariationConfig(**dict(scene_variation or {})))
+    t = varied_task(load_task(task), variation.config)
     scene = build_scene(r, t)
     source: Policy
     if is_remote(policy):
@@ -149,7 +159,9 @@ def build(
         source = VotePolicy(policy, num_threads=torch_threads)
     size = (int(image_size[0]), int(image_size[1])) if image_size else None
     wrist = (int(wrist_size[0]), int(wrist_size[1])) if wrist_size else None
-    return SimPolicyHost(scene, t, source, camera=camera, image_size=size, wrist_size=wrist)
+    return SimPolicyHost(
+        scene, t, source, camera=camera, image_size=size, wrist_size=wrist, variation=variation
+    )
 
 
 def host_spec(
@@ -165,6 +177,7 @@ def host_spec(
     noise: ExpertNoise | None = None,
     torch_threads: int = 1,
     remote: RemoteConfig | None = None,
+    scene_variation: SceneVariationConfig | None = None,
 ) -> HostSpec:
     """The JSON description of a :class:`SimPolicyHost` (sizes are ``(height, width)``; the
     defaults: the scripted expert with its default motion, no noise, no images)."""
@@ -186,5 +199,6 @@ def host_spec(
             "noise": noise_args,
             "torch_threads": torch_threads,
             "remote": asdict(remote) if remote is not None else None,
+            "scene_variation": asdict(scene_variation) if scene_variation is not None else None,
         },
     )

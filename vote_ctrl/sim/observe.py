@@ -31,6 +31,7 @@ from vote_ctrl.sim.driver import MujocoDriver
 from vote_ctrl.sim.render import SnapshotRenderer, check_image_size
 from vote_ctrl.sim.scene import THIRD_PERSON_CAMERA, SimScene, SimSnapshot
 from vote_ctrl.sim.tasks import BOWL_NAME, Episode
+from vote_ctrl.sim.variation import SceneBase, SceneVariation
 
 FloatArray = npt.NDArray[np.float64]
 SIM_T = "sim/t_s"
@@ -151,6 +152,8 @@ class SimInputs:
         camera: the scene camera rendered as the main camera.
         wrist_size: also render the wrist camera at this ``(height, width)``; None: no wrist
             image.
+        variation: ``[scene]``: each episode's lights, camera (``camera``) and table colour,
+            drawn from its seed and written into this scene's model (its own copy).
     """
 
     def __init__(
@@ -160,10 +163,14 @@ class SimInputs:
         image_size: tuple[int, int] | None = None,
         camera: str = THIRD_PERSON_CAMERA,
         wrist_size: tuple[int, int] | None = None,
+        variation: SceneVariation | None = None,
     ) -> None:
         if scene.task is None:
             raise ValueError("SimInputs needs a scene with a task")
         self.scene = scene
+        self.variation = variation if variation is not None and not variation.is_identity else None
+        self._base = SceneBase.of(scene.model) if self.variation is not None else None
+        self._camera_id = scene.camera_id(camera)
         self.renderer: SnapshotRenderer | None = None
         if image_size is not None:
             h, w = image_size
@@ -186,6 +193,8 @@ class SimInputs:
         if self.scene.task is None or episode.task.name != self.scene.task.name:
             raise ValueError(f"episode of task {episode.task.name!r} for a scene of another")
         self.episode = episode
+        if self.variation is not None and self._base is not None:  # this episode's scene
+            self.variation.draw(episode.seed).apply(self.scene.model, self._base, self._camera_id)
 
     def privileged(self, snap: SimSnapshot) -> SimState:
         """The :class:`SimState` of ``snap`` in the current episode."""

@@ -26,7 +26,14 @@ import numpy.typing as npt
 from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.resources import data_dir
 from vote_ctrl.robot.model import Robot
-from vote_ctrl.sim.tasks import BOWL_NAME, Episode, TaskSpec, check_reachable, with_placement
+from vote_ctrl.sim.tasks import (
+    BOWL_NAME,
+    Episode,
+    TaskSpec,
+    check_reachable,
+    scaled_placement,
+    with_placement,
+)
 
 FloatArray = npt.NDArray[np.float64]
 DEFAULT_SCENE = "tabletop"
@@ -349,12 +356,14 @@ def _indices(model: mujoco.MjModel, kind: mujoco.mjtObj, names: tuple[str, ...])
 
 def task_for_robot(task: TaskSpec, robot: Robot) -> TaskSpec:
     """``task`` as drawn for ``robot``: its placement rectangle replaced by the robot's
-    ``[robot.placement]`` (robot.toml) when it has one, else ``task`` itself (idempotent).
+    ``[robot.placement]`` (robot.toml) when it has one, then scaled by the task's
+    ``placement_scale`` (``[scene]``), else ``task`` itself (idempotent).
 
     Every place that draws episodes for a robot goes through this (the scene, the episode
     session, the policy host, collection), so all of them draw the same layouts."""
     p = robot.description.placement
-    return task if p is None else with_placement(task, p.x_m, p.y_m)
+    placed = task if p is None else with_placement(task, p.x_m, p.y_m)
+    return scaled_placement(placed)  # scene.placement_scale, after the robot's rectangle
 
 
 def build_scene(

@@ -178,6 +178,9 @@ class TaskSpec:
     bowl: BowlSpec | None
     placement: PlacementSpec
     success: SuccessSpec
+    placement_scale: float = 1.0
+    """``scene.placement_scale``: the placement rectangle is scaled about its centre by this
+    when episodes are drawn for a robot (``vote_ctrl.sim.scene.task_for_robot``)."""
 
     @property
     def ref(self) -> str:
@@ -717,3 +720,20 @@ class SuccessChecker:
             reader.object_position(data, BOWL_NAME),
             reader.object_touches_robot(data, name),
         )
+
+
+def scaled_placement(task: TaskSpec) -> TaskSpec:
+    """``task`` with its placement rectangle scaled about its centre by ``placement_scale``
+    (then 1: idempotent)."""
+    scale = task.placement_scale
+    if scale == 1.0:
+        return task
+    p = task.placement
+
+    def scaled(r: tuple[float, float]) -> tuple[float, float]:
+        mid, half = (r[0] + r[1]) / 2.0, (r[1] - r[0]) / 2.0 * scale
+        return (mid - half, mid + half)
+
+    return dataclasses.replace(
+        with_placement(task, scaled(p.x_m), scaled(p.y_m)), placement_scale=1.0
+    )

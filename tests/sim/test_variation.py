@@ -1,0 +1,205 @@
+"""Scene variation as data (``[scene]``, ``--shift``): drawn per episode from its seed, the
+same in every process, changing what the policy camera sees and nothing it should not."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+from cli_runner import run_cli
+
+from vote_ctrl.config import SceneVariationConfig
+from vote_ctrl.robot import load_robot
+from vote_ctrl.sim.host import build
+from vote_ctrl.sim.observe import SimInputs
+from vote_ctrl.sim.scene import build_scene, task_for_robot
+from vote_ctrl.sim.tasks import load_task, sample_episode
+from vote_ctrl.sim.variation import (
+    SceneBase,
+    SceneDraw,
+    SceneVariation,
+    SceneVariationError,
+    varied_task,
+)
+
+SIZE = (48, 48)
+
+
+def _scene():  # type: ignore[no-untyped-def]
+    robot = load_robot("widowx")
+    task = load_task("pick_cube")
+    return build_scene(robot, task), task
+
+
+def _image(variation: SceneVariation | None, seed: int = 3) -> np.ndarray:
+    scene, task = _scene()
+    inputs = SimInputs(scene, image_size=SIZE, camera="policy", variation=variation)
+    episode = sample_episode(task_for_robot(task, scene.robot), seed)
+    inputs.set_episode(episode)
+    data = scene.new_data()
+    scene.reset(data, episode)
+    try:
+        return inputs.renderer.render(scene.snapshot(data, 0.0))  # type: ignore[union-attr]
+    finally:
+        inputs.close()
+
+
+def fixed(**values: float) -> SceneVariation:
+    return SceneVariation(SceneVariationConfig(**{k: [v, v] for k, v in values.items()}))
+
+
+def test_the_defaults_change_nothing_not_a_pixel() -> None:
+    assert SceneVariation().is_identity and SceneVariation().draw(5) == SceneDraw()
+    np.testing.assert_array_equal(_image(None), _image(SceneVariation()))
+
+
+def test_dimmer_lights_give_a_darker_image_and_draws_do_not_accumulate() -> None:
+    base = _image(None).astype(float).mean()
+    dim = _image(fixed(light_scale=0.6)).astype(float).mean()
+    bright = _image(fixed(light_scale=1.25)).astype(float).mean()
+    assert dim < 0.85 * base and bright > base
+    scene, _ = _scene()
+    ref = SceneBase.of(scene.model)
+    draw = fixed(light_scale=0.6).draw(1)
+    draw.apply(scene.model, ref, scene.camera_id("policy"))
+    draw.apply(scene.model, ref, scene.camera_id("policy"))  # twice: the same, not 0.36
+    np.testing.assert_allclose(scene.model.light_diffuse, np.clip(ref.light_diffuse * 0.6, 0, 1))
+    SceneDraw().apply(scene.model, ref, scene.camera_id("policy"))  # back to the file
+    np.testing.assert_array_equal(scene.model.light_diffuse, ref.light_diffuse)
+
+
+def test_the_policy_camera_moves_and_turns_by_exactly_the_shift() -> None:
+    scene, _ = _scene()
+    cid = scene.camera_id("policy")
+    ref = SceneBase.of(scene.model)
+    var = fixed(camera_shift_m=0.035, camera_rotate_deg=3.0, camera_fovy_deg=-4.0)
+    draws = [var.draw(seed) for seed in range(5)]
+    for d in draws:
+        d.apply(scene.model, ref, cid)
+        assert np.linalg.norm(scene.model.cam_pos[cid] - ref.cam_pos[cid]) == pytest.approx(0.035)
+        dot = abs(float(np.dot(scene.model.cam_quat[cid], ref.cam_quat[cid])))
+        assert math.degrees(2 * math.acos(min(1.0, dot))) == pytest.approx(3.0, abs=1e-6)
+        assert scene.model.cam_fovy[cid] == pytest.approx(ref.cam_fovy[cid] - 4.0)
+        others = [i for i in range(scene.model.ncam) if i != cid]
+        np.testing.assert_array_equal(scene.model.cam_pos[others], ref.cam_pos[others])
+    # the directions differ by seed, the same seed gives the same draw
+    assert len({d.camera_shift for d in draws}) == 5
+    assert var.draw(3) == var.draw(3)
+
+
+def test_ranges_are_drawn_per_episode_inside_them() -> None:
+    var = SceneVariation(SceneVariationConfig(light_scale=[0.6, 1.25], table_tint=[0.0, 0.2]))
+    scales = [var.draw(s).light_scale for s in range(200)]
+    assert 0.6 <= min(scales) < 0.7 and 1.15 < max(scales) <= 1.25
+    tints = np.array([var.draw(s).table_tint for s in range(50)])
+    assert np.all(np.abs(tints - 1.0) <= 0.2 + 1e-12)
+
+
+def test_the_variation_leaves_the_episode_draw_alone() -> None:
+    task = load_task("pick_cube")
+    a = sample_episode(task, 11)
+    var = SceneVariation(SceneVariationConfig(light_scale=[0.5, 1.5], camera_shift_m=[0, 0.05]))
+    var.draw(11)
+    b = sample_episode(task, 11)
+    assert [o.name for o in a.objects] == [o.name for o in b.objects]
+    for oa, ob in zip(a.objects, b.objects, strict=True):
+        np.testing.assert_array_equal(oa.pos_m, ob.pos_m)
+
+
+def test_the_placement_scale_narrows_or_widens_the_rectangle() -> None:
+    robot = load_robot("widowx")
+    task = task_for_robot(load_task("pick_cube"), robot)
+    half = task_for_robot(
+        varied_task(
+            load_task("pick_cube"),
+            dataclasses.replace(SceneVariationConfig(), placement_scale=[0.8, 0.8]),
+        ),
+        robot,
+    )
+    (x0, x1), (hx0, hx1) = task.placement.x_m, half.placement.x_m
+    assert hx1 - hx0 == pytest.approx((x1 - x0) * 0.8) and (hx0 + hx1) == pytest.approx(x0 + x1)
+    assert task_for_robot(half, robot).placement == half.placement  # idempotent
+    for seed in range(20):
+        for obj in sample_episode(half, seed).objects[:3]:
+            assert hx0 - 1e-9 <= obj.pos_m[0] <= hx1 + 1e-9
+
+
+@pytest.mark.parametrize(
+    ("values", "words"),
+    [
+        ({"light_scale": [1.2, 0.8]}, "lo <= hi"),
+        ({"light_scale": [5.0, 5.0]}, r"leaves \[0\.0, 4\.0\]"),
+        ({"camera_rotate_deg": [0.0, 90.0]}, "leaves"),
+    ],
+)
+def test_bad_ranges_are_named(values: dict[str, list[float]], words: str) -> None:
+    with pytest.raises(SceneVariationError, match=words):
+        SceneVariation(SceneVariationConfig(**values))
+
+
+def test_the_worker_draws_what_the_control_process_draws() -> None:
+    """The policy host built from its JSON description (as in the worker) renders the same
+    varied image as a SimInputs of this process for the same episode seed."""
+    cfg = SceneVariationConfig(light_scale=[0.6, 1.2], camera_shift_m=[0.0, 0.03])
+    host = build(
+        robot="widowx",
+        task="pick_cube",
+        policy="scripted",
+        image_size=list(SIZE),
+        scene_variation=dataclasses.asdict(cfg),
+    )
+    try:
+        host.reset({"seed": 4})
+        scene, task = _scene()
+        episode = sample_episode(task_for_robot(task, scene.robot), 4)
+        data = scene.new_data()
+        scene.reset(data, episode)
+        snap = scene.snapshot(data, 0.0)
+        assert host.inputs.renderer is not None
+        theirs = host.inputs.renderer.render(snap)
+        np.testing.assert_array_equal(theirs, _image(SceneVariation(cfg), seed=4))
+        assert not np.array_equal(theirs, _image(None, seed=4))
+    finally:
+        host.close()
+
+
+@pytest.mark.slow
+def test_shift_runs_and_is_recorded(tmp_path: Path) -> None:
+    res = run_cli(
+        "sim",
+        "--robot",
+        "widowx",
+        "--shift",
+        "light_scale=0.8",
+        "--shift",
+        "camera_shift_m=0.035",
+        "--json",
+        "--quiet",
+        cwd=tmp_path,
+    )
+    assert res.returncode == 0, res.stderr
+    run_dir = tmp_path / json.loads(res.stdout.strip().splitlines()[-1])["run_dir"]
+    text = (run_dir / "config.toml").read_text()
+    assert "from --set scene.light_scale=[0.8, 0.8]" in text
+    res = run_cli(
+        "eval",
+        "--robot",
+        "widowx",
+        "--shift",
+        "light_scale=0.8",
+        "--ensembles",
+        "vote",
+        "--episodes",
+        "1",
+        "--quiet",
+        cwd=tmp_path,
+    )
+    assert res.returncode == 0, res.stderr
+    res = run_cli("sim", "--robot", "widowx", "--shift", "light_scale", cwd=tmp_path)
+    assert res.returncode == 2 and "KEY=NUMBER" in res.stderr
+    _ = mujoco  # the model fields the draws write are MuJoCo's own
