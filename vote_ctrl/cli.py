@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import typing
@@ -329,6 +330,15 @@ def _sim_overrides(args: argparse.Namespace) -> list[str]:
         extra.append(f"sim.chunk={args.chunk}")
     if getattr(args, "policy", None):
         extra.append(f'sim.policy="{args.policy}"')
+    for shift in getattr(args, "shift", None) or []:
+        key, sep, value = shift.partition("=")
+        try:
+            number = float(value)
+        except ValueError:
+            number = math.nan
+        if not sep or not key.strip() or not math.isfinite(number):
+            raise VoteCtrlError(f"--shift {shift!r}: expected KEY=NUMBER, e.g. light_scale=0.8")
+        extra.append(f"scene.{key.strip()}=[{number!r}, {number!r}]")
     return extra
 
 
@@ -467,7 +477,15 @@ def _cmd_train(args: argparse.Namespace) -> int:
         (Path(args.out) / "train_log.jsonl").unlink(missing_ok=True)
     if args.resume:
         cfg = resume_config(args.out)
-        changeable = {"steps", "precision", "num_threads", "val_every", "save_every", "log_every"}
+        changeable = {
+            "steps",
+            "precision",
+            "num_threads",
+            "val_every",
+            "save_every",
+            "log_every",
+            "device",
+        }
         refused = sorted(set(given) - changeable)
         if refused or args.data or args.no_proprio:
             raise VoteCtrlError(
@@ -498,7 +516,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
             raise VoteCtrlError(f"train: {exc}") from None
         result = train(cfg, progress=TextProgress(), command=command)
     best = f", best val L1 {result.best_val_l1:.4f}" if result.best_val_l1 is not None else ""
-    print(f"trained {result.step} steps{best}; checkpoint: {result.best} (resume: {result.last})")
+    if os.environ.get("RANK", "0") == "0":  # under torchrun: rank 0 speaks for the run
+        print(
+            f"trained {result.step} steps{best}; checkpoint: {result.best} (resume: {result.last})"
+        )
     return 0
 
 
@@ -646,6 +667,14 @@ def _episode_args(p: argparse.ArgumentParser, *, policy_help: str) -> None:
         help="constant policy latency on the sim clock, ms (latency.constant_s)",
     )
     p.add_argument("--chunk", type=int, help="scripted expert chunk size (sim.chunk)")
+    p.add_argument(
+        "--shift",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="run under one fixed scene shift (repeatable): scene.KEY = [VALUE, VALUE], e.g. "
+        "light_scale=0.8, camera_shift_m=0.035, camera_rotate_deg=3, placement_scale=1.2",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     _json_flag(p)
 

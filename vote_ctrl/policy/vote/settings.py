@@ -27,7 +27,7 @@ HeadType = Literal["bottleneck", "isotropic", "ar"]
 HEAD_TYPES: tuple[str, ...] = ("bottleneck", "isotropic", "ar")
 AR_STEPS = ACTION_DIM  # forward passes per action of the autoregressive baseline
 PadMode = Literal["mask", "repeat"]
-Precision = Literal["fp32", "bf16"]
+Precision = Literal["fp32", "bf16", "fp16"]
 
 
 class TrainError(VoteCtrlError):
@@ -275,6 +275,13 @@ class TrainConfig:
         Precision,
         Field(description="forward-pass precision; bf16 autocast is faster on a CPU with AMX"),
     ] = "fp32"
+    device: Annotated[
+        Literal["auto", "cpu", "cuda"],
+        Field(
+            description="where to train: auto (cuda if available, else cpu) | cpu | cuda "
+            "(AMP: bf16 autocast with --precision bf16, else fp16 autocast + GradScaler)"
+        ),
+    ] = "auto"
 
     @classmethod
     def from_flat(cls, **values: Any) -> TrainConfig:

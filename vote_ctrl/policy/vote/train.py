@@ -31,6 +31,39 @@ Determinism: the weights are initialized from ``seed``; the batch of step s is a
 of (seed, s) (a seeded permutation per epoch of the training samples), dropout draws from the
 torch RNG seeded by ``seed`` and saved in every checkpoint, so a run resumed from ``last/``
 continues bit for bit as if it had never stopped (same thread count, same machine).
+
+Device (``--device auto|cpu|cuda``, :func:`~vote_ctrl.policy.vote.distributed.resolve_device`):
+``auto`` is CUDA when torch sees a GPU, else the CPU; ``cuda`` without one is a TrainError
+before anything loads. On CUDA ``--precision bf16`` or ``fp16`` is mixed precision (AMP,
+float32 master weights): bfloat16 autocast, or float16 autocast with a ``GradScaler`` (its
+state is saved in ``last/``); ``fp32`` stays float32. Checkpoints hold CPU tensors (safetensors)
+and load on a machine without a GPU. The CUDA path is untested here (no GPU on the machines
+this was written on); the device plumbing runs on the CPU in the tests.
+
+Several processes (data-parallel, ``torch.distributed`` + ``DistributedDataParallel``)::
+
+    torchrun --standalone --nproc_per_node 2 -m vote_ctrl.cli train --data DIR --out DIR ...
+    torchrun --standalone --nproc_per_node 2 -m vote_ctrl.cli train --out DIR --resume
+
+(one process per GPU on CUDA, backend ``nccl``; ``gloo`` on the CPU, where
+``OMP_NUM_THREADS`` / ``--threads`` should split the cores between the processes).
+``--batch-size`` is the GLOBAL batch and must divide by the number of processes: step s uses
+the same ``batch_indices(s, n, batch_size, seed)`` as one process and rank r takes the r-th
+equal slice; the per-rank losses are reweighted by their share of the targets so that DDP's
+averaged gradient is the global batch's (see :mod:`vote_ctrl.policy.vote.distributed`). Rank
+0 alone validates (the others wait and receive its figures), writes ``last/``, ``best/`` and
+the log and draws the progress bar; every rank loads ``last/`` on resume and they check that
+they start at the same step.
+
+What is exact: a multi-process run resumed on the same number of processes continues bit for
+bit (each rank's RNG state is saved in ``train_state.json``; CPU, gloo, same threads).
+Across world sizes the weights agree only to float rounding (the reductions are ordered
+differently; AdamW can turn a rounding residue of an exactly-zero gradient into a ~0.1 lr
+step of that element), and only with ``--head-dropout 0``: each rank draws its own dropout
+masks, so with dropout the runs are equivalent in distribution, not equal. A resume on a
+different number of processes is valid but not the continuation of either run (rank 0 keeps
+its RNG state, the others start fresh streams from (seed, rank, step)). CUDA runs are not
+bit-exact in general (non-deterministic kernels).
 """
 
 from __future__ import annotations
@@ -66,6 +99,20 @@ from vote_ctrl.policy.vote.data import (
     dataset_stats,
     split_episodes,
 )
+from vote_ctrl.policy.vote.distributed import (
+    Dist,
+    LossModule,
+    ddp_loss,
+    dist_env,
+    local_batch_size,
+    loss_counts,
+    open_dist,
+    rank_seed,
+    resolve_device,
+    rng_state,
+    set_rng_state,
+    shard,
+)
 from vote_ctrl.policy.vote.model import VoteModel, build_model
 from vote_ctrl.policy.vote.settings import (
     DATA_FIELDS,
@@ -78,14 +125,56 @@ from vote_ctrl.policy.vote.tokenizer import Tokenizer
 from vote_ctrl.progress import RateMeter, TextProgressBar
 
 
-def autocast(precision: Precision) -> contextlib.AbstractContextManager[Any]:
-    """The forward-pass context of ``precision``: ``bf16`` runs matmuls and convolutions in
-    bfloat16 on the CPU (torch autocast; weights, optimizer state and the loss reduction stay
-    float32). Faster per step only on a CPU with native bfloat16 (AMX), slower on one without
-    (the README's training notes give the figures measured here). ``fp32`` changes nothing."""
+def autocast(
+    precision: Precision, device_type: str = "cpu"
+) -> contextlib.AbstractContextManager[Any]:
+    """The forward-pass context of ``precision`` on ``device_type``.
+
+    CPU: ``bf16`` runs matmuls and convolutions in bfloat16 (torch autocast; weights,
+    optimizer state and the loss reduction stay float32). Faster per step only on a CPU with
+    native bfloat16 (AMX), slower on one without (the README's training notes give the figures
+    measured here). ``fp32`` changes nothing.
+
+    CUDA: ``bf16`` and ``fp16`` are mixed precision (AMP, float32 master weights), autocast to
+    bfloat16 or float16 (the loop then scales the loss with a ``GradScaler``); ``fp32`` is
+    float32 throughout. ``fp16`` needs CUDA (refused on the CPU before anything loads).
+    """
+    if device_type == "cuda":
+        if precision == "fp32":
+            return contextlib.nullcontext()
+        dtype = torch.bfloat16 if precision == "bf16" else torch.float16
+        return torch.autocast("cuda", dtype=dtype)
+    if precision == "fp16":
+        raise TrainError("train --precision fp16 needs CUDA (on the CPU: fp32 or bf16)")
     if precision == "bf16":
         return torch.autocast("cpu", dtype=torch.bfloat16)
     return contextlib.nullcontext()
+
+
+def forward_context(precision: Precision, device: torch.device) -> contextlib.ExitStack:
+    """:func:`autocast` on ``device``; on CUDA also ``device`` as the default device of the
+    tensors the loss code creates (its targets are built with ``torch.full`` / ``arange``
+    without a device)."""
+    stack = contextlib.ExitStack()
+    stack.enter_context(_default_device(device))
+    stack.enter_context(autocast(precision, device.type))
+    return stack
+
+
+def _default_device(device: torch.device) -> contextlib.AbstractContextManager[Any]:
+    """``device`` as the default device of new tensors on CUDA; nothing on the CPU."""
+    return device if device.type == "cuda" else contextlib.nullcontext()
+
+
+def batch_to(batch: Batch, device: torch.device) -> Batch:
+    """``batch`` with every tensor on ``device`` (itself on the CPU)."""
+    if device.type == "cpu":
+        return batch
+    moved: dict[str, Any] = {
+        f.name: None if getattr(batch, f.name) is None else getattr(batch, f.name).to(device)
+        for f in dataclasses.fields(batch)
+    }
+    return dataclasses.replace(batch, **moved)
 
 
 @dataclass(frozen=True)
@@ -216,28 +305,36 @@ def compute_losses(model: VoteModel, batch: Batch, cfg: TrainConfig) -> Any:
 
 @torch.no_grad()
 def validate(
-    model: VoteModel, ds: ChunkDataset, cfg: TrainConfig, indices: np.ndarray
+    model: VoteModel,
+    ds: ChunkDataset,
+    cfg: TrainConfig,
+    indices: np.ndarray,
+    device: torch.device | None = None,
 ) -> ValMetrics:
-    """Mean losses and prediction L1 (normalized) over the samples ``indices`` of ``ds``."""
+    """Mean losses and prediction L1 (normalized) over the samples ``indices`` of ``ds``;
+    ``model`` lives on ``device`` (default the CPU), where the batches go. Runs in float32
+    (no autocast) on any device."""
+    dev = torch.device("cpu") if device is None else device
     was_training = model.training
     model.eval()
     tok = act = l1 = aux = 0.0
     n = 0
     for i in range(0, len(indices), cfg.batch_size):
-        b = ds.batch(indices[i : i + cfg.batch_size])
+        b = batch_to(ds.batch(indices[i : i + cfg.batch_size]), dev)
         k = len(b)
-        terms = compute_losses(model, b, cfg)
-        tok += float(terms.token) * k
-        act += float(terms.action) * k
-        aux += float(terms.aux) * k
-        if model.cfg.is_ar:
-            pred = model.generate_actions(b.images, b.proprio, b.prompt_ids, b.act_index)
-            l1 += float((pred[:, 0] - b.actions[:, 0]).abs().mean()) * k
-        else:
-            pred = model.predict_chunk(b.images, b.proprio, b.prompt_ids, b.act_index)
-            m = b.action_mask[:, : model.cfg.chunk_size, None].float().expand_as(pred)
-            err = (pred - b.actions[:, : model.cfg.chunk_size]).abs() * m
-            l1 += float(err.sum() / m.sum().clamp_min(1)) * k
+        with _default_device(dev):
+            terms = compute_losses(model, b, cfg)
+            tok += float(terms.token) * k
+            act += float(terms.action) * k
+            aux += float(terms.aux) * k
+            if model.cfg.is_ar:
+                pred = model.generate_actions(b.images, b.proprio, b.prompt_ids, b.act_index)
+                l1 += float((pred[:, 0] - b.actions[:, 0]).abs().mean()) * k
+            else:
+                pred = model.predict_chunk(b.images, b.proprio, b.prompt_ids, b.act_index)
+                m = b.action_mask[:, : model.cfg.chunk_size, None].float().expand_as(pred)
+                err = (pred - b.actions[:, : model.cfg.chunk_size]).abs() * m
+                l1 += float(err.sum() / m.sum().clamp_min(1)) * k
         n += k
     model.train(was_training)
     has_aux = ds.aux is not None and cfg.aux_weight > 0
@@ -344,11 +441,14 @@ class _Start:
     step: int = 0
     best_l1: float | None = None
     resumed: bool = False
+    scaler_state: dict[str, Any] | None = None
 
 
-def _start(cfg: TrainConfig, data: _Data, last_dir: Path, resume: bool) -> _Start:
+def _start(cfg: TrainConfig, data: _Data, last_dir: Path, resume: bool, dist: Dist) -> _Start:
     """A fresh model seeded with ``cfg.seed``, or the checkpoint in ``last_dir`` with its
-    optimizer, RNG and step when ``resume`` and it exists (its architecture must match)."""
+    optimizer, RNG and step when ``resume`` and it exists (its architecture must match); on
+    ``dist.device``. Every rank of a multi-process run loads the same ``last/`` and takes its
+    own RNG stream (see :func:`_rank_rng`)."""
     resumed = resume and (last_dir / "config.json").is_file()
     proprio_dim = data.demos.meta.proprio_dim
     if resumed:
@@ -363,15 +463,35 @@ def _start(cfg: TrainConfig, data: _Data, last_dir: Path, resume: bool) -> _Star
         mcfg = cfg.model_config(tokenizer, data.image_side, proprio_dim, data.aux_dim)
         model = build_model(mcfg, seed=cfg.seed)
     model.train()
+    model.to(dist.device)  # before the optimizer: its state lands on the parameters' device
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     start = _Start(model, mcfg, tokenizer, stats, optimizer, resumed=resumed)
     if resumed:
-        ts = load_training_state(last_dir, model, optimizer)
+        ts = load_training_state(last_dir, model, optimizer)  # the CPU RNG of rank 0
         start.step = int(ts["step"])
         start.best_l1 = ts.get("best_val_l1")
+        start.scaler_state = ts.get("grad_scaler")
+        _rank_rng(cfg, dist, start.step, ts.get("rng"))
     else:
-        torch.manual_seed(cfg.seed)  # the dropout stream
+        torch.manual_seed(cfg.seed)  # the dropout stream (CPU and CUDA)
+        _rank_rng(cfg, dist, 0, None)
     return start
+
+
+def _rank_rng(cfg: TrainConfig, dist: Dist, step: int, saved: Any) -> None:
+    """Set this rank's torch RNG (dropout) stream at ``step``.
+
+    ``saved``: the checkpoint's per-rank states (``train_state.json`` ``rng``, None for a
+    fresh run or a checkpoint without them). A resume on as many ranks as saved them
+    restores each rank's own state: bit-exact. Otherwise rank 0 keeps the state
+    :func:`load_training_state` restored (a single-process run's continuation) and every
+    other rank starts the stream :func:`rank_seed` (seed, rank, step) gives: a valid run,
+    not the one that an unchanged world size would have continued.
+    """
+    if isinstance(saved, dict) and saved.get("world_size") == dist.world_size:
+        set_rng_state(saved["states"][dist.rank], dist.device)
+    elif dist.rank > 0:
+        torch.manual_seed(rank_seed(cfg.seed, dist.rank, step))
 
 
 def _provenance(
@@ -402,7 +522,8 @@ def _provenance(
 class _Run:
     """One training run's loop state: the step, the losses, validation, the log and the
     checkpoints. :meth:`run` does the steps; each step is :meth:`optimize` then the
-    log / validate / save that falls due."""
+    log / validate / save that falls due. In a multi-process run every rank runs the same
+    loop on its share of each batch; only rank 0 validates, logs and writes."""
 
     def __init__(
         self,
@@ -412,16 +533,18 @@ class _Run:
         val_ds: ChunkDataset | None,
         provenance: dict[str, Any],
         progress: TrainCallback | None,
+        dist: Dist,
     ) -> None:
-        self.cfg, self.s = cfg, start
+        self.cfg, self.s, self.dist = cfg, start, dist
         self.train_ds, self.val_ds = train_ds, val_ds
         self.provenance, self.progress = provenance, progress
         out = Path(cfg.out_dir)
         self.last_dir, self.best_dir = out / "last", out / "best"
-        out.mkdir(parents=True, exist_ok=True)
         self.log_path = out / "train_log.jsonl"
-        if not start.resumed:
-            self.log_path.unlink(missing_ok=True)
+        if dist.is_main:
+            out.mkdir(parents=True, exist_ok=True)
+            if not start.resumed:
+                self.log_path.unlink(missing_ok=True)
         self.val_idx = np.array([], dtype=np.int64)
         if val_ds is not None:  # a fixed, seeded subset of the validation samples
             perm = np.random.default_rng([cfg.seed, 1 << 20]).permutation(len(val_ds))
@@ -434,8 +557,21 @@ class _Run:
         self.val: ValMetrics | None = None
         self.lr = lr_at(start.step, cfg)
         self.step = start.step
+        self.device = dist.device
+        # the model behind DDP's forward (gradients averaged over the ranks) when distributed
+        self.ddp = dist.wrap(LossModule(start.model, self._losses)) if dist.active else None
+        self.scaler: torch.amp.GradScaler | None = None
+        if self.device.type == "cuda" and cfg.precision == "fp16":  # float16 autocast
+            self.scaler = torch.amp.GradScaler("cuda")
+            if start.scaler_state:
+                self.scaler.load_state_dict(start.scaler_state)
+
+    def _losses(self, model: VoteModel, batch: Batch) -> Any:
+        return compute_losses(model, batch, self.cfg)
 
     def log(self, rec: dict[str, Any]) -> None:
+        if not self.dist.is_main:
+            return
         self.history.append(rec)
         with self.log_path.open("a", encoding="utf-8") as f:
             f.write(json.dumps(rec) + "\n")
@@ -462,28 +598,54 @@ class _Run:
             )
         )
 
+    def _forward_backward(self, indices: np.ndarray) -> tuple[float, float, float, float]:
+        """Forward and backward of the global batch ``indices``; this rank's share of it in
+        a multi-process run. Returns the global batch's token, action, auxiliary and total
+        loss."""
+        cfg, dist = self.cfg, self.dist
+        if self.ddp is None:  # one process: the whole batch
+            batch = batch_to(self.train_ds.batch(indices), self.device)
+            with forward_context(cfg.precision, self.device):
+                terms = compute_losses(self.s.model, batch, cfg)
+            loss = terms.total
+            values = (terms.token.item(), terms.action.item(), terms.aux.item(), loss.item())
+        else:
+            host = self.train_ds.batch(shard(indices, dist.rank, dist.world_size))
+            counts = loss_counts(host, self.s.model_config)
+            total_counts = dist.all_sum(counts)
+            with forward_context(cfg.precision, self.device):
+                terms = self.ddp(batch_to(host, self.device))
+            use_aux = host.aux is not None and cfg.aux_weight > 0
+            lambdas = (cfg.lambda_token, cfg.lambda_action, cfg.aux_weight if use_aux else 0.0)
+            loss, share = ddp_loss(terms, counts, total_counts, dist.world_size, lambdas)
+            tok, act, aux = dist.all_sum(share).tolist()
+            values = (tok, act, aux, lambdas[0] * tok + lambdas[1] * act + lambdas[2] * aux)
+        self.s.optimizer.zero_grad(set_to_none=True)
+        (loss if self.scaler is None else self.scaler.scale(loss)).backward()
+        return values
+
     def optimize(self) -> None:
         """One optimizer step (``self.step``, 1-based) on its seeded batch; logs it when due."""
         cfg, model, opt = self.cfg, self.s.model, self.s.optimizer
         self.lr = lr_at(self.step - 1, cfg)
         for g in opt.param_groups:
             g["lr"] = self.lr
-        batch = self.train_ds.batch(
-            batch_indices(self.step - 1, len(self.train_ds), cfg.batch_size, cfg.seed)
-        )
-        with autocast(cfg.precision):
-            terms = compute_losses(model, batch, cfg)
-        opt.zero_grad(set_to_none=True)
-        terms.total.backward()
+        indices = batch_indices(self.step - 1, len(self.train_ds), cfg.batch_size, cfg.seed)
+        tok, act, aux_loss, total = self._forward_backward(indices)
+        if self.scaler is not None:
+            self.scaler.unscale_(opt)
         gnorm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip))
-        opt.step()
-        tok, act = terms.token.item(), terms.action.item()
-        self.last_terms = (tok, act, terms.total.item())
+        if self.scaler is None:
+            opt.step()
+        else:
+            self.scaler.step(opt)
+            self.scaler.update()
+        self.last_terms = (tok, act, total)
         self.tok_avg = tok if self.tok_avg is None else 0.9 * self.tok_avg + 0.1 * tok
         self.act_avg = act if self.act_avg is None else 0.9 * self.act_avg + 0.1 * act
         self.meter.update(self.step)
         if self.step % cfg.log_every == 0 or self.step == cfg.steps:
-            aux = {"loss_aux": terms.aux.item()} if self.train_ds.aux is not None else {}
+            aux = {"loss_aux": aux_loss} if self.train_ds.aux is not None else {}
             self.log(
                 {
                     "kind": "step",
@@ -500,10 +662,15 @@ class _Run:
         self.emit("step")
 
     def validate(self) -> bool:
-        """Validate; True if this is the best so far (always True without a val split)."""
+        """Validate (on rank 0; the others receive its figures); True if this is the best so
+        far (always True without a val split)."""
         if self.val_ds is None:
             return True
-        self.val = validate(self.s.model, self.val_ds, self.cfg, self.val_idx)
+        val = None
+        if self.dist.is_main:
+            val = validate(self.s.model, self.val_ds, self.cfg, self.val_idx, self.device)
+        self.val = self.dist.broadcast(val)
+        assert self.val is not None
         self.log({"kind": "val", "step": self.step, **asdict(self.val)})
         self.emit("val", val=self.val)
         if self.s.best_l1 is None or self.val.l1 < self.s.best_l1:
@@ -511,9 +678,23 @@ class _Run:
             return True
         return False
 
+    def _train_state(self) -> dict[str, Any]:
+        """``train_state.json``'s run entries; with several ranks or on CUDA also every
+        rank's RNG states (gathered: every rank must call this) and the GradScaler."""
+        state: dict[str, Any] = {"step": self.step, "best_val_l1": self.s.best_l1}
+        if self.dist.active or self.device.type == "cuda":
+            states = self.dist.gather(rng_state(self.device))
+            state["rng"] = {"world_size": self.dist.world_size, "states": states}
+        if self.scaler is not None:
+            state["grad_scaler"] = self.scaler.state_dict()
+        return state
+
     def save(self, best: bool) -> None:
-        """``last/`` (resumable) and, when ``best``, ``best/``."""
+        """``last/`` (resumable) and, when ``best``, ``best/`` (written by rank 0)."""
         s = self.s
+        train_state = self._train_state()
+        if not self.dist.is_main:
+            return
         training = {
             **self.provenance,
             "step": self.step,
@@ -526,7 +707,7 @@ class _Run:
             s.stats,
             training=training,
             optimizer=s.optimizer,
-            train_state={"step": self.step, "best_val_l1": s.best_l1},
+            train_state=train_state,
         )
         self.emit("save", path=str(self.last_dir))
         if best:
@@ -534,6 +715,9 @@ class _Run:
 
     def run(self) -> TrainResult:
         cfg, s = self.cfg, self.s
+        steps = self.dist.gather(s.step)
+        if len(set(steps)) != 1:
+            raise TrainError(f"train: the ranks start at different steps {steps} (last/ changed?)")
         self.meter.update(self.step)
         for step in range(s.step + 1, cfg.steps + 1):
             self.step = step
@@ -543,10 +727,11 @@ class _Run:
                 is_best = self.validate()
             if step % cfg.save_every == 0 or step == cfg.steps or is_best:
                 self.save(bool(is_best))
-        if not self.best_dir.is_dir() and self.last_dir.is_dir():
+        if self.dist.is_main and not self.best_dir.is_dir() and self.last_dir.is_dir():
             # resumed at the very end, or never validated: best = last
             training = load_checkpoint(self.last_dir).training
             save_checkpoint(self.best_dir, s.model, s.tokenizer, s.stats, training=training)
+        self.dist.barrier()  # every rank returns once rank 0's files are complete
         self.emit("done", val=self.val)
         return TrainResult(
             out_dir=Path(cfg.out_dir),
@@ -571,22 +756,34 @@ def train(
 
     ``progress`` receives :class:`TrainEvent` values (``TextProgress()`` draws a bar on
     stderr). ``command`` is recorded in the checkpoint (default: this process's argv).
-    Returns a :class:`TrainResult`; raises :class:`TrainError`, ``DatasetError`` or
-    ``CheckpointError`` for user mistakes.
+    Under torchrun (``WORLD_SIZE > 1``) this is one rank of a data-parallel run: it joins
+    the process group first (before anything is read or written) and leaves it at the end;
+    ``progress`` is called on rank 0 only and the other ranks' result has an empty
+    ``history``. Returns a :class:`TrainResult`; raises :class:`TrainError`, ``DatasetError``
+    or ``CheckpointError`` for user mistakes.
     """
+    env = dist_env()
+    local_batch_size(cfg.batch_size, 1 if env is None else env.world_size)
+    device = resolve_device(cfg.device, 0 if env is None else env.local_rank)
+    if cfg.precision == "fp16" and device.type != "cuda":
+        raise TrainError("train --precision fp16 needs CUDA (on the CPU: fp32 or bf16)")
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
-    data = _load_data(cfg)
-    start = _start(cfg, data, Path(cfg.out_dir) / "last", resume)
-    chunk = start.model_config.chunk_size
-    train_ds = data.chunks(data.train_eps, start.tokenizer, start.stats, chunk, cfg)
-    val_ds = (
-        data.chunks(data.val_eps, start.tokenizer, start.stats, chunk, cfg)
-        if data.val_eps
-        else None
-    )
-    provenance = _provenance(cfg, data, start.model_config, len(train_ds), command)
-    return _Run(cfg, start, train_ds, val_ds, provenance, progress).run()
+    with open_dist(env, device) as dist:
+        data = _load_data(cfg)
+        start = _start(cfg, data, Path(cfg.out_dir) / "last", resume, dist)
+        chunk = start.model_config.chunk_size
+        train_ds = data.chunks(data.train_eps, start.tokenizer, start.stats, chunk, cfg)
+        val_ds = (
+            data.chunks(data.val_eps, start.tokenizer, start.stats, chunk, cfg)
+            if data.val_eps
+            else None
+        )
+        provenance = _provenance(cfg, data, start.model_config, len(train_ds), command)
+        provenance["world_size"] = dist.world_size
+        provenance["device"] = str(device)
+        shown = progress if dist.is_main else None
+        return _Run(cfg, start, train_ds, val_ds, provenance, shown, dist).run()
 
 
 def resume_config(out_dir: str | Path) -> TrainConfig:
