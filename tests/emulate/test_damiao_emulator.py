@@ -79,7 +79,12 @@ def test_bring_up_reads_then_enables_and_first_command_is_the_measured_pose(
     drv = make_driver(robot, bus_cfg, record)
     try:
         state = drv.connect()
-        np.testing.assert_allclose(state.q, robot.description.pose("sleep"), atol=0.02)
+        # A disabled arm has no brake: it sags under gravity from the sleep pose while the
+        # test starts, by how much depends on the machine's load. The driver must read what
+        # the motors measure, which is what the physics has.
+        q_true, _, _ = emulator.physics.joints()
+        np.testing.assert_allclose(state.q, q_true, atol=0.02)
+        np.testing.assert_allclose(q_true, robot.description.pose("sleep"), atol=0.15)
         assert not state.faults.any()
         time.sleep(0.05)
         enabled_before = [m.enabled for m in emulator.firmware.motors.values()]  # type: ignore[attr-defined]

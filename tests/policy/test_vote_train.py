@@ -90,8 +90,10 @@ def test_losses_decrease(dataset: Path, tmp_path: Path, head: str, precision: st
 
 
 def test_unknown_precision_is_refused(dataset: Path, tmp_path: Path) -> None:
-    with pytest.raises(ValueError, match=r"train\.precision: expected one of 'fp32', 'bf16'"):
-        _cfg(dataset, tmp_path / "out", precision="fp16")
+    with pytest.raises(
+        ValueError, match=r"train\.precision: expected one of 'fp32', 'bf16', 'fp16'"
+    ):
+        _cfg(dataset, tmp_path / "out", precision="fp8")
 
 
 def test_same_seed_same_weights_and_resume_is_exact(dataset: Path, tmp_path: Path) -> None:
