@@ -106,7 +106,11 @@ def test_hw_runs_a_remote_policy_on_the_emulated_piper(tmp_path: Path) -> None:
     assert summary["policy_errors"] == 0 and summary["chunks"] >= 3, summary
     assert server.images and all(s == (48, 64, 3) for s in server.images)
     run_dir = tmp_path / summary["run_dir"]
-    with open(run_dir / "chunks.csv") as f:
+    with open(run_dir / "episode_000" / "chunks.csv") as f:
         rows = [r for r in csv.DictReader(f) if r["status"] == "ok"]
     assert len(rows) == summary["chunks"]
     assert all(float(r["server_s"]) == pytest.approx(0.001) for r in rows)
+    # recorded as sim records an episode: vote-ctrl report plots a hw run
+    res = run_cli("report", str(run_dir), "--out", str(tmp_path / "plots"))
+    assert res.returncode == 0, res.stderr
+    assert len(res.stdout.split()) >= 4

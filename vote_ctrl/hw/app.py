@@ -5,9 +5,10 @@
 - otherwise: a confirmation prompt (unless ``--yes``), connect, enable, a slow move from the
   measured pose to home (:mod:`vote_ctrl.hw.homing`), then the policy through
   :class:`~vote_ctrl.runtime.runner.Runner` on the wall clock. The run directory holds the
-  bus traffic (``bus.log``, candump format), ``chunks.csv`` (every policy request: latency,
-  status, a remote server's own time), ``ticks.npz`` and ``faults.json``; the summary has
-  ``sim``'s policy counts plus the bus counters.
+  bus traffic (``bus.log``, candump format) and, as ``sim`` records an episode,
+  ``episode_000/`` (``ticks.npz``, ``servo.npz``, ``chunks.csv``: every policy request with
+  its latency, status and a remote server's own time, ``faults.json``), so ``vote-ctrl
+  report`` plots it; the summary has ``sim``'s policy counts plus the bus counters.
 
 What the policy sees is the run's plan (:mod:`vote_ctrl.hw.plans`): an emulator's scene
 (``scripted``, a checkpoint or a server with ``hw.policy_camera = "emulator"``), OpenCV
@@ -129,6 +130,25 @@ def _confirm(robot: Robot, cfg: Config, opts: HwOptions) -> None:
         raise VoteCtrlError("not confirmed: nothing was enabled")
 
 
+def _write_episode(
+    log: RunLog, result: RunResult, stack: ArmStack, summary: dict[str, Any]
+) -> None:
+    """The run's one episode as ``sim`` records one (``episode_000/``: ticks and servo
+    arrays, chunks.csv, faults.json, summary.json), so ``vote-ctrl report`` plots it."""
+    ep = RunLog(log.path / "episode_000")
+    loop = result.loop
+    ticks = {f"loop_{k}": v for k, v in loop.action.as_arrays().items()}
+    ticks.update({f"arm_{k}": v for k, v in stack.action_stage.record.as_arrays().items()})
+    ticks["t0_s"] = np.array(loop.t0_s)
+    ep.write_arrays("ticks", ticks)
+    servo = {f"loop_{k}": v for k, v in loop.servo.as_arrays().items()}
+    servo.update({f"arm_{k}": v for k, v in stack.servo_stage.record.as_arrays().items()})
+    ep.write_arrays("servo", servo)
+    ep.write_chunks(result.chunks)
+    ep.write_json("faults", [dataclasses.asdict(f) for f in loop.faults])
+    ep.write_json("summary", {k: summary[k] for k in ("seed", "success", "stopped_by")})
+
+
 def _policy_counts(result: RunResult) -> dict[str, Any]:
     """What the policy side did, as ``sim``'s summary counts it (chunks.csv has each request:
     latency and, for a remote policy, the server's own time)."""
@@ -248,11 +268,7 @@ def _run(
             }
             if result is not None:
                 summary |= _policy_counts(result)
-                log.write_chunks(result.chunks)
-                log.write_arrays(
-                    "ticks", {f"loop_{k}": v for k, v in result.loop.action.as_arrays().items()}
-                )
-                log.write_json("faults", [dataclasses.asdict(f) for f in result.loop.faults])
+                _write_episode(log, result, stack, summary)
             if cfg.can.record:
                 summary["bus_log"] = str(log.path / "bus.log")
             log.write_json("summary", summary)
