@@ -20,19 +20,28 @@ class OutputError(VoteCtrlError):
     """An output path that cannot be used (names the flag, the path and the problem)."""
 
 
-def probe_writable(directory: Path, flag: str, target: Path | None = None) -> None:
-    """OutputError unless a file can be created in ``directory`` (an existing folder);
-    ``target``: the path the flag named (for the message; default ``directory``)."""
+def create_error(directory: Path) -> OSError | None:
+    """None when a file can be created (and is removed again) in ``directory``, else the
+    OSError that refused it: the one probe of every output check."""
     try:
         fd, name = tempfile.mkstemp(prefix=".vote-ctrl-probe-", dir=directory)
     except OSError as exc:
-        where = "" if target is None or target == directory else f" in {directory}"
-        raise OutputError(
-            f"{flag} {target or directory}: cannot write{where} ({exc.strerror or exc})"
-        ) from None
+        return exc
     os.close(fd)
     with contextlib.suppress(OSError):
         os.unlink(name)
+    return None
+
+
+def probe_writable(directory: Path, flag: str, target: Path | None = None) -> None:
+    """OutputError unless a file can be created in ``directory`` (an existing folder);
+    ``target``: the path the flag named (for the message; default ``directory``)."""
+    exc = create_error(directory)
+    if exc is not None:
+        where = "" if target is None or target == directory else f" in {directory}"
+        raise OutputError(
+            f"{flag} {target or directory}: cannot write{where} ({exc.strerror or exc})"
+        )
 
 
 def check_output_dir(

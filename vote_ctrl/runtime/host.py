@@ -123,7 +123,8 @@ class PolicyAsHost:
             close()
 
 
-def _error(exc: BaseException) -> str:
+def describe_error(exc: BaseException) -> str:
+    """``"TypeName: message"``: how a policy-side exception travels in a result."""
     return f"{type(exc).__name__}: {exc}"
 
 
@@ -151,5 +152,5 @@ def infer_result(host: PolicyHost, request_id: int, obs: Observation) -> Result:
         )
     except Exception as exc:
         t1 = time.perf_counter()
-        return Result(request_id, "error", None, _error(exc), t0, t1, t1 - t0)
+        return Result(request_id, "error", None, describe_error(exc), t0, t1, t1 - t0)
     return output_result(request_id, actions, t0, time.perf_counter(), server_seconds(host))

@@ -36,7 +36,7 @@ from vote_ctrl.config import Config
 from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.policy.base import Observation
 from vote_ctrl.runtime.cpus import plan_cpus
-from vote_ctrl.runtime.host import HostSpec, PolicyHost, infer_result
+from vote_ctrl.runtime.host import HostSpec, PolicyHost, describe_error, infer_result
 from vote_ctrl.runtime.pipe import Channel, ChannelClosed
 from vote_ctrl.runtime.wire import (
     Message,
@@ -79,10 +79,6 @@ class Inference(Protocol):
     def info(self) -> dict[str, Any]: ...
 
     def close(self) -> None: ...
-
-
-def _error(exc: BaseException) -> str:
-    return f"{type(exc).__name__}: {exc}"
 
 
 # -- thread ------------------------------------------------------------------------------------
@@ -250,7 +246,7 @@ class ThreadInference:
                         self.host.warm_up(cmd[3])
                     box.append("")
                 except Exception as exc:
-                    box.append(_error(exc))
+                    box.append(describe_error(exc))
                 done.set()
         finally:
             if self.host is not None:

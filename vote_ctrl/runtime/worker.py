@@ -35,7 +35,7 @@ import time
 import traceback
 from typing import Any
 
-from vote_ctrl.runtime.host import HostSpec, PolicyHost, infer_result
+from vote_ctrl.runtime.host import HostSpec, PolicyHost, describe_error, infer_result
 from vote_ctrl.runtime.pipe import Channel, ChannelClosed
 from vote_ctrl.runtime.wire import (
     Message,
@@ -64,17 +64,13 @@ def _pin(cpus: Any) -> list[int] | None:
     return sorted(os.sched_getaffinity(0))
 
 
-def _error(exc: BaseException) -> str:
-    return f"{type(exc).__name__}: {exc}"
-
-
 def _infer(host: PolicyHost, rid: int, msg: Message) -> Result:
     t0 = time.perf_counter()
     try:
         _, obs = observation_from(msg)
     except Exception as exc:  # a bad frame is reported, the worker keeps serving
         t1 = time.perf_counter()
-        return Result(rid, "error", None, _error(exc), t0, t1, t1 - t0)
+        return Result(rid, "error", None, describe_error(exc), t0, t1, t1 - t0)
     return infer_result(host, rid, obs)
 
 
@@ -117,7 +113,7 @@ def serve(channel: Channel, host: PolicyHost) -> None:
                     host.reset(msg.fields.get("episode") or {})
                     err = ""
                 except Exception as exc:
-                    err = _error(exc)
+                    err = describe_error(exc)
                 channel.send(encode("reset_done", {"error": err}))
             elif kind == "warm":
                 try:
@@ -125,7 +121,7 @@ def serve(channel: Channel, host: PolicyHost) -> None:
                     host.warm_up(obs)
                     err = ""
                 except Exception as exc:
-                    err = _error(exc)
+                    err = describe_error(exc)
                 channel.send(encode("warm_done", {"error": err}))
             elif kind == "stop":
                 return
@@ -160,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
             )
         except Exception as exc:
             traceback.print_exc(file=sys.stderr)
-            channel.send(encode("fatal", {"error": _error(exc)}))
+            channel.send(encode("fatal", {"error": describe_error(exc)}))
             return 1
         serve(channel, host)
         return 0

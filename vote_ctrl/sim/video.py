@@ -26,9 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-import os
 import struct
-import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -37,6 +35,7 @@ import numpy as np
 
 from vote_ctrl.config import Config
 from vote_ctrl.errors import VoteCtrlError
+from vote_ctrl.paths import create_error
 from vote_ctrl.sim.render import ImageArray, SnapshotRenderer
 from vote_ctrl.sim.scene import THIRD_PERSON_CAMERA, SimScene
 from vote_ctrl.sim.session import EpisodeResult
@@ -124,15 +123,9 @@ def _missing_parent(parent: Path) -> str:
 
 def _probe_create(directory: Path, shown: str) -> None:
     """VideoError unless a file can be created (and is removed again) in ``directory``."""
-    try:
-        fd, name = tempfile.mkstemp(prefix=".vote-ctrl-probe-", suffix=".mp4", dir=directory)
-    except OSError as exc:
-        raise VideoError(
-            f"{shown}: cannot create a file in {directory} ({exc.strerror or exc})"
-        ) from None
-    os.close(fd)
-    with contextlib.suppress(OSError):
-        os.unlink(name)
+    exc = create_error(directory)
+    if exc is not None:
+        raise VideoError(f"{shown}: cannot create a file in {directory} ({exc.strerror or exc})")
 
 
 # -- frames ------------------------------------------------------------------------------------
