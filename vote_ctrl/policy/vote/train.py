@@ -70,6 +70,8 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
+import gc
 import json
 import math
 import shlex
@@ -559,15 +561,19 @@ class _Run:
         self.step = start.step
         self.device = dist.device
         # the model behind DDP's forward (gradients averaged over the ranks) when distributed
-        self.ddp = dist.wrap(LossModule(start.model, self._losses)) if dist.active else None
+        # (``fn`` must not hold ``self``: a cycle through the DDP wrapper would leave it to the
+        # garbage collector, which may free its reducer after the process group is destroyed,
+        # and gloo then aborts the process with "terminate called without an active exception")
+        self.ddp = (
+            dist.wrap(LossModule(start.model, functools.partial(compute_losses, cfg=cfg)))
+            if dist.active
+            else None
+        )
         self.scaler: torch.amp.GradScaler | None = None
         if self.device.type == "cuda" and cfg.precision == "fp16":  # float16 autocast
             self.scaler = torch.amp.GradScaler("cuda")
             if start.scaler_state:
                 self.scaler.load_state_dict(start.scaler_state)
-
-    def _losses(self, model: VoteModel, batch: Batch) -> Any:
-        return compute_losses(model, batch, self.cfg)
 
     def log(self, rec: dict[str, Any]) -> None:
         if not self.dist.is_main:
@@ -783,7 +789,13 @@ def train(
         provenance["world_size"] = dist.world_size
         provenance["device"] = str(device)
         shown = progress if dist.is_main else None
-        return _Run(cfg, start, train_ds, val_ds, provenance, shown, dist).run()
+        run = _Run(cfg, start, train_ds, val_ds, provenance, shown, dist)
+        try:
+            return run.run()
+        finally:
+            run.ddp = None  # DDP's reducer goes before the process group does (open_dist)
+            del run
+            gc.collect()
 
 
 def resume_config(out_dir: str | Path) -> TrainConfig:
