@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 import typing
@@ -26,6 +25,8 @@ from vote_ctrl.schema import SchemaError
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 Handler = Callable[[argparse.Namespace], int]
+RANDOMIZED_PRESET = "randomized"
+"""`collect --randomize`: config/randomized.toml."""
 
 
 def _add_config_args(p: argparse.ArgumentParser, *, robot: bool = True) -> None:
@@ -330,15 +331,10 @@ def _sim_overrides(args: argparse.Namespace) -> list[str]:
         extra.append(f"sim.chunk={args.chunk}")
     if getattr(args, "policy", None):
         extra.append(f'sim.policy="{args.policy}"')
-    for shift in getattr(args, "shift", None) or []:
-        key, sep, value = shift.partition("=")
-        try:
-            number = float(value)
-        except ValueError:
-            number = math.nan
-        if not sep or not key.strip() or not math.isfinite(number):
-            raise VoteCtrlError(f"--shift {shift!r}: expected KEY=NUMBER, e.g. light_scale=0.8")
-        extra.append(f"scene.{key.strip()}=[{number!r}, {number!r}]")
+    if getattr(args, "shift", None):
+        from vote_ctrl.sim.variation import shift_overrides
+
+        extra += shift_overrides(args.shift)
     return extra
 
 
@@ -377,6 +373,13 @@ def _cmd_report(args: argparse.Namespace) -> int:
 def _cmd_collect(args: argparse.Namespace) -> int:
     from vote_ctrl.sim.app import CollectOptions, collect_command
 
+    if args.randomize:
+        if args.preset and args.preset != RANDOMIZED_PRESET:
+            raise VoteCtrlError(
+                f"collect: --randomize is --preset {RANDOMIZED_PRESET}; it cannot be combined "
+                f"with --preset {args.preset} (put its [scene] ranges in your own preset)"
+            )
+        args.preset = RANDOMIZED_PRESET
     args.overrides = [*_sim_overrides(args), *args.overrides]
     opts = CollectOptions(
         out=Path(args.out),
@@ -671,9 +674,10 @@ def _episode_args(p: argparse.ArgumentParser, *, policy_help: str) -> None:
         "--shift",
         action="append",
         default=[],
-        metavar="KEY=VALUE",
-        help="run under one fixed scene shift (repeatable): scene.KEY = [VALUE, VALUE], e.g. "
-        "light_scale=0.8, camera_shift_m=0.035, camera_rotate_deg=3, placement_scale=1.2",
+        metavar="NAME|KEY=VALUE",
+        help="run under one fixed scene shift (repeatable): a name of sim/shifts.toml (dim60, "
+        "dim80, bright125, camera, distractors2, wide20) or scene.KEY = [VALUE, VALUE], e.g. "
+        "light_scale=0.8, camera_shift_m=0.035, distractors=2, table_textures=checker",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     _json_flag(p)
@@ -752,6 +756,12 @@ def _collect_parser(sub: Any) -> None:
         type=_positive(int),
         default=1,
         help="parallel collector processes (1); seeds interleave, merged in order",
+    )
+    col.add_argument(
+        "--randomize",
+        action="store_true",
+        help="draw every episode's scene from config/randomized.toml (the same as --preset "
+        "randomized): lights, camera, colours, textures, distractors, wider placement",
     )
     col.set_defaults(handler=_cmd_collect, robot=DEFAULT_ROBOT, task=DEFAULT_TASK)
 

@@ -651,6 +651,20 @@ class CanConfig:
 Range = Annotated[
     list[Annotated[float, Field(allow_inf_nan=False)]], Field(min_length=2, max_length=2)
 ]
+TableTexture = Literal["plain", "checker", "grain"]
+DistractorShape = Literal["box", "cylinder", "sphere"]
+RGB = Annotated[list[Annotated[float, Field(ge=0.0, le=1.0)]], Field(min_length=3, max_length=3)]
+DISTRACTOR_PALETTE: tuple[tuple[float, float, float], ...] = (
+    (0.93, 0.80, 0.12),  # yellow
+    (0.55, 0.25, 0.70),  # purple
+    (0.95, 0.50, 0.10),  # orange
+    (0.92, 0.92, 0.92),  # white
+    (0.15, 0.15, 0.15),  # black
+    (0.10, 0.70, 0.75),  # cyan
+    (0.95, 0.55, 0.70),  # pink
+    (0.45, 0.30, 0.18),  # brown
+)
+"""The default distractor colours: none of them near pick_cube's red, green and blue."""
 
 
 @section("scene")
@@ -687,6 +701,32 @@ class SceneVariationConfig:
         Range,
         Field(description="the task's placement rectangle scaled about its centre (fixed: lo)"),
     ] = dataclasses.field(default_factory=lambda: [1.0, 1.0])
+    object_tint: Annotated[
+        Range,
+        Field(description="cube and bowl colours: each channel scaled by 1 +- this (random signs)"),
+    ] = dataclasses.field(default_factory=lambda: [0.0, 0.0])
+    table_textures: Annotated[
+        list[TableTexture],
+        Field(min_length=1, description="the table top's look, one drawn per episode"),
+    ] = dataclasses.field(default_factory=lambda: ["plain"])
+    distractors: Annotated[
+        Range,
+        Field(description="extra objects on the table (a whole number drawn in [lo, hi])"),
+    ] = dataclasses.field(default_factory=lambda: [0.0, 0.0])
+    distractor_shapes: Annotated[
+        list[DistractorShape],
+        Field(min_length=1, description="each distractor's shape, drawn from these"),
+    ] = dataclasses.field(default_factory=lambda: ["box", "cylinder", "sphere"])
+    distractor_colors: Annotated[
+        list[RGB],
+        Field(
+            min_length=1,
+            description="each distractor rgb, drawn from these (skipped: near a task colour)",
+        ),
+    ] = dataclasses.field(default_factory=lambda: [list(c) for c in DISTRACTOR_PALETTE])
+    distractor_size_m: Annotated[
+        Range, Field(description="a distractor's half size (box, cylinder radius, sphere), m")
+    ] = dataclasses.field(default_factory=lambda: [0.012, 0.022])
 
 
 RemoteVariant = Literal["openvla", "oft"]

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 from pathlib import Path
 
 import mujoco
@@ -20,24 +21,33 @@ from vote_ctrl.sim.observe import SimInputs
 from vote_ctrl.sim.scene import build_scene, task_for_robot
 from vote_ctrl.sim.tasks import load_task, sample_episode
 from vote_ctrl.sim.variation import (
+    COLOR_CLEARANCE,
+    DISTRACTOR_GAP_M,
+    DISTRACTOR_MARGIN_M,
     SceneBase,
     SceneDraw,
     SceneVariation,
     SceneVariationError,
+    named_shifts,
+    shift_overrides,
     varied_task,
 )
 
 SIZE = (48, 48)
 
 
-def _scene():  # type: ignore[no-untyped-def]
+def _scene(variation: SceneVariation | None = None, task_name: str = "pick_cube"):  # type: ignore[no-untyped-def]
     robot = load_robot("widowx")
-    task = load_task("pick_cube")
-    return build_scene(robot, task), task
+    task = load_task(task_name)
+    return build_scene(robot, task, variation=variation), task
 
 
-def _image(variation: SceneVariation | None, seed: int = 3) -> np.ndarray:
-    scene, task = _scene()
+def _image(
+    variation: SceneVariation | None, seed: int = 3, *, built: SceneVariation | None = None
+) -> np.ndarray:
+    """The policy image of episode ``seed`` under ``variation``, in a scene built with
+    ``built`` (default: ``variation`` itself)."""
+    scene, task = _scene(variation if built is None else built)
     inputs = SimInputs(scene, image_size=SIZE, camera="policy", variation=variation)
     episode = sample_episode(task_for_robot(task, scene.robot), seed)
     inputs.set_episode(episode)
@@ -135,6 +145,8 @@ def test_the_placement_scale_narrows_or_widens_the_rectangle() -> None:
         ({"light_scale": [1.2, 0.8]}, "lo <= hi"),
         ({"light_scale": [5.0, 5.0]}, r"leaves \[0\.0, 4\.0\]"),
         ({"camera_rotate_deg": [0.0, 90.0]}, "leaves"),
+        ({"distractors": [0.0, 2.5]}, "whole numbers"),
+        ({"distractors": [0.0, 9.0]}, r"scene.distractors: \[0.0, 9.0\] leaves \[0.0, 6.0\]"),
     ],
 )
 def test_bad_ranges_are_named(values: dict[str, list[float]], words: str) -> None:
@@ -145,7 +157,13 @@ def test_bad_ranges_are_named(values: dict[str, list[float]], words: str) -> Non
 def test_the_worker_draws_what_the_control_process_draws() -> None:
     """The policy host built from its JSON description (as in the worker) renders the same
     varied image as a SimInputs of this process for the same episode seed."""
-    cfg = SceneVariationConfig(light_scale=[0.6, 1.2], camera_shift_m=[0.0, 0.03])
+    cfg = SceneVariationConfig(
+        light_scale=[0.6, 1.2],
+        camera_shift_m=[0.0, 0.03],
+        distractors=[2, 3],
+        table_textures=["checker", "grain"],
+        object_tint=[0.0, 0.1],
+    )
     host = build(
         robot="widowx",
         task="pick_cube",
@@ -201,5 +219,146 @@ def test_shift_runs_and_is_recorded(tmp_path: Path) -> None:
     )
     assert res.returncode == 0, res.stderr
     res = run_cli("sim", "--robot", "widowx", "--shift", "light_scale", cwd=tmp_path)
-    assert res.returncode == 2 and "KEY=NUMBER" in res.stderr
+    assert res.returncode == 2 and "light_scale needs a value: light_scale=VALUE" in res.stderr
     _ = mujoco  # the model fields the draws write are MuJoCo's own
+
+
+def _episode(seed: int, task_name: str = "pick_cube"):  # type: ignore[no-untyped-def]
+    return sample_episode(task_for_robot(load_task(task_name), load_robot("widowx")), seed)
+
+
+def test_distractors_stand_clear_on_the_table_in_colours_unlike_the_task() -> None:
+    var = SceneVariation(SceneVariationConfig(distractors=[1, 4]))
+    counts = []
+    for task_name in ("pick_cube", "put_in_bowl"):
+        for seed in range(40):
+            ep = _episode(seed, task_name)
+            draw = var.draw(seed, ep)
+            counts.append(len(draw.distractors))
+            task = ep.task
+            p = task.placement
+            taken = [(o.pos_m[0], o.pos_m[1], 0.015) for o in ep.objects]
+            colours = [np.array(c.rgba[:3]) for c in task.cubes.cubes]
+            if task.bowl is not None:
+                colours.append(np.array(task.bowl.rgba[:3]))
+            for d in draw.distractors:
+                x, y = d.xy_m
+                assert p.x_m[0] - DISTRACTOR_MARGIN_M <= x <= p.x_m[1] + DISTRACTOR_MARGIN_M
+                assert p.y_m[0] - DISTRACTOR_MARGIN_M <= y <= p.y_m[1] + DISTRACTOR_MARGIN_M
+                for tx, ty, _ in taken:  # clear of every object's centre and the others
+                    assert math.hypot(x - tx, y - ty) > d.half_size_m + DISTRACTOR_GAP_M
+                assert all(np.linalg.norm(np.array(d.rgb) - c) >= COLOR_CLEARANCE for c in colours)
+                assert 0.012 <= d.half_size_m <= 0.022 and d.shape in ("box", "cylinder", "sphere")
+                taken.append((x, y, d.half_size_m))
+            # the draw without its episode places none (nothing to keep clear of)
+            assert var.draw(seed).distractors == ()
+    assert set(counts) == {1, 2, 3, 4}
+    # put_in_bowl's off-white bowl rules the white distractor out
+    bowl = [var.draw(s, _episode(s, "put_in_bowl")) for s in range(40)]
+    assert all(d.rgb != (0.92, 0.92, 0.92) for b in bowl for d in b.distractors)
+
+
+def test_distractors_are_seen_and_hidden_slots_are_not() -> None:
+    two = fixed(distractors=2)
+    seen = _image(two)
+    assert np.abs(seen.astype(int) - _image(None).astype(int)).max() > 60
+    # the scene built with slots, none drawn: not a pixel differs from the scene as written
+    np.testing.assert_array_equal(_image(SceneVariation(), built=two), _image(None))
+    scene, _ = _scene(SceneVariation(SceneVariationConfig(distractors=[0, 1])))
+    ref = SceneBase.of(scene.model)
+    with pytest.raises(SceneVariationError, match="2 drawn but the scene has 1 slots"):
+        two.draw(3, _episode(3)).apply(scene.model, ref, scene.camera_id("policy"))
+
+
+def test_distractor_slots_do_not_touch_the_physics() -> None:
+    """The same episode steps to the same state with and without the slots (and textures)."""
+    ep = _episode(5)
+    finals = []
+    for var in (
+        None,
+        SceneVariation(
+            SceneVariationConfig(distractors=[0, 6], table_textures=["checker", "grain"])
+        ),
+    ):
+        scene, _ = _scene(var)
+        data = scene.new_data()
+        scene.reset(data, ep)
+        data.ctrl[scene.arm_actuator_ids] = data.qpos[scene.arm_qpos_adr] + 0.2  # move the arm
+        for _ in range(400):
+            mujoco.mj_step(scene.model, data)
+        finals.append(scene.snapshot(data, 0.0).qpos.copy())
+    np.testing.assert_array_equal(finals[0], finals[1])
+
+
+def test_table_textures_and_object_tint_change_what_is_seen() -> None:
+    plain = _image(None)
+    for texture in ("checker", "grain"):
+        var = SceneVariation(SceneVariationConfig(table_textures=[texture]))
+        assert var.draw(3).table_texture == texture
+        assert np.abs(_image(var).astype(int) - plain.astype(int)).mean() > 2.0
+    both = SceneVariation(SceneVariationConfig(table_textures=["plain", "checker", "grain"]))
+    assert {both.draw(s).table_texture for s in range(30)} == {"plain", "checker", "grain"}
+    scene, _ = _scene()
+    ref = SceneBase.of(scene.model, tuple(o.body_id for o in scene.objects))
+    fixed(object_tint=0.3).draw(2).apply(scene.model, ref, scene.camera_id("policy"))
+    for obj in scene.objects:
+        g = int(scene.model.body_geomadr[obj.body_id])
+        got, was = scene.model.geom_rgba[g, :3], ref.geom_rgba[g, :3]
+        ups = np.isclose(got, np.clip(was * 1.3, 0, 1), atol=1e-6)
+        downs = np.isclose(got, was * 0.7, atol=1e-6)
+        assert np.all(ups | downs) and not np.allclose(got, was)
+    # a scene built without the textures refuses to draw one
+    with pytest.raises(SceneVariationError, match="built without it"):
+        SceneVariation(SceneVariationConfig(table_textures=["checker"])).draw(1).apply(
+            scene.model, ref, scene.camera_id("policy")
+        )
+
+
+def test_named_and_keyed_shifts_become_overrides() -> None:
+    shifts = named_shifts()
+    for name in ("dim60", "dim80", "bright125", "camera", "distractors2", "wide20"):
+        assert name in shifts
+    assert shift_overrides(["camera", "light_scale=0.8", "table_textures=checker"]) == [
+        "scene.camera_shift_m=[0.035, 0.035]",
+        "scene.camera_rotate_deg=[3.0, 3.0]",
+        "scene.light_scale=[0.8, 0.8]",
+        'scene.table_textures=["checker"]',
+    ]
+    assert shift_overrides(["distractors2"]) == ["scene.distractors=[2.0, 2.0]"]
+    for bad, words in (
+        ("dim70", "no shift named 'dim70'.*known: dim60"),
+        ("light=0.8", "no scene key 'light'"),
+        ("light_scale=bright", "takes a number"),
+        ("light_scale=nan", "takes a number"),
+        ("table_textures=3", "takes a word"),
+        ("=3", "expected KEY=VALUE"),
+    ):
+        with pytest.raises(SceneVariationError, match=words):
+            shift_overrides([bad])
+
+
+def test_collect_randomize_is_the_randomized_preset(tmp_path: Path) -> None:
+    res = run_cli(
+        "collect",
+        "--randomize",
+        "--preset",
+        "mine.toml",
+        "--out",
+        str(tmp_path / "d"),
+        cwd=tmp_path,
+    )
+    assert res.returncode != 0 and "--randomize is --preset randomized" in res.stderr
+    assert not (tmp_path / "d").exists()
+    res = run_cli("config", "show", "--preset", "randomized", "--robot", "widowx", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    assert re.search(r"\ndistractors = \[  # from \S*config/randomized.toml\n", res.stdout)
+    # the randomized preset's wider placement fits the WidowX's workspace for both tasks
+    from vote_ctrl.config import load_config
+
+    cfg = load_config(preset="randomized", robot="widowx").config.scene
+    var = SceneVariation(cfg)
+    for task_name in ("pick_cube", "put_in_bowl"):
+        scene = build_scene(
+            load_robot("widowx"), varied_task(load_task(task_name), cfg), variation=var
+        )
+        assert scene.task is not None and scene.task.placement_scale == 1.0  # applied once

@@ -186,7 +186,9 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
     robot = load_robot(config.run.robot)
     variation = SceneVariation(config.scene)  # checked before anything is built
     task = varied_task(load_task(task_name), config.scene)
-    scene = build_scene(robot, task)
+    # with the variation's distractor slots and textures (they do not collide): --video shows
+    # each episode's scene as the policy saw it
+    scene = build_scene(robot, task, variation=None if variation.is_identity else variation)
     policy_name = resolve_policy(config)
     image_size: tuple[int, int] | None = None
     wrist_size: tuple[int, int] | None = None

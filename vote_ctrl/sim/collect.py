@@ -351,7 +351,7 @@ def collect_job(
 
     robot = load_robot(job.robot)
     task = varied_task(load_task(job.task), job.config.scene)
-    scene = build_scene(robot, task)
+    scene = build_scene(robot, task, variation=SceneVariation(job.config.scene))
     return collect(
         job.config,
         robot,

@@ -124,7 +124,7 @@ def build(
     r = load_robot(robot)
     variation = SceneVariation(SceneVariationConfig(**dict(scene_variation or {})))
     t = varied_task(load_task(task), variation.config)
-    scene = build_scene(r, t)
+    scene = build_scene(r, t, variation=variation)
     source: Policy
     if is_remote(policy):
         from vote_ctrl.policy.remote.connect import connect_remote

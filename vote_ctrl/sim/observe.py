@@ -152,8 +152,9 @@ class SimInputs:
         camera: the scene camera rendered as the main camera.
         wrist_size: also render the wrist camera at this ``(height, width)``; None: no wrist
             image.
-        variation: ``[scene]``: each episode's lights, camera (``camera``) and table colour,
-            drawn from its seed and written into this scene's model (its own copy).
+        variation: ``[scene]``: each episode's lights, camera (``camera``), colours, table
+            texture and distractors, drawn from its seed and written into this scene's model
+            (its own copy; built with ``build_scene(variation=...)`` for the last two).
     """
 
     def __init__(
@@ -169,7 +170,11 @@ class SimInputs:
             raise ValueError("SimInputs needs a scene with a task")
         self.scene = scene
         self.variation = variation if variation is not None and not variation.is_identity else None
-        self._base = SceneBase.of(scene.model) if self.variation is not None else None
+        self._base = (
+            SceneBase.of(scene.model, tuple(o.body_id for o in scene.objects))
+            if self.variation is not None
+            else None
+        )
         self._camera_id = scene.camera_id(camera)
         self.renderer: SnapshotRenderer | None = None
         if image_size is not None:
@@ -194,7 +199,8 @@ class SimInputs:
             raise ValueError(f"episode of task {episode.task.name!r} for a scene of another")
         self.episode = episode
         if self.variation is not None and self._base is not None:  # this episode's scene
-            self.variation.draw(episode.seed).apply(self.scene.model, self._base, self._camera_id)
+            draw = self.variation.draw(episode.seed, episode)
+            draw.apply(self.scene.model, self._base, self._camera_id)
 
     def privileged(self, snap: SimSnapshot) -> SimState:
         """The :class:`SimState` of ``snap`` in the current episode."""

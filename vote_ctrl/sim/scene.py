@@ -34,6 +34,7 @@ from vote_ctrl.sim.tasks import (
     scaled_placement,
     with_placement,
 )
+from vote_ctrl.sim.variation import SceneVariation, add_to_spec
 
 FloatArray = npt.NDArray[np.float64]
 DEFAULT_SCENE = "tabletop"
@@ -372,6 +373,7 @@ def build_scene(
     *,
     scene: str | Path = DEFAULT_SCENE,
     timestep_s: float | None = None,
+    variation: SceneVariation | None = None,
 ) -> SimScene:
     """Compile the scene with ``robot`` attached at the origin and the bodies of ``task``.
 
@@ -382,6 +384,9 @@ def build_scene(
             the scene is that version) must lie inside the robot's TCP workspace box.
         scene: a scene name (``sim/scenes/<name>.xml``) or an XML path.
         timestep_s: physics timestep override (s); default the scene's (0.002 s).
+        variation: ``[scene]`` of the model that renders the policy's images: adds its
+            distractor slots and table textures (:func:`vote_ctrl.sim.variation.add_to_spec`;
+            none of them collides, so the physics is the scene's as written).
 
     Raises:
         SceneError: the scene file is missing, invalid, or lacks the physics options.
@@ -408,6 +413,8 @@ def build_scene(
         _add_cubes(spec, task)
         if task.bowl is not None:
             _add_bowl(spec, task)
+    if variation is not None:
+        add_to_spec(spec, variation)
     if timestep_s is not None:
         spec.option.timestep = timestep_s
     try:

@@ -27,6 +27,7 @@ from __future__ import annotations
 import contextlib
 import math
 import struct
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -39,6 +40,7 @@ from vote_ctrl.paths import create_error
 from vote_ctrl.sim.render import ImageArray, SnapshotRenderer
 from vote_ctrl.sim.scene import THIRD_PERSON_CAMERA, SimScene
 from vote_ctrl.sim.session import EpisodeResult
+from vote_ctrl.sim.variation import SceneBase, SceneDraw, SceneVariation
 
 if TYPE_CHECKING:
     from vote_ctrl.sim.app import SimSetup
@@ -246,6 +248,31 @@ def write_video(path: str | Path, s: SimSetup, ep: EpisodeResult, config: Config
     if not ep.frames:
         raise VideoError(f"{shown}: the episode recorded no frames")
     w, h = config.sim.video_width, config.sim.video_height
+    with _episode_scene(s, ep, config):
+        return _write(target, shown, s, ep, config, w, h)
+
+
+@contextlib.contextmanager
+def _episode_scene(s: SimSetup, ep: EpisodeResult, config: Config) -> Iterator[None]:
+    """``s.scene``'s model as the policy saw episode ``ep`` (``[scene]``: lights, colours,
+    textures, distractors; the policy camera moved, not the video's) for the block, then as
+    the scene file has it."""
+    variation = SceneVariation(config.scene)
+    if variation.is_identity:
+        yield
+        return
+    model, camera = s.scene.model, s.scene.camera_id(s.camera)
+    base = SceneBase.of(model, tuple(o.body_id for o in s.scene.objects))
+    try:
+        variation.draw(ep.seed, ep.episode).apply(model, base, camera)
+        yield
+    finally:
+        SceneDraw().apply(model, base, camera)
+
+
+def _write(
+    target: Path, shown: str, s: SimSetup, ep: EpisodeResult, config: Config, w: int, h: int
+) -> Path:
     try:
         renderer = SnapshotRenderer(s.scene, w, h, camera=video_camera(s.scene))
     except ValueError as exc:
