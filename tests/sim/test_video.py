@@ -383,3 +383,25 @@ def test_write_video_rechecks_the_path_and_needs_frames(rec: Recorded, tmp_path:
     with pytest.raises(VideoError, match="no frames"):
         write_video(tmp_path / "x.mp4", rec.s, dataclasses.replace(rec.ep, frames=[]), rec.config)
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.slow
+def test_the_video_shows_the_episodes_varied_scene_and_restores_the_model(
+    rec: Recorded, tmp_path: Path
+) -> None:
+    """Under ``[scene]`` the video shows what the policy saw (dimmer lights, two distractors)
+    and the control scene's model is as the scene file has it afterwards."""
+    overrides = ["sim.policy=scripted", "sim.video_fps=10"]
+    overrides += ["scene.light_scale=[0.6, 0.6]", "scene.distractors=[2, 2]"]
+    s = setup(load_config(robot="widowx", overrides=overrides))
+    model = s.scene.model
+    before = (np.array(model.light_diffuse), np.array(model.geom_rgba), np.array(model.body_pos))
+    path = write_video(tmp_path / "varied.mp4", s, rec.ep, s.config)
+    varied = np.asarray(iio.imread(path))
+    assert varied.shape == rec.frames.shape
+    h = s.config.sim.video_height
+    assert varied[0, :h].astype(float).mean() < 0.85 * rec.frames[0, :h].astype(float).mean()
+    for was, now in zip(
+        before, (model.light_diffuse, model.geom_rgba, model.body_pos), strict=True
+    ):
+        np.testing.assert_array_equal(was, now)
