@@ -148,7 +148,7 @@ class SceneBase:
             t: mujoco.mj_name2id(model, obj.mjOBJ_MATERIAL, texture_material(t)) for t in TEXTURES
         }
         bodies = set(object_bodies)
-        slots = []
+        slots: list[tuple[int, dict[str, int]]] = []
         while (b := mujoco.mj_name2id(model, obj.mjOBJ_BODY, distractor_name(len(slots)))) >= 0:
             geoms = {
                 shape: mujoco.mj_name2id(
@@ -413,7 +413,7 @@ def _distractors(
     for _ in range(count):
         shape = str(c.distractor_shapes[int(rng.integers(len(c.distractor_shapes)))])
         rgb = colors[int(rng.integers(len(colors)))]
-        size = float(rng.uniform(*c.distractor_size_m))
+        size = float(rng.uniform(c.distractor_size_m[0], c.distractor_size_m[1]))
         radius = size * math.sqrt(2.0)
         for _ in range(_PLACE_ATTEMPTS):
             x, y = float(rng.uniform(x0, x1)), float(rng.uniform(y0, y1))
