@@ -1,5 +1,6 @@
-"""The shipped WidowX pick_cube checkpoint: small, complete, loadable, the default of `sim`,
-and it picks the cube (robots/widowx/policies/pick_cube/, see its README.md)."""
+"""The shipped WidowX checkpoints (pick_cube and put_in_bowl): small, complete, loadable, the
+default of `sim` for their task, and they do the task (robots/widowx/policies/<task>/, see
+their README.md)."""
 
 from __future__ import annotations
 
@@ -15,20 +16,24 @@ from vote_ctrl.resources import robot_dir
 from vote_ctrl.sim.app import default_checkpoint, resolve_policy
 
 SHIPPED = robot_dir("widowx") / "policies" / "pick_cube"
+TASKS = ("pick_cube", "put_in_bowl")
 
 
-def test_shipped_checkpoint_is_small_complete_and_loads() -> None:
-    assert default_checkpoint("widowx", "pick_cube") == SHIPPED
-    size = sum(f.stat().st_size for f in SHIPPED.iterdir())
+@pytest.mark.parametrize("task", TASKS)
+def test_shipped_checkpoint_is_small_complete_and_loads(task: str) -> None:
+    shipped = robot_dir("widowx") / "policies" / task
+    assert default_checkpoint("widowx", task) == shipped
+    size = sum(f.stat().st_size for f in shipped.iterdir())
     assert size <= 20 * 2**20, f"{size} bytes: the issue allows 20 MB"
-    assert not (SHIPPED / OPTIMIZER_FILE).exists()  # inference weights only
-    assert sorted(p.name for p in SHIPPED.iterdir()) == ["README.md", "config.json", WEIGHTS_FILE]
-    ckpt = load_checkpoint(SHIPPED)  # checks the sha256 of the weights, keys and shapes
+    assert not (shipped / OPTIMIZER_FILE).exists()  # inference weights only
+    assert sorted(p.name for p in shipped.iterdir()) == ["README.md", "config.json", WEIGHTS_FILE]
+    ckpt = load_checkpoint(shipped)  # checks the sha256 of the weights, keys and shapes
     cfg = ckpt.config
     assert cfg.head == "bottleneck" and cfg.chunk_size == 8 and cfg.num_views == 2
+    assert ckpt.training["provenance"]["task"] == task if "provenance" in ckpt.training else True
     command = ckpt.training["command"]
     assert command.startswith("vote-ctrl train --data ")
-    readme = (SHIPPED / "README.md").read_text()
+    readme = (shipped / "README.md").read_text()
     # the README reproduces it with the same flags
     flags = command.split(" --head ")[1]
     assert flags in " ".join(readme.replace("\\\n", " ").split())

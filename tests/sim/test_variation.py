@@ -362,3 +362,24 @@ def test_collect_randomize_is_the_randomized_preset(tmp_path: Path) -> None:
             load_robot("widowx"), varied_task(load_task(task_name), cfg), variation=var
         )
         assert scene.task is not None and scene.task.placement_scale == 1.0  # applied once
+
+
+@pytest.mark.slow
+def test_a_randomized_collection_records_its_ranges_and_renders_under_them(tmp_path: Path) -> None:
+    def collect(out: str, *extra: str) -> dict:  # type: ignore[type-arg]
+        res = run_cli(
+            "collect", "--episodes", "1", "--seed", "7", "--out", out, *extra, cwd=tmp_path
+        )
+        assert res.returncode == 0, res.stderr
+        return json.loads((tmp_path / out / "meta.json").read_text())
+
+    plain, varied = collect("plain"), collect("varied", "--randomize")
+    assert "scene" not in plain["info"]
+    from vote_ctrl.config import load_config
+
+    preset = load_config(preset="randomized").config.scene
+    assert varied["info"]["scene"] == dataclasses.asdict(preset)
+    a = np.load(tmp_path / "plain" / "episode_00000.npz", allow_pickle=False)
+    b = np.load(tmp_path / "varied" / "episode_00000.npz", allow_pickle=False)
+    key = next(k for k in a.files if "image" in k)
+    assert a[key].shape[1:] == b[key].shape[1:] and not np.array_equal(a[key][0], b[key][0])

@@ -226,6 +226,8 @@ def collect(
         "labels": "clean expert on the observed state (DART)" if noise else "executed actions",
         "settings": "latency 0, idle trigger, ensemble none (see vote_ctrl/sim/collect.py)",
     }
+    if not SceneVariation(config.scene).is_identity:  # what the images were rendered under
+        info["scene"] = dataclasses.asdict(config.scene)
     seed = seed0
     with DatasetWriter(
         out,
