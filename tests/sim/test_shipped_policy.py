@@ -1,6 +1,7 @@
-"""The shipped WidowX checkpoints (pick_cube and put_in_bowl): small, complete, loadable, the
-default of `sim` for their task, and they do the task (robots/widowx/policies/<task>/, see
-their README.md)."""
+"""The shipped WidowX checkpoints: small, complete, loadable, the default of `sim` for their
+task, and they do the task (robots/widowx/policies/<task>/, see their README.md). pick_cube
+ships; put_in_bowl has none yet (its first randomized run failed, see the README), so `sim
+--task put_in_bowl` runs the scripted expert."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ from vote_ctrl.resources import robot_dir
 from vote_ctrl.sim.app import default_checkpoint, resolve_policy
 
 SHIPPED = robot_dir("widowx") / "policies" / "pick_cube"
-TASKS = ("pick_cube", "put_in_bowl")
+TASKS = ("pick_cube",)
 
 
 @pytest.mark.parametrize("task", TASKS)
@@ -30,7 +31,7 @@ def test_shipped_checkpoint_is_small_complete_and_loads(task: str) -> None:
     ckpt = load_checkpoint(shipped)  # checks the sha256 of the weights, keys and shapes
     cfg = ckpt.config
     assert cfg.head == "bottleneck" and cfg.chunk_size == 8 and cfg.num_views == 2
-    assert ckpt.training["provenance"]["task"] == task if "provenance" in ckpt.training else True
+    assert ckpt.training["dataset_info"]["task"] == task
     command = ckpt.training["command"]
     assert command.startswith("vote-ctrl train --data ")
     readme = (shipped / "README.md").read_text()
@@ -52,6 +53,9 @@ def test_sim_uses_the_shipped_checkpoint_by_default_and_scripted_on_request() ->
 
     assert policy() == str(SHIPPED)
     assert policy('sim.policy="scripted"') == "scripted"
+    bowl = load_config(robot="widowx", task="put_in_bowl").config
+    assert default_checkpoint("widowx", "put_in_bowl") is None
+    assert resolve_policy(bowl) == "scripted"
 
 
 @pytest.mark.slow
