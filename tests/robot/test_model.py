@@ -286,8 +286,8 @@ def test_other_top_level_tables_are_ignored(robot_copy: Path) -> None:
             ("robot.joints.lower_rad", "'shoulder'", "must be <"),
         ),
         (
-            "lo_m = [0.10, -0.15, 0.015]",
-            "lo_m = [0.50, -0.15, 0.015]",
+            "lo_m = [0.10, -0.18, 0.015]",
+            "lo_m = [0.50, -0.18, 0.015]",
             ("robot.workspace.tcp.lo_m", "x: lo 0.5 must be < hi 0.45"),
         ),
         ("closed_m = 0.015", "closed_m = 0.04", ("robot.gripper.closed_m", "must be <")),
@@ -328,7 +328,7 @@ def test_missing_robot_table(robot_copy: Path) -> None:
 
 def test_home_outside_workspace(robot_copy: Path) -> None:
     toml = robot_copy / "robot.toml"
-    edit(toml, "hi_m = [0.45, 0.25, 0.25]", "hi_m = [0.25, 0.25, 0.25]")
+    edit(toml, "hi_m = [0.45, 0.28, 0.25]", "hi_m = [0.25, 0.28, 0.25]")
     expect_error(robot_copy, str(toml), "robot.workspace.tcp", "home pose puts the TCP")
 
 
