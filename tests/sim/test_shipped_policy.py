@@ -75,4 +75,4 @@ def test_shipped_policy_picks_the_cube_by_default(tmp_path: Path) -> None:
     assert p.returncode == 0, p.stderr
     res = json.loads(p.stdout.strip().splitlines()[-1])
     assert res["policy"] == str(SHIPPED) and res["policy_errors"] == 0
-    assert res["success_rate"] == 1.0  # 50 of 50 held-out seeds in the README's evaluation
+    assert res["success_rate"] == 1.0  # in distribution: 48 of 50 with vote in the README
