@@ -170,11 +170,7 @@ class SimInputs:
             raise ValueError("SimInputs needs a scene with a task")
         self.scene = scene
         self.variation = variation if variation is not None and not variation.is_identity else None
-        self._base = (
-            SceneBase.of(scene.model, tuple(o.body_id for o in scene.objects))
-            if self.variation is not None
-            else None
-        )
+        self._base = SceneBase.of_scene(scene) if self.variation is not None else None
         self._camera_id = scene.camera_id(camera)
         self.renderer: SnapshotRenderer | None = None
         if image_size is not None:

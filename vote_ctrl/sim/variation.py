@@ -31,6 +31,7 @@ import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
@@ -40,6 +41,9 @@ from vote_ctrl.config import SceneVariationConfig
 from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.resources import data_dir
 from vote_ctrl.sim.tasks import BOWL_NAME, Episode, TaskSpec
+
+if TYPE_CHECKING:
+    from vote_ctrl.sim.scene import SimScene
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -139,6 +143,11 @@ class SceneBase:
     """Per distractor slot: its body and its geom of each shape."""
 
     @classmethod
+    def of_scene(cls, scene: SimScene) -> SceneBase:
+        """:meth:`of` ``scene``'s model, its task objects' geoms tinted by ``object_tint``."""
+        return cls.of(scene.model, tuple(o.body_id for o in scene.objects))
+
+    @classmethod
     def of(cls, model: mujoco.MjModel, object_bodies: tuple[int, ...] = ()) -> SceneBase:
         """The values of ``model`` as compiled; ``object_bodies``: the task's bodies (their
         geoms take ``object_tint``)."""
@@ -217,7 +226,18 @@ class SceneDraw:
 
     def apply(self, model: mujoco.MjModel, base: SceneBase, camera_id: int) -> None:
         """Write this draw into ``model`` (from ``base``, the scene file's values); only
-        ``camera_id`` (the policy's camera) is moved."""
+        ``camera_id`` (the policy's camera) is moved. A draw the scene was not built for
+        (a texture or more distractors than it has) is refused before anything is written."""
+        if self.table_texture != "plain" and self.table_texture not in base.texture_mats:
+            raise SceneVariationError(
+                f"scene.table_textures: {self.table_texture!r} drawn but the scene was built "
+                "without it (build_scene(variation=...))"
+            )
+        if len(self.distractors) > len(base.slots):
+            raise SceneVariationError(
+                f"scene.distractors: {len(self.distractors)} drawn but the scene has "
+                f"{len(base.slots)} slots (build_scene(variation=...))"
+            )
         tint = np.array(self.light_tint)
         model.light_diffuse[:] = np.clip(base.light_diffuse * self.light_scale * tint, 0.0, 1.0)
         dirs = np.array(base.light_dir)
@@ -247,11 +267,6 @@ class SceneDraw:
             )
         model.mat_rgba[:] = base.mat_rgba
         table_mat = base.texture_mats.get(self.table_texture, base.table_mat)
-        if self.table_texture != "plain" and self.table_texture not in base.texture_mats:
-            raise SceneVariationError(
-                f"scene.table_textures: {self.table_texture!r} drawn but the scene was built "
-                "without it (build_scene(variation=...))"
-            )
         if table_mat >= 0:
             rgba = base.mat_rgba[table_mat].copy()
             rgba[:3] = np.clip(rgba[:3] * np.array(self.table_tint), 0.0, 1.0)
@@ -265,11 +280,6 @@ class SceneDraw:
         self._place_distractors(model, base)
 
     def _place_distractors(self, model: mujoco.MjModel, base: SceneBase) -> None:
-        if len(self.distractors) > len(base.slots):
-            raise SceneVariationError(
-                f"scene.distractors: {len(self.distractors)} drawn but the scene has "
-                f"{len(base.slots)} slots (build_scene(variation=...))"
-            )
         model.geom_size[:] = base.geom_size
         for i, (body, geoms) in enumerate(base.slots):
             model.body_pos[body] = base.body_pos[body]

@@ -262,7 +262,7 @@ def _episode_scene(s: SimSetup, ep: EpisodeResult, config: Config) -> Iterator[N
         yield
         return
     model, camera = s.scene.model, s.scene.camera_id(s.camera)
-    base = SceneBase.of(model, tuple(o.body_id for o in s.scene.objects))
+    base = SceneBase.of_scene(s.scene)
     try:
         variation.draw(ep.seed, ep.episode).apply(model, base, camera)
         yield
