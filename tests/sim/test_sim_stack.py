@@ -417,6 +417,46 @@ def test_collect_writes_a_dataset(tmp_path: Path) -> None:
     tcp = np.array([robot.tcp_pose(q[:6])[:3, 3] for q in ep.proprio])
     np.testing.assert_allclose(cubes[:, colour] - tcp, tgt[:, :3], atol=1e-6)
     assert np.all(np.abs(cubes[0, :, 2] - 0.015) < 1e-3)  # resting on the table at the start
+    assert "bowl" not in ep.extras  # pick_cube has no bowl
+
+
+def test_collect_records_where_the_bowl_is(tmp_path: Path) -> None:
+    """put_in_bowl episodes carry extra_bowl: the bowl's base centre minus the TCP (m), the
+    carry's goal, for the auxiliary probe; it agrees with the drawn episode and the joints."""
+    from vote_ctrl.policy.vote.data import DemoDataset
+    from vote_ctrl.robot.model import load_robot
+    from vote_ctrl.sim.scene import task_for_robot
+    from vote_ctrl.sim.tasks import load_task, sample_episode
+
+    p = run_cli(
+        "collect",
+        "--robot",
+        "widowx",
+        "--task",
+        "put_in_bowl",
+        "--episodes",
+        "1",
+        "--seed",
+        "3",
+        "--out",
+        "demos",
+        "--image-size",
+        "32",
+        "32",
+        cwd=tmp_path,
+    )
+    assert p.returncode == 0, p.stderr
+    ep = DemoDataset(tmp_path / "demos").episode(0)
+    bowl = ep.extras["bowl"]
+    assert bowl.shape == (ep.length, 3) and np.isfinite(bowl).all()
+    robot = load_robot("widowx")
+    drawn = sample_episode(task_for_robot(load_task("put_in_bowl"), robot), ep.seed)
+    centre = np.asarray(drawn.pose("bowl").pos_m)
+    tcp = np.array([robot.tcp_pose(q[:6])[:3, 3] for q in ep.proprio])
+    np.testing.assert_allclose(tcp + bowl, np.broadcast_to(centre, tcp.shape), atol=1e-6)
+    # the carry ends over the bowl: the TCP is within the bowl's inner radius of its axis
+    assert np.linalg.norm(bowl[0, :2]) > 0.05
+    assert np.linalg.norm(bowl[-1, :2]) < drawn.task.bowl.inner_radius_m
 
 
 def test_parallel_collect_reports_a_failing_worker_and_keeps_its_shards(tmp_path: Path) -> None:

@@ -19,9 +19,12 @@ relative to the gripper at step t, ``[dx, dy, dz]`` (m, base frame, cube centre 
 the yaw the gripper must turn to square up with the cube's faces (rad, in [-pi/4, pi/4]).
 It also records ``extra_cubes`` float64 ``[T, 3 * n_cubes]``: every cube's centre (m, base
 frame), cubes in the task's order (pick_cube: red, green, blue); from the fixed policy camera
-that is a plain function of where the cube is in the image. Both are
-privileged simulator state, never a policy input: training may use them as auxiliary targets
-(``vote-ctrl train --aux-weight``) so the vision encoder learns to localize the cubes.
+that is a plain function of where the cube is in the image. A task with a bowl
+(put_in_bowl) also records ``extra_bowl`` float64 ``[T, 3]``: the bowl's base centre minus
+the TCP (m, base frame), where the carry must go. All are privileged simulator state, never
+a policy input: training may use them as auxiliary targets (``vote-ctrl train --aux-weight``,
+``--aux-keys target,cubes,bowl``) so the vision encoder learns to localize the cubes and the
+bowl.
 
 ``wrist=True`` (``vote-ctrl collect --wrist``) also records the robot's wrist camera at the
 same size and instant as the policy camera (``wrist_images``), for policies with a wrist view.
@@ -79,6 +82,17 @@ def target_features(state: SimState) -> np.ndarray:
     return np.array([*(state.target_pos - pose[:3, 3]), off])
 
 
+def bowl_features(state: SimState) -> np.ndarray:
+    """``[dx, dy, dz]`` of the bowl's base centre relative to the TCP (m, base frame).
+
+    Raises:
+        ValueError: the task has no bowl.
+    """
+    if state.bowl_pos is None:
+        raise ValueError("this task has no bowl: extra_bowl exists for put_in_bowl only")
+    return np.asarray(state.bowl_pos, dtype=np.float64) - state.tcp_pose[:3, 3]
+
+
 def cube_positions(state: SimState, n_cubes: int) -> np.ndarray:
     """Every cube centre, flattened ``[3 * n_cubes]`` (m, base frame)."""
     return np.asarray(state.object_pos, dtype=np.float64)[:n_cubes].ravel().copy()
@@ -112,6 +126,7 @@ class RecordingHost:
             variation=variation,
         )
         self.n_cubes = len(task.cubes.cubes)
+        self.has_bowl = task.bowl is not None
         self.chunk_size = chunk
 
         def expert(noise: ExpertNoise | None) -> ScriptedExpert:
@@ -129,6 +144,7 @@ class RecordingHost:
         self.labels: dict[int, np.ndarray] = {}
         self.targets: dict[int, np.ndarray] = {}
         self.cubes: dict[int, np.ndarray] = {}
+        self.bowl: dict[int, np.ndarray] = {}
 
     def reset(self, episode: Mapping[str, Any]) -> None:
         seed = int(episode["seed"])
@@ -149,6 +165,8 @@ class RecordingHost:
             self.wrist[obs.step] = np.array(out.images[WRIST_CAMERA])
         self.targets[obs.step] = target_features(out.privileged)
         self.cubes[obs.step] = cube_positions(out.privileged, self.n_cubes)
+        if self.has_bowl:
+            self.bowl[obs.step] = bowl_features(out.privileged)
         if self.labeller is not None:
             self.labels[obs.step] = self.labeller.predict(out)[0].copy()
         return self.expert.predict(out)
@@ -301,6 +319,8 @@ def _write(
         "target": np.stack([host.targets[k] for k in at]),
         "cubes": np.stack([host.cubes[k] for k in at]),
     }
+    if host.has_bowl:
+        extras["bowl"] = np.stack([host.bowl[k] for k in at])
     wrist_images = np.stack([host.wrist[k] for k in at]) if wrist else None
     writer.add_episode(
         images,

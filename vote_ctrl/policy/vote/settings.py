@@ -266,7 +266,7 @@ class TrainConfig:
         int, Field(ge=0, description="pad the text vocabulary to this (0: the tokenizer's size)")
     ] = 0
     aux_weight: Annotated[
-        float, Field(ge=0, description="weight of the auxiliary cube-localization probe (0 = off)")
+        float, Field(ge=0, description="weight of the auxiliary localization probe (0 = off)")
     ] = 0.0
     aux_key: Annotated[
         str, Field(description="dataset extra_<key> arrays the probe predicts, comma-separated")
