@@ -243,7 +243,10 @@ def test_a_robot_folder_and_a_task_file_of_ones_own_by_relative_path(tmp_path: P
     [
         ("robots", ["widowx", "piper", "openarm"]),
         ("tasks", ["pick_cube", "put_in_bowl"]),
-        ("policies", ["default", "scripted", "widowx/pick_cube", "ws://HOST:PORT"]),
+        (
+            "policies",
+            ["default", "scripted", "widowx/pick_cube", "widowx/put_in_bowl", "ws://HOST:PORT"],
+        ),
     ],
 )
 def test_list(kind: str, names: list[str]) -> None:

@@ -1,7 +1,7 @@
 """The shipped WidowX checkpoints: small, complete, loadable, the default of `sim` for their
 task, and they do the task (robots/widowx/policies/<task>/, see their README.md). pick_cube
-ships; put_in_bowl has none yet (its first randomized run failed, see the README), so `sim
---task put_in_bowl` runs the scripted expert."""
+runs with the default ensemble (vote); put_in_bowl with `none`, the default its task file
+sets (with vote it succeeds in 11 of 50 held-out episodes, see the README)."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from vote_ctrl.resources import robot_dir
 from vote_ctrl.sim.app import default_checkpoint, resolve_policy
 
 SHIPPED = robot_dir("widowx") / "policies" / "pick_cube"
-TASKS = ("pick_cube",)
+TASKS = ("pick_cube", "put_in_bowl")
 
 
 @pytest.mark.parametrize("task", TASKS)
@@ -54,18 +54,32 @@ def test_sim_uses_the_shipped_checkpoint_by_default_and_scripted_on_request() ->
     assert policy() == str(SHIPPED)
     assert policy('sim.policy="scripted"') == "scripted"
     bowl = load_config(robot="widowx", task="put_in_bowl").config
-    assert default_checkpoint("widowx", "put_in_bowl") is None
-    assert resolve_policy(bowl) == "scripted"
+    assert resolve_policy(bowl) == str(robot_dir("widowx") / "policies" / "put_in_bowl")
+    # each task's default ensemble: the one its shipped policy was measured best with
+    assert load_config(robot="widowx", task="pick_cube").config.ensemble.kind == "vote"
+    assert bowl.ensemble.kind == "none"
+    voted = load_config(robot="widowx", task="put_in_bowl", overrides=['ensemble.kind="vote"'])
+    assert voted.config.ensemble.kind == "vote"  # still selectable
 
 
 @pytest.mark.slow
-def test_shipped_policy_picks_the_cube_by_default(tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    ("task", "seed", "ensemble"),
+    # in distribution, held-out seeds (README: pick_cube 48 of 50 with vote, put_in_bowl 47
+    # of 50 with none)
+    [("pick_cube", 7, "vote"), ("put_in_bowl", 2003, "none")],
+)
+def test_shipped_policy_does_its_task_by_default(
+    tmp_path: Path, task: str, seed: int, ensemble: str
+) -> None:
     p = run_cli(
         "sim",
         "--robot",
         "widowx",
+        "--task",
+        task,
         "--seed",
-        "7",
+        str(seed),
         "--episodes",
         "2",
         "--json",
@@ -74,5 +88,6 @@ def test_shipped_policy_picks_the_cube_by_default(tmp_path: Path) -> None:
     )
     assert p.returncode == 0, p.stderr
     res = json.loads(p.stdout.strip().splitlines()[-1])
-    assert res["policy"] == str(SHIPPED) and res["policy_errors"] == 0
-    assert res["success_rate"] == 1.0  # in distribution: 48 of 50 with vote in the README
+    assert res["policy"] == str(robot_dir("widowx") / "policies" / task)
+    assert res["policy_errors"] == 0 and res["success_rate"] == 1.0
+    assert f"ensemble {ensemble}," in p.stderr + p.stdout  # the banner names the default
