@@ -110,15 +110,6 @@ def serve_command(resolved: ResolvedConfig, opts: ServeOptions) -> int:
             ),
             file=sys.stderr,
         )
-    info = policy.info
-    wrist = " + wrist" if info.wrist_size else ""
-    print(
-        f"vote-ctrl serve: {opts.protocol} on {url} | policy {ckpt} (chunk {info.chunk_size}, "
-        f"image {info.image_size[1]}x{info.image_size[0]}{wrist}, state {info.proprio_dim}) | "
-        f"token {'required' if token else 'none'} | one inference at a time | Ctrl-C stops",
-        file=out,
-        flush=True,
-    )
     stopped = threading.Event()
     reason: list[str] = []
 
@@ -126,9 +117,20 @@ def serve_command(resolved: ResolvedConfig, opts: ServeOptions) -> int:
         reason.append(signal.Signals(signum).name)
         stopped.set()
 
+    # the handlers first: a Ctrl-C right after the banner (which says it stops) must stop
+    # cleanly, not raise KeyboardInterrupt
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     t0 = time.perf_counter()
     try:
+        info = policy.info
+        wrist = " + wrist" if info.wrist_size else ""
+        print(
+            f"vote-ctrl serve: {opts.protocol} on {url} | policy {ckpt} (chunk {info.chunk_size}, "
+            f"image {info.image_size[1]}x{info.image_size[0]}{wrist}, state {info.proprio_dim}) | "
+            f"token {'required' if token else 'none'} | one inference at a time | Ctrl-C stops",
+            file=out,
+            flush=True,
+        )
         server.start()
         stopped.wait()
     finally:
