@@ -380,15 +380,15 @@ def test_sim_rejects_a_bad_policy_path(tmp_path: Path) -> None:
     assert p.returncode == 2 and "no/such/ckpt" in p.stderr and "Traceback" not in p.stderr
 
 
-def test_collect_writes_a_dataset(tmp_path: Path) -> None:
+def collected(tmp_path: Path, *args: str):  # type: ignore[no-untyped-def]
+    """`vote-ctrl collect --robot widowx ARGS` at 32x32 into tmp_path/demos, loaded."""
     from vote_ctrl.policy.vote.data import DemoDataset
 
     p = run_cli(
         "collect",
         "--robot",
         "widowx",
-        "--episodes",
-        "2",
+        *args,
         "--out",
         "demos",
         "--image-size",
@@ -397,7 +397,12 @@ def test_collect_writes_a_dataset(tmp_path: Path) -> None:
         cwd=tmp_path,
     )
     assert p.returncode == 0, p.stderr
-    ds = DemoDataset(tmp_path / "demos")
+    return DemoDataset(tmp_path / "demos")
+
+
+def test_collect_writes_a_dataset(tmp_path: Path) -> None:
+
+    ds = collected(tmp_path, "--episodes", "2")
     assert len(ds.meta.episodes) == 2
     ep = ds.episode(0)
     assert ep.images.shape[1:] == (32, 32, 3) and ep.images.dtype == np.uint8
@@ -423,30 +428,11 @@ def test_collect_writes_a_dataset(tmp_path: Path) -> None:
 def test_collect_records_where_the_bowl_is(tmp_path: Path) -> None:
     """put_in_bowl episodes carry extra_bowl: the bowl's base centre minus the TCP (m), the
     carry's goal, for the auxiliary probe; it agrees with the drawn episode and the joints."""
-    from vote_ctrl.policy.vote.data import DemoDataset
     from vote_ctrl.robot.model import load_robot
     from vote_ctrl.sim.scene import task_for_robot
     from vote_ctrl.sim.tasks import load_task, sample_episode
 
-    p = run_cli(
-        "collect",
-        "--robot",
-        "widowx",
-        "--task",
-        "put_in_bowl",
-        "--episodes",
-        "1",
-        "--seed",
-        "3",
-        "--out",
-        "demos",
-        "--image-size",
-        "32",
-        "32",
-        cwd=tmp_path,
-    )
-    assert p.returncode == 0, p.stderr
-    ep = DemoDataset(tmp_path / "demos").episode(0)
+    ep = collected(tmp_path, "--task", "put_in_bowl", "--episodes", "1", "--seed", "3").episode(0)
     bowl = ep.extras["bowl"]
     assert bowl.shape == (ep.length, 3) and np.isfinite(bowl).all()
     robot = load_robot("widowx")
