@@ -637,10 +637,6 @@ class CanConfig:
             description="motor command timeout set at enable (Damiao register 9; 0 = never)",
         ),
     ] = 0.1
-    stale_s: Annotated[
-        float,
-        Field(gt=0.0, le=5.0, description="feedback older than this is a fault, per joint, s"),
-    ] = 0.02
     max_bus_load: Annotated[
         float,
         Field(gt=0.0, le=1.0, description="refuse a servo rate that loads the bus beyond this"),

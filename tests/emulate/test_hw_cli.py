@@ -19,6 +19,7 @@ import can
 import pytest
 
 from tests.cli_runner import run_cli
+from tests.emulated_bus import TIMING_SLACK, emulator
 from vote_ctrl.config import CanConfig
 from vote_ctrl.emulate.emulator import Emulator
 from vote_ctrl.robot import load_robot
@@ -101,14 +102,15 @@ def test_emulate_refuses_a_bad_fault(tmp_path: Path) -> None:
     assert res.returncode == 2 and "unknown kind 'melt'" in res.stderr
 
 
-def _emulate(robot: str, channel: str, port: str, cwd: Path, *extra: str) -> subprocess.Popen[str]:
-    cmd = [sys.executable, "-m", "vote_ctrl.cli", "emulate", "--robot", robot]
-    cmd += ["--interface", "udp_multicast", "--channel", channel, "--scene-port", port]
-    cmd += ["--duration", "90", *extra]
+def _hw(robot: str, channel: str, cwd: Path, *extra: str) -> subprocess.CompletedProcess[str]:
+    """``vote-ctrl hw`` in its own process on udp_multicast ``channel`` (a run: --yes --json
+    and the timing slack; ``--check`` runs take neither)."""
+    run = "--check" not in extra
+    cmd = [sys.executable, "-m", "vote_ctrl.cli", "hw", "--robot", robot]
+    cmd += ["--interface", "udp_multicast", "--can", channel, *extra]
+    cmd += ["--yes", "--json", *TIMING_SLACK] if run else []
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    return subprocess.Popen(
-        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=cwd, env=env
-    )
+    return subprocess.run(cmd, capture_output=True, text=True, cwd=cwd, env=env, timeout=90)
 
 
 @pytest.mark.slow
@@ -118,9 +120,7 @@ def test_sigint_during_a_hw_run_rests_disables_and_records(tmp_path: Path) -> No
     bus = ["--interface", "udp_multicast"]
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     port = str(47400 + os.getpid() % 500)
-    emu = _emulate("openarm", channel, port, tmp_path, "--task", "pick_cube")
-    try:
-        time.sleep(4.0)
+    with emulator("openarm", channel, tmp_path, task="pick_cube", scene_port=port):
         hw = subprocess.Popen(
             [
                 *base,
@@ -138,6 +138,7 @@ def test_sigint_during_a_hw_run_rests_disables_and_records(tmp_path: Path) -> No
                 "--json",
                 "--set",
                 "control.servo_hz=250",
+                *TIMING_SLACK,
             ],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
@@ -153,9 +154,6 @@ def test_sigint_during_a_hw_run_rests_disables_and_records(tmp_path: Path) -> No
         time.sleep(9.0)
         hw.send_signal(signal.SIGINT)
         out, err = hw.communicate(timeout=40)
-    finally:
-        emu.send_signal(signal.SIGINT)
-        emu.communicate(timeout=20)
     assert hw.returncode == 130, err
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["interrupted"] and summary["stopped_by"] == "SIGINT", summary
@@ -178,38 +176,9 @@ def test_the_scripted_expert_picks_the_cube_through_the_can_path(
     """The issue's done criterion: ``vote-ctrl emulate ... --task pick_cube &`` then
     ``vote-ctrl hw ... --policy scripted --yes``, each its own process on udp_multicast."""
     channel = f"pick-{robot}-{uuid.uuid4().hex[:6]}"
-    base = [sys.executable, "-m", "vote_ctrl.cli"]
-    bus = ["--interface", "udp_multicast"]
-    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     port = str(47900 + os.getpid() % 97 + (0 if robot == "openarm" else 1))
-    emu = _emulate(robot, channel, port, tmp_path, "--task", "pick_cube")
-    try:
-        time.sleep(4.0)
-        hw = subprocess.run(
-            [
-                *base,
-                "hw",
-                "--robot",
-                robot,
-                *bus,
-                "--can",
-                channel,
-                "--policy",
-                "scripted",
-                "--scene-port",
-                port,
-                "--yes",
-                "--json",
-            ],
-            capture_output=True,
-            text=True,
-            cwd=tmp_path,
-            env=env,
-            timeout=90,
-        )
-    finally:
-        emu.send_signal(signal.SIGINT)
-        emu.communicate(timeout=20)
+    with emulator(robot, channel, tmp_path, task="pick_cube", scene_port=port):
+        hw = _hw(robot, channel, tmp_path, "--policy", "scripted", "--scene-port", port)
     summary = json.loads(hw.stdout.strip().splitlines()[-1])
     assert hw.returncode == 0, hw.stderr
     assert summary["success"] and summary["homed"] and not summary["faults"], summary
@@ -223,50 +192,16 @@ def test_the_scripted_expert_picks_the_cube_through_the_can_path(
 def test_faults_by_flag_reach_a_hw_run(tmp_path: Path) -> None:
     """``emulate --fault``: a silent motor fails the bring-up check with the motor named;
     garbage on the bus is ignored and counted while the scripted pick still succeeds."""
-    hw = [sys.executable, "-m", "vote_ctrl.cli", "hw", "--robot", "openarm"]
-    hw += ["--interface", "udp_multicast"]
     channel = f"silent-{uuid.uuid4().hex[:6]}"
-    emu = _emulate("openarm", channel, "47990", tmp_path, "--fault", "silent:3")
-    try:
-        time.sleep(4.0)
-        check = subprocess.run(
-            [*hw, "--can", channel, "--check"],
-            capture_output=True,
-            text=True,
-            cwd=tmp_path,
-            timeout=60,
-        )
-    finally:
-        emu.send_signal(signal.SIGINT)
-        emu.communicate(timeout=20)
+    with emulator("openarm", channel, tmp_path, faults=("silent:3",)):
+        check = _hw("openarm", channel, tmp_path, "--check")
     assert check.returncode == 2
     assert "no reply from motor 0x03" in check.stderr and "Traceback" not in check.stderr
     channel = f"garbage-{uuid.uuid4().hex[:6]}"
-    emu = _emulate(
-        "openarm", channel, "47991", tmp_path, "--task", "pick_cube", "--fault", "garbage:300"
-    )
-    try:
-        time.sleep(4.0)
-        run = subprocess.run(
-            [
-                *hw,
-                "--can",
-                channel,
-                "--policy",
-                "scripted",
-                "--scene-port",
-                "47991",
-                "--yes",
-                "--json",
-            ],
-            capture_output=True,
-            text=True,
-            cwd=tmp_path,
-            timeout=90,
-        )
-    finally:
-        emu.send_signal(signal.SIGINT)
-        emu.communicate(timeout=20)
+    with emulator(
+        "openarm", channel, tmp_path, task="pick_cube", scene_port=47991, faults=("garbage:300",)
+    ):
+        run = _hw("openarm", channel, tmp_path, "--policy", "scripted", "--scene-port", "47991")
     summary = json.loads(run.stdout.strip().splitlines()[-1])
     assert run.returncode == 0, run.stderr
     assert summary["success"] and not summary["faults"]

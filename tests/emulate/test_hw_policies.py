@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from tests.cli_runner import run_cli
+from tests.emulated_bus import TIMING_SLACK
 from vote_ctrl.config import CanConfig
 from vote_ctrl.emulate.emulator import Emulator
 from vote_ctrl.hw.cameras import CameraError, OpenCVCamera, parse_source
@@ -44,6 +45,7 @@ def hw(channel: str, cwd: Path, *extra: str) -> tuple[int, dict | None, str]:  #
         channel,
         "--yes",
         "--json",
+        *TIMING_SLACK,
         *extra,
         cwd=cwd,
     )

@@ -6,14 +6,13 @@ ignore its echoes (counted), and the emulator its own replies.
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import time
 import uuid
 
 import numpy as np
 import pytest
 
+from tests.emulated_bus import emulator
 from vote_ctrl.config import CanConfig
 from vote_ctrl.drivers.can.base import DriverError
 from vote_ctrl.drivers.can.damiao_driver import DamiaoDriver
@@ -28,48 +27,51 @@ ROBOT = "openarm"
 @pytest.mark.slow
 def test_driver_and_emulator_in_two_processes() -> None:
     channel = f"vote-ctrl-test-{uuid.uuid4().hex[:8]}"
-    cmd = [sys.executable, "-m", "vote_ctrl.cli", "emulate", "--robot", ROBOT]
-    cmd += ["--interface", "udp_multicast", "--channel", channel, "--duration", "30", "--json"]
-    emu = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     robot = load_robot(ROBOT)
-    cfg = CanConfig(interface="udp_multicast", channel=channel, fd=True, reply_timeout_s=0.2)
+    # the motors' command timeout at tests/emulated_bus.py's slack: this checks the echoes
+    cfg = CanConfig(
+        interface="udp_multicast",
+        channel=channel,
+        fd=True,
+        reply_timeout_s=0.2,
+        motor_timeout_s=1.0,
+    )
     drv = None
-    try:
-        deadline = time.monotonic() + 20.0
-        while True:  # the emulator process needs a few seconds to start (imports, MuJoCo)
-            drv = DamiaoDriver(robot, cfg, 500.0, WallClock(), log=lambda m: None)
-            try:
-                state = drv.connect()
-                break
-            except DriverError:
+    with emulator(ROBOT, channel, duration_s=30, json=True) as emu:
+        try:
+            deadline = time.monotonic() + 20.0
+            while True:  # ready: its banner is out; a first request may still go unanswered
+                drv = DamiaoDriver(robot, cfg, 500.0, WallClock(), log=lambda m: None)
+                try:
+                    state = drv.connect()
+                    break
+                except DriverError:
+                    drv.close()
+                    assert emu.running, emu.stderr
+                    assert time.monotonic() < deadline, "the emulator never answered"
+                    time.sleep(0.3)
+            drv.enable()
+            q0 = state.q.copy()
+            lo, hi = robot.joints.lower_rad[3], robot.joints.upper_rad[3]
+            step = 0.2 if q0[3] < 0.5 * (lo + hi) else -0.2  # toward the middle of the range
+            period = 1.0 / 500.0
+            t0 = time.monotonic()
+            for k in range(500):
+                q = q0.copy()
+                q[3] += step * 0.5 * (1 - np.cos(np.pi * min(k * period, 0.8) / 0.8))
+                drv.command(q, np.zeros_like(q))
+                time.sleep(max(0.0, t0 + (k + 1) * period - time.monotonic()))
+            final = drv.read()
+            assert not final.faults.any()
+            assert abs(final.q[3] - (q0[3] + step)) < 0.03
+            stats = drv.stats()
+            assert int(stats["echoes_ignored"]) >= int(stats["frames_sent"]) * 0.9  # type: ignore[call-overload]
+            replies = stats["replies"]
+            assert all(n >= 400 for n in replies.values())  # type: ignore[union-attr]
+        finally:
+            if drv is not None:
                 drv.close()
-                assert emu.poll() is None, emu.stderr.read() if emu.stderr else ""
-                assert time.monotonic() < deadline, "the emulator never answered"
-                time.sleep(0.3)
-        drv.enable()
-        q0 = state.q.copy()
-        lo, hi = robot.joints.lower_rad[3], robot.joints.upper_rad[3]
-        step = 0.2 if q0[3] < 0.5 * (lo + hi) else -0.2  # toward the middle of the range
-        period = 1.0 / 500.0
-        t0 = time.monotonic()
-        for k in range(500):
-            q = q0.copy()
-            q[3] += step * 0.5 * (1 - np.cos(np.pi * min(k * period, 0.8) / 0.8))
-            drv.command(q, np.zeros_like(q))
-            time.sleep(max(0.0, t0 + (k + 1) * period - time.monotonic()))
-        final = drv.read()
-        assert not final.faults.any()
-        assert abs(final.q[3] - (q0[3] + step)) < 0.03
-        stats = drv.stats()
-        assert int(stats["echoes_ignored"]) >= int(stats["frames_sent"]) * 0.9  # type: ignore[call-overload]
-        replies = stats["replies"]
-        assert all(n >= 400 for n in replies.values())  # type: ignore[union-attr]
-    finally:
-        if drv is not None:
-            drv.close()
-        emu.terminate()
-        _, err = emu.communicate(timeout=20)
-    assert emu.returncode == 0, err
+    assert emu.returncode == 0, emu.stderr
 
 
 @pytest.mark.slow
@@ -87,3 +89,14 @@ def test_bench_can_plumbing() -> None:
         assert slow["replies"] > 0 and slow["frames_sent_per_s"] > 0
         assert "refused" in fast and "2000 Hz" in fast["refused"]
         assert c["wire_ceiling_hz"] < 2000
+
+
+def test_an_emulator_that_dies_before_it_is_ready_is_named() -> None:
+    """The bench and these tests wait for the emulator's banner: a child that exits first
+    (widowx has no motors to emulate) is an error quoting what it said, not a silent bus."""
+    from vote_ctrl.emulate.process import EmulatorProcess, EmulatorStartError, emulate_argv
+
+    emu = EmulatorProcess(emulate_argv("widowx", "virtual", f"dead-{uuid.uuid4().hex[:6]}"))
+    with pytest.raises(EmulatorStartError, match=r"exited with code 2 before it was ready.*motors"):
+        emu.start()
+    assert not emu.running and emu.returncode == 2

@@ -7,11 +7,7 @@ import contextlib
 import csv
 import json
 import os
-import signal
-import subprocess
-import sys
 import threading
-import time
 import uuid
 from pathlib import Path
 
@@ -20,6 +16,7 @@ import pytest
 import websockets.exceptions
 import websockets.sync.server as ws_server
 from cli_runner import run_cli
+from emulated_bus import TIMING_SLACK, emulator
 
 from vote_ctrl.policy.remote.msgpack_arrays import packb, unpackb
 
@@ -50,55 +47,30 @@ class RiseServer:
 def test_hw_runs_a_remote_policy_on_the_emulated_piper(tmp_path: Path) -> None:
     channel = f"remote-{uuid.uuid4().hex[:8]}"
     scene_port = str(46100 + os.getpid() % 500)
-    emu = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "vote_ctrl.cli",
-            "emulate",
-            "--robot",
-            "piper",
-            "--interface",
-            "udp_multicast",
-            "--channel",
-            channel,
-            "--scene-port",
-            scene_port,
-            "--duration",
-            "90",
-            "--task",
-            "pick_cube",
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-        cwd=tmp_path,
-    )
     server = RiseServer()
     try:
-        time.sleep(4.0)
-        res = run_cli(
-            "hw",
-            "--robot",
-            "piper",
-            "--interface",
-            "udp_multicast",
-            "--can",
-            channel,
-            "--policy",
-            f"ws://127.0.0.1:{server.port}",
-            "--scene-port",
-            scene_port,
-            "--yes",
-            "--json",
-            "--set",
-            "hw.max_steps=12",
-            cwd=tmp_path,
-        )
+        with emulator("piper", channel, tmp_path, task="pick_cube", scene_port=scene_port):
+            res = run_cli(
+                "hw",
+                "--robot",
+                "piper",
+                "--interface",
+                "udp_multicast",
+                "--can",
+                channel,
+                "--policy",
+                f"ws://127.0.0.1:{server.port}",
+                "--scene-port",
+                scene_port,
+                "--yes",
+                "--json",
+                "--set",
+                "hw.max_steps=12",
+                *TIMING_SLACK,
+                cwd=tmp_path,
+            )
     finally:
         server.server.shutdown()
-        emu.send_signal(signal.SIGINT)
-        emu.communicate(timeout=20)
     # rising in place lifts no cube: exit 1 ("no success"), the run itself clean
     assert res.returncode == 1, res.stderr
     summary = json.loads(res.stdout.strip().splitlines()[-1])

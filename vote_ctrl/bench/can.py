@@ -22,20 +22,17 @@ GIL share the CPUs, so these are figures of this machine, not of a bus.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import subprocess
-import sys
 import time
 import uuid
-from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
 
-from vote_ctrl.config import CanConfig, Config
+from vote_ctrl.config import Config
 from vote_ctrl.drivers.can.airtime import frame_time_s, max_rate_hz
 from vote_ctrl.drivers.can.base import CanDriver, DriverError
+from vote_ctrl.emulate.process import EmulatorProcess, emulate_argv
 from vote_ctrl.hw.app import make_driver
 from vote_ctrl.robot import load_robot
 from vote_ctrl.robot.model import Robot
@@ -47,24 +44,6 @@ CONFIGS: dict[str, dict[str, Any]] = {
     "fd_1M_5M": {"fd": True, "bitrate": 1_000_000, "data_bitrate": 5_000_000},
 }
 ROUND_TRIP_TARGET_US = 1000.0
-
-
-@contextlib.contextmanager
-def emulator_process(robot: str, can: CanConfig, seconds: float) -> Iterator[subprocess.Popen[str]]:
-    """``vote-ctrl emulate`` on ``can`` for at most ``seconds``; stopped on exit."""
-    cmd = [sys.executable, "-m", "vote_ctrl.cli", "emulate", "--robot", robot]
-    cmd += ["--interface", can.interface, "--channel", can.channel, "--duration", f"{seconds:g}"]
-    cmd += ["--set", f"can.fd={str(can.fd).lower()}", "--set", f"can.bitrate={can.bitrate}"]
-    cmd += ["--set", f"can.data_bitrate={can.data_bitrate}"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    try:
-        yield proc
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
 
 
 def _connect(robot: Robot, config: Config, timeout_s: float = 30.0) -> CanDriver:
@@ -170,7 +149,14 @@ def run_can_bench(
         )
         floor_frame_s = frame_time_s(8, can.bitrate, fd=can.fd, data_bitrate=can.data_bitrate)
         rows: list[dict[str, Any]] = []
-        with emulator_process(robot_name, can, 60 + len(rates) * (seconds + 5)):
+        cmd = emulate_argv(
+            robot_name,
+            can.interface,
+            can.channel,
+            bus=can,
+            duration_s=60 + len(rates) * (seconds + 5),
+        )
+        with EmulatorProcess(cmd) as emu:
             for hz in rates:
                 cfg_hz = dataclasses.replace(
                     cfg, control=dataclasses.replace(cfg.control, servo_hz=hz)
@@ -178,7 +164,10 @@ def run_can_bench(
                 try:
                     drv = _connect(robot, cfg_hz)
                 except DriverError as exc:
-                    rows.append({"servo_hz": hz, "refused": str(exc)})
+                    why = str(exc)
+                    if not emu.running:
+                        why += f" (the emulator exited: {emu.stderr.strip()[-500:]})"
+                    rows.append({"servo_hz": hz, "refused": why})
                     continue
                 try:
                     rows.append(hold_at_rate(drv, hz, seconds))
