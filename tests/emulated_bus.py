@@ -4,9 +4,11 @@
 the pick succeeds, a signal is handled), not its deadlines. Here the emulator, the driver, the
 policy worker and the test share two vCPUs of a shared VM; the project's CI has seen an 85 ms
 feedback gap (limit 50 ms) and a Damiao command timeout (100 ms) fire at the first tick from
-that alone. The watchdog's and the motors' own bounds are tested where they are the point
-(frozen, silent and faulted motors: tests/emulate/test_fault_estop.py,
-tests/emulate/test_damiao_emulator.py); the defaults stay what a real arm gets.
+that alone. The bounds are tested where they are the point: the feedback watchdog in
+tests/control/test_watchdogs.py, the motors' command timeout in
+tests/emulate/test_damiao_emulator.py, faulted and frozen motors in
+tests/emulate/test_fault_estop.py and tests/emulate/test_piper_emulator.py; the defaults stay
+what a real arm gets.
 """
 
 from __future__ import annotations
