@@ -170,8 +170,10 @@ def test_a_trajectory_is_tracked_through_the_emulator(
         err = np.array([np.abs(s.q - q_of_t(i / SERVO_HZ)).max() for i, s in enumerate(states)])
         assert not any(s.faults.any() for s in states)
         # Measured: max ~0.02 rad while moving, < 0.005 rad settled (kp 80 N.m/rad + gravity
-        # feed-forward); the bounds leave room for a loaded machine.
-        assert err.max() < 0.08
+        # feed-forward). The moving bound leaves room for a loaded machine (0.12 rad seen with a
+        # training beside the suite: the emulator's physics thread starved) and still fails a
+        # wrong sign (the joint then runs away from the 0.3 rad move); settling is strict.
+        assert err.max() < 0.2
         assert abs(states[-1].q[3] - (q0[3] + amp)) < 0.02
         assert drv.stats()["replies"]["0x04"] >= 0.9 * len(states)  # type: ignore[index]
     finally:

@@ -2,9 +2,9 @@
 emulated OpenArm (virtual bus, wall clock, the policy on the planner thread).
 
 A motor error reaches the driver in the reply that carries it; the servo stage reads the
-driver's flags every tick, so the run e-stops at the next servo tick: within 2 servo periods
-of the reply (the assertion allows the wall clock's lateness on a shared machine too), the
-arm is damped, and the run's record holds the fault.
+driver's flags every tick, so the run e-stops at the next servo tick (no tick runs between
+the reply and the e-stop, however late this shared machine starts it), the arm is damped, and
+the run's record holds the fault.
 """
 
 from __future__ import annotations
@@ -79,11 +79,16 @@ def test_a_motor_error_e_stops_within_two_servo_periods(fault: str, tmp_path: Pa
     assert faults and faults[0].kind == "motor_fault" and faults[0].estop, faults
     assert result.estopped
     seen = min(fb.fault_t_s for fb in driver.feedback.values())
-    latency = faults[0].t_s - seen
-    # The next servo tick after the reply; 2 periods (8 ms) plus the wall clock's lateness.
-    assert 0.0 <= latency <= 2.0 / SERVO_HZ + 0.004, (
-        f"e-stop {1e3 * latency:.1f} ms after the reply"
+    # The first servo tick to start after the faulting reply e-stops: none runs in between.
+    # Counted in ticks, not milliseconds: how late a tick starts is this shared VM's load (the
+    # latency in time is `vote-ctrl bench`'s to measure); skipping the check is the bug.
+    starts = result.loop.servo["t_start_s"]
+    between = starts[(starts > seen) & (starts < faults[0].t_s)]
+    assert between.size == 0, (
+        f"{between.size} servo ticks ran after the reply before the e-stop "
+        f"({1e3 * (faults[0].t_s - seen):.1f} ms)"
     )
+    assert faults[0].t_s in starts  # the e-stop is a servo tick's
     # Damped: after the e-stop the healthy joints sink no faster than gravity / KD allows.
     frames = list(can.LogReader(str(record)))
     sent = [m for m in frames if not m.is_rx]
