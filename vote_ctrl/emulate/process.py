@@ -99,10 +99,6 @@ class EmulatorProcess:
         return "".join(self._lines)
 
     @property
-    def pid(self) -> int | None:
-        return None if self._proc is None else self._proc.pid
-
-    @property
     def running(self) -> bool:
         """The child was started and has not exited."""
         return self._proc is not None and self._proc.poll() is None
