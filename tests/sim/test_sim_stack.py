@@ -401,7 +401,6 @@ def collected(tmp_path: Path, *args: str):  # type: ignore[no-untyped-def]
 
 
 def test_collect_writes_a_dataset(tmp_path: Path) -> None:
-
     ds = collected(tmp_path, "--episodes", "2")
     assert len(ds.meta.episodes) == 2
     ep = ds.episode(0)

@@ -10,6 +10,7 @@ from dataclasses import asdict, dataclass
 from vote_ctrl.config import ResolvedConfig
 from vote_ctrl.emulate.emulator import Emulator
 from vote_ctrl.emulate.faults import parse_fault
+from vote_ctrl.emulate.process import READY_MARK
 from vote_ctrl.emulate.scene_link import DEFAULT_PORT, SceneServer
 from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.robot import load_robot
@@ -64,7 +65,7 @@ def emulate_command(resolved: ResolvedConfig, opts: EmulateOptions) -> int:
         )
         print(
             f"vote-ctrl emulate: {robot.name} ({motors.protocol}, {len(motors.all)} motors) on "
-            f"{where}{scene}; faults: {', '.join(opts.faults) or 'none'}; Ctrl-C stops",
+            f"{where}{scene}; faults: {', '.join(opts.faults) or 'none'}; {READY_MARK}",
             file=sys.stderr,
             flush=True,
         )

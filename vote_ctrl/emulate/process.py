@@ -25,7 +25,7 @@ from vote_ctrl.config import CanConfig
 from vote_ctrl.errors import VoteCtrlError
 
 READY_MARK = "Ctrl-C stops"
-"""The end of ``vote-ctrl emulate``'s ready banner (``vote_ctrl.emulate.app``)."""
+"""The end of ``vote-ctrl emulate``'s ready banner (``vote_ctrl.emulate.app`` prints it)."""
 READY_TIMEOUT_S = 120.0
 """Longest wait for the banner, s: the child imports MuJoCo and Pinocchio first."""
 
