@@ -572,7 +572,9 @@ class Batch:
     int64 ``[B, L]`` (right-padded with ``<pad>``);
     act_index int64 ``[B]`` column of ``<ACT>``; proprio float32 ``[B, P]`` (normalized);
     actions float32 ``[B, N, 7]`` normalized; action_mask bool ``[B, N]``; aux float32
-    ``[B, D]`` standardized auxiliary targets (None unless the dataset was built with them).
+    ``[B, D]`` standardized auxiliary targets (None unless the dataset was built with them);
+    delay int64 ``[B]`` committed-prefix lengths (None: no conditioning; their steps are already
+    out of ``action_mask``).
     """
 
     images: torch.Tensor
@@ -582,6 +584,7 @@ class Batch:
     actions: torch.Tensor
     action_mask: torch.Tensor
     aux: torch.Tensor | None = None
+    delay: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return int(self.images.shape[0])
@@ -668,16 +671,28 @@ class ChunkDataset(torch.utils.data.Dataset):
             self.action_mask[i],
         )
 
-    def batch(self, indices: Sequence[int] | np.ndarray) -> Batch:
-        """Collate the samples ``indices`` (faster than collating ``__getitem__`` items)."""
+    def batch(self, indices: Sequence[int] | np.ndarray, delays: np.ndarray | None = None) -> Batch:
+        """Collate the samples ``indices`` (faster than collating ``__getitem__`` items).
+
+        ``delays [B]`` (committed-prefix training): sample b's first ``delays[b]`` actions are
+        the given prefix, so they leave its ``action_mask``.
+        """
         idx = torch.as_tensor(np.asarray(indices, dtype=np.int64))
         prompts = [self.prompts[j] for j in self.prompt_of[idx.numpy()]]
+        mask = self.action_mask[idx]
+        delay = None
+        if delays is not None:
+            delay = torch.as_tensor(np.asarray(delays, dtype=np.int64))
+            if delay.shape != idx.shape:
+                raise ValueError(f"delays {tuple(delay.shape)} for {len(idx)} samples")
+            mask = mask & (torch.arange(mask.shape[1])[None, :] >= delay[:, None])
         return Batch(
             images=self.images[idx],
             proprio=self.proprio[idx],
             actions=self.actions[idx],
-            action_mask=self.action_mask[idx],
+            action_mask=mask,
             aux=None if self.aux is None else self.aux[idx],
+            delay=delay,
             **pad_prompts(prompts),
         )
 

@@ -30,6 +30,13 @@ steps (each feeding the token just chosen). At decode time the full ``[V]`` logi
 and the argmax is restricted to the 256 action-bin ids (the last 256 of the vocabulary). One
 action per call (``chunk_size = 1``).
 
+Committed-prefix conditioning (``max_delay > 0``, training-time Real-Time Chunking): the
+first ``d`` actions of the chunk, those already committed for the steps the inference overlaps,
+are an input. :func:`encode_commit` packs them (normalized, zero past ``d``, padded to
+``max_delay``) with ``d`` one-hot; a zero-initialized linear layer maps that onto the proprio
+token, so a model fine-tuned from an unconditioned checkpoint starts out equal to it. Training
+draws ``d`` per sample and takes the L1 on actions ``d..N-1`` only.
+
 The proprio token is our addition (the paper's VLAs see image + instruction only): in a
 low-resolution simulator the joint angles tell the policy what a 64x64 image barely shows. Set
 ``proprio_dim = 0`` for the paper's inputs.
@@ -57,6 +64,23 @@ from vote_ctrl.policy.vote.settings import AR_STEPS, HEAD_TYPES, HeadType, Model
 from vote_ctrl.policy.vote.tokenizer import ACT_ID, PAD_ID
 
 IGNORE = -100  # cross-entropy ignore index
+
+
+def encode_commit(prefix: torch.Tensor, delay: torch.Tensor, max_delay: int) -> torch.Tensor:
+    """The committed-prefix input ``[B, max_delay * 7 + max_delay + 1]``.
+
+    ``prefix [B, n, 7]`` normalized actions, row b's first ``delay[b]`` are committed (n >= the
+    largest delay; rows past ``delay[b]`` are ignored); ``delay [B]`` int in ``0..max_delay``.
+    """
+    b = prefix.shape[0]
+    d = delay.long().clamp(0, max_delay)
+    vals = torch.zeros(b, max_delay, ACTION_DIM, dtype=torch.float32, device=prefix.device)
+    n = min(max_delay, prefix.shape[1])
+    if n:
+        keep = torch.arange(n, device=prefix.device)[None, :] < d[:, None]
+        vals[:, :n] = prefix[:, :n].float() * keep[..., None]
+    onehot = F.one_hot(d, max_delay + 1).float()
+    return torch.cat([vals.reshape(b, -1), onehot], dim=1)
 
 
 @dataclass(frozen=True)
@@ -110,6 +134,11 @@ class VoteModel(nn.Module):
             else None
         )
         self.proprio_proj = nn.Linear(cfg.proprio_dim, h) if cfg.proprio_dim > 0 else None
+        self.commit_proj: nn.Linear | None = None
+        if cfg.max_delay > 0:
+            self.commit_proj = nn.Linear(cfg.commit_width, h)
+            nn.init.zeros_(self.commit_proj.weight)
+            nn.init.zeros_(self.commit_proj.bias)
         self.tok_emb = nn.Embedding(cfg.vocab_size, h)
         self.decoder = Decoder(
             h,
@@ -145,9 +174,14 @@ class VoteModel(nn.Module):
     # -- the shared forward --------------------------------------------------------------------
 
     def embed(
-        self, images: torch.Tensor, proprio: torch.Tensor | None, prompt_ids: torch.Tensor
+        self,
+        images: torch.Tensor,
+        proprio: torch.Tensor | None,
+        prompt_ids: torch.Tensor,
+        commit: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Input embeddings ``[B, prefix_len + L, H]``."""
+        """Input embeddings ``[B, prefix_len + L, H]``; ``commit`` (:func:`encode_commit`, a
+        conditioned model only; None = nothing committed) is added to the proprio token."""
         if self.wrist_encoder is None:
             parts = [self.encoder(images)]
         else:
@@ -162,7 +196,15 @@ class VoteModel(nn.Module):
             if proprio is None or proprio.shape[-1] != self.cfg.proprio_dim:
                 got = None if proprio is None else tuple(proprio.shape)
                 raise ValueError(f"expected proprio [B, {self.cfg.proprio_dim}], got {got}")
-            parts.append(self.proprio_proj(proprio.to(parts[0].dtype))[:, None])
+            tok = self.proprio_proj(proprio.to(parts[0].dtype))
+            if self.commit_proj is not None:
+                if commit is None:
+                    zero = torch.zeros(proprio.shape[0], dtype=torch.long, device=proprio.device)
+                    commit = encode_commit(
+                        proprio.new_zeros(proprio.shape[0], 0, ACTION_DIM), zero, self.cfg.max_delay
+                    )
+                tok = tok + self.commit_proj(commit.to(tok.dtype))
+            parts.append(tok[:, None])
         parts.append(self.tok_emb(prompt_ids))
         return torch.cat(parts, dim=1)
 
@@ -179,9 +221,10 @@ class VoteModel(nn.Module):
         proprio: torch.Tensor | None,
         prompt_ids: torch.Tensor,
         act_index: torch.Tensor | None = None,
+        commit: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Last-layer hidden state at the ``<ACT>`` position, ``[B, H]`` (see module doc)."""
-        hs = self.decoder(self.embed(images, proprio, prompt_ids))
+        hs = self.decoder(self.embed(images, proprio, prompt_ids, commit))
         pos = self._act_positions(prompt_ids, act_index)
         return hs[torch.arange(hs.shape[0]), pos]
 
@@ -193,11 +236,12 @@ class VoteModel(nn.Module):
         proprio: torch.Tensor | None,
         prompt_ids: torch.Tensor,
         act_index: torch.Tensor | None = None,
+        commit: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """One forward pass -> normalized chunk ``[B, N, 7]`` (VOTE heads only)."""
         if self.head is None:
             raise TypeError("predict_chunk needs a VOTE head; use generate_actions for 'ar'")
-        return self.head(self.act_hidden(images, proprio, prompt_ids, act_index))
+        return self.head(self.act_hidden(images, proprio, prompt_ids, act_index, commit))
 
     # -- autoregressive baseline ---------------------------------------------------------------
 
@@ -265,6 +309,7 @@ class VoteModel(nn.Module):
         lambda_action: float = 0.99,
         aux_target: torch.Tensor | None = None,
         lambda_aux: float = 0.0,
+        delay: torch.Tensor | None = None,
     ) -> LossTerms:
         """Training losses of one batch (vote-method.md section 3).
 
@@ -273,7 +318,9 @@ class VoteModel(nn.Module):
         the episode end, excluded from L1). L_token: cross-entropy of the LM output layer on the
         instruction words and ``<ACT>`` (each predicted from the position before it).
         ``aux_target [B, aux_dim]`` (standardized) trains the auxiliary probe on the ``<ACT>``
-        hidden state; it needs a model built with ``aux_dim``.
+        hidden state; it needs a model built with ``aux_dim``. ``delay [B]`` (a conditioned
+        model): how many leading target actions are given as the committed prefix; the caller
+        leaves them out of ``action_mask`` (the L1 is on the rest).
         """
         cfg = self.cfg
         b, length = prompt_ids.shape
@@ -304,7 +351,10 @@ class VoteModel(nn.Module):
             act_h = hs[torch.arange(b), act_index]
         else:
             assert self.head is not None
-            x = self.embed(images, proprio, prompt_ids)
+            commit = None
+            if cfg.max_delay and delay is not None:
+                commit = encode_commit(actions, delay, cfg.max_delay)
+            x = self.embed(images, proprio, prompt_ids, commit)
             kp_token = x[:, cfg.num_main_tokens - 1] if cfg.keypoints else None
             hs = self.decoder(x)[:, p0:]
             logits = self.lm_head(hs[:, :-1])

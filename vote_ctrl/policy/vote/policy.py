@@ -9,6 +9,11 @@ checkpoint's bounds_q99 statistics; the gripper clipped to [0, 1] (1 = open). A 
 with a wrist view also needs ``obs.images["wrist"]`` (uint8 ``[S, S, 3]``, the same
 instant; the simulator's ``SimInputs`` renders it when ``wrist_size`` is set).
 
+A prefix-conditioned checkpoint (``max_delay > 0``) also reads ``obs.committed``: the actions
+already committed for the steps its inference overlaps (up to ``max_delay`` of them are
+normalized and given to the model; none committed = delay 0). Its actions ``0..d-1`` are then
+the committed ones, returned as given.
+
 VOTE checkpoints: one forward pass per call, ``chunk_size`` = N (8 or 16). Autoregressive
 checkpoints: ``chunk_size`` = 1, each call decodes 7 tokens with 7 forward passes.
 
@@ -30,8 +35,13 @@ import torch
 from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.policy.base import WRIST_CAMERA, Observation
 from vote_ctrl.policy.vote.checkpoint import load_checkpoint
-from vote_ctrl.policy.vote.data import NormStats, normalize_proprio, unnormalize_actions
-from vote_ctrl.policy.vote.model import VoteModel
+from vote_ctrl.policy.vote.data import (
+    NormStats,
+    normalize_actions,
+    normalize_proprio,
+    unnormalize_actions,
+)
+from vote_ctrl.policy.vote.model import VoteModel, encode_commit
 from vote_ctrl.policy.vote.tokenizer import Tokenizer
 
 
@@ -85,6 +95,7 @@ class VotePolicy:
         self.image_size = (cfg.image_size, cfg.image_size)
         self.wrist_size = self.image_size if cfg.num_views == 2 else None
         self.proprio_dim = cfg.proprio_dim
+        self.max_delay = cfg.max_delay
         self.head = cfg.head
         self._prompt_text: str | None = None
         self._prompt_ids = torch.zeros(1, 0, dtype=torch.long)
@@ -127,14 +138,30 @@ class VotePolicy:
             )
         return image, torch.from_numpy(normalize_proprio(p, self.stats)).float()[None]
 
+    def _committed(self, obs: Observation) -> np.ndarray:
+        """The committed prefix this model is given: ``[d, 7]``, d <= max_delay."""
+        c = np.asarray(obs.committed, dtype=np.float64)
+        if c.size == 0:
+            return np.zeros((0, 7))
+        if c.ndim != 2 or c.shape[1] != 7 or not np.isfinite(c).all():
+            raise PolicyInputError(
+                f"committed actions must be finite [n, 7] (Bridge convention), got {c.shape}"
+            )
+        return c[: self.max_delay]
+
     def predict_normalized(self, obs: Observation) -> torch.Tensor:
         """The model's raw output for ``obs``: ``[chunk_size, 7]`` float32, normalized."""
         image, proprio = self._inputs(obs)
         ids = self._prompt(obs.instruction)
+        commit = None
+        if self.max_delay:
+            prefix = self._committed(obs)
+            norm = torch.from_numpy(normalize_actions(prefix, self.stats)).float()[None]
+            commit = encode_commit(norm, torch.tensor([prefix.shape[0]]), self.max_delay)
         with torch.inference_mode():
             if self.model.cfg.is_ar:
                 return self.model.generate_actions(image, proprio, ids)[0]
-            return self.model.predict_chunk(image, proprio, ids)[0]
+            return self.model.predict_chunk(image, proprio, ids, commit=commit)[0]
 
     def reset(self, seed: int = 0) -> None:
         """Nothing to reset: a call depends on its observation only."""
@@ -153,4 +180,7 @@ class VotePolicy:
         out[:, :6] = np.clip(out[:, :6], -1.0, 1.0)
         actions = unnormalize_actions(out, self.stats)
         actions[:, 6] = np.clip(actions[:, 6], 0.0, 1.0)
+        if self.max_delay:
+            prefix = self._committed(obs)
+            actions[: prefix.shape[0]] = prefix  # what will execute for those steps
         return actions

@@ -60,6 +60,11 @@ class ModelConfig:
             trained to predict privileged simulator targets (e.g. where the instructed cube
             is); 0 = no probe. With keypoints a second probe reads the keypoint token (a
             short path into the encoder). Training only: inference never runs them.
+        max_delay: committed-prefix conditioning (training-time Real-Time Chunking): the model
+            is also given the first ``d <= max_delay`` actions of its chunk, the ones already
+            committed for the steps its inference overlaps, and predicts the rest consistently
+            with them. The prefix (normalized, padded to ``max_delay``) and ``d`` one-hot go
+            through a linear layer added to the proprio token. 0 = no conditioning.
     """
 
     vocab_size: Annotated[
@@ -115,6 +120,14 @@ class ModelConfig:
     wrist_patch_size: Annotated[
         int, Field(ge=0, description="px per patch of a wrist view's encoder (0 = no wrist view)")
     ] = 0
+    max_delay: Annotated[
+        int,
+        Field(
+            ge=0,
+            le=64,
+            description="committed-prefix conditioning: up to this many actions given (0 = none)",
+        ),
+    ] = 0
 
     def __post_init__(self) -> None:
         if self.head not in HEAD_TYPES:
@@ -152,6 +165,23 @@ class ModelConfig:
                 f"wrist_patch_size {self.wrist_patch_size} must be 0 (no wrist "
                 f"view) or divide image_size {self.image_size}"
             )
+
+        if self.max_delay:
+            if self.head == "ar" or self.proprio_dim == 0:
+                raise ValueError(
+                    "max_delay (committed-prefix conditioning) needs a VOTE head and a proprio "
+                    "token (the prefix embedding is added to it)"
+                )
+            if self.max_delay >= self.chunk_size:
+                raise ValueError(
+                    f"max_delay {self.max_delay} must be below chunk_size {self.chunk_size}: "
+                    "some of the chunk must be left to predict"
+                )
+
+    @property
+    def commit_width(self) -> int:
+        """Inputs of the prefix embedding: ``max_delay`` x 7 actions and a one-hot ``d``."""
+        return self.max_delay * ACTION_DIM + self.max_delay + 1 if self.max_delay else 0
 
     @property
     def mlp_width(self) -> int:
@@ -275,6 +305,13 @@ class TrainConfig:
         Precision,
         Field(description="forward-pass precision; bf16 autocast is faster on a CPU with AMX"),
     ] = "fp32"
+    init_from: Annotated[
+        str,
+        Field(
+            description="a checkpoint whose weights, tokenizer and normalization start the run "
+            "(fine-tuning; layers it lacks, such as the prefix embedding, start at zero)"
+        ),
+    ] = ""
     device: Annotated[
         Literal["auto", "cpu", "cuda"],
         Field(

@@ -115,7 +115,7 @@ from vote_ctrl.policy.vote.distributed import (
     set_rng_state,
     shard,
 )
-from vote_ctrl.policy.vote.model import VoteModel, build_model
+from vote_ctrl.policy.vote.model import VoteModel, build_model, encode_commit
 from vote_ctrl.policy.vote.settings import (
     DATA_FIELDS,
     ModelConfig,
@@ -123,7 +123,7 @@ from vote_ctrl.policy.vote.settings import (
     TrainConfig,
     TrainError,
 )
-from vote_ctrl.policy.vote.tokenizer import Tokenizer
+from vote_ctrl.policy.vote.tokenizer import UNK_ID, Tokenizer
 from vote_ctrl.progress import RateMeter, TextProgressBar
 
 
@@ -302,7 +302,23 @@ def compute_losses(model: VoteModel, batch: Batch, cfg: TrainConfig) -> Any:
         lambda_action=cfg.lambda_action,
         aux_target=batch.aux if use_aux else None,
         lambda_aux=cfg.aux_weight if use_aux else 0.0,
+        delay=batch.delay,
     )
+
+
+def draw_delays(step: int, n: int, max_delay: int, seed: int) -> np.ndarray | None:
+    """Committed-prefix lengths ``[n]`` of training step ``step``'s batch: uniform in
+    ``0..max_delay``, a pure function of (seed, step) like the batch itself (None when the model
+    is not conditioned)."""
+    if max_delay <= 0:
+        return None
+    return np.random.default_rng([seed, 0xDE1A7, step]).integers(0, max_delay + 1, size=n)
+
+
+def val_delays(n: int, max_delay: int) -> np.ndarray | None:
+    """Validation's prefix lengths: ``0, 1, .., max_delay`` in turn (fixed, so validations of
+    one run compare)."""
+    return None if max_delay <= 0 else np.arange(n) % (max_delay + 1)
 
 
 @torch.no_grad()
@@ -322,7 +338,8 @@ def validate(
     tok = act = l1 = aux = 0.0
     n = 0
     for i in range(0, len(indices), cfg.batch_size):
-        b = batch_to(ds.batch(indices[i : i + cfg.batch_size]), dev)
+        part = indices[i : i + cfg.batch_size]
+        b = batch_to(ds.batch(part, val_delays(len(part), model.cfg.max_delay)), dev)
         k = len(b)
         with _default_device(dev):
             terms = compute_losses(model, b, cfg)
@@ -333,7 +350,10 @@ def validate(
                 pred = model.generate_actions(b.images, b.proprio, b.prompt_ids, b.act_index)
                 l1 += float((pred[:, 0] - b.actions[:, 0]).abs().mean()) * k
             else:
-                pred = model.predict_chunk(b.images, b.proprio, b.prompt_ids, b.act_index)
+                commit = None
+                if b.delay is not None:
+                    commit = encode_commit(b.actions, b.delay, model.cfg.max_delay)
+                pred = model.predict_chunk(b.images, b.proprio, b.prompt_ids, b.act_index, commit)
                 m = b.action_mask[:, : model.cfg.chunk_size, None].float().expand_as(pred)
                 err = (pred - b.actions[:, : model.cfg.chunk_size]).abs() * m
                 l1 += float(err.sum() / m.sum().clamp_min(1)) * k
@@ -446,6 +466,47 @@ class _Start:
     scaler_state: dict[str, Any] | None = None
 
 
+FINE_TUNE_NEW = ("commit_proj.",)
+"""Parameters a fine-tuned model may add to its starting checkpoint (zero-initialized)."""
+
+
+def _init_from(
+    cfg: TrainConfig, data: _Data, proprio_dim: int
+) -> tuple[VoteModel, ModelConfig, Tokenizer, NormStats]:
+    """A model starting from ``cfg.init_from``'s weights, with its tokenizer and statistics
+    (the data must fit them); the architecture may differ in ``max_delay`` only."""
+    src = Path(cfg.init_from)
+    try:
+        ckpt = load_checkpoint(src)
+    except (OSError, ValueError, CheckpointError) as exc:
+        raise TrainError(f"--init-from {src}: {exc}") from None
+    tokenizer, stats = ckpt.tokenizer, ckpt.stats
+    for text in sorted(set(data.demos.instructions)):  # every word must be in its vocabulary
+        if UNK_ID in tokenizer.encode(text):
+            raise TrainError(f"--init-from {src}: its tokenizer lacks words of {text!r}")
+    mcfg = cfg.model_config(tokenizer, data.image_side, proprio_dim, data.aux_dim)
+    base = dataclasses.replace(mcfg, max_delay=ckpt.config.max_delay)
+    if ckpt.config != base:
+        diff = {
+            k: (v, getattr(base, k))
+            for k, v in ckpt.config.to_dict().items()
+            if getattr(base, k) != v
+        }
+        raise TrainError(
+            f"--init-from {src}: the architecture differs from the arguments beyond max_delay "
+            f"(checkpoint vs now: {diff})"
+        )
+    model = build_model(mcfg, seed=cfg.seed)
+    res = model.load_state_dict(ckpt.model.state_dict(), strict=False)
+    missing = [k for k in res.missing_keys if not k.startswith(FINE_TUNE_NEW)]
+    if missing or res.unexpected_keys:
+        raise TrainError(
+            f"--init-from {src}: weights do not fit (missing {missing}, "
+            f"unexpected {res.unexpected_keys})"
+        )
+    return model, mcfg, tokenizer, stats
+
+
 def _start(cfg: TrainConfig, data: _Data, last_dir: Path, resume: bool, dist: Dist) -> _Start:
     """A fresh model seeded with ``cfg.seed``, or the checkpoint in ``last_dir`` with its
     optimizer, RNG and step when ``resume`` and it exists (its architecture must match); on
@@ -459,6 +520,8 @@ def _start(cfg: TrainConfig, data: _Data, last_dir: Path, resume: bool, dist: Di
         mcfg = cfg.model_config(tokenizer, data.image_side, proprio_dim, data.aux_dim)
         _check_resume(ckpt.config, mcfg, last_dir)
         model = ckpt.model
+    elif cfg.init_from:
+        model, mcfg, tokenizer, stats = _init_from(cfg, data, proprio_dim)
     else:
         tokenizer = Tokenizer.from_texts(data.demos.instructions, max_len=cfg.model.max_text_len)
         stats = dataset_stats(data.episodes)
@@ -604,19 +667,25 @@ class _Run:
             )
         )
 
-    def _forward_backward(self, indices: np.ndarray) -> tuple[float, float, float, float]:
+    def _forward_backward(
+        self, indices: np.ndarray, delays: np.ndarray | None = None
+    ) -> tuple[float, float, float, float]:
         """Forward and backward of the global batch ``indices``; this rank's share of it in
         a multi-process run. Returns the global batch's token, action, auxiliary and total
         loss."""
         cfg, dist = self.cfg, self.dist
         if self.ddp is None:  # one process: the whole batch
-            batch = batch_to(self.train_ds.batch(indices), self.device)
+            batch = batch_to(self.train_ds.batch(indices, delays), self.device)
             with forward_context(cfg.precision, self.device):
                 terms = compute_losses(self.s.model, batch, cfg)
             loss = terms.total
             values = (terms.token.item(), terms.action.item(), terms.aux.item(), loss.item())
         else:
-            host = self.train_ds.batch(shard(indices, dist.rank, dist.world_size))
+            part = shard(indices, dist.rank, dist.world_size)
+            host = self.train_ds.batch(
+                part,
+                None if delays is None else shard(delays, dist.rank, dist.world_size),
+            )
             counts = loss_counts(host, self.s.model_config)
             total_counts = dist.all_sum(counts)
             with forward_context(cfg.precision, self.device):
@@ -637,7 +706,8 @@ class _Run:
         for g in opt.param_groups:
             g["lr"] = self.lr
         indices = batch_indices(self.step - 1, len(self.train_ds), cfg.batch_size, cfg.seed)
-        tok, act, aux_loss, total = self._forward_backward(indices)
+        delays = draw_delays(self.step - 1, len(indices), self.s.model_config.max_delay, cfg.seed)
+        tok, act, aux_loss, total = self._forward_backward(indices, delays)
         if self.scaler is not None:
             self.scaler.unscale_(opt)
         gnorm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip))
