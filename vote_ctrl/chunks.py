@@ -260,6 +260,18 @@ class ChunkHistory:
                     self._sources[row, 1] = idx
             return self._committee[:n], self._sources[:n]
 
+    def peek(self, k: int, max_n: int) -> tuple[np.ndarray, np.ndarray]:
+        """What :meth:`predictions_with_sources` would answer for a FUTURE step ``k`` with the
+        chunks visible now, without moving the frontier (the executor's view of what is
+        committed). Returns new arrays ``(committee [n, d], sources [n, 2])``, oldest first."""
+        if max_n < 1:
+            raise ValueError(f"max_n must be >= 1, got {max_n}")
+        with self._lock:
+            covering = [c for c in self._chunks if c.covers(k)][-min(max_n, self.capacity) :]
+            committee = np.array([c.actions[k - c.start_step] for c in covering], dtype=np.float64)
+            sources = np.array([(c.chunk_id, k - c.start_step) for c in covering], dtype=np.int64)
+        return committee.reshape(len(covering), self.action_dim), sources.reshape(-1, 2)
+
     def predictions_for(self, k: int, max_n: int) -> np.ndarray:
         """The committee for step ``k``: ``[n, action_dim]``, oldest first (see
         :meth:`predictions_with_sources`)."""

@@ -325,8 +325,21 @@ def _sim_overrides(args: argparse.Namespace) -> list[str]:
         extra.append(f"ensemble.kind={args.ensemble}")
     if getattr(args, "episodes", None) is not None:
         extra.append(f"sim.episodes={args.episodes}")
-    if getattr(args, "latency_ms", None) is not None:
-        extra += ["latency.model=constant", f"latency.constant_s={args.latency_ms / 1000.0}"]
+    if getattr(args, "latency_ms", None) is not None and args.command != "eval":
+        from vote_ctrl.sim.sweep import parse_latency
+
+        spec = parse_latency(args.latency_ms)
+        extra += [
+            f"latency.{k}={v!r}" if isinstance(v, str) else f"latency.{k}={v}"
+            for k, v in spec.keys.items()
+        ]
+    if getattr(args, "execution", None) is not None and args.command != "eval":
+        from vote_ctrl.sim.sweep import parse_executions
+
+        modes = parse_executions(args.execution)
+        if len(modes) > 1:
+            raise VoteCtrlError("--execution: sim runs one mode (eval sweeps several)")
+        extra.append(f'execution.mode="{modes[0]}"')
     if getattr(args, "chunk", None) is not None:
         extra.append(f"sim.chunk={args.chunk}")
     if getattr(args, "policy", None):
@@ -352,6 +365,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from vote_ctrl.sim.evaluate import EvalOptions, eval_command
 
     args.overrides = [*_sim_overrides(args), *args.overrides]
+    from vote_ctrl.sim.sweep import parse_executions, parse_latencies
+
     opts = EvalOptions(
         ensembles=[e.strip() for e in args.ensembles.split(",") if e.strip()],
         episodes=args.episodes,
@@ -359,6 +374,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         out=Path(args.out) if args.out else None,
         json=args.json,
         quiet=args.quiet,
+        latencies=parse_latencies(args.latency_ms) if args.latency_ms is not None else None,
+        executions=parse_executions(args.execution) if args.execution is not None else None,
     )
     return eval_command(_resolve(args), opts)
 
@@ -665,9 +682,16 @@ def _episode_args(p: argparse.ArgumentParser, *, policy_help: str) -> None:
     p.add_argument("--seed", type=int, help="seed of the first episode (run.seed)")
     p.add_argument(
         "--latency-ms",
-        type=float,
         dest="latency_ms",
-        help="constant policy latency on the sim clock, ms (latency.constant_s)",
+        metavar="MS|MEDIAN:SIGMA",
+        help="policy latency on the sim clock, ms: constant (300) or lognormal (300:0.3); eval "
+        "takes a comma-separated list, one cell each (latency.*)",
+    )
+    p.add_argument(
+        "--execution",
+        metavar="async|sync",
+        help="async (the next chunk is computed while the arm moves) or sync (stop and wait); "
+        "eval takes sync,async, one cell each (execution.mode)",
     )
     p.add_argument("--chunk", type=int, help="scripted expert chunk size (sim.chunk)")
     p.add_argument(

@@ -53,7 +53,7 @@ DEFAULT_TASK = "pick_cube"
 
 
 ClockKind = Literal["sim", "wall"]
-EnsembleKind = Literal["vote", "none", "temporal", "adaptive", "average", "blend"]
+EnsembleKind = Literal["vote", "none", "temporal", "adaptive", "average", "blend", "fresh"]
 LatenessModel = Literal["none", "constant", "normal", "exponential"]
 LatencyModel = Literal["constant", "normal", "lognormal", "trace"]
 IKBackend = Literal["mink", "pinocchio"]
@@ -102,7 +102,8 @@ class EnsembleConfig:
     """How the committee of predictions for one step becomes one action (vote-method.md 6-7)."""
 
     kind: Annotated[
-        EnsembleKind, Field(description="vote | none | temporal | adaptive | average | blend")
+        EnsembleKind,
+        Field(description="vote | none | temporal | adaptive | average | blend | fresh"),
     ] = "vote"
     tau: Annotated[
         float, Field(ge=-1.0, le=1.0, description="vote: cosine threshold of the agreeing set")
@@ -127,6 +128,18 @@ class EnsembleConfig:
     blend_w_new: Annotated[
         float, Field(ge=0.0, le=1.0, description="blend: weight of the newer prediction, pairwise")
     ] = 0.7
+    fresh_window: Annotated[
+        int,
+        Field(
+            ge=0,
+            le=256,
+            description="fresh: predictions at most this many steps older than the newest vote",
+        ),
+    ] = 2
+    fresh_gripper: Annotated[
+        Literal["newest", "majority"],
+        Field(description="fresh: the gripper from the newest prediction, or by majority"),
+    ] = "newest"
 
 
 @section("chunks")
@@ -209,6 +222,74 @@ class PlannerConfig:
             ),
         ),
     ] = 120.0
+
+
+@section("execution")
+class ExecutionConfig:
+    """How chunks are executed while the next one is computed (``vote_ctrl.runtime.planner``).
+
+    ``async``: the next inference runs while the arm moves; a chunk acts from the first step
+    after it is ready (its first actions, for steps already past, are dropped). ``sync`` (the
+    stop-and-wait of openpi's and LeRobot's reference clients): execute ``replan_steps``
+    actions of a chunk, then hold the arm at rest through the servo path until the next chunk
+    is ready, and execute that one from its first action.
+    """
+
+    mode: Annotated[Literal["async", "sync"], Field(description="async | sync (stop and wait)")] = (
+        "async"
+    )
+    replan_steps: Annotated[
+        int,
+        Field(
+            ge=1,
+            le=1024,
+            description="sync: actions executed from each chunk before the next observation",
+        ),
+    ] = 4
+    sync_timeout_s: Annotated[
+        float,
+        Field(
+            gt=0.0,
+            le=3600.0,
+            description=(
+                "sync: the arm holds for a chunk this long before the stale-policy watchdog "
+                "counts the wait, s"
+            ),
+        ),
+    ] = 10.0
+    delay_percentile: Annotated[
+        float,
+        Field(
+            ge=0.0,
+            le=100.0,
+            description="the delay estimate: this percentile of recent chunk latencies",
+        ),
+    ] = 90.0
+    delay_window: Annotated[
+        int, Field(ge=1, le=4096, description="the delay estimate: over the last N chunks")
+    ] = 16
+    initial_delay_s: Annotated[
+        float,
+        Field(ge=0.0, le=60.0, description="the delay estimate before any chunk was measured, s"),
+    ] = 0.0
+    send_committed: Annotated[
+        bool,
+        Field(
+            description=(
+                "give each observation the actions already committed for the steps its "
+                "inference overlaps (a prefix-conditioned policy reads them)"
+            )
+        ),
+    ] = True
+    roll_forward: Annotated[
+        bool,
+        Field(
+            description=(
+                "give the policy the joints rolled forward through the committed actions (the "
+                "planned joint targets where its chunk starts to act) instead of the measured"
+            )
+        ),
+    ] = False
 
 
 @section("latency")
@@ -922,6 +1003,7 @@ class Config:
     ensemble: EnsembleConfig = field(default_factory=EnsembleConfig)
     chunks: ChunksConfig = field(default_factory=ChunksConfig)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
+    execution: ExecutionConfig = field(default_factory=ExecutionConfig)
     latency: LatencyConfig = field(default_factory=LatencyConfig)
     lateness: LatenessConfig = field(default_factory=LatenessConfig)
     watchdog: WatchdogConfig = field(default_factory=WatchdogConfig)

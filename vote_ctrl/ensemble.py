@@ -20,8 +20,20 @@ and :meth:`Ensemble.combine` returns ``weights @ committee``. Definitions follow
   ARRIVES; the two orders differ only when a chunk from a later observation arrives before
   one from an earlier observation.
 
+- ``fresh`` (ours, not in the paper): VOTE's vote over the FRESH part of the committee only
+  (predictions at most ``window`` steps older than the newest one, by their age: the step's
+  index in its chunk), with the cosine over the motion dims (translation and rotation), and the
+  gripper taken from the newest prediction (``gripper="newest"``) or by majority of the
+  fresh predictions' open/closed reading (``"majority"``, ties to the newest). Why: old
+  predictions were made from a state several steps back and their deltas point back toward
+  it (the arm slows), and a mean of gripper commands closes the jaw only once half the
+  committee says so (the grasp stalls). Without ages (``ages=None``) every row counts as fresh.
+
 With one prediction every rule returns it. Zero vectors never produce NaN (guarded cosine).
-The gripper dimension is combined like the others; binarization happens downstream (EE stage).
+The gripper dimension is combined like the others (``fresh`` excepted: its gripper is one
+row's value); binarization happens downstream (EE stage). ``ages [n]`` (steps since each
+prediction's observation, i.e. its index in its chunk) reach :meth:`Ensemble.combine`; only
+``fresh`` reads them.
 """
 
 from __future__ import annotations
@@ -50,8 +62,9 @@ class Ensemble(Protocol):
         """Non-negative weights ``[n]`` summing to 1 over the committee rows."""
         ...
 
-    def combine(self, committee: np.ndarray) -> np.ndarray:
-        """One action ``[d]`` from ``committee [n, d]`` (oldest first)."""
+    def combine(self, committee: np.ndarray, ages: np.ndarray | None = None) -> np.ndarray:
+        """One action ``[d]`` from ``committee [n, d]`` (oldest first; ``ages [n]`` steps since
+        each prediction's observation, None when unknown)."""
         ...
 
 
@@ -76,7 +89,7 @@ class _Base:
     def weights(self, committee: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
         raise NotImplementedError
 
-    def combine(self, committee: np.ndarray) -> np.ndarray:
+    def combine(self, committee: np.ndarray, ages: np.ndarray | None = None) -> np.ndarray:
         c = _check(committee)
         if c.shape[0] == 1:
             return c[0].copy()
@@ -215,6 +228,94 @@ class VoteEnsemble(_Base):
         return chosen / chosen.sum()
 
 
+GripperRule = Literal["newest", "majority"]
+
+
+class FreshVoteEnsemble(_Base):
+    """VOTE's vote over the fresh predictions, the gripper decided apart (module docstring).
+
+    Args:
+        window: a prediction is fresh when its age is at most the newest's age + ``window``
+            steps (0: the newest chunk's prediction alone).
+        tau, tie: VOTE's threshold and tie rule, applied to the fresh rows.
+        motion_dims: dims of the cosine and of the voted mean (translation, rotation).
+        gripper_dim: the dim decided by ``gripper`` (None: no gripper; voted like the others).
+        gripper: ``newest`` (the newest prediction's value) or ``majority`` (the value of the
+            newest row of the larger side, open ``>= threshold`` vs closed; ties: newest).
+        threshold: the open/closed reading of a gripper value (Bridge: 1 = open).
+    """
+
+    name = "fresh"
+
+    def __init__(
+        self,
+        window: int = 2,
+        tau: float = 0.5,
+        tie: TieRule = "upstream",
+        motion_dims: Sequence[int] = (0, 1, 2, 3, 4, 5),
+        gripper_dim: int | None = 6,
+        gripper: GripperRule = "newest",
+        threshold: float = 0.5,
+    ) -> None:
+        if window < 0:
+            raise ValueError(f"fresh window must be >= 0 steps, got {window}")
+        if gripper not in ("newest", "majority"):
+            raise ValueError(f"fresh gripper rule must be 'newest' or 'majority', got {gripper!r}")
+        self.window = int(window)
+        self.gripper: GripperRule = gripper
+        self.threshold = float(threshold)
+        self.gripper_dim = gripper_dim
+        self.motion_dims = np.asarray(motion_dims, dtype=np.intp)
+        self._vote = VoteEnsemble(tau=tau, tie=tie, dims=list(range(len(self.motion_dims))))
+
+    def fresh(self, n: int, ages: np.ndarray | None) -> np.ndarray:
+        """Boolean mask ``[n]`` of the fresh rows (the newest, last, always is)."""
+        if ages is None:
+            return np.ones(n, dtype=bool)
+        a = np.asarray(ages, dtype=np.int64)
+        if a.shape != (n,):
+            raise ValueError(f"ages must be [{n}], got shape {list(a.shape)}")
+        return a <= a[-1] + self.window
+
+    def weights(self, committee: np.ndarray, ages: np.ndarray | None = None) -> np.ndarray:
+        """Weights ``[n]`` of the motion dims (the gripper's: :meth:`gripper_weights`)."""
+        c = _check(committee)
+        keep = self.fresh(c.shape[0], ages)
+        w = np.zeros(c.shape[0])
+        w[keep] = self._vote.weights(c[keep][:, self.motion_dims])
+        return w
+
+    def gripper_weights(self, committee: np.ndarray, ages: np.ndarray | None = None) -> np.ndarray:
+        """One-hot ``[n]``: the row whose gripper value is used."""
+        c = _check(committee)
+        n = c.shape[0]
+        w = np.zeros(n)
+        if self.gripper == "newest" or self.gripper_dim is None:
+            w[-1] = 1.0
+            return w
+        rows = np.flatnonzero(self.fresh(n, ages))
+        is_open = c[rows, self.gripper_dim] >= self.threshold
+        n_open, n_closed = int(is_open.sum()), int((~is_open).sum())
+        if n_open > n_closed:
+            side = is_open
+        elif n_closed > n_open:
+            side = ~is_open
+        else:  # a tie: the newest's reading
+            side = is_open == is_open[-1]
+        w[rows[side][-1]] = 1.0  # the newest row of the winning side
+        return w
+
+    def combine(self, committee: np.ndarray, ages: np.ndarray | None = None) -> np.ndarray:
+        c = _check(committee)
+        if c.shape[0] == 1:
+            return c[0].copy()
+        out = self.weights(c, ages) @ c
+        if self.gripper_dim is not None:
+            g = self.gripper_dim
+            out[g] = self.gripper_weights(c, ages) @ c[:, g]
+        return out
+
+
 ENSEMBLES: dict[str, type[_Base]] = {
     "vote": VoteEnsemble,
     "none": NoEnsemble,
@@ -222,6 +323,7 @@ ENSEMBLES: dict[str, type[_Base]] = {
     "adaptive": AdaptiveEnsemble,
     "average": AverageEnsemble,
     "blend": BlendEnsemble,
+    "fresh": FreshVoteEnsemble,
 }
 """The registry: name -> ensemble (``ensemble.kind``, ``--ensemble`` and ``eval --ensembles``
 choices are these keys, in this order)."""
@@ -232,8 +334,9 @@ if tuple(ENSEMBLES) != typing.get_args(EnsembleKind):  # pragma: no cover - a sc
 def make_ensemble(kind: str, **params: Any) -> Ensemble:
     """Build an ensemble by name, e.g. ``make_ensemble("vote", tau=0.5, tie="upstream")``.
 
-    Parameters: vote(tau, tie, dims), temporal(m), adaptive(alpha, dims), blend(w_new);
-    none and average take none.
+    Parameters: vote(tau, tie, dims), temporal(m), adaptive(alpha, dims), blend(w_new),
+    fresh(window, tau, tie, motion_dims, gripper_dim, gripper, threshold); none and average
+    take none.
     """
     try:
         cls = ENSEMBLES[kind]
@@ -259,4 +362,12 @@ def ensemble_from_config(cfg: Any) -> Ensemble:
         return make_ensemble("adaptive", alpha=cfg.adaptive_alpha, dims=dims)
     if kind == "blend":
         return make_ensemble("blend", w_new=cfg.blend_w_new)
+    if kind == "fresh":
+        return make_ensemble(
+            "fresh",
+            window=cfg.fresh_window,
+            tau=cfg.tau,
+            tie=cfg.tie,
+            gripper=cfg.fresh_gripper,
+        )
     return make_ensemble(kind)

@@ -86,12 +86,15 @@ class ArmActionStage:
         driver: Driver,
         *,
         capacity: int = 4096,
+        preview: tuple[EndEffectorStage, IKSolver] | None = None,
     ) -> None:
+        """``preview``: a second EE stage and IK (never the loop's) for :meth:`roll_forward`."""
         self.robot = robot
         self.ee = ee
         self.ik = ik
         self.path = servo
         self.driver = driver
+        self.preview = preview
         self.record = TickRecord(action_stage_columns(robot.n_joints), capacity)
         self.unreachable = 0
         self.clipped = 0
@@ -140,6 +143,24 @@ class ArmActionStage:
         rec.col("ik_reachable")[i] = res.reachable
         rec.col("ee_s")[i] = t1 - t0
         rec.col("ik_s")[i] = t2 - t1
+
+    def roll_forward(self, actions: np.ndarray) -> np.ndarray:
+        """Joint targets (rad) the stage would plan after ``actions [d, 7]``, from the current
+        commanded target (where the arm comes to rest after a hold); the current joint target
+        for ``d = 0``. Uses the preview stages: the loop's EE target and IK are untouched."""
+        if self.preview is None:
+            raise RuntimeError("roll_forward needs the preview EE stage and IK")
+        ee, ik = self.preview
+        if self._resync:
+            q = self.path.q_cmd
+            ee.reset(self.robot.tcp_pose(q))
+        else:
+            q = self.ik.q
+            ee.reset(self.ee.target)
+        ik.reset(q)
+        for a in np.asarray(actions, dtype=np.float64):
+            ik.solve(ee.apply(a).pose)
+        return ik.q
 
     def hold(self, k: int, now_s: float) -> None:
         self.path.hold()

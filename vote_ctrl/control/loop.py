@@ -57,6 +57,11 @@ class ObservationSink(Protocol):
 
     def poll(self, now_s: float) -> None: ...
 
+    def awaiting(self, now_s: float) -> bool:
+        """True while an uncovered step is an expected wait (synchronous execution holds the
+        arm for its next chunk): the stale-policy watchdog does not count it."""
+        ...
+
 
 @runtime_checkable
 class ObservationSource(Protocol):
@@ -132,6 +137,7 @@ def action_columns(action_dim: int) -> dict[str, tuple[type, tuple[int, ...]]]:
         "oldest_chunk": (np.int64, ()),
         "observed": (np.bool_, ()),  # an observation was offered at this tick
         "held": (np.bool_, ()),
+        "waiting": (np.bool_, ()),  # held, and expected to: sync execution waits for a chunk
         "action": (np.float64, (action_dim,)),
         "compute_s": (np.float64, ()),
     }
@@ -364,10 +370,12 @@ class ControlLoop:
         n = committee.shape[0]
         rec.col("committee")[i] = n
         rec.col("observed")[i] = observed
-        state = self.watchdog.update(n > 0, now)
+        expected = n == 0 and self.observer is not None and self.observer.awaiting(now)
+        state = self.watchdog.update(n > 0 or expected, now)
+        rec.col("waiting")[i] = expected
         try:
             if n > 0:
-                action = self.ensemble.combine(committee)
+                action = self.ensemble.combine(committee, sources[:, 1])
                 rec.col("action")[i] = action
                 rec.col("newest_chunk")[i] = sources[-1, 0]
                 rec.col("oldest_chunk")[i] = sources[0, 0]

@@ -34,6 +34,14 @@ class Observation:
             Not a policy input.
         privileged: ground truth only a simulator knows (``vote_ctrl.sim.observe.SimState``),
             for the scripted expert; None otherwise. A learned policy never reads it.
+        delay_steps: the executor's estimate of how many action steps pass before this
+            observation's chunk can act (its first ``delay_steps`` actions will be stale).
+        committed: ``[n, action_dim]`` the actions already committed for steps ``step ..
+            step + n - 1`` (the prefix the new chunk overlaps), in the robot's action
+            convention; ``[0, 0]`` when the executor does not send it.
+        rolled_forward: ``proprio`` is not the measured state but the state rolled forward
+            through the committed actions to step ``step + n`` (where the new chunk starts
+            to act): joint targets the stack already planned, and the commanded gripper.
     """
 
     step: int
@@ -43,6 +51,9 @@ class Observation:
     proprio: np.ndarray = field(default_factory=lambda: np.zeros(0))
     state: Mapping[str, np.ndarray] = field(default_factory=dict)
     privileged: Any = None
+    delay_steps: int = 0
+    committed: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    rolled_forward: bool = False
 
     @property
     def image(self) -> np.ndarray | None:

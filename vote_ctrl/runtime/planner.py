@@ -25,8 +25,24 @@ for both: when to ask, what to do with an answer, what to record.
 - A worker that dies is counted (``worker_exits``) and its request recorded as an error; no
   more observations are offered, so the loop holds (stale policy) until the episode ends.
 
-The control loop talks to the planner only through ``wants_observation`` and ``offer`` (it
-never imports this module).
+Execution (``[execution]``):
+
+- ``async``: as above; each chunk acts from the first step after it is ready.
+- ``sync`` (stop and wait, openpi's broker): a chunk keeps its first ``replan_steps`` actions
+  and acts from the first step after it is ready (step 0 at ``t0`` for the primed one);
+  the next observation is taken at the first step no chunk covers, and the arm holds at rest
+  through the servo path until its chunk is ready (:meth:`Planner.awaiting` tells the loop
+  that this hold is expected, so the stale-policy watchdog stays calm for up to
+  ``execution.sync_timeout_s``).
+- The delay estimate (:class:`~vote_ctrl.runtime.delay.DelayEstimate`) is fed with every
+  chunk's latency; async observations carry it (``Observation.delay_steps``), the actions
+  already committed for the steps it covers (``committed``, when ``send_committed``) and, with
+  ``roll_forward``, the joints rolled forward through them
+  (:class:`~vote_ctrl.control.commit.Commitments`). Sync observations carry delay 0 and
+  nothing committed: the arm waits for their chunk.
+
+The control loop talks to the planner only through ``wants_observation``, ``offer``,
+``poll`` and ``awaiting`` (it never imports this module).
 """
 
 from __future__ import annotations
@@ -40,8 +56,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vote_ctrl.chunks import ActionChunk, ChunkHistory, ChunkRejected, check_actions
-from vote_ctrl.config import PlannerConfig
+from vote_ctrl.config import ExecutionConfig, PlannerConfig
+from vote_ctrl.control.commit import Commitments
 from vote_ctrl.policy.base import Observation
+from vote_ctrl.runtime.delay import DelayEstimate
 from vote_ctrl.runtime.inference import Inference, PolicyStartError
 from vote_ctrl.runtime.wire import Result
 from vote_ctrl.timing.clock import Clock, SimClock
@@ -76,6 +94,12 @@ class ChunkRecord:
     server_s: float = math.nan
     """A remote policy's inference time as its server reports it, s (NaN: not remote, or the
     server does not say); ``compute_s - server_s`` is the network and the encoding."""
+    delay_steps: int = 0
+    """The delay estimate the observation carried, action steps."""
+    committed: int = 0
+    """Committed actions the observation carried."""
+    start_step: int = -1
+    """Step of the chunk's first action in the history (-1: it never entered)."""
 
 
 @dataclass
@@ -98,6 +122,8 @@ class _Pending:
     step: int
     t_obs_s: float
     t_start_s: float  # virtual start (SimClock) or the time it was sent
+    delay_steps: int = 0
+    committed: int = 0
 
 
 class Planner:
@@ -109,6 +135,11 @@ class Planner:
         clock: the shared clock (``is_virtual`` selects the deterministic SimClock behaviour).
         config: ``[planner]`` (trigger, every_steps, timeouts).
         step_offset: chunk action i is for step ``obs.step + i + step_offset``.
+        execution: ``[execution]`` (mode, replan_steps, the delay estimate, what observations
+            carry); default: async.
+        action_hz: the control grid's action rate (the delay in steps, sync's start steps).
+        commitments: the committed actions and the roll-forward (None: observations carry
+            neither).
     """
 
     def __init__(
@@ -119,6 +150,9 @@ class Planner:
         config: PlannerConfig,
         *,
         step_offset: int = 0,
+        execution: ExecutionConfig | None = None,
+        action_hz: float = 5.0,
+        commitments: Commitments | None = None,
     ) -> None:
         chunk_size = int(inference.chunk_size)
         if chunk_size < 1:
@@ -143,6 +177,21 @@ class Planner:
         self._dead = False
         self._primed: tuple[Observation, np.ndarray] | None = None
         self._primed_record: ChunkRecord | None = None
+        self.execution = execution if execution is not None else ExecutionConfig()
+        self.sync = self.execution.mode == "sync"
+        if self.sync and self.execution.replan_steps > chunk_size:
+            raise ValueError(
+                f"execution.replan_steps {self.execution.replan_steps} exceeds the policy's "
+                f"chunk of {chunk_size} actions"
+            )
+        self.action_hz = float(action_hz)
+        e = self.execution
+        self.delay = DelayEstimate(
+            self.action_hz, e.delay_percentile, e.delay_window, e.initial_delay_s
+        )
+        self.commitments = commitments
+        self._t0: float | None = None
+        self._sent_s = -math.inf  # when the request in flight was sent (sync's allowance)
 
     # -- warm start ----------------------------------------------------------------------------
     def prime(self, obs: Observation, timeout_s: float) -> None:
@@ -185,11 +234,13 @@ class Planner:
         obs, actions = self._primed
         self._primed = None
         assert self._primed_record is not None
-        rec = dataclasses.replace(self._primed_record, t_ready_s=t0_s, t_received_s=t0_s)
-        self.records.append(rec)
-        self.history.add(
-            ActionChunk(obs.step + self.step_offset, actions, t0_s, t0_s, rec.request_id)
+        self._t0 = t0_s
+        start = obs.step + self.step_offset
+        rec = dataclasses.replace(
+            self._primed_record, t_ready_s=t0_s, t_received_s=t0_s, start_step=start
         )
+        self.records.append(rec)
+        self.history.add(ActionChunk(start, self._executed(actions), t0_s, t0_s, rec.request_id))
         self.stats.chunks += 1
         self._last_offer_step = obs.step
         self._busy_until = t0_s
@@ -207,6 +258,12 @@ class Planner:
             return False
         if self._last_offer_step is not None and k <= self._last_offer_step:
             return False
+        if self.sync:  # stop and wait: when the chunk is used up and nothing is in flight
+            if self.history.covers(k) or self.history.pending():
+                return False
+            if virtual:
+                return now_s >= self._busy_until and self._mailbox is None
+            return not self._pending
         if self.config.trigger == "every":
             return self._last_offer_step is None or (
                 k - self._last_offer_step >= self.config.every_steps
@@ -221,9 +278,46 @@ class Planner:
         if not self.clock.is_virtual:
             self._take_results(now_s)
 
+    def awaiting(self, now_s: float) -> bool:
+        """Sync execution: True while the arm holds for a chunk asked for less than
+        ``execution.sync_timeout_s`` ago (an expected hold, not a stale policy)."""
+        if not self.sync or self._dead or self._hung:
+            return False
+        waiting = bool(self._pending) or self._mailbox is not None or bool(self.history.pending())
+        return waiting and now_s - self._sent_s <= self.execution.sync_timeout_s
+
+    def condition(self, obs: Observation) -> Observation:
+        """``obs`` with what the execution tells the policy: the delay estimate, the
+        committed actions and (``roll_forward``) the rolled-forward joints (async only)."""
+        if self.sync:
+            return obs
+        e = self.execution
+        d = self.delay.steps
+        n = max(0, d - self.step_offset)
+        c = self.commitments
+        if c is None or n == 0 or not (e.send_committed or e.roll_forward):
+            return dataclasses.replace(obs, delay_steps=d)
+        committed = c.actions(obs.step + self.step_offset, n)
+        proprio, rolled = obs.proprio, False
+        if e.roll_forward and obs.proprio.size:
+            new = c.rolled_proprio(committed, obs.proprio)
+            if new is not None:
+                proprio, rolled = new, True
+        return dataclasses.replace(
+            obs,
+            delay_steps=d,
+            committed=committed if e.send_committed else np.zeros((0, 0)),
+            proprio=proprio,
+            rolled_forward=rolled,
+        )
+
     def offer(self, obs: Observation) -> None:
         """Hand an observation to the policy; the newest replaces one still waiting."""
         self._last_offer_step = obs.step
+        if self._t0 is None:
+            self._t0 = obs.t_obs_s - obs.step / self.action_hz
+        obs = self.condition(obs)
+        self._sent_s = obs.t_obs_s
         if self.clock.is_virtual:
             if self._mailbox is not None:
                 self.stats.superseded += 1
@@ -232,7 +326,9 @@ class Planner:
             return
         rid = self._new_id()
         self.stats.requests += 1
-        self._pending[rid] = _Pending(obs.step, obs.t_obs_s, self.clock.now())
+        self._pending[rid] = _Pending(
+            obs.step, obs.t_obs_s, self.clock.now(), obs.delay_steps, obs.committed.shape[0]
+        )
         self.inference.submit(rid, obs)
 
     # -- end of the episode --------------------------------------------------------------------
@@ -302,10 +398,26 @@ class Planner:
         t_ready = min(res.t_done_s, now_s) if math.isfinite(res.t_done_s) else now_s
         self._finish(res, p, t_ready, res.t_start_s, now_s)
 
+    def _executed(self, actions: np.ndarray) -> np.ndarray:
+        """The part of a chunk that may execute: sync keeps ``replan_steps`` actions."""
+        return actions[: self.execution.replan_steps] if self.sync else actions
+
+    def _start_step(self, p: _Pending, t_ready: float) -> int:
+        """Step of a chunk's first action: its observation's (async) or, sync, the first
+        step not yet executed at or after its ready time (it acts from its first action)."""
+        if not self.sync:
+            return p.step + self.step_offset
+        first = self.history.frontier + 1
+        if self.clock.is_virtual and self._t0 is not None:
+            at = math.ceil((t_ready - self._t0) * self.action_hz - 1e-9)
+            first = max(first, at)
+        return max(first, p.step + self.step_offset)
+
     def _finish(
         self, res: Result, p: _Pending, t_ready: float, t_start: float, received: float
     ) -> None:
         status, detail = res.status, res.detail
+        start = -1
         if status == "superseded":
             self.stats.superseded += 1
         elif status == "error":
@@ -320,12 +432,14 @@ class Planner:
                 status, detail = "invalid", f"{exc.reason}: {exc}"
                 self.stats.invalid[exc.reason] += 1
             else:
+                start = self._start_step(p, t_ready)
                 chunk = ActionChunk(
-                    p.step + self.step_offset, actions, p.t_obs_s, t_ready, res.request_id
+                    start, self._executed(actions), p.t_obs_s, t_ready, res.request_id
                 )
                 try:
                     self.history.add(chunk)
                     self.stats.chunks += 1
+                    self.delay.add(t_ready - p.t_obs_s)
                 except ChunkRejected as exc:
                     status, detail = exc.reason, str(exc)
                     if exc.reason == "stale":
@@ -351,6 +465,9 @@ class Planner:
                 detail,
                 t_received_s=received,
                 server_s=res.server_s,
+                delay_steps=p.delay_steps,
+                committed=p.committed,
+                start_step=start if status == "ok" else -1,
             )
         )
 
@@ -371,7 +488,7 @@ class Planner:
         rid = self._new_id()
         self.stats.requests += 1
         t_start = max(obs.t_obs_s, self._busy_until)
-        p = _Pending(obs.step, obs.t_obs_s, t_start)
+        p = _Pending(obs.step, obs.t_obs_s, t_start, obs.delay_steps, obs.committed.shape[0])
         self.inference.submit(rid, obs)
         res = self.inference.wait(rid, self.config.virtual_timeout_s)
         if res is None:

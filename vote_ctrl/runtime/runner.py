@@ -33,6 +33,7 @@ from typing import Any
 
 from vote_ctrl.chunks import ChunkHistory, HistoryStats
 from vote_ctrl.config import Config
+from vote_ctrl.control.commit import Commitments
 from vote_ctrl.control.faults import ControlFault, Fault
 from vote_ctrl.control.loop import (
     SERVO_COLUMNS,
@@ -57,7 +58,10 @@ log = logging.getLogger(__name__)
 
 
 def build_history(config: Config, chunk_size: int | None = None) -> ChunkHistory:
-    """The chunk history of ``[chunks]`` (safety layer 1: reject)."""
+    """The chunk history of ``[chunks]`` (safety layer 1: reject). Sync execution stores the
+    ``replan_steps`` actions of a chunk that execute (the planner checked the policy's size)."""
+    if chunk_size is not None and config.execution.mode == "sync":
+        chunk_size = min(chunk_size, config.execution.replan_steps)
     return ChunkHistory(
         config.chunks.action_dim,
         config.chunks.capacity,
@@ -152,17 +156,23 @@ class Runner:
         self.driver = driver
         self.clock = clock if clock is not None else build_clock(config)
         self.history = build_history(config, inference.chunk_size)
+        ensemble = ensemble_from_config(config.ensemble)
+        stage = stack.action_stage
+        roll = getattr(stage, "roll_forward", None) if getattr(stage, "preview", None) else None
         self.planner = Planner(
             inference,
             self.history,
             self.clock,
             config.planner,
             step_offset=config.control.step_offset,
+            execution=config.execution,
+            action_hz=config.control.action_hz,
+            commitments=Commitments(self.history, ensemble, config.control.max_committee, roll),
         )
         self.loop = ControlLoop(
             self.clock,
             self.history,
-            ensemble_from_config(config.ensemble),
+            ensemble,
             config.control,
             config.watchdog,
             action_stage=stack.action_stage,

@@ -97,7 +97,10 @@ class ArmStack:
         servo = build_servo_path(config, robot)
         ee = EndEffectorStage.from_robot(robot)
         ik = build_ik(config, robot)
-        action = ArmActionStage(robot, ee, ik, servo, driver, capacity=max_steps + 16)
+        preview = (EndEffectorStage.from_robot(robot), build_ik(config, robot))
+        action = ArmActionStage(
+            robot, ee, ik, servo, driver, capacity=max_steps + 16, preview=preview
+        )
         wd = config.watchdog
         c = config.control
         servo_stage = ArmServoStage(

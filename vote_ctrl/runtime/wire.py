@@ -52,6 +52,7 @@ DTYPES: dict[str, np.dtype[Any]] = {
 IMAGE = "image/"
 STATE = "state/"
 PROPRIO = "proprio"
+COMMITTED = "committed"
 
 
 class WireError(VoteCtrlError):
@@ -203,6 +204,8 @@ def observation_message(request_id: int, obs: Observation, *, kind: str = "obs")
     (``image/<camera>``) and the state arrays (``state/<name>``) in the payload. The
     privileged state never crosses: the worker makes it from the state."""
     arrays: dict[str, np.ndarray] = {PROPRIO: np.asarray(obs.proprio, dtype=np.float64)}
+    if obs.committed.size:
+        arrays[COMMITTED] = np.asarray(obs.committed, dtype=np.float64)
     for name, value in obs.images.items():
         arrays[IMAGE + name] = value
     for name, value in obs.state.items():
@@ -214,6 +217,8 @@ def observation_message(request_id: int, obs: Observation, *, kind: str = "obs")
             "step": int(obs.step),
             "t_obs_s": float(obs.t_obs_s),
             "instruction": obs.instruction,
+            "delay_steps": int(obs.delay_steps),
+            "rolled_forward": bool(obs.rolled_forward),
         },
         arrays,
     )
@@ -237,6 +242,16 @@ def observation_from(msg: Message) -> tuple[int, Observation]:
         raise WireError(
             "obs message: id and step must be integers, t_obs_s a number, instruction a string"
         )
+    delay, rolled = f.get("delay_steps", 0), f.get("rolled_forward", False)
+    if not isinstance(delay, int) or isinstance(delay, bool) or delay < 0:
+        raise WireError(f"obs message: delay_steps must be an integer >= 0, got {delay!r}")
+    if not isinstance(rolled, bool):
+        raise WireError(f"obs message: rolled_forward must be a boolean, got {rolled!r}")
+    committed = msg.arrays.get(COMMITTED, np.zeros((0, 0)))
+    if committed.ndim != 2 or not np.issubdtype(committed.dtype, np.floating):
+        raise WireError(
+            f"obs message: committed must be a float [n, d] array, got {committed.shape}"
+        )
     images = {k[len(IMAGE) :]: v for k, v in msg.arrays.items() if k.startswith(IMAGE)}
     state = {k[len(STATE) :]: v for k, v in msg.arrays.items() if k.startswith(STATE)}
     return rid, Observation(
@@ -246,6 +261,9 @@ def observation_from(msg: Message) -> tuple[int, Observation]:
         images=images,
         proprio=proprio,
         state=state,
+        delay_steps=delay,
+        committed=committed,
+        rolled_forward=rolled,
     )
 
 

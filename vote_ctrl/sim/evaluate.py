@@ -3,12 +3,18 @@
 Every ensemble (and every policy, when several are given) runs the SAME seeds, so the
 differences in success come from the ensembles alone. The table is printed and saved as
 Markdown and JSON: rows are policies, columns ensembles, cells success % over the episodes.
+
+A sweep (``--latency-ms`` with several values, ``--execution sync,async``; see
+:mod:`vote_ctrl.sim.sweep`) runs every ensemble in every (latency, execution) cell on the same
+seeds; the table's rows are then ``policy @ latency execution``, and ``sweep.md`` /
+``sweep.png`` show success (Wilson 95 %) and steps to success against latency.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import sys
 import time
 from dataclasses import dataclass
@@ -25,6 +31,7 @@ from vote_ctrl.runtime.signals import StopRequest, stop_signals
 from vote_ctrl.schema import SchemaError
 from vote_ctrl.sim.app import policy_inference, run_episodes, setup, summarize
 from vote_ctrl.sim.session import write_episode
+from vote_ctrl.sim.sweep import LatencySpec, sweep_markdown, sweep_plot, wilson_interval
 
 
 def parse_noise(text: str | None) -> dict[str, float]:
@@ -134,6 +141,26 @@ class EvalOptions:
     out: Path | None = None
     json: bool = False
     quiet: bool = False
+    latencies: list[LatencySpec] | None = None
+    """Latency cells (None: the configuration's latency, one cell)."""
+    executions: list[str] | None = None
+    """Execution cells (None: the configuration's ``execution.mode``)."""
+
+
+def _latency_label(config: Config) -> str:
+    lat = config.latency
+    if lat.model == "constant":
+        return f"{lat.constant_s * 1e3:g} ms"
+    if lat.model == "lognormal":
+        return f"{lat.median_s * 1e3:g} ms (lognormal, sigma {lat.sigma:g})"
+    return lat.model
+
+
+def _latency_ms(config: Config) -> float:
+    lat = config.latency
+    return {"constant": lat.constant_s, "lognormal": lat.median_s, "normal": lat.mean_s}.get(
+        lat.model, math.nan
+    ) * 1e3
 
 
 def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
@@ -162,6 +189,11 @@ def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
         t0 = time.perf_counter()
         task_name = ""
         stop = StopRequest()
+        lats: list[LatencySpec | None] = [*args.latencies] if args.latencies else [None]
+        exes: list[str | None] = [*args.executions] if args.executions else [None]
+        cells = [(lat, exe) for lat in lats for exe in exes]
+        sweep = len(cells) > 1
+        sweep_cells: list[dict[str, Any]] = []
         with stop_signals(stop):
             for policy in policies:
                 if stop.requested:
@@ -179,56 +211,91 @@ def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
                     if is_remote(s.policy_name)
                     else Path(s.policy_name).name
                 )
-                row: dict[str, Any] = {
-                    "policy": label,
-                    "path": s.policy_name,
-                    "success": {},
-                    "steps_to_success": {},
-                    "stale_dropped": {},
-                    "safety_interventions": {},
-                    "episodes": {},
-                }
                 with policy_inference(s) as inference:
-                    for ens in ensembles:
+                    for lat, exe in cells:
                         if stop.requested:
                             break
-                        s.config = _with(cfg, ensemble=settings[ens] or {})
-                        sub = log.path / f"{label.replace(' ', '_')}-{ens.replace(':', '_')}"
-                        results, ep_rows = run_episodes(
-                            s,
-                            seeds,
-                            inference,
-                            run_dir=None,
-                            stop=stop,
-                            label=f"{label} {ens}",
-                            quiet=args.quiet,
+                        ccfg = _with(
+                            cfg,
+                            latency=lat.keys if lat is not None else {},
+                            execution={"mode": exe} if exe is not None else {},
                         )
-                        sm = summarize(ep_rows, results)
-                        sub.mkdir(parents=True, exist_ok=True)
-                        for i, ep in enumerate(results):
-                            if not ep.success:  # keep the failures (and an interrupted one)
-                                write_episode(sub, i, ep, s.config)
-                        RunLog(sub).write_json("summary", sm | {"per_episode": ep_rows})
-                        row["success"][ens] = sm["success_rate"]
-                        row["episodes"][ens] = sm["episodes"]
-                        row["steps_to_success"][ens] = sm["steps_to_success_mean"]
-                        row["stale_dropped"][ens] = sm["stale_dropped"]
-                        row["safety_interventions"][ens] = sm["safety_interventions"]
-                        print(
-                            f"{label:>24} {ens:>9}: success {sm['success_rate'] * 100:5.1f}% "
-                            f"of {sm['episodes']}",
-                            file=out,
-                        )
-                rows.append(row)
-        lat = base.latency
+                        cell = f"{_latency_label(ccfg)} {ccfg.execution.mode}"
+                        row_label = f"{label} @ {cell}" if sweep else label
+                        row: dict[str, Any] = {
+                            "policy": row_label,
+                            "path": s.policy_name,
+                            "success": {},
+                            "steps_to_success": {},
+                            "stale_dropped": {},
+                            "safety_interventions": {},
+                            "episodes": {},
+                        }
+                        for ens in ensembles:
+                            if stop.requested:
+                                break
+                            s.config = _with(ccfg, ensemble=settings[ens] or {})
+                            name = f"{label.replace(' ', '_')}-{ens.replace(':', '_')}"
+                            if sweep:
+                                name += "-" + cell.replace(" ", "_").replace(",", "")
+                            sub = log.path / name
+                            results, ep_rows = run_episodes(
+                                s,
+                                seeds,
+                                inference,
+                                run_dir=None,
+                                stop=stop,
+                                label=f"{row_label} {ens}",
+                                quiet=args.quiet,
+                            )
+                            sm = summarize(ep_rows, results)
+                            sub.mkdir(parents=True, exist_ok=True)
+                            for i, ep in enumerate(results):
+                                if not ep.success:  # keep the failures (and an interrupted one)
+                                    write_episode(sub, i, ep, s.config)
+                            RunLog(sub).write_json("summary", sm | {"per_episode": ep_rows})
+                            row["success"][ens] = sm["success_rate"]
+                            row["episodes"][ens] = sm["episodes"]
+                            row["steps_to_success"][ens] = sm["steps_to_success_mean"]
+                            row["stale_dropped"][ens] = sm["stale_dropped"]
+                            row["safety_interventions"][ens] = sm["safety_interventions"]
+                            k = round(sm["success_rate"] * sm["episodes"])
+                            sweep_cells.append(
+                                {
+                                    "policy": label,
+                                    "latency": _latency_label(ccfg),
+                                    "latency_ms": _latency_ms(ccfg),
+                                    "execution": ccfg.execution.mode,
+                                    "ensemble": ens,
+                                    "episodes": sm["episodes"],
+                                    "successes": k,
+                                    "success_rate": sm["success_rate"],
+                                    "wilson95": list(wilson_interval(k, sm["episodes"])),
+                                    "steps_to_success_mean": sm["steps_to_success_mean"],
+                                    "dir": sub.name,
+                                }
+                            )
+                            print(
+                                f"{row_label:>24} {ens:>9}: success "
+                                f"{sm['success_rate'] * 100:5.1f}% of {sm['episodes']}",
+                                file=out,
+                            )
+                        rows.append(row)
         table = {
             "task": task_name,
             "ensembles": ensembles,
             "episodes": len(seeds),
             "seeds": seeds,
             "noise": args.noise or "none",
-            "latency": (f"{lat.constant_s * 1e3:g} ms" if lat.model == "constant" else lat.model),
+            "latency": "swept"
+            if args.latencies and len(args.latencies) > 1
+            else (
+                _latency_label(_with(base, latency=args.latencies[0].keys))
+                if args.latencies
+                else _latency_label(base)
+            ),
             "rows": rows,
+            "cells": sweep_cells,
             "stopped_by": stop.reason or "completed",
             "wall_s": round(time.perf_counter() - t0, 1),
             "run_dir": str(log.path),
@@ -241,6 +308,14 @@ def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
         if dest != log.path:
             (log.path / "table.md").write_text(md + "\n")
             (log.path / "table.json").write_text(json.dumps(table, indent=2) + "\n")
+        if sweep and sweep_cells:
+            smd = sweep_markdown(sweep_cells)
+            for d in {dest, log.path}:
+                (d / "sweep.md").write_text(smd + "\n")
+                sweep_plot(
+                    sweep_cells, d / "sweep.png", f"{task_name}: {len(seeds)} seeds per cell"
+                )
+            md = smd
         print(md, file=out)
         print(f"saved {dest / 'table.md'} and table.json; run: {log.path}", file=out)
         if args.json:
