@@ -277,3 +277,72 @@ def test_vote_commutes_with_scaling(c: np.ndarray, scale: float) -> None:
         return
     np.testing.assert_array_equal(e.agreeing(scale * c), base_mask)
     np.testing.assert_allclose(e.combine(scale * c), scale * e.combine(c), rtol=1e-9, atol=1e-12)
+
+
+# -- fresh: VOTE over the fresh predictions, the gripper decided apart ----------------------------
+
+
+def _committee(rows: list[list[float]]) -> np.ndarray:
+    return np.array(rows, dtype=np.float64)
+
+
+def test_fresh_drops_old_predictions_by_age() -> None:
+    e = make_ensemble("fresh", window=1)
+    # oldest first; ages 5, 4, 2, 1: only the last two are within 1 step of the newest
+    c = _committee(
+        [
+            [-1, 0, 0, 0, 0, 0, 1],
+            [-1, 0, 0, 0, 0, 0, 1],
+            [1, 0, 0, 0, 0, 0, 1],
+            [0.8, 0.1, 0, 0, 0, 0, 1],
+        ]
+    )
+    ages = np.array([5, 4, 2, 1])
+    assert e.weights(c, ages).tolist() == [0, 0, 0.5, 0.5]
+    np.testing.assert_allclose(e.combine(c, ages)[:2], [0.9, 0.05])
+    # without ages every row is fresh: plain VOTE on the motion dims (the old pair loses)
+    assert make_ensemble("fresh").weights(c).tolist() == [0, 0, 0.5, 0.5]
+    assert make_ensemble("fresh", window=0).weights(c, ages).tolist() == [0, 0, 0, 1]
+    with pytest.raises(ValueError, match="ages must be"):
+        e.combine(c, np.array([1, 2]))
+
+
+def test_fresh_gripper_is_the_newest_or_the_majority_never_a_mean() -> None:
+    c = _committee(
+        [[0.01, 0, 0, 0, 0, 0, 1.0], [0.01, 0, 0, 0, 0, 0, 0.0], [0.01, 0, 0, 0, 0, 0, 0.1]]
+    )
+    ages = np.array([3, 2, 1])
+    assert make_ensemble("fresh", window=4).combine(c, ages)[6] == 0.1  # newest
+    maj = make_ensemble("fresh", window=4, gripper="majority")
+    assert maj.combine(c, ages)[6] == 0.1  # two say closed: the newest closed row
+    c[1, 6] = 0.9
+    assert maj.combine(c, ages)[6] == 0.9  # two say open: the newest open row
+    c2 = c[1:]
+    c2[0, 6], c2[1, 6] = 1.0, 0.2  # a tie: the newest's side
+    assert maj.combine(c2, ages[1:])[6] == 0.2
+    # VOTE's mean would have said 0.5 (half-closed): the jaw stalls
+    assert make_ensemble("vote").combine(c2)[6] == pytest.approx(0.6)
+
+
+def test_fresh_is_in_the_registry_and_the_config() -> None:
+    e = ensemble_from_config(EnsembleConfig(kind="fresh", fresh_window=3, fresh_gripper="majority"))
+    assert e.name == "fresh" and e.window == 3 and e.gripper == "majority"  # type: ignore[attr-defined]
+    with pytest.raises(ValueError, match="window must be >= 0"):
+        make_ensemble("fresh", window=-1)
+
+
+@settings(max_examples=150, deadline=None)
+@given(committees, st.integers(0, 4), st.data())
+def test_fresh_is_convex_per_dim(c: np.ndarray, window: int, data: st.DataObject) -> None:
+    n = c.shape[0]
+    ages = np.array(
+        sorted(data.draw(st.lists(st.integers(0, 12), min_size=n, max_size=n)), reverse=True)
+    )
+    for gripper in ("newest", "majority"):
+        e = make_ensemble("fresh", window=window, gripper=gripper)
+        out = e.combine(c, ages)
+        w = e.weights(c, ages)
+        assert np.all(w >= 0) and math.isclose(w.sum(), 1.0, rel_tol=1e-12)
+        assert np.all(w[ages > ages[-1] + window] == 0)  # nothing stale votes
+        assert np.all(out >= c.min(axis=0) - 1e-12) and np.all(out <= c.max(axis=0) + 1e-12)
+        assert out[6] in c[:, 6]  # the gripper is one prediction's value

@@ -180,3 +180,35 @@ def test_observations_and_results_cross_unchanged() -> None:
         observation_from(one(encode("obs", {"id": 1}, {})))
     with pytest.raises(WireError, match="without actions"):
         result_from(one(encode("result", {"id": 1, "status": "ok"}, {})))
+
+
+def test_the_committed_prefix_and_the_delay_cross_to_the_worker() -> None:
+    committed = np.random.default_rng(2).normal(size=(3, 7))
+    obs = Observation(
+        step=4,
+        t_obs_s=0.8,
+        proprio=np.zeros(7),
+        delay_steps=3,
+        committed=committed,
+        rolled_forward=True,
+    )
+    _, back = observation_from(one(observation_message(1, obs)))
+    assert back.delay_steps == 3 and back.rolled_forward
+    np.testing.assert_array_equal(back.committed, committed)
+    # nothing committed travels as nothing
+    _, plain = observation_from(one(observation_message(2, Observation(step=0, t_obs_s=0.0))))
+    assert plain.committed.size == 0 and plain.delay_steps == 0 and not plain.rolled_forward
+    bad = encode(
+        "obs",
+        {"id": 1, "step": 0, "t_obs_s": 0.0, "instruction": "", "delay_steps": -1},
+        {"proprio": np.zeros(7)},
+    )
+    with pytest.raises(WireError, match="delay_steps must be an integer >= 0"):
+        observation_from(one(bad))
+    bad = encode(
+        "obs",
+        {"id": 1, "step": 0, "t_obs_s": 0.0, "instruction": ""},
+        {"proprio": np.zeros(7), "committed": np.zeros((2, 7), dtype=np.uint8)},
+    )
+    with pytest.raises(WireError, match="committed must be a float"):
+        observation_from(one(bad))

@@ -297,6 +297,7 @@ class Planner:
         c = self.commitments
         if c is None or n == 0 or not (e.send_committed or e.roll_forward):
             return dataclasses.replace(obs, delay_steps=d)
+        self.history.advance(obs.t_obs_s)  # chunks ready by now act in these steps too
         committed = c.actions(obs.step + self.step_offset, n)
         proprio, rolled = obs.proprio, False
         if e.roll_forward and obs.proprio.size:
