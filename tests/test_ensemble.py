@@ -312,7 +312,11 @@ def test_fresh_gripper_is_the_newest_or_the_majority_never_a_mean() -> None:
         [[0.01, 0, 0, 0, 0, 0, 1.0], [0.01, 0, 0, 0, 0, 0, 0.0], [0.01, 0, 0, 0, 0, 0, 0.1]]
     )
     ages = np.array([3, 2, 1])
-    assert make_ensemble("fresh", window=4).combine(c, ages)[6] == 0.1  # newest
+    assert make_ensemble("fresh", window=4, gripper="newest").combine(c, ages)[6] == 0.1
+    # voted: the gripper takes the motion's weights (it stays in step with the motion)
+    voted = make_ensemble("fresh", window=4)
+    w = voted.weights(c, ages)
+    assert voted.combine(c, ages)[6] == pytest.approx(w @ c[:, 6])
     maj = make_ensemble("fresh", window=4, gripper="majority")
     assert maj.combine(c, ages)[6] == 0.1  # two say closed: the newest closed row
     c[1, 6] = 0.9
@@ -322,6 +326,23 @@ def test_fresh_gripper_is_the_newest_or_the_majority_never_a_mean() -> None:
     assert maj.combine(c2, ages[1:])[6] == 0.2
     # VOTE's mean would have said 0.5 (half-closed): the jaw stalls
     assert make_ensemble("vote").combine(c2)[6] == pytest.approx(0.6)
+
+
+def test_fresh_select_outputs_one_prediction_of_the_winning_set() -> None:
+    e = make_ensemble("fresh", window=8, output="newest")
+    # the newest agrees with the majority: it is the output, unaveraged
+    c = _committee([[1, 0, 0, 0, 0, 0, 1], [0.9, 0.1, 0, 0, 0, 0, 1], [0.5, 0.2, 0, 0, 0, 0, 0]])
+    np.testing.assert_array_equal(e.combine(c, np.array([3, 2, 1])), c[-1])
+    # the newest is an outlier (it points back): the newest of the majority wins
+    c2 = _committee(
+        [
+            [1, 0, 0, 0, 0, 0, 1],
+            [1, 0.1, 0, 0, 0, 0, 1],
+            [0.9, 0, 0, 0, 0, 0, 0],
+            [-1, 0, 0, 0, 0, 0, 0],
+        ]
+    )
+    np.testing.assert_array_equal(e.combine(c2, np.array([4, 3, 2, 1])), c2[2])
 
 
 def test_fresh_is_in_the_registry_and_the_config() -> None:
@@ -338,11 +359,12 @@ def test_fresh_is_convex_per_dim(c: np.ndarray, window: int, data: st.DataObject
     ages = np.array(
         sorted(data.draw(st.lists(st.integers(0, 12), min_size=n, max_size=n)), reverse=True)
     )
-    for gripper in ("newest", "majority"):
-        e = make_ensemble("fresh", window=window, gripper=gripper)
+    for gripper, output in (("voted", "mean"), ("newest", "mean"), ("majority", "newest")):
+        e = make_ensemble("fresh", window=window, gripper=gripper, output=output)
         out = e.combine(c, ages)
         w = e.weights(c, ages)
         assert np.all(w >= 0) and math.isclose(w.sum(), 1.0, rel_tol=1e-12)
         assert np.all(w[ages > ages[-1] + window] == 0)  # nothing stale votes
         assert np.all(out >= c.min(axis=0) - 1e-12) and np.all(out <= c.max(axis=0) + 1e-12)
-        assert out[6] in c[:, 6]  # the gripper is one prediction's value
+        if gripper != "voted" or output == "newest":
+            assert out[6] in c[:, 6]  # the gripper is one prediction's value

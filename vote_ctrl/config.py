@@ -137,9 +137,15 @@ class EnsembleConfig:
         ),
     ] = 2
     fresh_gripper: Annotated[
-        Literal["newest", "majority"],
-        Field(description="fresh: the gripper from the newest prediction, or by majority"),
-    ] = "newest"
+        Literal["voted", "newest", "majority"],
+        Field(
+            description="fresh: the gripper with the motion's weights, the newest's, or by majority"
+        ),
+    ] = "voted"
+    fresh_output: Annotated[
+        Literal["mean", "newest"],
+        Field(description="fresh: the mean of the winning set, or its newest prediction"),
+    ] = "mean"
 
 
 @section("chunks")

@@ -228,7 +228,8 @@ class VoteEnsemble(_Base):
         return chosen / chosen.sum()
 
 
-GripperRule = Literal["newest", "majority"]
+GripperRule = Literal["voted", "newest", "majority"]
+FreshOutput = Literal["mean", "newest"]
 
 
 class FreshVoteEnsemble(_Base):
@@ -239,9 +240,13 @@ class FreshVoteEnsemble(_Base):
             steps (0: the newest chunk's prediction alone).
         tau, tie: VOTE's threshold and tie rule, applied to the fresh rows.
         motion_dims: dims of the cosine and of the voted mean (translation, rotation).
+        output: ``mean`` (VOTE's: the mean of the winning set) or ``newest`` (the newest row
+            of the winning set: the vote rejects outliers but never averages, so the motion
+            and the gripper stay one prediction's, made from the newest state that agrees).
         gripper_dim: the dim decided by ``gripper`` (None: no gripper; voted like the others).
-        gripper: ``newest`` (the newest prediction's value) or ``majority`` (the value of the
-            newest row of the larger side, open ``>= threshold`` vs closed; ties: newest).
+        gripper: ``voted`` (the same weights as the motion: gripper and motion stay in step),
+            ``newest`` (the newest prediction's value) or ``majority`` (the value of the newest
+            row of the larger side, open ``>= threshold`` vs closed; ties: newest).
         threshold: the open/closed reading of a gripper value (Bridge: 1 = open).
     """
 
@@ -254,13 +259,19 @@ class FreshVoteEnsemble(_Base):
         tie: TieRule = "upstream",
         motion_dims: Sequence[int] = (0, 1, 2, 3, 4, 5),
         gripper_dim: int | None = 6,
-        gripper: GripperRule = "newest",
+        gripper: GripperRule = "voted",
         threshold: float = 0.5,
+        output: FreshOutput = "mean",
     ) -> None:
         if window < 0:
             raise ValueError(f"fresh window must be >= 0 steps, got {window}")
-        if gripper not in ("newest", "majority"):
-            raise ValueError(f"fresh gripper rule must be 'newest' or 'majority', got {gripper!r}")
+        if gripper not in ("voted", "newest", "majority"):
+            raise ValueError(
+                f"fresh gripper rule must be 'voted', 'newest' or 'majority', got {gripper!r}"
+            )
+        if output not in ("mean", "newest"):
+            raise ValueError(f"fresh output must be 'mean' or 'newest', got {output!r}")
+        self.output: FreshOutput = output
         self.window = int(window)
         self.gripper: GripperRule = gripper
         self.threshold = float(threshold)
@@ -283,14 +294,20 @@ class FreshVoteEnsemble(_Base):
         keep = self.fresh(c.shape[0], ages)
         w = np.zeros(c.shape[0])
         w[keep] = self._vote.weights(c[keep][:, self.motion_dims])
+        if self.output == "newest":
+            pick = np.flatnonzero(w > 0)[-1]
+            w[:] = 0.0
+            w[pick] = 1.0
         return w
 
     def gripper_weights(self, committee: np.ndarray, ages: np.ndarray | None = None) -> np.ndarray:
-        """One-hot ``[n]``: the row whose gripper value is used."""
+        """Weights ``[n]`` of the gripper dim (one-hot unless ``voted``)."""
         c = _check(committee)
         n = c.shape[0]
+        if self.gripper == "voted" or self.gripper_dim is None:
+            return self.weights(c, ages)
         w = np.zeros(n)
-        if self.gripper == "newest" or self.gripper_dim is None:
+        if self.gripper == "newest":
             w[-1] = 1.0
             return w
         rows = np.flatnonzero(self.fresh(n, ages))
@@ -335,7 +352,7 @@ def make_ensemble(kind: str, **params: Any) -> Ensemble:
     """Build an ensemble by name, e.g. ``make_ensemble("vote", tau=0.5, tie="upstream")``.
 
     Parameters: vote(tau, tie, dims), temporal(m), adaptive(alpha, dims), blend(w_new),
-    fresh(window, tau, tie, motion_dims, gripper_dim, gripper, threshold); none and average
+    fresh(window, tau, tie, motion_dims, gripper_dim, gripper, threshold, output); none and average
     take none.
     """
     try:
@@ -369,5 +386,6 @@ def ensemble_from_config(cfg: Any) -> Ensemble:
             tau=cfg.tau,
             tie=cfg.tie,
             gripper=cfg.fresh_gripper,
+            output=cfg.fresh_output,
         )
     return make_ensemble(kind)
