@@ -206,3 +206,60 @@ def test_the_lognormal_delay_run_is_deterministic(
     assert len({o.delay_steps for o in pa.seen[2:]}) >= 2  # the estimate follows the draws
     recs = [dataclasses.astuple(c)[:5] for c in a.run.chunks]
     assert recs == [dataclasses.astuple(c)[:5] for c in b.run.chunks]
+
+
+def test_sync_on_the_wall_clock_restarts_each_chunk_from_its_first_action() -> None:
+    """The same semantics with real time: the policy thread sleeps 60 ms per chunk."""
+    from doubles import RecordingStage, SleepyPolicy, StepSource, decode_step
+
+    from vote_ctrl.chunks import ChunkHistory
+    from vote_ctrl.config import ControlConfig, ExecutionConfig, PlannerConfig, WatchdogConfig
+    from vote_ctrl.control.loop import ControlLoop
+    from vote_ctrl.ensemble import make_ensemble
+    from vote_ctrl.runtime.host import PolicyAsHost
+    from vote_ctrl.runtime.inference import ThreadInference
+    from vote_ctrl.runtime.planner import Planner
+    from vote_ctrl.timing import WallClock
+
+    clock = WallClock()
+    history = ChunkHistory(7, 64, chunk_size=4)
+    inference = ThreadInference(PolicyAsHost(SleepyPolicy(8, sleep_s=0.06))).start()
+    planner = Planner(
+        inference,
+        history,
+        clock,
+        PlannerConfig(),
+        execution=ExecutionConfig(mode="sync", replan_steps=4),
+        action_hz=20.0,
+    )
+    stage = RecordingStage()
+    loop = ControlLoop(
+        clock,
+        history,
+        make_ensemble("vote"),
+        ControlConfig(action_hz=20.0, servo_hz=200.0, max_committee=8),
+        WatchdogConfig(stale_timeout_s=0.5, first_chunk_timeout_s=30.0),
+        action_stage=stage,
+        observer=planner,
+        source=StepSource(),
+    )
+    try:
+        result = loop.run(max_steps=60)
+    finally:
+        assert planner.stop()
+        inference.close()
+    rec = result.action
+    applied = {k: a for k, _, a in stage.applied}
+    oks = [c for c in planner.records if c.status == "ok"]
+    assert len(oks) >= 3 and not result.faults
+    for c in oks:
+        if c.start_step > int(rec["step"].max()):
+            continue
+        assert c.start_step > c.step_obs  # it acted only once ready
+        for i in range(4):  # its 4 actions, from the first, on consecutive steps
+            k = c.start_step + i
+            if k in applied:
+                assert decode_step(applied[k]) == c.step_obs + i
+    # between chunks the loop held, and said the holds were expected
+    held = rec["held"]
+    assert held.any() and np.array_equal(held, rec["waiting"])
