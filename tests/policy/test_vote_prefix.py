@@ -51,9 +51,9 @@ def test_encode_commit_pads_masks_and_one_hots() -> None:
 
 
 def test_config_refuses_what_cannot_be_conditioned() -> None:
-    with pytest.raises(ValueError, match="max_delay .* VOTE head and a proprio"):
+    with pytest.raises(ValueError, match=r"max_delay .* VOTE head and a proprio"):
         tiny_config(head="ar", max_delay=2)
-    with pytest.raises(ValueError, match="max_delay .* VOTE head and a proprio"):
+    with pytest.raises(ValueError, match=r"max_delay .* VOTE head and a proprio"):
         tiny_config(proprio_dim=0, max_delay=2)
     with pytest.raises(ValueError, match="must be below chunk_size"):
         tiny_config(chunk_size=4, max_delay=4)
@@ -143,7 +143,7 @@ def test_fine_tune_starts_from_a_checkpoint(dataset: Path, tmp_path: Path) -> No
     fresh = build_model(b.config, seed=0).state_dict()
     far = max(float((wa[k] - fresh[k]).abs().max()) for k in wa)
     assert drift < far
-    with pytest.raises(TrainError, match="architecture differs .* beyond max_delay"):
+    with pytest.raises(TrainError, match=r"architecture differs .* beyond max_delay"):
         train(_cfg(dataset, tmp_path / "bad", hidden_size=64, init_from=str(base.last)))
     with pytest.raises(TrainError, match="--init-from"):
         train(_cfg(dataset, tmp_path / "none", init_from=str(tmp_path / "missing")))

@@ -5,6 +5,7 @@ policy (real MuJoCo, Pinocchio/mink, Ruckig, OSQP; the scripted expert as the po
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from typing import Any
 
 import numpy as np
@@ -99,7 +100,7 @@ def test_sync_holds_at_rest_until_the_chunk_then_resumes_from_its_first_action(
     chunks = [c for c in ep.run.chunks if c.status == "ok"]
     assert len(chunks) >= 3
     delay = delay_steps(0.5, cfg.control.action_hz)  # 3 steps at 5 Hz
-    for prev, nxt in zip(chunks, chunks[1:], strict=False):
+    for prev, nxt in itertools.pairwise(chunks):
         # the next observation is taken when the previous chunk's 4 actions are used up...
         assert nxt.step_obs == prev.start_step + 4
         # ...and its chunk acts from its FIRST action once ready: the arm waited `delay` steps
