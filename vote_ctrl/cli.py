@@ -689,9 +689,10 @@ def _episode_args(p: argparse.ArgumentParser, *, policy_help: str) -> None:
     )
     p.add_argument(
         "--execution",
-        metavar="async|sync",
-        help="async (the next chunk is computed while the arm moves) or sync (stop and wait); "
-        "eval takes sync,async, one cell each (execution.mode)",
+        metavar="async|sync|auto",
+        help="async (the next chunk is computed while the arm moves), sync (stop and wait) or "
+        "auto (sync above execution.auto_async_max_steps of delay); eval takes a list, one cell "
+        "each (execution.mode)",
     )
     p.add_argument("--chunk", type=int, help="scripted expert chunk size (sim.chunk)")
     p.add_argument(

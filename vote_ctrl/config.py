@@ -238,12 +238,27 @@ class ExecutionConfig:
     after it is ready (its first actions, for steps already past, are dropped). ``sync`` (the
     stop-and-wait of openpi's and LeRobot's reference clients): execute ``replan_steps``
     actions of a chunk, then hold the arm at rest through the servo path until the next chunk
-    is ready, and execute that one from its first action.
+    is ready, and execute that one from its first action. ``auto`` picks one of the two per
+    request from the delay estimate.
     """
 
-    mode: Annotated[Literal["async", "sync"], Field(description="async | sync (stop and wait)")] = (
-        "async"
-    )
+    mode: Annotated[
+        Literal["async", "sync", "auto"],
+        Field(
+            description=(
+                "async | sync (stop and wait) | auto (sync while the delay estimate exceeds "
+                "auto_async_max_steps, else async)"
+            )
+        ),
+    ] = "async"
+    auto_async_max_steps: Annotated[
+        int,
+        Field(
+            ge=0,
+            le=1024,
+            description="auto: the largest estimated delay (action steps) executed asynchronously",
+        ),
+    ] = 2
     replan_steps: Annotated[
         int,
         Field(

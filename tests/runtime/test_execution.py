@@ -264,3 +264,17 @@ def test_sync_on_the_wall_clock_restarts_each_chunk_from_its_first_action() -> N
     # between chunks the loop held, and said the holds were expected
     held = rec["held"]
     assert held.any() and np.array_equal(held, rec["waiting"])
+
+
+def test_auto_runs_async_under_a_short_delay_and_waits_under_a_long_one(
+    robot: Robot, world: tuple[TaskSpec, SimScene]
+) -> None:
+    short, _, _ = run(robot, world, "execution.mode=auto", "latency.constant_s=0.3")
+    long, pol, _ = run(robot, world, "execution.mode=auto", "latency.constant_s=0.7")
+    assert {c.execution for c in short.run.chunks if c.status == "ok"} == {"async"}
+    oks = [c for c in long.run.chunks if c.status == "ok" and not c.primed]
+    # the first request knows no delay yet (async); from the first measured 700 ms on, sync
+    assert oks[0].execution == "async" and {c.execution for c in oks[1:]} == {"sync"}
+    assert all(c.start_step == c.step_obs + 4 for c in oks[1:])
+    assert long.run.loop.action["waiting"].any() and not short.run.loop.action["waiting"].any()
+    assert long.success and short.success

@@ -34,6 +34,9 @@ Execution (``[execution]``):
   through the servo path until its chunk is ready (:meth:`Planner.awaiting` tells the loop
   that this hold is expected, so the stale-policy watchdog stays calm for up to
   ``execution.sync_timeout_s``).
+- ``auto``: per request, ``sync`` while the delay estimate exceeds
+  ``execution.auto_async_max_steps``, ``async`` otherwise (a chunk used so many steps after
+  its observation was measured to fail the task; see docs/execution.md).
 - The delay estimate (:class:`~vote_ctrl.runtime.delay.DelayEstimate`) is fed with every
   chunk's latency; async observations carry it (``Observation.delay_steps``), the actions
   already committed for the steps it covers (``committed``, when ``send_committed``) and, with
@@ -100,6 +103,8 @@ class ChunkRecord:
     """Committed actions the observation carried."""
     start_step: int = -1
     """Step of the chunk's first action in the history (-1: it never entered)."""
+    execution: str = "async"
+    """How the chunk was executed: ``async`` or ``sync`` (``auto`` picks one per request)."""
 
 
 @dataclass
@@ -124,6 +129,7 @@ class _Pending:
     t_start_s: float  # virtual start (SimClock) or the time it was sent
     delay_steps: int = 0
     committed: int = 0
+    sync: bool = False
 
 
 class Planner:
@@ -178,8 +184,8 @@ class Planner:
         self._primed: tuple[Observation, np.ndarray] | None = None
         self._primed_record: ChunkRecord | None = None
         self.execution = execution if execution is not None else ExecutionConfig()
-        self.sync = self.execution.mode == "sync"
-        if self.sync and self.execution.replan_steps > chunk_size:
+        self._last_sync = self.execution.mode == "sync"  # the mode of the latest request
+        if self.execution.mode != "async" and self.execution.replan_steps > chunk_size:
             raise ValueError(
                 f"execution.replan_steps {self.execution.replan_steps} exceeds the policy's "
                 f"chunk of {chunk_size} actions"
@@ -240,7 +246,10 @@ class Planner:
             self._primed_record, t_ready_s=t0_s, t_received_s=t0_s, start_step=start
         )
         self.records.append(rec)
-        self.history.add(ActionChunk(start, self._executed(actions), t0_s, t0_s, rec.request_id))
+        sync = self.execution.mode == "sync"  # auto starts async: nothing measured yet
+        self.history.add(
+            ActionChunk(start, self._executed(actions, sync), t0_s, t0_s, rec.request_id)
+        )
         self.stats.chunks += 1
         self._last_offer_step = obs.step
         self._busy_until = t0_s
@@ -258,7 +267,7 @@ class Planner:
             return False
         if self._last_offer_step is not None and k <= self._last_offer_step:
             return False
-        if self.sync:  # stop and wait: when the chunk is used up and nothing is in flight
+        if self.sync_now():  # stop and wait: when the chunk is used up and nothing is in flight
             if self.history.covers(k) or self.history.pending():
                 return False
             if virtual:
@@ -281,15 +290,23 @@ class Planner:
     def awaiting(self, now_s: float) -> bool:
         """Sync execution: True while the arm holds for a chunk asked for less than
         ``execution.sync_timeout_s`` ago (an expected hold, not a stale policy)."""
-        if not self.sync or self._dead or self._hung:
+        if not self._last_sync or self._dead or self._hung:
             return False
         waiting = bool(self._pending) or self._mailbox is not None or bool(self.history.pending())
         return waiting and now_s - self._sent_s <= self.execution.sync_timeout_s
 
-    def condition(self, obs: Observation) -> Observation:
+    def sync_now(self) -> bool:
+        """Whether the next request is executed stop-and-wait: ``sync``, or ``auto`` with the
+        delay estimate above ``execution.auto_async_max_steps``."""
+        mode = self.execution.mode
+        if mode == "auto":
+            return self.delay.steps > self.execution.auto_async_max_steps
+        return mode == "sync"
+
+    def condition(self, obs: Observation, sync: bool = False) -> Observation:
         """``obs`` with what the execution tells the policy: the delay estimate, the
         committed actions and (``roll_forward``) the rolled-forward joints (async only)."""
-        if self.sync:
+        if sync:
             return obs
         e = self.execution
         d = self.delay.steps
@@ -317,7 +334,9 @@ class Planner:
         self._last_offer_step = obs.step
         if self._t0 is None:
             self._t0 = obs.t_obs_s - obs.step / self.action_hz
-        obs = self.condition(obs)
+        sync = self.sync_now()
+        self._last_sync = sync
+        obs = self.condition(obs, sync)
         self._sent_s = obs.t_obs_s
         if self.clock.is_virtual:
             if self._mailbox is not None:
@@ -328,7 +347,7 @@ class Planner:
         rid = self._new_id()
         self.stats.requests += 1
         self._pending[rid] = _Pending(
-            obs.step, obs.t_obs_s, self.clock.now(), obs.delay_steps, obs.committed.shape[0]
+            obs.step, obs.t_obs_s, self.clock.now(), obs.delay_steps, obs.committed.shape[0], sync
         )
         self.inference.submit(rid, obs)
 
@@ -399,14 +418,14 @@ class Planner:
         t_ready = min(res.t_done_s, now_s) if math.isfinite(res.t_done_s) else now_s
         self._finish(res, p, t_ready, res.t_start_s, now_s)
 
-    def _executed(self, actions: np.ndarray) -> np.ndarray:
+    def _executed(self, actions: np.ndarray, sync: bool) -> np.ndarray:
         """The part of a chunk that may execute: sync keeps ``replan_steps`` actions."""
-        return actions[: self.execution.replan_steps] if self.sync else actions
+        return actions[: self.execution.replan_steps] if sync else actions
 
     def _start_step(self, p: _Pending, t_ready: float) -> int:
         """Step of a chunk's first action: its observation's (async) or, sync, the first
         step not yet executed at or after its ready time (it acts from its first action)."""
-        if not self.sync:
+        if not p.sync:
             return p.step + self.step_offset
         first = self.history.frontier + 1
         if self.clock.is_virtual and self._t0 is not None:
@@ -435,7 +454,7 @@ class Planner:
             else:
                 start = self._start_step(p, t_ready)
                 chunk = ActionChunk(
-                    start, self._executed(actions), p.t_obs_s, t_ready, res.request_id
+                    start, self._executed(actions, p.sync), p.t_obs_s, t_ready, res.request_id
                 )
                 try:
                     self.history.add(chunk)
@@ -469,6 +488,7 @@ class Planner:
                 delay_steps=p.delay_steps,
                 committed=p.committed,
                 start_step=start if status == "ok" else -1,
+                execution="sync" if p.sync else "async",
             )
         )
 
@@ -489,7 +509,14 @@ class Planner:
         rid = self._new_id()
         self.stats.requests += 1
         t_start = max(obs.t_obs_s, self._busy_until)
-        p = _Pending(obs.step, obs.t_obs_s, t_start, obs.delay_steps, obs.committed.shape[0])
+        p = _Pending(
+            obs.step,
+            obs.t_obs_s,
+            t_start,
+            obs.delay_steps,
+            obs.committed.shape[0],
+            self._last_sync,
+        )
         self.inference.submit(rid, obs)
         res = self.inference.wait(rid, self.config.virtual_timeout_s)
         if res is None:

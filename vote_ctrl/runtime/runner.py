@@ -62,6 +62,8 @@ def build_history(config: Config, chunk_size: int | None = None) -> ChunkHistory
     ``replan_steps`` actions of a chunk that execute (the planner checked the policy's size)."""
     if chunk_size is not None and config.execution.mode == "sync":
         chunk_size = min(chunk_size, config.execution.replan_steps)
+    elif config.execution.mode == "auto":
+        chunk_size = None  # both lengths enter; the planner checks the policy's own size
     return ChunkHistory(
         config.chunks.action_dim,
         config.chunks.capacity,

@@ -31,7 +31,13 @@ from websockets.http11 import Request, Response
 from vote_ctrl.config import RemoteConfig
 from vote_ctrl.policy.remote.msgpack_arrays import PayloadError, packb, unpackb
 from vote_ctrl.serve.access import token_ok
-from vote_ctrl.serve.policy import Busy, PolicyRequest, RequestError, ServedPolicy
+from vote_ctrl.serve.policy import (
+    COMMITTED_KEY,
+    Busy,
+    PolicyRequest,
+    RequestError,
+    ServedPolicy,
+)
 
 log = logging.getLogger(__name__)
 
@@ -193,6 +199,7 @@ class OpenpiServer:
                 wrist=obs.get(k.wrist_image_key) if k.wrist_image_key else None,
                 state=obs.get(k.state_key) if k.state_key else None,
                 instruction=obs.get(k.prompt_key, ""),
+                committed=obs.get(COMMITTED_KEY),
             )
             try:
                 actions, infer_s = self.policy.infer(req)

@@ -35,6 +35,10 @@ from vote_ctrl.policy.vote.meta import read_policy_info
 MAX_IMAGE_SIDE = 2048
 """Largest image side accepted, px."""
 MAX_INSTRUCTION = 1024
+MAX_COMMITTED = 64
+"""Committed actions a request may carry."""
+COMMITTED_KEY = "vote_ctrl/committed"
+"""The openpi observation key of the committed prefix (advertised in the metadata)."""
 """Longest instruction accepted, characters."""
 
 
@@ -56,6 +60,8 @@ class PolicyRequest:
     wrist: object = None
     state: object = None
     instruction: object = ""
+    committed: object = None
+    """The client's committed prefix (``[n, 7]``; None when not sent)."""
 
 
 class _FifoGate:
@@ -168,6 +174,13 @@ class ServedPolicy:
         }
         if self.info.wrist_size:
             meta["wrist_size"] = list(self.info.wrist_size)
+        if self.info.max_delay:
+            meta["committed_key"] = COMMITTED_KEY
+            meta["max_delay"] = self.info.max_delay
+            meta["committed"] = (
+                "optional [n, 7] float: the actions already committed for the steps this "
+                "inference overlaps (Bridge convention); the chunk continues them"
+            )
         return meta
 
     def check(self, req: PolicyRequest) -> Observation:
@@ -204,7 +217,27 @@ class ServedPolicy:
             raise RequestError(f"instruction: expected a string, got {type(text).__name__}")
         if len(text) > MAX_INSTRUCTION:
             raise RequestError(f"instruction: {len(text)} chars, at most {MAX_INSTRUCTION}")
-        return Observation(0, 0.0, instruction=text, images=images, proprio=proprio)
+        committed = np.zeros((0, 0))
+        if req.committed is not None and self.info.max_delay:
+            c = req.committed
+            if (
+                not isinstance(c, np.ndarray)
+                or c.dtype.kind != "f"
+                or c.ndim != 2
+                or c.shape[1] != 7
+                or c.shape[0] > MAX_COMMITTED
+                or not np.isfinite(c).all()
+            ):
+                got = (
+                    f"{c.dtype} {list(c.shape)}" if isinstance(c, np.ndarray) else type(c).__name__
+                )
+                raise RequestError(
+                    f"committed: expected finite float [n <= {MAX_COMMITTED}, 7], got {got}"
+                )
+            committed = c.astype(np.float64)
+        return Observation(
+            0, 0.0, instruction=text, images=images, proprio=proprio, committed=committed
+        )
 
     @staticmethod
     def _image(raw: object, what: str, h: int, w: int) -> npt.NDArray[np.uint8]:

@@ -16,7 +16,7 @@ from typing import Any
 
 from vote_ctrl.errors import VoteCtrlError
 
-EXECUTIONS = ("async", "sync")
+EXECUTIONS = ("async", "sync", "auto")
 
 
 @dataclass(frozen=True)

@@ -111,6 +111,9 @@ class RemoteObservation:
     wrist: npt.NDArray[np.uint8] | None
     state: npt.NDArray[np.float64]
     instruction: str
+    committed: npt.NDArray[np.float64] | None = None
+    """The actions already committed for the steps the inference overlaps (``[n, 7]``, Bridge
+    convention), sent only to a server whose metadata names a ``committed_key``."""
 
 
 @dataclass(frozen=True)
@@ -176,6 +179,9 @@ class ServerInfo:
     image_size: tuple[int, int]
     wrist_size: tuple[int, int] | None
     metadata: dict[str, Any]
+    committed_key: str | None = None
+    """The observation key under which the server takes the committed prefix (vote-ctrl's
+    server for a prefix-conditioned policy says so in its metadata); None: not sent."""
 
 
 def server_info(metadata: Mapping[str, Any], remote: RemoteConfig, protocol: str) -> ServerInfo:
@@ -215,7 +221,10 @@ def server_info(metadata: Mapping[str, Any], remote: RemoteConfig, protocol: str
     else:
         wrist = remote.variant == "oft"
     wrist_size = _int_pair(meta["wrist_size"], "wrist_size") if "wrist_size" in meta else size
-    return ServerInfo(chunk, size, wrist_size if wrist else None, meta)
+    key = meta.get("committed_key")
+    if key is not None and (not isinstance(key, str) or not 1 <= len(key) <= 64):
+        raise RemoteError(f"server metadata: committed_key must be a short string, got {key!r}")
+    return ServerInfo(chunk, size, wrist_size if wrist else None, meta, key)
 
 
 class RemotePolicy:
@@ -316,7 +325,10 @@ class RemotePolicy:
             wh, ww = self.wrist_size
             wrist = resize_with_pad(as_uint8_rgb(raw, "wrist image"), wh, ww)
         state = np.asarray(obs.proprio, dtype=np.float64)
-        return RemoteObservation(main, wrist, state, obs.instruction)
+        committed = None
+        if self.info_.committed_key is not None and obs.committed.size:
+            committed = np.asarray(obs.committed, dtype=np.float64)
+        return RemoteObservation(main, wrist, state, obs.instruction, committed)
 
     def predict(self, obs: Observation) -> np.ndarray:
         """One chunk ``[chunk_size, 7]`` from the server (Bridge convention; see the module

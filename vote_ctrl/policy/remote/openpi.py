@@ -65,6 +65,8 @@ class OpenpiTransport:
         self.endpoint = endpoint
         self.remote = remote
         self.token = token
+        self.committed_key: str | None = None
+        """Where the server takes the committed prefix (its metadata's ``committed_key``)."""
         self._ws: websockets.sync.client.ClientConnection | None = None
 
     def connect(self, timeout_s: float) -> dict[str, Any]:
@@ -117,6 +119,8 @@ class OpenpiTransport:
         if not isinstance(meta, dict) or not all(isinstance(k, str) for k in meta):
             self.close()
             raise RemoteError(f"{url}: metadata must be a map with string keys")
+        key = meta.get("committed_key")
+        self.committed_key = key if isinstance(key, str) and key else None
         return meta
 
     def request(self, obs: RemoteObservation, timeout_s: float) -> Answer:
@@ -129,6 +133,8 @@ class OpenpiTransport:
             payload[r.wrist_image_key] = obs.wrist
         if r.state_key:
             payload[r.state_key] = obs.state.astype(np.float32)
+        if obs.committed is not None and self.committed_key:
+            payload[self.committed_key] = obs.committed.astype(np.float32)
         data = packb(payload)
         url = self.endpoint.url
         try:

@@ -135,6 +135,7 @@ class PolicyInfo:
         wrist_size: ``(height, width)`` of the wrist image, or None (no wrist view).
         camera: the scene camera the training data was recorded from (None: unknown).
         proprio_dim: length of the proprio vector the model reads (0: none).
+        max_delay: committed actions the model is conditioned on (0: not conditioned).
     """
 
     path: Path
@@ -143,6 +144,7 @@ class PolicyInfo:
     wrist_size: tuple[int, int] | None
     camera: str | None
     proprio_dim: int
+    max_delay: int = 0
 
 
 def read_policy_info(path: str | os.PathLike[str]) -> PolicyInfo:
@@ -156,6 +158,7 @@ def read_policy_info(path: str | os.PathLike[str]) -> PolicyInfo:
         size = int(model["image_size"])
         wrist = int(model.get("wrist_patch_size", 0))
         proprio = int(model.get("proprio_dim", 0))
+        max_delay = int(model.get("max_delay", 0))
         info = (d.get("training") or {}).get("dataset_info") or {}
         camera = info.get("camera")
     except (KeyError, TypeError, ValueError, AttributeError) as e:
@@ -169,4 +172,5 @@ def read_policy_info(path: str | os.PathLike[str]) -> PolicyInfo:
         (size, size) if wrist else None,
         str(camera) if camera is not None else None,
         proprio,
+        max_delay,
     )
