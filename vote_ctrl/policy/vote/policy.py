@@ -118,7 +118,8 @@ class VotePolicy:
                 f"{what} must be uint8 [{s}, {s}, 3] (render at the "
                 f"policy's image_size {s}x{s}), got {got}"
             )
-        return np.ascontiguousarray(img)
+        out = np.ascontiguousarray(img)
+        return out if out.flags.writeable else out.copy()  # torch wants writable memory
 
     def _inputs(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor | None]:
         img = self._image(obs.image, "camera image")
