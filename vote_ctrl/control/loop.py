@@ -133,6 +133,7 @@ def action_columns(action_dim: int) -> dict[str, tuple[type, tuple[int, ...]]]:
         "step": (np.int64, ()),
         "missed": (np.int64, ()),  # steps skipped just before this tick
         "committee": (np.int64, ()),  # predictions for this step (0 = held)
+        "age_mean": (np.float64, ()),  # mean steps since the committee's observations (NaN: held)
         "newest_chunk": (np.int64, ()),  # id of the newest chunk in the committee (-1 = none)
         "oldest_chunk": (np.int64, ()),
         "observed": (np.bool_, ()),  # an observation was offered at this tick
@@ -377,11 +378,13 @@ class ControlLoop:
             if n > 0:
                 action = self.ensemble.combine(committee, sources[:, 1])
                 rec.col("action")[i] = action
+                rec.col("age_mean")[i] = float(sources[:, 1].mean())
                 rec.col("newest_chunk")[i] = sources[-1, 0]
                 rec.col("oldest_chunk")[i] = sources[0, 0]
                 self.action_stage.apply(k, action, now)
             else:
                 rec.col("held")[i] = True
+                rec.col("age_mean")[i] = np.nan
                 rec.col("newest_chunk")[i] = -1
                 rec.col("oldest_chunk")[i] = -1
                 self.action_stage.hold(k, now)

@@ -310,6 +310,9 @@ UNITS = {
     "invalid_chunks": "chunks rejected by the validation (invalid_reasons says why)",
     "policy_errors": "requests whose policy call failed (last_policy_error says why)",
     "latency_p50_ms": "chunk latency, observation to ready, ms",
+    "committee_age_mean": "mean steps since the observation of the predictions executed",
+    "translation_mm_per_step": "mean |translation| of the executed actions, mm per action step",
+    "waiting_steps": "steps the arm held for its next chunk (sync execution)",
 }
 """What each count of a summary counts (``summary.json`` carries it as ``units``)."""
 

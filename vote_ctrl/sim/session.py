@@ -80,6 +80,9 @@ class EpisodeResult:
         lat = chunk_latencies_s(self.run.chunks)
         pl = Percentiles.of(lat) if lat.size else None
         committee = loop.action["committee"]
+        moving = committee > 0
+        ages = loop.action["age_mean"][moving]
+        step_mm = np.linalg.norm(loop.action["action"][moving, :3], axis=1) * 1e3
         return {
             "seed": self.seed,
             "instruction": self.episode.instruction,
@@ -93,6 +96,9 @@ class EpisodeResult:
             "servo_misses": loop.servo_misses,
             "held_steps": loop.held_steps,
             "committee_mean": float(committee.mean()) if committee.size else 0.0,
+            "committee_age_mean": float(ages.mean()) if ages.size else None,
+            "translation_mm_per_step": float(step_mm.mean()) if step_mm.size else None,
+            "waiting_steps": int(loop.action["waiting"].sum()),
             "chunks": self.run.planner.chunks,
             "policy_errors": self.run.planner.errors,
             "invalid_chunks": int(sum(self.run.planner.invalid.values())),
