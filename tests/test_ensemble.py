@@ -279,20 +279,20 @@ def test_vote_commutes_with_scaling(c: np.ndarray, scale: float) -> None:
     np.testing.assert_allclose(e.combine(scale * c), scale * e.combine(c), rtol=1e-9, atol=1e-12)
 
 
-# -- fresh: VOTE over the fresh predictions, the gripper decided apart ----------------------------
+# -- fresh: VOTE's vote, the agreeing set averaged over its fresh members ------------------------
 
 
 def _committee(rows: list[list[float]]) -> np.ndarray:
     return np.array(rows, dtype=np.float64)
 
 
-def test_fresh_drops_old_predictions_by_age() -> None:
+def test_fresh_averages_only_the_fresh_members_of_a_winning_agreeing_set() -> None:
     e = make_ensemble("fresh", window=1)
-    # oldest first; ages 5, 4, 2, 1: only the last two are within 1 step of the newest
+    # oldest first, ages 5, 4, 2, 1: all agree with the newest; only the last two are fresh
     c = _committee(
         [
-            [-1, 0, 0, 0, 0, 0, 1],
-            [-1, 0, 0, 0, 0, 0, 1],
+            [0.2, 0, 0, 0, 0, 0, 1],
+            [0.3, 0, 0, 0, 0, 0, 1],
             [1, 0, 0, 0, 0, 0, 1],
             [0.8, 0.1, 0, 0, 0, 0, 1],
         ]
@@ -300,49 +300,45 @@ def test_fresh_drops_old_predictions_by_age() -> None:
     ages = np.array([5, 4, 2, 1])
     assert e.weights(c, ages).tolist() == [0, 0, 0.5, 0.5]
     np.testing.assert_allclose(e.combine(c, ages)[:2], [0.9, 0.05])
-    # without ages every row is fresh: plain VOTE on the motion dims (the old pair loses)
-    assert make_ensemble("fresh").weights(c).tolist() == [0, 0, 0.5, 0.5]
+    # VOTE itself averages all four: the old, small deltas slow the arm
+    assert make_ensemble("vote").combine(c)[0] == pytest.approx(0.575)
+    # without ages every row is fresh: exactly VOTE
+    np.testing.assert_array_equal(e.weights(c), make_ensemble("vote").weights(c))
     assert make_ensemble("fresh", window=0).weights(c, ages).tolist() == [0, 0, 0, 1]
     with pytest.raises(ValueError, match="ages must be"):
         e.combine(c, np.array([1, 2]))
 
 
-def test_fresh_gripper_is_the_newest_or_the_majority_never_a_mean() -> None:
+def test_fresh_rejects_an_outlier_newest_exactly_as_vote() -> None:
+    # the newest points back; the three older agree with each other: N wins, its mean, all ages
+    c = _committee(
+        [
+            [1, 0, 0, 0, 0, 0, 1],
+            [1, 0.1, 0, 0, 0, 0, 1],
+            [0.9, 0, 0, 0, 0, 0, 1],
+            [-1, 0, 0, 0, 0, 0, 1],
+        ]
+    )
+    ages = np.array([8, 6, 2, 1])
+    e = make_ensemble("fresh", window=1, dims=[0, 1, 2, 3, 4, 5])
+    vote = make_ensemble("vote", dims=[0, 1, 2, 3, 4, 5])
+    np.testing.assert_array_equal(e.weights(c, ages), vote.weights(c))
+    np.testing.assert_allclose(e.combine(c, ages), vote.combine(c))
+
+
+def test_fresh_gripper_is_voted_with_the_motion_or_decided_apart() -> None:
     c = _committee(
         [[0.01, 0, 0, 0, 0, 0, 1.0], [0.01, 0, 0, 0, 0, 0, 0.0], [0.01, 0, 0, 0, 0, 0, 0.1]]
     )
     ages = np.array([3, 2, 1])
-    assert make_ensemble("fresh", window=4, gripper="newest").combine(c, ages)[6] == 0.1
-    # voted: the gripper takes the motion's weights (it stays in step with the motion)
     voted = make_ensemble("fresh", window=4)
     w = voted.weights(c, ages)
-    assert voted.combine(c, ages)[6] == pytest.approx(w @ c[:, 6])
+    assert voted.combine(c, ages)[6] == pytest.approx(w @ c[:, 6])  # in step with the motion
+    assert make_ensemble("fresh", window=4, gripper="newest").combine(c, ages)[6] == 0.1
     maj = make_ensemble("fresh", window=4, gripper="majority")
     assert maj.combine(c, ages)[6] == 0.1  # two say closed: the newest closed row
     c[1, 6] = 0.9
     assert maj.combine(c, ages)[6] == 0.9  # two say open: the newest open row
-    c2 = c[1:]
-    c2[0, 6], c2[1, 6] = 1.0, 0.2  # a tie: the newest's side
-    assert maj.combine(c2, ages[1:])[6] == 0.2
-    # VOTE's mean would have said 0.5 (half-closed): the jaw stalls
-    assert make_ensemble("vote").combine(c2)[6] == pytest.approx(0.6)
-
-
-def test_fresh_select_outputs_one_prediction_of_the_winning_set() -> None:
-    e = make_ensemble("fresh", window=8, output="newest")
-    # the newest agrees with the majority: it is the output, unaveraged
-    c = _committee([[1, 0, 0, 0, 0, 0, 1], [0.9, 0.1, 0, 0, 0, 0, 1], [0.5, 0.2, 0, 0, 0, 0, 0]])
-    np.testing.assert_array_equal(e.combine(c, np.array([3, 2, 1])), c[-1])
-    # the newest is an outlier (it points back): the newest of the majority wins
-    c2 = _committee(
-        [
-            [1, 0, 0, 0, 0, 0, 1],
-            [1, 0.1, 0, 0, 0, 0, 1],
-            [0.9, 0, 0, 0, 0, 0, 0],
-            [-1, 0, 0, 0, 0, 0, 0],
-        ]
-    )
-    np.testing.assert_array_equal(e.combine(c2, np.array([4, 3, 2, 1])), c2[2])
 
 
 def test_fresh_is_in_the_registry_and_the_config() -> None:
@@ -354,17 +350,23 @@ def test_fresh_is_in_the_registry_and_the_config() -> None:
 
 @settings(max_examples=150, deadline=None)
 @given(committees, st.integers(0, 4), st.data())
-def test_fresh_is_convex_per_dim(c: np.ndarray, window: int, data: st.DataObject) -> None:
+def test_fresh_is_convex_per_dim_and_never_averages_stale_agreement(
+    c: np.ndarray, window: int, data: st.DataObject
+) -> None:
     n = c.shape[0]
     ages = np.array(
         sorted(data.draw(st.lists(st.integers(0, 12), min_size=n, max_size=n)), reverse=True)
     )
-    for gripper, output in (("voted", "mean"), ("newest", "mean"), ("majority", "newest")):
-        e = make_ensemble("fresh", window=window, gripper=gripper, output=output)
+    vote_w = make_ensemble("vote").weights(c)
+    for gripper in ("voted", "newest", "majority"):
+        e = make_ensemble("fresh", window=window, gripper=gripper)
         out = e.combine(c, ages)
         w = e.weights(c, ages)
         assert np.all(w >= 0) and math.isclose(w.sum(), 1.0, rel_tol=1e-12)
-        assert np.all(w[ages > ages[-1] + window] == 0)  # nothing stale votes
+        if n > 1 and vote_w[-1] > 0:  # the agreeing set won: nothing stale in the mean
+            assert np.all(w[ages > ages[-1] + window] == 0)
+        else:  # VOTE's own output
+            np.testing.assert_array_equal(w, vote_w)
         assert np.all(out >= c.min(axis=0) - 1e-12) and np.all(out <= c.max(axis=0) + 1e-12)
-        if gripper != "voted" or output == "newest":
+        if gripper != "voted":
             assert out[6] in c[:, 6]  # the gripper is one prediction's value

@@ -133,7 +133,10 @@ class EnsembleConfig:
         Field(
             ge=0,
             le=256,
-            description="fresh: predictions at most this many steps older than the newest vote",
+            description=(
+                "fresh: when the agreeing set wins, its members at most this many steps older "
+                "than the newest are averaged"
+            ),
         ),
     ] = 2
     fresh_gripper: Annotated[
@@ -142,10 +145,6 @@ class EnsembleConfig:
             description="fresh: the gripper with the motion's weights, the newest's, or by majority"
         ),
     ] = "voted"
-    fresh_output: Annotated[
-        Literal["mean", "newest"],
-        Field(description="fresh: the mean of the winning set, or its newest prediction"),
-    ] = "mean"
 
 
 @section("chunks")

@@ -20,18 +20,17 @@ and :meth:`Ensemble.combine` returns ``weights @ committee``. Definitions follow
   ARRIVES; the two orders differ only when a chunk from a later observation arrives before
   one from an earlier observation.
 
-- ``fresh`` (ours, not in the paper): VOTE's vote over the FRESH part of the committee only
-  (predictions at most ``window`` steps older than the newest one, by their age: the step's
-  index in its chunk), with the cosine over the motion dims (translation and rotation), and the
-  gripper taken from the newest prediction (``gripper="newest"``) or by majority of the
-  fresh predictions' open/closed reading (``"majority"``, ties to the newest). Why: old
-  predictions were made from a state several steps back and their deltas point back toward
-  it (the arm slows), and a mean of gripper commands closes the jaw only once half the
-  committee says so (the grasp stalls). Without ages (``ages=None``) every row counts as fresh.
+- ``fresh`` (ours, not in the paper): VOTE's vote over the whole committee; when the
+  disagreeing set wins (the newest is the outlier) its mean, as VOTE; when the agreeing set
+  wins, the mean over its FRESH members only (at most ``window`` steps older than the newest,
+  by their age: the step's index in its chunk). Why: predictions made several steps back
+  carry an older plan's smaller, later-in-chunk deltas, and averaging them in slows the arm
+  when nothing needs rejecting. The gripper takes the motion's weights (``voted``), the
+  newest's value or a majority. Without ages (``ages=None``) every row counts as fresh.
 
 With one prediction every rule returns it. Zero vectors never produce NaN (guarded cosine).
-The gripper dimension is combined like the others (``fresh`` excepted: its gripper is one
-row's value); binarization happens downstream (EE stage). ``ages [n]`` (steps since each
+The gripper dimension is combined like the others (by default in ``fresh`` too); binarization
+happens downstream (EE stage). ``ages [n]`` (steps since each
 prediction's observation, i.e. its index in its chunk) reach :meth:`Ensemble.combine`; only
 ``fresh`` reads them.
 """
@@ -229,24 +228,27 @@ class VoteEnsemble(_Base):
 
 
 GripperRule = Literal["voted", "newest", "majority"]
-FreshOutput = Literal["mean", "newest"]
 
 
 class FreshVoteEnsemble(_Base):
-    """VOTE's vote over the fresh predictions, the gripper decided apart (module docstring).
+    """VOTE's vote over the whole committee; the agreeing set's mean over its fresh members.
+
+    The vote is VOTE's (cosine with the newest over ``dims``, threshold ``tau``, the tie
+    rule). When the disagreeing set N wins (the newest is the outlier), the output is N's
+    mean, as in VOTE: that is where voting rejects a wrong prediction and averages noise. When
+    the agreeing set M wins, the mean is over the members of M at most ``window`` steps older
+    than the newest (ages: each prediction's index in its chunk): predictions made from a
+    state several steps back carry the smaller, later-in-chunk deltas of an older plan, and
+    averaging them in slows the arm while nothing needs rejecting.
 
     Args:
-        window: a prediction is fresh when its age is at most the newest's age + ``window``
-            steps (0: the newest chunk's prediction alone).
-        tau, tie: VOTE's threshold and tie rule, applied to the fresh rows.
-        motion_dims: dims of the cosine and of the voted mean (translation, rotation).
-        output: ``mean`` (VOTE's: the mean of the winning set) or ``newest`` (the newest row
-            of the winning set: the vote rejects outliers but never averages, so the motion
-            and the gripper stay one prediction's, made from the newest state that agrees).
-        gripper_dim: the dim decided by ``gripper`` (None: no gripper; voted like the others).
-        gripper: ``voted`` (the same weights as the motion: gripper and motion stay in step),
-            ``newest`` (the newest prediction's value) or ``majority`` (the value of the newest
-            row of the larger side, open ``>= threshold`` vs closed; ties: newest).
+        window: steps of age beyond the newest's that still count as fresh (0: the agreeing
+            newest alone).
+        tau, tie, dims: VOTE's threshold, tie rule and cosine dims.
+        gripper_dim: the gripper's dim (None: none; voted like the others).
+        gripper: ``voted`` (the motion's weights: gripper and motion stay in step),
+            ``newest`` (the newest prediction's value) or ``majority`` (the newest row of the
+            larger side of the weighted rows, open ``>= threshold`` vs closed; ties: newest).
         threshold: the open/closed reading of a gripper value (Bridge: 1 = open).
     """
 
@@ -257,11 +259,10 @@ class FreshVoteEnsemble(_Base):
         window: int = 2,
         tau: float = 0.5,
         tie: TieRule = "upstream",
-        motion_dims: Sequence[int] = (0, 1, 2, 3, 4, 5),
+        dims: Sequence[int] | None = None,
         gripper_dim: int | None = 6,
         gripper: GripperRule = "voted",
         threshold: float = 0.5,
-        output: FreshOutput = "mean",
     ) -> None:
         if window < 0:
             raise ValueError(f"fresh window must be >= 0 steps, got {window}")
@@ -269,15 +270,11 @@ class FreshVoteEnsemble(_Base):
             raise ValueError(
                 f"fresh gripper rule must be 'voted', 'newest' or 'majority', got {gripper!r}"
             )
-        if output not in ("mean", "newest"):
-            raise ValueError(f"fresh output must be 'mean' or 'newest', got {output!r}")
-        self.output: FreshOutput = output
         self.window = int(window)
         self.gripper: GripperRule = gripper
         self.threshold = float(threshold)
         self.gripper_dim = gripper_dim
-        self.motion_dims = np.asarray(motion_dims, dtype=np.intp)
-        self._vote = VoteEnsemble(tau=tau, tie=tie, dims=list(range(len(self.motion_dims))))
+        self._vote = VoteEnsemble(tau=tau, tie=tie, dims=dims)
 
     def fresh(self, n: int, ages: np.ndarray | None) -> np.ndarray:
         """Boolean mask ``[n]`` of the fresh rows (the newest, last, always is)."""
@@ -291,43 +288,41 @@ class FreshVoteEnsemble(_Base):
     def weights(self, committee: np.ndarray, ages: np.ndarray | None = None) -> np.ndarray:
         """Weights ``[n]`` of the motion dims (the gripper's: :meth:`gripper_weights`)."""
         c = _check(committee)
-        keep = self.fresh(c.shape[0], ages)
-        w = np.zeros(c.shape[0])
-        w[keep] = self._vote.weights(c[keep][:, self.motion_dims])
-        if self.output == "newest":
-            pick = np.flatnonzero(w > 0)[-1]
-            w[:] = 0.0
-            w[pick] = 1.0
-        return w
+        n = c.shape[0]
+        w = self._vote.weights(c)
+        if n == 1 or w[-1] == 0.0:  # one row, or N won: VOTE's output
+            return w
+        keep = (w > 0) & self.fresh(n, ages)  # M won: its fresh members (the newest is one)
+        return keep / keep.sum()
 
     def gripper_weights(self, committee: np.ndarray, ages: np.ndarray | None = None) -> np.ndarray:
         """Weights ``[n]`` of the gripper dim (one-hot unless ``voted``)."""
         c = _check(committee)
-        n = c.shape[0]
+        w = self.weights(c, ages)
         if self.gripper == "voted" or self.gripper_dim is None:
-            return self.weights(c, ages)
-        w = np.zeros(n)
-        if self.gripper == "newest":
-            w[-1] = 1.0
             return w
-        rows = np.flatnonzero(self.fresh(n, ages))
+        out = np.zeros(c.shape[0])
+        if self.gripper == "newest":
+            out[-1] = 1.0
+            return out
+        rows = np.flatnonzero(w > 0)
         is_open = c[rows, self.gripper_dim] >= self.threshold
         n_open, n_closed = int(is_open.sum()), int((~is_open).sum())
         if n_open > n_closed:
             side = is_open
         elif n_closed > n_open:
             side = ~is_open
-        else:  # a tie: the newest's reading
+        else:  # a tie: the newest weighted row's reading
             side = is_open == is_open[-1]
-        w[rows[side][-1]] = 1.0  # the newest row of the winning side
-        return w
+        out[rows[side][-1]] = 1.0
+        return out
 
     def combine(self, committee: np.ndarray, ages: np.ndarray | None = None) -> np.ndarray:
         c = _check(committee)
         if c.shape[0] == 1:
             return c[0].copy()
         out = self.weights(c, ages) @ c
-        if self.gripper_dim is not None:
+        if self.gripper_dim is not None and self.gripper != "voted":
             g = self.gripper_dim
             out[g] = self.gripper_weights(c, ages) @ c[:, g]
         return out
@@ -352,7 +347,7 @@ def make_ensemble(kind: str, **params: Any) -> Ensemble:
     """Build an ensemble by name, e.g. ``make_ensemble("vote", tau=0.5, tie="upstream")``.
 
     Parameters: vote(tau, tie, dims), temporal(m), adaptive(alpha, dims), blend(w_new),
-    fresh(window, tau, tie, motion_dims, gripper_dim, gripper, threshold, output); none and average
+    fresh(window, tau, tie, dims, gripper_dim, gripper, threshold); none and average
     take none.
     """
     try:
@@ -385,7 +380,7 @@ def ensemble_from_config(cfg: Any) -> Ensemble:
             window=cfg.fresh_window,
             tau=cfg.tau,
             tie=cfg.tie,
+            dims=dims,
             gripper=cfg.fresh_gripper,
-            output=cfg.fresh_output,
         )
     return make_ensemble(kind)

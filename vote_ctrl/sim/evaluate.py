@@ -70,8 +70,8 @@ def _ensemble_settings(spec: str) -> dict[str, Any] | None:
     ``vote``, ``temporal``, ... use the configured settings; modifiers after ``:`` pin one:
     ``paper`` / ``upstream`` (vote's tie rule), ``7d`` (cosine over all 7 dims) or ``6d``
     (translation and rotation only), e.g. ``vote:6d``, ``vote:paper:7d``, ``adaptive:6d``;
-    ``fresh:wN`` (its window, steps), ``fresh:voted`` / ``fresh:majority`` / ``fresh:newest``
-    (its gripper) and ``fresh:mean`` / ``fresh:select`` (the winning set's mean or newest row).
+    ``fresh:wN`` (its window, steps) and ``fresh:voted`` / ``fresh:majority`` /
+    ``fresh:newest`` (its gripper); ``6d`` / ``7d`` apply to ``fresh`` as to ``vote``.
     """
     kind, *mods = spec.split(":")
     if kind not in ENSEMBLES:
@@ -80,12 +80,10 @@ def _ensemble_settings(spec: str) -> dict[str, Any] | None:
     for mod in mods:
         if mod in ("paper", "upstream") and kind == "vote":
             out["tie"] = mod
-        elif mod in ("6d", "7d") and kind in ("vote", "adaptive"):
+        elif mod in ("6d", "7d") and kind in ("vote", "adaptive", "fresh"):
             out["dims"] = list(range(6 if mod == "6d" else 7))
         elif mod in ("voted", "newest", "majority") and kind == "fresh":
             out["fresh_gripper"] = mod
-        elif mod in ("mean", "select") and kind == "fresh":
-            out["fresh_output"] = "mean" if mod == "mean" else "newest"
         elif kind == "fresh" and mod[:1] == "w" and mod[1:].isdigit():
             out["fresh_window"] = int(mod[1:])
         else:
