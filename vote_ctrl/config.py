@@ -249,7 +249,7 @@ class ExecutionConfig:
                 "auto_async_max_steps, else async)"
             )
         ),
-    ] = "async"
+    ] = "auto"
     auto_async_max_steps: Annotated[
         int,
         Field(

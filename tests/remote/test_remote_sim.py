@@ -206,6 +206,8 @@ def test_a_delayed_network_keeps_the_loop_rate_and_drops_stale_actions(tmp_path:
             "1",
             "--clock",
             "wall",
+            "--execution",
+            "async",  # asynchronous: late actions are dropped (auto would wait for them)
         )
         wall_s = time.perf_counter() - t0
     ep = summary["per_episode"][0]

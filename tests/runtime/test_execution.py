@@ -143,6 +143,7 @@ def test_async_observations_carry_the_delay_and_exactly_the_actions_that_then_ex
         "latency.model=constant",
         "latency.constant_s=0.7",
         "ensemble.kind=none",
+        "execution.mode=async",
         "execution.roll_forward=true",
     )
     rec = ep.run.loop.action
@@ -179,6 +180,7 @@ def test_switches_turn_the_prefix_and_the_roll_forward_off(
         world,
         "latency.model=constant",
         "latency.constant_s=0.45",
+        "execution.mode=async",
         "execution.send_committed=false",
     )
     later = pol.seen[2:]
@@ -199,6 +201,7 @@ def test_the_lognormal_delay_run_is_deterministic(
         "latency.median_s=0.3",
         "latency.sigma=0.8",
         "execution.delay_window=4",
+        "execution.mode=async",
     )
     a, pa, _ = run(robot, world, *args, seed=5)
     b, pb, _ = run(robot, world, *args, seed=5)

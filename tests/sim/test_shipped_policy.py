@@ -56,7 +56,7 @@ def test_sim_uses_the_shipped_checkpoint_by_default_and_scripted_on_request() ->
     bowl = load_config(robot="widowx", task="put_in_bowl").config
     assert resolve_policy(bowl) == str(robot_dir("widowx") / "policies" / "put_in_bowl")
     # each task's default ensemble: the one its shipped policy was measured best with
-    assert load_config(robot="widowx", task="pick_cube").config.ensemble.kind == "vote"
+    assert load_config(robot="widowx", task="pick_cube").config.ensemble.kind == "fresh"
     assert bowl.ensemble.kind == "none"
     voted = load_config(robot="widowx", task="put_in_bowl", overrides=['ensemble.kind="vote"'])
     assert voted.config.ensemble.kind == "vote"  # still selectable
@@ -65,9 +65,9 @@ def test_sim_uses_the_shipped_checkpoint_by_default_and_scripted_on_request() ->
 @pytest.mark.slow
 @pytest.mark.parametrize(
     ("task", "seed", "ensemble"),
-    # in distribution, held-out seeds (README: pick_cube 48 of 50 with vote, put_in_bowl 47
-    # of 50 with none)
-    [("pick_cube", 7, "vote"), ("put_in_bowl", 2003, "none")],
+    # in distribution, held-out seeds (docs/execution.md: pick_cube 50 of 50 with fresh,
+    # put_in_bowl 47 of 50 with none)
+    [("pick_cube", 7, "fresh"), ("put_in_bowl", 2003, "none")],
 )
 def test_shipped_policy_does_its_task_by_default(
     tmp_path: Path, task: str, seed: int, ensemble: str

@@ -477,7 +477,8 @@ def sim_command(resolved: ResolvedConfig, args: SimOptions) -> int:
             f"vote-ctrl sim: robot {cfg.run.robot}, task {s.task.name}, policy "
             f"{s.policy_name}, ensemble {cfg.ensemble.kind}, clock {cfg.run.clock}, "
             f"{cfg.control.action_hz:g} Hz actions / {cfg.control.servo_hz:g} Hz servo, "
-            f"planner {cfg.planner.mode}, {len(seeds)} episode(s)",
+            f"planner {cfg.planner.mode}, execution {cfg.execution.mode}, {len(seeds)} "
+            "episode(s)",
             file=out,
         )
         t0 = time.perf_counter()
