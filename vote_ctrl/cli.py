@@ -726,7 +726,7 @@ def _sim_parser(sub: Any) -> None:
         "--clock", choices=typing.get_args(ClockKind), help="virtual or real time (run.clock)"
     )
     sim.add_argument("--video", metavar="FILE.mp4", help="write an MP4 of the first episode")
-    sim.set_defaults(handler=_cmd_sim)
+    sim.set_defaults(handler=_cmd_sim, task=DEFAULT_TASK)  # its task file applies unnamed too
 
 
 def _eval_parser(sub: Any) -> None:
@@ -750,7 +750,7 @@ def _eval_parser(sub: Any) -> None:
         metavar="DIR",
         help="where to save table.md/table.json (default: the run directory)",
     )
-    ev.set_defaults(handler=_cmd_eval)
+    ev.set_defaults(handler=_cmd_eval, task=DEFAULT_TASK)
 
 
 def _collect_parser(sub: Any) -> None:
