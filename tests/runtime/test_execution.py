@@ -273,7 +273,7 @@ def test_auto_runs_async_under_a_short_delay_and_waits_under_a_long_one(
     robot: Robot, world: tuple[TaskSpec, SimScene]
 ) -> None:
     short, _, _ = run(robot, world, "execution.mode=auto", "latency.constant_s=0.3")
-    long, pol, _ = run(robot, world, "execution.mode=auto", "latency.constant_s=0.7")
+    long, _, _ = run(robot, world, "execution.mode=auto", "latency.constant_s=0.7")
     assert {c.execution for c in short.run.chunks if c.status == "ok"} == {"async"}
     oks = [c for c in long.run.chunks if c.status == "ok" and not c.primed]
     # the first request knows no delay yet (async); from the first measured 700 ms on, sync
