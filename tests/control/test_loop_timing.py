@@ -15,7 +15,7 @@ import pytest
 from doubles import RecordingStage, StepSource, StepTaggedPolicy, decode_step
 
 from vote_ctrl.chunks import ChunkHistory
-from vote_ctrl.config import ControlConfig, PlannerConfig, WatchdogConfig
+from vote_ctrl.config import ControlConfig, ExecutionConfig, PlannerConfig, WatchdogConfig
 from vote_ctrl.control.loop import ControlLoop, LoopResult
 from vote_ctrl.ensemble import make_ensemble
 from vote_ctrl.runtime.host import PolicyAsHost
@@ -47,7 +47,14 @@ def run_loop(
     history = ChunkHistory(7, 64, max_abs=[1.0] * 7)
     pol = policy or StepTaggedPolicy(chunk)
     inference = ThreadInference(PolicyAsHost(pol)).start()
-    planner = Planner(inference, history, clock, PlannerConfig(trigger=trigger, every_steps=every))  # type: ignore[arg-type]
+    planner = Planner(
+        inference,
+        history,
+        clock,
+        PlannerConfig(trigger=trigger, every_steps=every),  # type: ignore[arg-type]
+        execution=ExecutionConfig(mode="async"),  # these tests are about async timing
+        action_hz=HZ,
+    )
     stage = RecordingStage()
 
     class NullServo:
