@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from vote_fixtures import INSTRUCTIONS, TINY_ARCH, tiny_config, write_dataset
+from vote_fixtures import INSTRUCTIONS, tiny_config, tiny_train_config, write_dataset
 
 from vote_ctrl.policy.base import Observation
 from vote_ctrl.policy.vote.checkpoint import load_checkpoint
@@ -25,17 +25,7 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def _cfg(dataset: Path, out: Path, **kw: Any) -> TrainConfig:
-    base: dict[str, Any] = {
-        "chunk_size": 4,
-        "steps": 6,
-        "batch_size": 8,
-        "lr": 2e-3,
-        "warmup_steps": 2,
-        "val_every": 3,
-        "save_every": 3,
-        **TINY_ARCH,
-    }
-    return TrainConfig.from_flat(dataset=str(dataset), out_dir=str(out), **{**base, **kw})
+    return tiny_train_config(dataset, out, **kw)  # type: ignore[no-any-return]
 
 
 def test_encode_commit_pads_masks_and_one_hots() -> None:

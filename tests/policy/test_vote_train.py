@@ -10,7 +10,14 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from vote_fixtures import IMAGE, INSTRUCTIONS, PROPRIO, TINY_ARCH, synthetic_episode, write_dataset
+from vote_fixtures import (
+    IMAGE,
+    INSTRUCTIONS,
+    PROPRIO,
+    synthetic_episode,
+    tiny_train_config,
+    write_dataset,
+)
 
 from vote_ctrl.policy.vote.checkpoint import load_checkpoint
 from vote_ctrl.policy.vote.data import ChunkDataset, DatasetWriter, DemoDataset
@@ -36,17 +43,7 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def _cfg(dataset: Path, out: Path, **kw: Any) -> TrainConfig:
-    base: dict[str, Any] = {
-        "chunk_size": 4,
-        "steps": 6,
-        "batch_size": 8,
-        "lr": 2e-3,
-        "warmup_steps": 2,
-        "val_every": 3,
-        "save_every": 3,
-        **TINY_ARCH,
-    }
-    return TrainConfig.from_flat(dataset=str(dataset), out_dir=str(out), **{**base, **kw})
+    return tiny_train_config(dataset, out, **kw)  # type: ignore[no-any-return]
 
 
 def _weights(path: Path) -> dict[str, torch.Tensor]:

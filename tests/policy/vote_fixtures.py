@@ -78,3 +78,20 @@ def write_dataset(root: Path, episodes: int = 6, length: int = 12, seed: int = 0
                 seed=seed * 100 + e,
             )
     return root
+
+
+def tiny_train_config(dataset: Path, out: Path, **kw: Any) -> Any:
+    """A TrainConfig of a tiny model that trains in seconds on :func:`write_dataset`'s data."""
+    from vote_ctrl.policy.vote.train import TrainConfig
+
+    base: dict[str, Any] = {
+        "chunk_size": 4,
+        "steps": 6,
+        "batch_size": 8,
+        "lr": 2e-3,
+        "warmup_steps": 2,
+        "val_every": 3,
+        "save_every": 3,
+        **TINY_ARCH,
+    }
+    return TrainConfig.from_flat(dataset=str(dataset), out_dir=str(out), **{**base, **kw})
