@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from vote_ctrl.config import Config, load_config
+from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.policy.base import Observation
 from vote_ctrl.robot import Robot, load_robot
 from vote_ctrl.runtime.delay import DelayEstimate, delay_steps
@@ -130,7 +131,7 @@ def test_sync_holds_at_rest_until_the_chunk_then_resumes_from_its_first_action(
 def test_sync_with_a_replan_longer_than_the_chunk_is_refused(
     robot: Robot, world: tuple[TaskSpec, SimScene]
 ) -> None:
-    with pytest.raises(ValueError, match="replan_steps 9 exceeds the policy's chunk of 8"):
+    with pytest.raises(VoteCtrlError, match="replan_steps 9 exceeds the policy's chunk of 8"):
         run(robot, world, "execution.mode=sync", "execution.replan_steps=9")
 
 

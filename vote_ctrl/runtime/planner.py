@@ -61,6 +61,7 @@ import numpy as np
 from vote_ctrl.chunks import ActionChunk, ChunkHistory, ChunkRejected, check_actions
 from vote_ctrl.config import ExecutionConfig, PlannerConfig
 from vote_ctrl.control.commit import Commitments
+from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.policy.base import Observation
 from vote_ctrl.runtime.delay import DelayEstimate
 from vote_ctrl.runtime.inference import Inference, PolicyStartError
@@ -185,8 +186,10 @@ class Planner:
         self._primed_record: ChunkRecord | None = None
         self.execution = execution if execution is not None else ExecutionConfig()
         self._last_sync = self.execution.mode == "sync"  # the mode of the latest request
-        if self.execution.mode != "async" and self.execution.replan_steps > chunk_size:
-            raise ValueError(
+        # auto (the default) executes a short chunk whole; an explicit sync must fit
+        self.replan_steps = min(self.execution.replan_steps, chunk_size)
+        if self.execution.mode == "sync" and self.execution.replan_steps > chunk_size:
+            raise VoteCtrlError(
                 f"execution.replan_steps {self.execution.replan_steps} exceeds the policy's "
                 f"chunk of {chunk_size} actions"
             )
@@ -420,7 +423,7 @@ class Planner:
 
     def _executed(self, actions: np.ndarray, sync: bool) -> np.ndarray:
         """The part of a chunk that may execute: sync keeps ``replan_steps`` actions."""
-        return actions[: self.execution.replan_steps] if sync else actions
+        return actions[: self.replan_steps] if sync else actions
 
     def _start_step(self, p: _Pending, t_ready: float) -> int:
         """Step of a chunk's first action: its observation's (async) or, sync, the first
