@@ -62,7 +62,8 @@ def test_runner_runs_an_episode_and_parks_the_driver(inference: Inference) -> No
     drv = RecordingDriver()
     stage = RecordingStage()
     stack = TrackingStack(stage)
-    r = Runner(config("latency.constant_s=0.1"), stack, inference, source=StepSource(), driver=drv)
+    cfg = config("latency.constant_s=0.1", "execution.mode=async")  # 0.1 s is 5 steps at 46 Hz
+    r = Runner(cfg, stack, inference, source=StepSource(), driver=drv)
     res = r.run(duration_s=5.0)
     assert drv.calls == ["connect", "enable", "hold", "close"]
     assert stack.calls == ["warm_up", "start", "wind_down"]

@@ -691,8 +691,8 @@ def _episode_args(p: argparse.ArgumentParser, *, policy_help: str) -> None:
         "--execution",
         metavar="async|sync|auto",
         help="async (the next chunk is computed while the arm moves), sync (stop and wait) or "
-        "auto (sync above execution.auto_async_max_steps of delay); eval takes a list, one cell "
-        "each (execution.mode)",
+        "auto (sync once the delay passes execution.auto_async_max_fraction of the chunk); "
+        "eval takes a list, one cell each (execution.mode)",
     )
     p.add_argument("--chunk", type=int, help="scripted expert chunk size (sim.chunk)")
     p.add_argument(

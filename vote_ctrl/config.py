@@ -246,18 +246,21 @@ class ExecutionConfig:
         Field(
             description=(
                 "async | sync (stop and wait) | auto (sync while the delay estimate exceeds "
-                "auto_async_max_steps, else async)"
+                "auto_async_max_fraction of the chunk, else async)"
             )
         ),
     ] = "auto"
-    auto_async_max_steps: Annotated[
-        int,
+    auto_async_max_fraction: Annotated[
+        float,
         Field(
-            ge=0,
-            le=1024,
-            description="auto: the largest estimated delay (action steps) executed asynchronously",
+            ge=0.0,
+            le=1.0,
+            description=(
+                "auto: the largest estimated delay executed asynchronously, as a fraction of the "
+                "policy's chunk (0.25: 2 of 8 actions)"
+            ),
         ),
-    ] = 2
+    ] = 0.25
     replan_steps: Annotated[
         int,
         Field(

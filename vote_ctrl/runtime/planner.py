@@ -35,8 +35,8 @@ Execution (``[execution]``):
   that this hold is expected, so the stale-policy watchdog stays calm for up to
   ``execution.sync_timeout_s``).
 - ``auto``: per request, ``sync`` while the delay estimate exceeds
-  ``execution.auto_async_max_steps``, ``async`` otherwise (a chunk used so many steps after
-  its observation was measured to fail the task; see docs/execution.md).
+  ``execution.auto_async_max_fraction`` of the chunk, ``async`` otherwise (a chunk used so many
+  steps after its observation was measured to fail the task; see docs/execution.md).
 - The delay estimate (:class:`~vote_ctrl.runtime.delay.DelayEstimate`) is fed with every
   chunk's latency; async observations carry it (``Observation.delay_steps``), the actions
   already committed for the steps it covers (``committed``, when ``send_committed``) and, with
@@ -143,7 +143,7 @@ class Planner:
         config: ``[planner]`` (trigger, every_steps, timeouts).
         step_offset: chunk action i is for step ``obs.step + i + step_offset``.
         execution: ``[execution]`` (mode, replan_steps, the delay estimate, what observations
-            carry); default: async.
+            carry); None: asynchronous with the section's other defaults.
         action_hz: the control grid's action rate (the delay in steps, sync's start steps).
         commitments: the committed actions and the roll-forward (None: observations carry
             neither).
@@ -184,7 +184,9 @@ class Planner:
         self._dead = False
         self._primed: tuple[Observation, np.ndarray] | None = None
         self._primed_record: ChunkRecord | None = None
-        self.execution = execution if execution is not None else ExecutionConfig()
+        # without a configuration the planner executes asynchronously (the runner always
+        # passes ``[execution]``, whose default is auto)
+        self.execution = execution if execution is not None else ExecutionConfig(mode="async")
         self._last_sync = self.execution.mode == "sync"  # the mode of the latest request
         # auto (the default) executes a short chunk whole; an explicit sync must fit
         self.replan_steps = min(self.execution.replan_steps, chunk_size)
@@ -300,10 +302,11 @@ class Planner:
 
     def sync_now(self) -> bool:
         """Whether the next request is executed stop-and-wait: ``sync``, or ``auto`` with the
-        delay estimate above ``execution.auto_async_max_steps``."""
+        delay estimate above ``execution.auto_async_max_fraction`` of the chunk."""
         mode = self.execution.mode
         if mode == "auto":
-            return self.delay.steps > self.execution.auto_async_max_steps
+            limit = self.execution.auto_async_max_fraction * self.chunk_size
+            return self.delay.steps > limit + 1e-9
         return mode == "sync"
 
     def condition(self, obs: Observation, sync: bool = False) -> Observation:
