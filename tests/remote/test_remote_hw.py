@@ -6,7 +6,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import json
-import os
+import socket
 import threading
 import uuid
 from pathlib import Path
@@ -46,7 +46,8 @@ class RiseServer:
 
 def test_hw_runs_a_remote_policy_on_the_emulated_piper(tmp_path: Path) -> None:
     channel = f"remote-{uuid.uuid4().hex[:8]}"
-    scene_port = str(46100 + os.getpid() % 500)
+    with socket.create_server(("127.0.0.1", 0)) as probe:  # a port nothing listens on now
+        scene_port = str(probe.getsockname()[1])
     server = RiseServer()
     try:
         with emulator("piper", channel, tmp_path, task="pick_cube", scene_port=scene_port):
@@ -66,6 +67,8 @@ def test_hw_runs_a_remote_policy_on_the_emulated_piper(tmp_path: Path) -> None:
                 "--json",
                 "--set",
                 "hw.max_steps=12",
+                "--set",
+                'execution.mode="async"',  # a chunk per request in flight, whatever the latency
                 *TIMING_SLACK,
                 cwd=tmp_path,
             )
