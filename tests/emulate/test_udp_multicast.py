@@ -1,7 +1,7 @@
 """Across processes: ``vote-ctrl emulate`` on udp_multicast in its own process, the driver here.
 
-udp_multicast delivers a bus's own frames back to it (can-arms.md section 3): the driver must
-ignore its echoes (counted), and the emulator its own replies.
+udp_multicast delivers a bus's own frames back to its sender (python-can's behaviour): the
+driver must ignore its echoes (counted), and the emulator its own replies.
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""VOTE model: heads exactly as vote-method.md section 2, the <ACT> position, KV cache, AR."""
+"""VOTE model: the bottleneck and isotropic heads as the paper defines them, the <ACT> position,
+KV cache, AR."""
 
 from __future__ import annotations
 

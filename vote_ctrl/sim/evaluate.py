@@ -6,8 +6,8 @@ Markdown and JSON: rows are policies, columns ensembles, cells success % over th
 
 A sweep (``--latency-ms`` with several values, ``--execution sync,async``; see
 :mod:`vote_ctrl.sim.sweep`) runs every ensemble in every (latency, execution) cell on the same
-seeds; the table's rows are then ``policy @ latency execution``, and ``sweep.md`` /
-``sweep.png`` show success (Wilson 95 %) and steps to success against latency.
+seeds; the table's rows are then ``policy @ latency execution``, and the sweep's Markdown table
+and PNG plot show success (Wilson 95 %) and steps to success against latency.
 """
 
 from __future__ import annotations
