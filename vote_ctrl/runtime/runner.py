@@ -33,6 +33,7 @@ from typing import Any
 
 from vote_ctrl.chunks import ChunkHistory, HistoryStats
 from vote_ctrl.config import Config
+from vote_ctrl.control.arm import ArmActionStage
 from vote_ctrl.control.commit import Commitments
 from vote_ctrl.control.faults import ControlFault, Fault
 from vote_ctrl.control.loop import (
@@ -160,7 +161,9 @@ class Runner:
         self.history = build_history(config, inference.chunk_size)
         ensemble = ensemble_from_config(config.ensemble)
         stage = stack.action_stage
-        roll = getattr(stage, "roll_forward", None) if getattr(stage, "preview", None) else None
+        roll = None  # bare stages (timing runs) cannot roll the state forward
+        if isinstance(stage, ArmActionStage) and stage.preview is not None:
+            roll = stage.roll_forward
         self.planner = Planner(
             inference,
             self.history,
