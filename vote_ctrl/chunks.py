@@ -5,7 +5,7 @@ A chunk predicted from the observation of step ``k_obs`` holds actions for steps
 asynchronously; the control loop asks, once per action tick, for the predictions that the
 newest chunks make for the current step (the committee of the ensemble).
 
-Safety layer 1 (DESIGN.md section 5): a chunk with non-finite values, a wrong shape or values
+Safety layer 1 (docs/design.md, 'Safety'): a chunk with non-finite values, a wrong shape or values
 far outside the action statistics never enters the history; the reason is counted.
 Predictions for steps already past are never returned.
 """

@@ -1,6 +1,6 @@
 """Typed configuration: one schema, TOML layers merged by precedence, ``--set`` overrides.
 
-Precedence (DESIGN.md section 6), lowest first::
+Precedence (docs/design.md, 'Configuration'), lowest first::
 
     the schema's defaults < preset < robots/<name>/robot.toml < sim/tasks/<task>.toml
         < --config FILE < --set section.key=value
@@ -78,7 +78,7 @@ class RunConfig:
 
 @section("control")
 class ControlConfig:
-    """Rates and the step grid of the control loop (DESIGN.md section 3)."""
+    """Rates and the step grid of the control loop (docs/design.md, 'Time')."""
 
     action_hz: Annotated[
         float,
@@ -99,7 +99,8 @@ class ControlConfig:
 
 @section("ensemble")
 class EnsembleConfig:
-    """How the committee of predictions for one step becomes one action (vote-method.md 6-7)."""
+    """How the committee of predictions for one step becomes one action (docs/vote-method.md,
+    'Ensemble voting')."""
 
     kind: Annotated[
         EnsembleKind,

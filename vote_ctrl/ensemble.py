@@ -4,7 +4,7 @@ The committee is an array ``[n, d]`` (``d`` = 7 for Bridge actions), OLDEST chun
 last row is the newest chunk's prediction, the reference ``r``. Every rule here is stateless
 and is a convex combination of committee rows: :meth:`Ensemble.weights` returns the weights
 and :meth:`Ensemble.combine` returns ``weights @ committee``. Definitions follow
-``vote-method.md`` sections 6 and 7 exactly:
+docs/vote-method.md ('Ensemble voting', 'Baseline ensembles') exactly:
 
 - ``vote`` (VOTE): cosine of every prediction with r (``a.r / (|a||r| + 1e-7)``, over chosen
   dims), M = {s > tau}, N = the rest; output the uniform mean of M or N.
@@ -53,7 +53,7 @@ TieRule = Literal["upstream", "paper"]
 
 @runtime_checkable
 class Ensemble(Protocol):
-    """Stateless combination rule (DESIGN.md section 4)."""
+    """Stateless combination rule (docs/design.md, 'Policies and ensembles')."""
 
     name: str
 
@@ -187,7 +187,7 @@ class BlendEnsemble(_Base):
 
 
 class VoteEnsemble(_Base):
-    """VOTE ensemble voting (vote-method.md section 6).
+    """VOTE ensemble voting (docs/vote-method.md, 'Ensemble voting').
 
     Args:
         tau: cosine threshold in [-1, 1]; predictions with ``s > tau`` agree with the newest.

@@ -1,4 +1,4 @@
-"""What a run leaves behind (DESIGN.md section 7), in open formats (no pickle).
+"""What a run leaves behind (docs/design.md, 'Runs and records'), in open formats (no pickle).
 
 ``runs/<time>-<command>/``::
 

@@ -2,8 +2,8 @@
   OpenArm v10 (Enactic), ONE right arm (reflect = +1): 7 DOF + parallel gripper,
   hand-written MJCF.
 
-  Kinematics, joint limits and link masses follow openarm_description v10 (the project's
-  reference notes ../../../shared/reference/can-arms.md section 2). ONE file serves MuJoCo
+  Kinematics, joint limits and link masses follow openarm_description v10
+  (docs/can-protocols.md, 'OpenArm v10 kinematics and limits'). ONE file serves MuJoCo
   (simulation, mink IK) and Pinocchio (pinocchio.buildModelFromMJCF: FK, Jacobians, gravity).
 
   Frames and units: metres, radians, kilograms. The base frame is the world frame of this file

@@ -2,9 +2,9 @@
   AgileX PiPER (6-DOF arm + parallel gripper), hand-written MJCF.
 
   Kinematics, joint limits, masses and centres of mass follow the newer PiPER URDF convention
-  (piper_ros, link1 0.71 kg; the project's reference notes ../../../shared/reference/can-arms.md
-  section 1). ONE file serves MuJoCo (simulation, mink IK) and Pinocchio
-  (pinocchio.buildModelFromMJCF: FK, Jacobians, gravity).
+  (piper_ros, link1 0.71 kg; docs/can-protocols.md, 'PiPER kinematics'). ONE file serves
+  MuJoCo (simulation, mink IK) and Pinocchio (pinocchio.buildModelFromMJCF: FK, Jacobians,
+  gravity).
 
   Frames and units: metres, radians, kilograms. The base frame is the world frame of this file
   (base_link sits at the origin, z up, x forward). Every joint rotates about +z of its child

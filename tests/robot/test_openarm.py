@@ -10,7 +10,8 @@ import pytest
 from vote_ctrl.config import load_config
 from vote_ctrl.robot import Robot, load_robot
 
-# The published v10 limits of the right arm (../../shared/reference/can-arms.md section 2).
+# The published v10 limits of the right arm (docs/can-protocols.md, 'OpenArm v10 kinematics
+# and limits').
 LOWER = [-1.396263, -1.745329, -1.570796, 0.0, -1.570796, -0.785398, -1.570796]
 UPPER = [3.490659, 1.745329, 1.570796, 2.443461, 1.570796, 0.785398, 1.570796]
 LINK_MASSES = {

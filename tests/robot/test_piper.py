@@ -15,7 +15,7 @@ from vote_ctrl.config import load_config
 from vote_ctrl.resources import robot_dir
 from vote_ctrl.robot import Robot, RobotDescriptionError, load_robot
 
-# The published URDF limits (../../shared/reference/can-arms.md section 1).
+# The published URDF limits (docs/can-protocols.md, 'PiPER joint limits').
 LOWER = [-2.618, 0.0, -2.967, -1.745, -1.22, -2.0944]
 UPPER = [2.618, 3.14, 0.0, 1.745, 1.22, 2.0944]
 MASSES = {

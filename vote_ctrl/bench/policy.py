@@ -1,9 +1,10 @@
 """``vote-ctrl bench policy``: VOTE (one ``<ACT>`` forward per chunk) vs the autoregressive
 OpenVLA-style baseline (7 forward passes per action) on the SAME backbone, side by side.
 
-Method (the paper's, vote-method.md section 8): batch 1, the observation prepared once, 5
-warm-up calls, then ``timed_calls`` (>= 100 by default) timed calls of ``VotePolicy.predict``
-(the full path the planner uses: image/proprio to tensors, forward, unnormalize). Latency
+Method (the paper's, docs/vote-method.md, 'Decoding speed'): batch 1, the observation
+prepared once, 5 warm-up calls, then ``timed_calls`` (>= 100 by default) timed calls of
+``VotePolicy.predict`` (the full path the planner uses: image/proprio to tensors, forward,
+unnormalize). Latency
 p50/p99 and mean per call; actions per second = actions per call / mean latency (the paper's
 throughput); speed-up = ratio of actions per second against the baseline.
 
@@ -62,7 +63,8 @@ from vote_ctrl.policy.vote.tokenizer import Tokenizer
 CONFIG_NAMES: tuple[str, ...] = ("default", "openvla_shaped")
 INSTRUCTION = "What action should the robot take to pick the cup?"  # the paper's timing prompt
 OPENVLA_TEXT_VOCAB = 32000
-# OpenVLA bridge_orig statistics (vote-method.md section 4); timing does not depend on them
+# OpenVLA bridge_orig statistics (docs/vote-method.md, 'Action normalization'); timing does
+# not depend on them
 _BRIDGE_Q01 = [-0.028727, -0.041703, -0.026094, -0.080921, -0.092887, -0.207183, 0.0]
 _BRIDGE_Q99 = [0.028310, 0.040855, 0.040162, 0.081920, 0.077929, 0.203826, 1.0]
 PAPER_SPEEDUP = {"vote_chunk8": 24.4, "vote_chunk16": 48.8}  # A6000, vs OpenVLA

@@ -1,5 +1,5 @@
 """The arm's stages for the control loop: EE -> IK at action ticks, servo path -> driver at servo
-ticks (DESIGN.md section 2).
+ticks (docs/design.md, 'Data flow').
 
 - :class:`ArmActionStage` (an ``ActionStage``): the ensemble's action moves the commanded TCP
   target (Bridge convention, clipped, workspace box), the IK turns it into joint targets

@@ -1,6 +1,6 @@
 """The control loop: one action per action tick, one setpoint per servo tick.
 
-Two absolute deadline grids share one start time ``t0`` (DESIGN.md section 3)::
+Two absolute deadline grids share one start time ``t0`` (docs/design.md, 'Time')::
 
     action tick k: t0 + k / action_hz      servo tick j: t0 + j / servo_hz
 

@@ -5,7 +5,7 @@ fault. Thresholds come from ``[watchdog]`` (:class:`vote_ctrl.config.WatchdogCon
 their defaults live). Each ``check`` returns None or a message; the servo stage turns a
 message into a ``ControlFault`` so the runner e-stops the driver.
 
-Stale policy (DESIGN.md section 5, layer 6): when no prediction covers the current step the
+Stale policy (docs/design.md, 'Safety', layer 6): when no prediction covers the current step the
 loop holds (the arm decelerates to rest at its last target) and counts the step; if that lasts
 longer than ``stale_timeout_s`` (``first_chunk_timeout_s`` before the first chunk, which
 allows for policy warm-up), a fault is reported once per outage.

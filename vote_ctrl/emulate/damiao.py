@@ -1,6 +1,7 @@
 """Damiao DM-J motor firmware in MIT mode (OpenArm), one :class:`DamiaoMotor` per motor.
 
-Behaviour emulated (can-protocols.md "Damiao details", can-arms.md section 2):
+Behaviour emulated (docs/can-protocols.md, 'Damiao special frames and registers' and 'Damiao
+replies and errors'):
 
 - request/response: exactly one feedback reply per MIT command, special frame or refresh,
   on the motor's master id, ``D0 = status << 4 | id & 0xF``; no periodic stream;

@@ -1,12 +1,13 @@
 """AgileX PiPER controller firmware (protocol v2, classic layouts, firmware "S-V1.6-3").
 
-Behaviour emulated (can-protocols.md "AgileX PiPER" and "PiPER feedback layouts", can-arms.md
-section 1 "Firmware behaviour worth emulating"):
+Behaviour emulated (docs/can-protocols.md, 'PiPER frames, host to arm', 'PiPER feedback
+layouts' and 'PiPER behaviour and rates'):
 
 - **No per-command answer.** The arm publishes its feedback on its own: 0x2A1 status,
   0x2A5-0x2A7 joint angles, 0x2A8 gripper and 0x251-0x256 per-joint speed/current every
   :data:`HIGH_PERIOD_S` (200 Hz), 0x261-0x266 per-joint voltage/temperatures/status every
-  :data:`LOW_PERIOD_S` (40 Hz) (rates: the consistent inference of can-arms.md, not a spec).
+  :data:`LOW_PERIOD_S` (40 Hz) (rates: the consistent inference of docs/can-protocols.md,
+  'PiPER behaviour and rates', not a spec).
   The only answer to a host frame is the firmware text to a 0x4AF query.
 - **Start-up**: standby (control mode 0), every joint unpowered (limp: the arm rests).
 - **0x471** ``[7|0xFF, 02]`` enables the six joints after :data:`ENABLE_DELAY_S` (``[n, 02]``,
@@ -75,7 +76,8 @@ ESTOP_KD: tuple[float, ...] = (10.0, 10.0, 10.0, 2.0, 2.0, 2.0)
 ``gravity torque / kd``: J2/J3 carry up to ~5.6/4.7 N.m (arm stretched), so kd 10 keeps them
 under ~0.6 rad/s; the wrist joints carry < 1 N.m, so kd 2 gives < 0.5 rad/s."""
 JOINT_LIMITS_DEG = pp.FIRMWARE_LIMITS_DEG
-"""The firmware's joint limits J1..J6 (degrees, can-protocols.md), the same as robot.toml's."""
+"""The firmware's joint limits J1..J6 (degrees, docs/can-protocols.md, 'PiPER joint limits'),
+the same as robot.toml's."""
 BUS_VOLTAGE_V = 24.0
 DRIVER_TEMP_C = 38
 MOTOR_TEMP_C = 35

@@ -1,4 +1,4 @@
-"""The Policy protocol and the observation it sees (DESIGN.md section 4).
+"""The Policy protocol and the observation it sees (docs/design.md, 'Policies and ensembles').
 
 The policy package never imports the simulator: an observation is plain data.
 """

@@ -2,9 +2,9 @@
 
 The MIT command/reply frames carry position, velocity, gains and torque as unsigned integers
 spread over a fixed range per quantity; both ends must use the same range or every value is
-scaled wrong. Ranges here are the Damiao tables (../shared/reference/can-protocols.md); a motor
-reports its own PMAX/VMAX/TMAX in registers 21-23, which a driver should read at bring-up and
-prefer over this table (the public tables disagree, e.g. DM4340 VMAX 8 vs 10).
+scaled wrong. Ranges here are the Damiao tables (docs/can-protocols.md, 'Damiao motor
+ranges'); a motor reports its own PMAX/VMAX/TMAX in registers 21-23, which a driver should read
+at bring-up and prefer over this table (the public tables disagree, e.g. DM4340 VMAX 8 vs 10).
 
 Units: rad, rad/s, N.m; kp in N.m/rad, kd in N.m.s/rad. Ranges are symmetric: position in
 [-p_max, p_max], velocity in [-v_max, v_max], torque in [-t_max, t_max], kp in [0, kp_max],

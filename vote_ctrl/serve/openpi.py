@@ -1,4 +1,5 @@
-"""``vote-ctrl serve --protocol openpi``: the openpi websocket server (remote-protocols.md).
+"""``vote-ctrl serve --protocol openpi``: the openpi websocket server
+(docs/remote-protocols.md, 'openpi').
 
 Per connection: the metadata (:meth:`~vote_ctrl.serve.policy.ServedPolicy.metadata` plus the
 observation keys read) as one msgpack message, then in turn an observation map in, an action

@@ -1,4 +1,5 @@
-"""``vote-ctrl serve --protocol openvla``: the OpenVLA HTTP server (remote-protocols.md).
+"""``vote-ctrl serve --protocol openvla``: the OpenVLA HTTP server
+(docs/remote-protocols.md, 'OpenVLA').
 
 Routes: ``POST /act`` (an observation in, actions out), ``GET /metadata``
 (:meth:`~vote_ctrl.serve.policy.ServedPolicy.metadata` plus ``protocol``, ``variant`` and the

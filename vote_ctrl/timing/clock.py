@@ -2,7 +2,7 @@
 
 Time is a float in seconds on a monotonic axis. Deadlines are absolute: a loop computes the
 time of tick k as ``t0 + k / hz`` and sleeps until it, so no error accumulates over long runs
-(DESIGN.md section 3).
+(docs/design.md, 'Time').
 """
 
 from __future__ import annotations

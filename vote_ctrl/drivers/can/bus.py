@@ -6,12 +6,12 @@ every received frame to one handler on the Notifier's thread. What it guarantees
 handler:
 
 - **Its own frames never come back.** udp_multicast delivers a bus's own frames to itself even
-  with ``receive_own_messages=False`` (can-arms.md section 3), stamped anew on receipt; on that
-  interface every sent (id, data) is remembered (a multiset) and the first received frame
-  equal to one remembered is dropped as its echo and counted (``echoes``). The arms'
-  protocols send host and arm frames on different ids or with different payloads (PiPER's
-  firmware query 0x4AF: the request differs from the answer), so an echo is never mistaken
-  for a peer's frame. Frames flagged ``is_rx = False`` (local loopback) are dropped too.
+  with ``receive_own_messages=False`` (docs/can-protocols.md, 'Bus rules'), stamped anew on
+  receipt; on that interface every sent (id, data) is remembered (a multiset) and the first
+  received frame equal to one remembered is dropped as its echo and counted (``echoes``). The
+  arms' protocols send host and arm frames on different ids or with different payloads
+  (PiPER's firmware query 0x4AF: the request differs from the answer), so an echo is never
+  mistaken for a peer's frame. Frames flagged ``is_rx = False`` (local loopback) are dropped too.
 - **Error frames are not data.** Error frames are counted (``error_frames``); a bus-off
   (SocketCAN error class ``CAN_ERR_BUSOFF``), a bus state of ERROR (interfaces that report it)
   or ``send_failures_to_fault`` consecutive failed sends mark the bus off

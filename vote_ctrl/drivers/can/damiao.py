@@ -1,7 +1,8 @@
 """Damiao DM-J motor protocol (MIT mode, classic CAN, standard ids): pure frame codecs.
 
-Wire formats (see ../shared/reference/can-protocols.md; cross-checked against the vendor
-library ``damiao_motor`` 1.0.6 in tests/drivers/test_damiao_codec.py):
+Wire formats (see docs/can-protocols.md, 'Damiao MIT frames' and the Damiao sections after
+it; cross-checked against the vendor library ``damiao_motor`` 1.0.6 in
+tests/drivers/test_damiao_codec.py):
 
 MIT command, host -> motor, id = motor id (ESC_ID), 8 bytes, big-endian bit fields::
 

@@ -2,8 +2,8 @@
 
 Layouts are those of firmware up to S-V1.8-7 (from S-V1.8-8 the MIT move-mode code, 0x151 and
 0x2A1 change: read the firmware version first, see :func:`supports_classic_layouts`). Sources:
-../shared/reference/can-protocols.md and can-arms.md, checked against the vendor SDK
-``piper_sdk`` 0.6.2 (its ``C_PiperParserV2`` parser; cross-checks in
+docs/can-protocols.md ('PiPER frames, host to arm', 'PiPER feedback layouts'), checked against
+the vendor SDK ``piper_sdk`` 0.6.2 (its ``C_PiperParserV2`` parser; cross-checks in
 tests/drivers/test_piper_codec.py). Every frame is 8 bytes; multi-byte fields are big-endian.
 
 Host -> arm:
@@ -84,8 +84,8 @@ FIRMWARE_LIMITS_DEG: tuple[tuple[float, float], ...] = (
     (-70.0, 70.0),
     (-120.0, 120.0),
 )
-"""The arm firmware's joint limits J1..J6 (degrees, motor frame; can-protocols.md): a target
-outside is refused as "target over limit"."""
+"""The arm firmware's joint limits J1..J6 (degrees, motor frame; docs/can-protocols.md, 'PiPER
+joint limits'): a target outside is refused as "target over limit"."""
 JOINT_CTRL_IDS = (JOINT_CTRL_12, JOINT_CTRL_34, JOINT_CTRL_56)
 JOINT_FB_IDS = (JOINT_FB_12, JOINT_FB_34, JOINT_FB_56)
 N_JOINTS = 6
@@ -352,7 +352,8 @@ class MotorEnable:
     Attributes:
         motor: B0, 1..6 a joint, 7, or 0xFF. The sources disagree on 7: the vendor SDK's
             message docs say 7 = gripper and 0xFF = all, while its EnableArm/DisableArm default
-            to 7 documented as "all motors" (and can-arms.md sends 7 to enable the arm).
+            to 7 documented as "all motors" (the enable sequence in docs/can-protocols.md,
+            'PiPER behaviour and rates', sends 7).
         enable: B1 0x02 when True, 0x01 (disable: motor power is cut at once) when False.
     """
 
@@ -511,7 +512,7 @@ class ArmStatus:
 
     ``err_code`` is B6..B7 read as a big-endian uint16 (as the vendor parser does), so B6 is
     the high byte: bits 8..13 = J1..J6 angle over limit (B6 bits 0-5), bits 0..5 = J1..J6
-    communication error (B7 bits 0-5), matching can-protocols.md.
+    communication error (B7 bits 0-5), matching docs/can-protocols.md, 'PiPER feedback layouts'.
     """
 
     ctrl_mode: int

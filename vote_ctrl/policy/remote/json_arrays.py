@@ -1,4 +1,4 @@
-"""OpenVLA's json-numpy bodies, decoded strictly (remote-protocols.md, "OpenVLA").
+"""OpenVLA's json-numpy bodies, decoded strictly (docs/remote-protocols.md, 'Array encodings').
 
 An array travels as a JSON object (the format of the ``json_numpy`` package, 2.x)::
 

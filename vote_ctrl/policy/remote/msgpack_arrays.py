@@ -1,4 +1,5 @@
-"""openpi's msgpack array encoding, written here and strict (remote-protocols.md, "openpi").
+"""openpi's msgpack array encoding, written here and strict (docs/remote-protocols.md,
+'Array encodings').
 
 An array travels as a msgpack map with BYTES keys::
 

@@ -1,4 +1,4 @@
-"""The openpi wire: websocket + msgpack (remote-protocols.md, "openpi").
+"""The openpi wire: websocket + msgpack (docs/remote-protocols.md, 'openpi').
 
 On connect the server sends one msgpack message, its metadata (a map, maybe empty). Then,
 strictly in turn: the client sends an observation map, the server answers an action map

@@ -1,4 +1,5 @@
-"""The OpenVLA wire: HTTP ``POST /act`` with json-numpy bodies (remote-protocols.md, "OpenVLA").
+"""The OpenVLA wire: HTTP ``POST /act`` with json-numpy bodies (docs/remote-protocols.md,
+'OpenVLA').
 
 Each request is one POST of a JSON object, arrays in json-numpy form
 (:mod:`~vote_ctrl.policy.remote.json_arrays`), to the endpoint's path (``/act``):

@@ -5,8 +5,8 @@ Modules (one concept each):
 - ``tokenizer``: word-level instruction vocabulary with ``<pad> <bos> <unk> <ACT>``;
 - ``encoder``: camera image -> patch tokens;
 - ``decoder``: LLaMA-style decoder (RMSNorm, rotary, SwiGLU, causal SDPA, KV cache);
-- ``heads``: bottleneck and isotropic action heads (vote-method.md section 2) and the 256-bin
-  action discretization of the autoregressive baseline;
+- ``heads``: bottleneck and isotropic action heads and the 256-bin action discretization of
+  the autoregressive baseline (docs/vote-method.md, 'Action heads', 'Autoregressive baseline');
 - ``model``: ``ModelConfig`` and ``VoteModel``, which composes them (VOTE heads and the
   OpenVLA-style autoregressive baseline on the same backbone);
 - ``data``: the on-disk demonstration format (writer, reader), normalization statistics and the

@@ -40,10 +40,10 @@ Each ``episode_XXXXX.npz`` holds (T = steps of the episode):
 ``meta.json`` is rewritten (atomically) after every episode, so a collection that is
 interrupted leaves a readable dataset of the episodes finished so far.
 
-Normalization (vote-method.md section 4, OpenVLA "bounds_q99"): per-dim q01/q99 over every step
-of the dataset (``np.quantile``, linear interpolation); dims 0..5 normalized to [-1, 1] and
-clipped, the gripper left as it is. Proprio is standardized with its mean/std (our addition:
-the paper's models take no proprio).
+Normalization (docs/vote-method.md, 'Action normalization'; OpenVLA "bounds_q99"): per-dim
+q01/q99 over every step of the dataset (``np.quantile``, linear interpolation); dims 0..5
+normalized to [-1, 1] and clipped, the gripper left as it is. Proprio is standardized with its
+mean/std (our addition: the paper's models take no proprio).
 
 Chunks at episode ends: the chunk of step t holds actions t .. t+N-1; steps past the end are
 filled with the episode's last action and, by default (``pad="mask"``), flagged False in

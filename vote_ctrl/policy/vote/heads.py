@@ -1,4 +1,5 @@
-"""Action heads (vote-method.md section 2) and the 256-bin discretization of the AR baseline.
+"""Action heads and the 256-bin discretization of the AR baseline (docs/vote-method.md,
+'Action heads' and 'Autoregressive baseline').
 
 Bottleneck head (the paper's), W = H / 4:
 
@@ -12,7 +13,7 @@ Isotropic head (the ablation): the same residual MLP with every layer at width H
 (blocks still expand 4x, to 4H, as the bottleneck's do).
 
 Both output a chunk in *normalized* action space: dims 0..5 are trained against targets in
-[-1, 1], the gripper (dim 6) against [0, 1] (vote-method.md section 4).
+[-1, 1], the gripper (dim 6) against [0, 1] (docs/vote-method.md, 'Action normalization').
 
 Parameter count of a head with input H, width W, N actions, b blocks (LayerNorm has weight and
 bias, every Linear a bias): ``2H + (HW + W) + b(2W + 4W^2 + 4W + 4W^2 + W) + 2W + (7NW + 7N)``.

@@ -311,7 +311,7 @@ class VoteModel(nn.Module):
         lambda_aux: float = 0.0,
         delay: torch.Tensor | None = None,
     ) -> LossTerms:
-        """Training losses of one batch (vote-method.md section 3).
+        """Training losses of one batch (docs/vote-method.md, 'Training losses').
 
         ``actions [B, N', 7]`` normalized targets (N' >= chunk_size; the first chunk_size are
         used), ``action_mask [B, N']`` True where the target is a real step (False = padded past

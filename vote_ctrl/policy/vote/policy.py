@@ -1,4 +1,5 @@
-"""``VotePolicy``: a trained checkpoint behind the ``Policy`` protocol (DESIGN.md section 4).
+"""``VotePolicy``: a trained checkpoint behind the ``Policy`` protocol (docs/design.md,
+'Policies and ensembles').
 
 ``predict(obs)`` takes the observation's camera image (uint8 ``[S, S, 3]`` exactly at
 ``image_size``: the simulator renders at that size; nothing is resized here, a wrong size is an

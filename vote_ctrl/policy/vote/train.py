@@ -1,6 +1,7 @@
 """Training of the VOTE model (bottleneck / isotropic heads) and of the autoregressive baseline.
 
-Loss (vote-method.md section 3): ``L_total = lambda_token * L_token + lambda_action * L_action``
+Loss (docs/vote-method.md, 'Training losses'):
+``L_total = lambda_token * L_token + lambda_action * L_action``
 with defaults 0.01 / 0.99. ``L_action`` is the L1 in normalized action space for the VOTE heads
 and the cross-entropy over the 7 action-bin tokens for the autoregressive baseline; ``L_token``
 is the language-model cross-entropy over the instruction words and ``<ACT>``. AdamW

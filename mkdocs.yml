@@ -1,0 +1,31 @@
+site_name: vote-ctrl
+site_description: Real-time execution stack for action-chunking VLA robot policies
+docs_dir: docs
+theme:
+  name: material
+markdown_extensions:
+  - tables
+  - toc:
+      permalink: true
+nav:
+  - Home: index.md
+  - Commands: commands.md
+  - Design: design.md
+  - Execution under latency: execution.md
+  - Scenes and training: scenes.md
+  - "Hardware: CAN arms": hardware.md
+  - Remote policies: remote.md
+  - Measurements:
+      - measurements/index.md
+      - Real time: measurements/realtime.md
+      - Control-path cost: measurements/pipeline.md
+      - Ensembles on a noisy expert: measurements/ensembles.md
+      - The shipped policies: measurements/policies.md
+      - Decoding speed: measurements/decoding.md
+      - CAN bus: measurements/can.md
+      - Remote policies: measurements/remote.md
+  - Reference:
+      - The VOTE method: vote-method.md
+      - CAN protocols: can-protocols.md
+      - Remote protocols: remote-protocols.md
+  - Development: development.md
