@@ -1,5 +1,6 @@
-"""The package's imports point down only (DESIGN.md section 1): no module imports a higher
-layer, and neither packages nor modules form an import cycle.
+"""The package's imports point down only (docs/design.md, 'Layers'): no module imports a
+higher layer, and neither packages nor modules form an import cycle; no command builds on
+another command's module; nothing in the repository cites a document a clone lacks.
 
 Every ``import`` statement counts, module-level or inside a function (a deferred import is a
 dependency all the same); only imports under ``if TYPE_CHECKING:`` are skipped.
@@ -8,6 +9,7 @@ dependency all the same); only imports under ``if TYPE_CHECKING:`` are skipped.
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 import vote_ctrl
@@ -32,9 +34,11 @@ LAYERS: dict[str, int] = {
     "drivers": 2,
     "runtime": 3,
     "runlog": 4,
+    "record": 4,
     "sim": 5,
     "report": 5,
     "serve": 5,
+    "app": 6,
     "emulate": 6,
     "hw": 7,
     "bench": 8,
@@ -158,14 +162,16 @@ def test_no_module_cycle() -> None:
 
 
 def test_named_boundaries() -> None:
-    """The boundaries DESIGN.md names: control never imports runtime or sim; policy and
-    drivers never import the simulator."""
+    """The boundaries docs/design.md names: control never imports runtime or sim; policy and
+    drivers never import the simulator; the simulated world (sim/) never imports the
+    application layer."""
     graph = _graph()
     forbidden = {
         "control": {"runtime", "sim"},
         "policy": {"sim", "runtime"},
         "drivers": {"sim", "runtime"},
         "runtime": {"sim", "bench", "cli"},
+        "sim": {"app"},
     }
     bad = [
         f"{m} imports {d}"
@@ -176,8 +182,97 @@ def test_named_boundaries() -> None:
     assert not bad, "\n".join(sorted(bad))
 
 
+# The modules that implement one CLI command each: no other command builds on them (what
+# commands share lives in app.policy, app.summary, vote_ctrl.record).
+COMMAND_MODULES = {
+    "vote_ctrl.app.sim",
+    "vote_ctrl.app.evaluate",
+    "vote_ctrl.app.collect",
+    "vote_ctrl.hw.app",
+    "vote_ctrl.serve.app",
+    "vote_ctrl.emulate.app",
+}
+# bench loop times the sim command's own episodes (setup and series): allowed by name
+COMMAND_USES = {
+    ("vote_ctrl.bench.loop", "vote_ctrl.app.sim"),
+    ("vote_ctrl.app.evaluate", "vote_ctrl.app.sim"),
+}
+
+
+def command_violations(graph: dict[str, set[str]]) -> list[str]:
+    """Imports of a command module from another command's package (cli dispatches to all)."""
+    bad = []
+    for mod, deps in graph.items():
+        if mod == "vote_ctrl.cli" or mod in ("vote_ctrl.app",):
+            continue
+        for dep in deps & COMMAND_MODULES:
+            if mod != dep and (mod, dep) not in COMMAND_USES:
+                bad.append(f"{mod} imports the command module {dep}")
+    return sorted(bad)
+
+
+def test_no_command_builds_on_another_commands_module() -> None:
+    assert command_violations(_graph()) == []
+
+
+def test_the_command_rule_would_flag_hw_importing_a_sim_command() -> None:
+    graph = _graph()
+    graph["vote_ctrl.hw.plans"] = graph["vote_ctrl.hw.plans"] | {"vote_ctrl.app.sim"}
+    assert command_violations(graph) == [
+        "vote_ctrl.hw.plans imports the command module vote_ctrl.app.sim"
+    ]
+    assert all(m in graph for m in COMMAND_MODULES), "a command module was renamed"
+    assert not any(
+        m.startswith("vote_ctrl.sim.") and m.endswith((".app", ".evaluate")) for m in graph
+    )
+
+
+# Documents that live outside the repository (the team's notes): never cited by what ships.
+OUTSIDE = re.compile(
+    r"\.\./shared|DESIGN\.md|(?<![\w/])(vote-method|latency-methods|async-execution|can-arms|"
+    r"can-protocols|remote-protocols|action-spaces|dynamixel|widowx|libraries)\.md"
+)
+
+
+def outside_citations(text: str) -> list[str]:
+    """Lines of ``text`` citing a document outside the repository (a ``docs/`` page of the
+    same name is inside: ``docs/can-protocols.md`` is fine)."""
+    return [line.strip() for line in text.splitlines() if OUTSIDE.search(line)]
+
+
+def test_nothing_cites_a_document_outside_the_repository() -> None:
+    repo = ROOT.parent
+    files = [
+        *repo.joinpath("vote_ctrl").rglob("*.py"),
+        *repo.joinpath("tests").rglob("*.py"),
+        *repo.joinpath("robots").rglob("*.toml"),
+        *repo.joinpath("robots").rglob("*.xml"),
+        *repo.joinpath("sim").rglob("*.*"),
+        *repo.joinpath("config").rglob("*.toml"),
+        *repo.joinpath("docs").rglob("*.md"),
+        repo / "README.md",
+    ]
+    here = Path(__file__).resolve()
+    bad = [
+        f"{p.relative_to(repo)}: {line}"
+        for p in files
+        if p.is_file() and p.resolve() != here and p.suffix in (".py", ".toml", ".xml", ".md")
+        for line in outside_citations(p.read_text(errors="replace"))
+    ]
+    assert not bad, "\n".join(bad)
+
+
+def test_the_citation_rule_tells_inside_from_outside() -> None:
+    assert outside_citations("Ranges (../shared/reference/can-protocols.md)")
+    assert outside_citations("see DESIGN.md section 3")
+    assert outside_citations("vote-method.md section 6")
+    assert not outside_citations("see docs/vote-method.md, 'Ensemble voting'")
+    assert not outside_citations("docs/can-protocols.md and docs/design.md")
+
+
 def test_the_walk_sees_imports() -> None:
     """The walk itself works: it finds a known import and would flag an upward one."""
     graph = _graph()
-    assert "vote_ctrl.chunks" in graph["vote_ctrl.ensemble"] or graph["vote_ctrl.cli"]
-    assert any(_top(d) == "sim" for d in graph["vote_ctrl.cli"])
+    assert "vote_ctrl.config" in graph["vote_ctrl.ensemble"]
+    assert "vote_ctrl.app.sim" in graph["vote_ctrl.cli"]
+    assert any(_top(d) == "sim" for d in graph["vote_ctrl.app.sim"])

@@ -7,6 +7,7 @@ wrong and exits with code 2, without a traceback.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -326,7 +327,7 @@ def _sim_overrides(args: argparse.Namespace) -> list[str]:
     if getattr(args, "episodes", None) is not None:
         extra.append(f"sim.episodes={args.episodes}")
     if getattr(args, "latency_ms", None) is not None and args.command != "eval":
-        from vote_ctrl.sim.sweep import parse_latency
+        from vote_ctrl.app.sweep import parse_latency
 
         spec = parse_latency(args.latency_ms)
         extra += [
@@ -334,7 +335,7 @@ def _sim_overrides(args: argparse.Namespace) -> list[str]:
             for k, v in spec.keys.items()
         ]
     if getattr(args, "execution", None) is not None and args.command != "eval":
-        from vote_ctrl.sim.sweep import parse_executions
+        from vote_ctrl.app.sweep import parse_executions
 
         modes = parse_executions(args.execution)
         if len(modes) > 1:
@@ -352,7 +353,7 @@ def _sim_overrides(args: argparse.Namespace) -> list[str]:
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
-    from vote_ctrl.sim.app import SimOptions, sim_command
+    from vote_ctrl.app.sim import SimOptions, sim_command
 
     args.overrides = [*_sim_overrides(args), *args.overrides]
     opts = SimOptions(
@@ -362,10 +363,10 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from vote_ctrl.sim.evaluate import EvalOptions, eval_command
+    from vote_ctrl.app.evaluate import EvalOptions, eval_command
 
     args.overrides = [*_sim_overrides(args), *args.overrides]
-    from vote_ctrl.sim.sweep import parse_executions, parse_latencies
+    from vote_ctrl.app.sweep import parse_executions, parse_latencies
 
     opts = EvalOptions(
         ensembles=[e.strip() for e in args.ensembles.split(",") if e.strip()],
@@ -388,7 +389,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 
 def _cmd_collect(args: argparse.Namespace) -> int:
-    from vote_ctrl.sim.app import CollectOptions, collect_command
+    from vote_ctrl.app.collect import CollectOptions, collect_command
 
     if args.randomize:
         if args.preset and args.preset != RANDOMIZED_PRESET:
@@ -811,9 +812,12 @@ def _train_parser(sub: Any) -> None:
 
 
 def _cmd_list(args: argparse.Namespace) -> int:
-    from vote_ctrl.sim.catalog import listing
+    from vote_ctrl.sim.catalog import KINDS, listing
 
-    print(listing(args.kind))
+    if args.kind is not None:
+        print(listing(args.kind))
+        return 0
+    print("\n\n".join(f"{kind}:\n{listing(kind)}" for kind in KINDS))
     return 0
 
 
@@ -906,7 +910,12 @@ def build_parser() -> argparse.ArgumentParser:
     _can_parsers(sub)
     _serve_parser(sub)
     ls = sub.add_parser("list", help="what can be named: robots, tasks or policies, a line each")
-    ls.add_argument("kind", choices=("robots", "tasks", "policies"), help="what to list")
+    ls.add_argument(
+        "kind",
+        nargs="?",
+        choices=("robots", "tasks", "policies"),
+        help="what to list (default: all three)",
+    )
     ls.set_defaults(handler=_cmd_list)
     parser.set_defaults(handler=lambda a: _usage(parser))
     return parser
@@ -929,6 +938,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     handler: Handler = args.handler
     try:
         return handler(args)
+    except BrokenPipeError:  # the reader went away (`vote-ctrl config keys | head`): not an error
+        with contextlib.suppress(OSError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except VoteCtrlError as exc:
         print(f"vote-ctrl: error: {exc}", file=sys.stderr)
         return 2

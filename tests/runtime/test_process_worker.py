@@ -15,12 +15,13 @@ import numpy as np
 import pytest
 from doubles import RecordingDriver, RecordingStage, StepSource, start
 
+from vote_ctrl.app.policy import policy_inference
+from vote_ctrl.app.sim import setup
 from vote_ctrl.config import load_config
 from vote_ctrl.policy.base import Observation
 from vote_ctrl.runtime.inference import start_inference
 from vote_ctrl.runtime.runner import Runner
 from vote_ctrl.runtime.stack import BareStack
-from vote_ctrl.sim.app import policy_inference, setup
 from vote_ctrl.sim.driver import MujocoDriver
 from vote_ctrl.sim.observe import SimObservationSource
 from vote_ctrl.sim.session import run_episode
@@ -91,7 +92,7 @@ def scripted(*overrides: str):  # type: ignore[no-untyped-def]
 @pytest.mark.slow
 def test_a_killed_worker_is_held_counted_recorded_and_replaced_next_episode() -> None:
     s = scripted("watchdog.stale_timeout_s=0.5")
-    with policy_inference(s) as inf:
+    with policy_inference(s.config, s.host) as inf:
         first_pid = inf.pid  # type: ignore[attr-defined]
 
         def kill() -> None:
@@ -145,10 +146,11 @@ def test_the_control_process_never_imports_torch_in_process_mode() -> None:
     code = (
         "import sys\n"
         "from vote_ctrl.config import load_config\n"
-        "from vote_ctrl.sim.app import policy_inference, setup\n"
+        "from vote_ctrl.app.policy import policy_inference\n"
+        "from vote_ctrl.app.sim import setup\n"
         "from vote_ctrl.sim.session import run_episode\n"
         "s = setup(load_config(robot='widowx', task='pick_cube'))\n"
-        "with policy_inference(s) as inf:\n"
+        "with policy_inference(s.config, s.host) as inf:\n"
         "    ep = run_episode(s.config, s.robot, s.scene, s.task, inf, 0, max_steps=6)\n"
         "print(ep.run.planner.chunks, ep.run.inference['mode'], 'torch' in sys.modules)\n"
     )
@@ -167,7 +169,7 @@ def test_the_control_process_never_imports_torch_in_process_mode() -> None:
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs 2 CPUs")
 def test_control_and_worker_run_on_different_cpus() -> None:
     s = scripted()
-    with policy_inference(s) as inf:
+    with policy_inference(s.config, s.host) as inf:
         ep = run_episode(s.config, s.robot, s.scene, s.task, inf, 0, max_steps=3)
     cpus = ep.run.cpus
     assert cpus is not None and cpus.worker and cpus.control

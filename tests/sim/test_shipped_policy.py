@@ -11,10 +11,10 @@ from pathlib import Path
 import pytest
 from cli_runner import run_cli
 
+from vote_ctrl.app.policy import default_checkpoint, resolve_policy
 from vote_ctrl.config import load_config
 from vote_ctrl.policy.vote.checkpoint import OPTIMIZER_FILE, WEIGHTS_FILE, load_checkpoint
 from vote_ctrl.resources import robot_dir
-from vote_ctrl.sim.app import default_checkpoint, resolve_policy
 
 SHIPPED = robot_dir("widowx") / "policies" / "pick_cube"
 TASKS = ("pick_cube", "put_in_bowl")

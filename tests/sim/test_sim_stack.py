@@ -19,11 +19,10 @@ from vote_ctrl.policy.base import Observation
 from vote_ctrl.robot import Robot, load_robot
 from vote_ctrl.runlog import read_arrays
 from vote_ctrl.runtime.inference import start_inference
-from vote_ctrl.sim.app import expert_noise
-from vote_ctrl.sim.expert import ScriptedExpert
+from vote_ctrl.sim.expert import ScriptedExpert, expert_noise
 from vote_ctrl.sim.host import SimPolicyHost, host_spec
 from vote_ctrl.sim.scene import SimScene, build_scene
-from vote_ctrl.sim.session import EpisodeResult, run_episode, write_episode
+from vote_ctrl.sim.session import EpisodeResult, run_episode
 from vote_ctrl.sim.tasks import TaskSpec, load_task
 
 
@@ -299,7 +298,7 @@ def test_a_policy_that_raises_leaves_the_arm_held_and_the_run_recorded(  # type:
     assert np.abs(qd[-50:]).max() < 1e-3
     q = ep.servo_stage["q_measured_rad"]
     assert np.abs(q[-1] - q[-50]).max() < 2e-3
-    path = write_episode(tmp_path, 0, ep, config("pick_cube"))
+    path = ep.write(tmp_path, 0, config("pick_cube"))
     ticks = read_arrays(path / "ticks.npz")
     assert ticks["loop_held"].sum() == s["held_steps"] > 0
     summary = json.loads((path / "summary.json").read_text())

@@ -21,9 +21,10 @@ import mujoco
 import numpy as np
 import pytest
 
+from vote_ctrl.app.policy import policy_inference
+from vote_ctrl.app.sim import SimSetup, setup
 from vote_ctrl.config import Config, load_config
 from vote_ctrl.robot import load_robot
-from vote_ctrl.sim.app import SimSetup, policy_inference, run_episodes, setup
 from vote_ctrl.sim.render import SnapshotRenderer
 from vote_ctrl.sim.scene import (
     THIRD_PERSON_CAMERA,
@@ -33,7 +34,7 @@ from vote_ctrl.sim.scene import (
     scene_file,
     task_for_robot,
 )
-from vote_ctrl.sim.session import EpisodeResult
+from vote_ctrl.sim.session import EpisodeResult, run_episode
 from vote_ctrl.sim.tasks import load_task
 from vote_ctrl.sim.video import (
     BAND_HEIGHT_PX,
@@ -149,14 +150,13 @@ class Recorded:
 def rec(tmp_path_factory: pytest.TempPathFactory) -> Recorded:
     overrides = ["sim.policy=scripted", "planner.mode=thread", "sim.video_fps=10"]
     s = setup(load_config(robot="widowx", overrides=overrides))
-    with policy_inference(s) as inference:
-        results, _ = run_episodes(
-            s, [0], inference, run_dir=None, video_fps=s.config.sim.video_fps, quiet=True
+    with policy_inference(s.config, s.host) as inference:
+        ep = run_episode(
+            s.config, s.robot, s.scene, s.task, inference, 0, video_fps=s.config.sim.video_fps
         )
-    ep = results[0]
     assert ep.success and ep.frames
     path = tmp_path_factory.mktemp("video") / "ep.mp4"
-    assert write_video(path, s, ep, s.config) == path.resolve()
+    assert write_video(path, s.scene, s.camera, ep, s.config) == path.resolve()
     return Recorded(s, ep, path, np.asarray(iio.imread(path)))
 
 
@@ -313,7 +313,13 @@ def test_frame_lines_tell_step_committee_gripper_seed_and_result(rec: Recorded) 
     last = frame_lines(ep, ep.frames[-1].t_s, hz)
     assert first[0].startswith("step 0 ") and "committee" in first[0]
     assert "gripper open" in first[0] and "gripper closed" in last[0]  # grasped at the end
-    assert first[1] == last[1] == f"seed 0   result: success at step {ep.steps_to_success}"
+    # the outcome is told when it happens, never from the first frame
+    assert first[1] == "seed 0   result: running"
+    assert last[1] == f"seed 0   result: success at step {ep.steps_to_success}"
+    assert ep.steps_to_success is not None
+    at = ep.steps_to_success / hz + ep.run.loop.t0_s
+    before = [f for f in ep.frames if f.t_s < at - 1.0 / hz]
+    assert before and all("running" in frame_lines(ep, f.t_s, hz)[1] for f in before)
     assert first[2] == ep.episode.instruction
     assert last[0].startswith(f"step {ep.steps - 1} ")
 
@@ -366,7 +372,7 @@ def test_write_errors_become_one_line_video_errors_and_leave_no_file(
     path = tmp_path / "x.mp4"
     short = dataclasses.replace(rec.ep, frames=rec.ep.frames[:4])
     with pytest.raises(VideoError) as info:
-        write_video(path, rec.s, short, rec.config)
+        write_video(path, rec.s.scene, rec.s.camera, short, rec.config)
     msg = str(info.value)
     assert str(path) in msg and words in msg and "\n" not in msg, msg
     assert not path.exists()
@@ -378,10 +384,16 @@ def test_write_video_rechecks_the_path_and_needs_frames(rec: Recorded, tmp_path:
     gone.mkdir()
     shutil.rmtree(gone)  # removed while the episodes ran
     with pytest.raises(VideoError, match="does not exist"):
-        write_video(gone / "x.mp4", rec.s, rec.ep, rec.config)
+        write_video(gone / "x.mp4", rec.s.scene, rec.s.camera, rec.ep, rec.config)
     assert not gone.exists()
     with pytest.raises(VideoError, match="no frames"):
-        write_video(tmp_path / "x.mp4", rec.s, dataclasses.replace(rec.ep, frames=[]), rec.config)
+        write_video(
+            tmp_path / "x.mp4",
+            rec.s.scene,
+            rec.s.camera,
+            dataclasses.replace(rec.ep, frames=[]),
+            rec.config,
+        )
     assert list(tmp_path.iterdir()) == []
 
 
@@ -396,7 +408,7 @@ def test_the_video_shows_the_episodes_varied_scene_and_restores_the_model(
     s = setup(load_config(robot="widowx", overrides=overrides))
     model = s.scene.model
     before = (np.array(model.light_diffuse), np.array(model.geom_rgba), np.array(model.body_pos))
-    path = write_video(tmp_path / "varied.mp4", s, rec.ep, s.config)
+    path = write_video(tmp_path / "varied.mp4", s.scene, s.camera, rec.ep, s.config)
     varied = np.asarray(iio.imread(path))
     assert varied.shape == rec.frames.shape
     h = s.config.sim.video_height

@@ -32,8 +32,8 @@ import numpy as np
 from vote_ctrl.config import Config
 from vote_ctrl.drivers.can.airtime import frame_time_s, max_rate_hz
 from vote_ctrl.drivers.can.base import CanDriver, DriverError
+from vote_ctrl.drivers.can.factory import make_driver
 from vote_ctrl.emulate.process import EmulatorProcess, emulate_argv
-from vote_ctrl.hw.app import make_driver
 from vote_ctrl.robot import load_robot
 from vote_ctrl.robot.model import Robot
 from vote_ctrl.timing.clock import WallClock

@@ -80,7 +80,7 @@ def _mode_summary(blocks: list[Any]) -> dict[str, Any]:
     s_miss = a_miss = 0
     lat: list[np.ndarray] = []
     faults: list[str] = []
-    from vote_ctrl.sim.session import chunk_latencies_s
+    from vote_ctrl.record import chunk_latencies_s
 
     for ep in blocks:
         loop = ep.run.loop
@@ -140,7 +140,8 @@ def run_loop_bench(
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """``seconds`` of wall-clock loop per mode in blocks of ``block_s`` (see the module)."""
-    from vote_ctrl.sim.app import policy_inference, setup
+    from vote_ctrl.app.policy import policy_inference
+    from vote_ctrl.app.sim import setup
     from vote_ctrl.sim.session import run_episode
 
     if not (seconds > 0 and block_s > 0):
@@ -160,8 +161,8 @@ def run_loop_bench(
     stop = StopRequest()
     t_start = time.perf_counter()
     with (
-        policy_inference(setups["thread"]) as thread_inf,
-        policy_inference(setups["process"]) as process_inf,
+        policy_inference(setups["thread"].config, setups["thread"].host) as thread_inf,
+        policy_inference(setups["process"].config, setups["process"].host) as process_inf,
     ):
         inferences = {"thread": thread_inf, "process": process_inf}
         for p in range(pairs):

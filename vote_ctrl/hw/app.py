@@ -6,9 +6,9 @@
   measured pose to home (:mod:`vote_ctrl.hw.homing`), then the policy through
   :class:`~vote_ctrl.runtime.runner.Runner` on the wall clock. The run directory holds the
   bus traffic (``bus.log``, candump format) and, as ``sim`` records an episode,
-  ``episode_000/`` (``ticks.npz``, ``servo.npz``, ``chunks.csv``: every policy request with
-  its latency, status and a remote server's own time, ``faults.json``), so ``vote-ctrl
-  report`` plots it; the summary has ``sim``'s policy counts plus the bus counters.
+  ``episode_000/`` written by the same code as ``sim``'s (:mod:`vote_ctrl.record`: ticks,
+  servo, chunks.csv with every policy request, faults and the same summary row), so ``vote-ctrl
+  report`` plots it; the run summary is that row plus the bus counters.
 
 What the policy sees is the run's plan (:mod:`vote_ctrl.hw.plans`): an emulator's scene
 (``scripted``, a checkpoint or a server with ``hw.policy_camera = "emulator"``), OpenCV
@@ -26,23 +26,24 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from vote_ctrl.app.policy import one_action_warning, resolve_policy, warn_policy
+from vote_ctrl.app.summary import stop_words
 from vote_ctrl.config import Config, ResolvedConfig
 from vote_ctrl.drivers.can.base import CanDriver
+from vote_ctrl.drivers.can.factory import make_driver as make_can_driver
 from vote_ctrl.emulate.scene_link import DEFAULT_PORT
 from vote_ctrl.errors import VoteCtrlError
-from vote_ctrl.hw.homing import move_to
 from vote_ctrl.hw.plans import RunPlan, plan_for
+from vote_ctrl.policy.replay import replay_path
+from vote_ctrl.record import episode_summary, write_episode
 from vote_ctrl.robot import load_robot
 from vote_ctrl.robot.model import Robot
 from vote_ctrl.runlog import RunLog
 from vote_ctrl.runtime.clocks import build_clock
-from vote_ctrl.runtime.runner import Runner, RunResult
+from vote_ctrl.runtime.homing import Homing
+from vote_ctrl.runtime.runner import Runner
 from vote_ctrl.runtime.signals import stop_signals
 from vote_ctrl.runtime.stack import ArmStack
-from vote_ctrl.sim.app import one_action_warning
-from vote_ctrl.sim.session import chunk_latencies_s
 from vote_ctrl.timing.clock import Clock
 
 
@@ -57,18 +58,8 @@ class HwOptions:
 
 
 def make_driver(robot: Robot, config: Config, clock: Clock, record_path: Path | None) -> CanDriver:
-    """The CAN driver of the robot's ``[robot.motors] protocol``."""
-    motors = robot.description.motors
-    if motors is None:
-        raise VoteCtrlError(f"robot {robot.name!r} has no [robot.motors] table: not a CAN arm")
-    args = (robot, config.can, config.control.servo_hz, clock)
-    if motors.protocol == "damiao_mit":
-        from vote_ctrl.drivers.can.damiao_driver import DamiaoDriver
-
-        return DamiaoDriver(*args, record_path=record_path, log=_warn)
-    from vote_ctrl.drivers.can.piper_driver import PiperDriver
-
-    return PiperDriver(*args, record_path=record_path, log=_warn)
+    """The robot's CAN driver, its warnings on stderr."""
+    return make_can_driver(robot, config, clock, record_path, log=_warn)
 
 
 def _warn(msg: str) -> None:
@@ -96,19 +87,39 @@ def check_command(resolved: ResolvedConfig, opts: HwOptions) -> int:
                     "error": driver.describe_fault(fb) if fb.fault else None,
                 }
             )
+        if driver.motors.gripper is not None:
+            g = driver.motors.gripper.motor
+            fb = driver.feedback[g.motor_id]
+            rows.append(
+                {
+                    "joint": "gripper",
+                    "motor_id": g.motor_id,
+                    "position_rad": None,
+                    "opening": round(float(state.gripper), 4),
+                    "temperature_c": [round(t, 1) for t in fb.temp_c],
+                    "status": fb.status,
+                    "error": driver.describe_fault(fb) if fb.fault else None,
+                }
+            )
     finally:
         driver.close()
     if opts.json:
         print(json.dumps({"robot": robot.name, "bus": driver.bus.label, "joints": rows}))
         return 0
-    grip = " and the gripper" if driver.motors.gripper is not None else ""
-    print(f"{robot.name} on {driver.bus.label}: {len(rows)} joints{grip} answered; nothing enabled")
-    print(f"{'joint':<12} {'motor':>5} {'position':>10} {'temp C':>12}  state")
+    joints = [r for r in rows if r["joint"] != "gripper"]
+    grip = " and the gripper" if len(rows) > len(joints) else ""
+    print(
+        f"{robot.name} on {driver.bus.label}: {len(joints)} joints{grip} answered; nothing enabled"
+    )
+    print(f"{'joint':<12} {'motor':>5} {'position':>14} {'temp C':>12}  state")
     for r in rows:
         temps = "/".join(f"{t:g}" for t in r["temperature_c"])
+        if r["position_rad"] is None:  # the gripper: how far open, 0 closed .. 1 open
+            where = f"{r['opening']:>8.3f} open"
+        else:
+            where = f"{r['position_rad']:>8.4f} rad "
         print(
-            f"{r['joint']:<12} 0x{r['motor_id']:02X}  {r['position_rad']:>8.4f} rad {temps:>12}  "
-            f"{r['error'] or 'ok'}"
+            f"{r['joint']:<12} 0x{r['motor_id']:02X}  {where:>14} {temps:>12}  {r['error'] or 'ok'}"
         )
     return 0
 
@@ -130,47 +141,13 @@ def _confirm(robot: Robot, cfg: Config, opts: HwOptions) -> None:
         raise VoteCtrlError("not confirmed: nothing was enabled")
 
 
-def _write_episode(
-    log: RunLog, result: RunResult, stack: ArmStack, summary: dict[str, Any]
-) -> None:
-    """The run's one episode as ``sim`` records one (``episode_000/``: ticks and servo
-    arrays, chunks.csv, faults.json, summary.json), so ``vote-ctrl report`` plots it."""
-    ep = RunLog(log.path / "episode_000")
-    loop = result.loop
-    ticks = {f"loop_{k}": v for k, v in loop.action.as_arrays().items()}
-    ticks.update({f"arm_{k}": v for k, v in stack.action_stage.record.as_arrays().items()})
-    ticks["t0_s"] = np.array(loop.t0_s)
-    ep.write_arrays("ticks", ticks)
-    servo = {f"loop_{k}": v for k, v in loop.servo.as_arrays().items()}
-    servo.update({f"arm_{k}": v for k, v in stack.servo_stage.record.as_arrays().items()})
-    ep.write_arrays("servo", servo)
-    ep.write_chunks(result.chunks)
-    ep.write_json("faults", [dataclasses.asdict(f) for f in loop.faults])
-    ep.write_json("summary", {k: summary[k] for k in ("seed", "success", "stopped_by")})
-
-
-def _policy_counts(result: RunResult) -> dict[str, Any]:
-    """What the policy side did, as ``sim``'s summary counts it (chunks.csv has each request:
-    latency and, for a remote policy, the server's own time)."""
-    lat = chunk_latencies_s(result.chunks)
-    pl = result.planner
-    return {
-        "chunks": pl.chunks,
-        "policy_errors": pl.errors,
-        "invalid_chunks": int(sum(pl.invalid.values())),
-        "stale_dropped": result.history.stale_predictions_dropped,
-        "held_steps": result.loop.held_steps,
-        "latency_p50_ms": round(float(np.quantile(lat, 0.5)) * 1e3, 3) if lat.size else None,
-        "latency_p99_ms": round(float(np.quantile(lat, 0.99)) * 1e3, 3) if lat.size else None,
-        "last_policy_error": pl.last_error or None,
-    }
-
-
 def hw_command(resolved: ResolvedConfig, opts: HwOptions) -> int:
     """Run the policy on the CAN arm (see the module docstring)."""
     cfg = _wall(resolved.config)
     robot = load_robot(cfg.run.robot)
     plan = plan_for(cfg, robot, opts.scene_port)
+    if replay_path(cfg.sim.policy) is None:
+        warn_policy(resolved, resolve_policy(cfg))
     try:
         return _run(resolved, cfg, robot, plan, opts)
     finally:
@@ -201,24 +178,12 @@ def _run(
         t0 = time.perf_counter()
         success: list[bool] = []
         result = None
-        homed = False
         with stop_signals() as stop:
             inference = start_inference(cfg, plan.host)
             warning = one_action_warning(cfg, inference.chunk_size)
             if warning:
                 print(f"vote-ctrl hw: warning: {warning}", file=sys.stderr)
             try:
-                state = driver.connect()
-                driver.enable()
-                homed = move_to(
-                    driver,
-                    clock,
-                    robot.home_q,
-                    cfg.control.servo_hz,
-                    cfg.hw.home_speed_rad_s,
-                    stop=stop,
-                )
-                driver.hold()  # the keeper holds home while the runner primes the policy
                 stack = ArmStack.build(cfg, robot, driver, max_steps=plan.max_steps)
                 until = None
                 if plan.success is not None:
@@ -230,21 +195,35 @@ def _run(
                             success.append(True)
                         return ok
 
+                # the Runner owns the life cycle: connect, enable, home, prime, run, rest, close
                 runner = Runner(
-                    cfg, stack, inference, source=plan.source(driver), driver=driver, clock=clock
+                    cfg,
+                    stack,
+                    inference,
+                    source=plan.source(driver),
+                    driver=driver,
+                    clock=clock,
+                    homing=Homing(robot.home_q, cfg.hw.home_speed_rad_s, cfg.control.servo_hz),
                 )
-                if homed:
-                    result = runner.run(
-                        episode={"seed": plan.seed},
-                        max_steps=plan.max_steps,
-                        until=until,
-                        stop=stop,
-                    )
+                result = runner.run(
+                    episode={"seed": plan.seed},
+                    max_steps=plan.max_steps,
+                    until=until,
+                    stop=stop,
+                    on_start=lambda: print(
+                        "vote-ctrl hw: at home, policy ready: running (Ctrl-C brings the "
+                        "arm to rest)",
+                        file=out,
+                        flush=True,
+                    ),
+                )
                 final = driver.state()  # the last feedback, from before close() let go
             finally:
                 inference.close()
                 driver.close()
-            loop = result.loop if result is not None else None
+            loop = result.loop if result.started else None
+            homed = bool(result.homed)
+            initial = result.initial_state
             summary: dict[str, Any] = {
                 "robot": robot.name,
                 "task": plan.task or None,
@@ -253,7 +232,7 @@ def _run(
                 "seed": plan.seed,
                 "success": bool(success) if plan.success is not None else None,
                 "homed": homed,
-                "initial_q": [round(float(x), 4) for x in state.q],
+                "initial_q": [round(float(x), 4) for x in initial.q] if initial else None,
                 "final_q": [round(float(x), 4) for x in final.q],
                 "action_ticks": len(loop.action) if loop else 0,
                 "servo_ticks": len(loop.servo) if loop else 0,
@@ -261,20 +240,39 @@ def _run(
                 "motor_faults": driver.fault_messages(),
                 "stopped_by": (loop.stopped_by if loop else None) or stop.reason or "completed",
                 "interrupted": bool(loop.interrupted) if loop else stop.requested,
-                "rested": bool(result.rested) if result else False,
+                "rested": bool(result.rested),
                 "can": driver.stats(),
                 "wall_s": round(time.perf_counter() - t0, 2),
                 "run_dir": str(log.path),
             }
-            if result is not None:
-                summary |= _policy_counts(result)
-                _write_episode(log, result, stack, summary)
+            if result.started:
+                row = episode_summary(
+                    result,
+                    stack.counters(),
+                    seed=plan.seed,
+                    success=summary["success"],
+                    instruction=plan.instruction or None,
+                    ik_unreachable=stack.action_stage.unreachable,
+                )
+                # the run's keys win (stopped_by from the signal, faults as the loop saw them)
+                summary = row.row() | summary
+                write_episode(
+                    log.path,
+                    0,
+                    result,
+                    (stack.action_stage.record.as_arrays(), stack.servo_stage.record.as_arrays()),
+                    stack.counters(),
+                    row,
+                    cfg,
+                )
             if cfg.can.record:
                 summary["bus_log"] = str(log.path / "bus.log")
             log.write_json("summary", summary)
         verdict = {True: "success", False: "no success", None: "done"}[summary["success"]]
         print(
-            f"{verdict}; stopped by {summary['stopped_by']}; {summary['servo_ticks']} servo ticks; "
+            f"{verdict}; {stop_words(summary['stopped_by'])}; "
+            f"{summary['servo_ticks']} servo ticks; "
+            f"{summary['servo_ticks']} servo ticks; "
             f"faults: {len(summary['faults'])}; record {log.path}",
             file=out,
         )

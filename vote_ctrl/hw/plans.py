@@ -31,7 +31,7 @@ from vote_ctrl.policy.replay import load_actions
 from vote_ctrl.policy.vote.meta import read_policy_info
 from vote_ctrl.robot.model import Robot
 from vote_ctrl.runtime.host import HostSpec
-from vote_ctrl.sim.app import expert_config
+from vote_ctrl.sim.expert import expert_config
 from vote_ctrl.sim.host import host_spec
 from vote_ctrl.sim.observe import snapshot_state
 from vote_ctrl.sim.scene import build_scene, task_for_robot
@@ -194,8 +194,8 @@ def replay_plan(cfg: Config, path: Path) -> RunPlan:
 
 def plan_for(cfg: Config, robot: Robot, scene_port: int) -> RunPlan:
     """The plan of ``cfg.sim.policy`` and the ``[hw]`` camera sources."""
+    from vote_ctrl.app.policy import resolve_policy
     from vote_ctrl.policy.replay import replay_path
-    from vote_ctrl.sim.app import resolve_policy
 
     replay = replay_path(cfg.sim.policy)
     if replay is not None:

@@ -133,6 +133,10 @@ def serve(channel: Channel, host: PolicyHost) -> None:
             channel.send(_result_frame(_infer(host, int(msg.fields["id"]), msg)))
 
 
+TRACEBACK_ENV = "VOTE_CTRL_TRACEBACK"
+"""Set (to anything) to have the worker print the stack of a policy that cannot start."""
+
+
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
     if len(args) != 2:
@@ -155,7 +159,9 @@ def main(argv: list[str] | None = None) -> int:
                 )
             )
         except Exception as exc:
-            traceback.print_exc(file=sys.stderr)
+            # the control process prints the one line; the stack only when asked for
+            if os.environ.get(TRACEBACK_ENV):
+                traceback.print_exc(file=sys.stderr)
             channel.send(encode("fatal", {"error": describe_error(exc)}))
             return 1
         serve(channel, host)

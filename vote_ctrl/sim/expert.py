@@ -44,6 +44,7 @@ import numpy.typing as npt
 import pinocchio as pin
 
 from vote_ctrl.chunks import ACTION_DIM
+from vote_ctrl.config import Config
 from vote_ctrl.policy.base import Observation
 from vote_ctrl.robot.description import ActionSpec, Workspace
 from vote_ctrl.robot.model import Robot
@@ -547,3 +548,20 @@ class ScriptedExpert:
 
 def _xyz(x: float, y: float, z: float) -> FloatArray:
     return np.array([x, y, z], dtype=np.float64)
+
+
+def expert_noise(config: Config) -> ExpertNoise | None:
+    """The expert's noise from ``[sim]`` (None: a clean expert)."""
+    s = config.sim
+    if s.noise_translation_m == 0 and s.noise_rotation_rad == 0 and s.wrong_mode_prob == 0:
+        return None
+    return ExpertNoise(
+        translation_sigma_m=s.noise_translation_m,
+        rotation_sigma_rad=s.noise_rotation_rad,
+        wrong_mode_prob=s.wrong_mode_prob,
+    )
+
+
+def expert_config(config: Config) -> ExpertConfig:
+    """The scripted expert's motion parameters from ``[sim]``."""
+    return ExpertConfig(square_up=config.sim.expert_square_up)

@@ -1,5 +1,5 @@
 """One simulated episode through the whole stack: planner -> voting -> EE -> IK -> Ruckig ->
-safety filter -> MuJoCo (DESIGN.md sections 1-3).
+safety filter -> MuJoCo.
 
 :func:`run_episode` builds what is particular to a simulated episode (the episode draw, the
 clock, the MuJoCo driver, the observation source, the success check) and hands the rest to the
@@ -20,10 +20,10 @@ import numpy as np
 
 from vote_ctrl.config import Config
 from vote_ctrl.control.servo import ServoCounters
+from vote_ctrl.record import EpisodeSummary, episode_summary, write_episode
 from vote_ctrl.robot.model import Robot
 from vote_ctrl.runtime.clocks import build_clock
 from vote_ctrl.runtime.inference import Inference
-from vote_ctrl.runtime.planner import ChunkRecord
 from vote_ctrl.runtime.runner import Runner, RunResult
 from vote_ctrl.runtime.signals import StopRequest
 from vote_ctrl.runtime.stack import ArmStack
@@ -31,7 +31,6 @@ from vote_ctrl.sim.driver import MujocoDriver
 from vote_ctrl.sim.observe import SimObservationSource
 from vote_ctrl.sim.scene import SimScene, SimSnapshot, task_for_robot
 from vote_ctrl.sim.tasks import Episode, SuccessChecker, TaskSpec, sample_episode
-from vote_ctrl.timing.jitter import Percentiles
 
 
 @dataclass
@@ -48,12 +47,6 @@ class FrameTap:
         if now_s >= self._next_t:
             self.frames.append(self.driver.snapshot())
             self._next_t = (now_s if self._next_t == -math.inf else self._next_t) + 1.0 / self.fps
-
-
-def chunk_latencies_s(records: list[ChunkRecord]) -> np.ndarray:
-    """Observation-to-ready latency (s) of every chunk that entered the history inside the
-    loop (the primed chunk was computed before the clock started: left out)."""
-    return np.array([r.t_ready_s - r.t_obs_s for r in records if r.status == "ok" and not r.primed])
 
 
 @dataclass
@@ -74,52 +67,34 @@ class EpisodeResult:
     rested: bool
     extra: dict[str, Any] = field(default_factory=dict)
 
+    def record(self) -> EpisodeSummary:
+        """The episode's typed summary row (:mod:`vote_ctrl.record`)."""
+        return episode_summary(
+            self.run,
+            self.servo_counters,
+            seed=self.seed,
+            success=self.success,
+            steps_to_success=self.steps_to_success,
+            instruction=self.episode.instruction,
+            ik_unreachable=int(self.extra.get("ik_unreachable", 0)),
+        )
+
     def summary(self) -> dict[str, Any]:
         """One JSON-ready row of the per-episode table."""
-        loop = self.run.loop
-        lat = chunk_latencies_s(self.run.chunks)
-        pl = Percentiles.of(lat) if lat.size else None
-        committee = loop.action["committee"]
-        moving = committee > 0
-        ages = loop.action["age_mean"][moving]
-        step_mm = np.linalg.norm(loop.action["action"][moving, :3], axis=1) * 1e3
-        return {
-            "seed": self.seed,
-            "instruction": self.episode.instruction,
-            "success": self.success,
-            "steps": self.steps,
-            "steps_to_success": self.steps_to_success,
-            "action_ticks": len(loop.action),
-            "servo_ticks": len(loop.servo),
-            "deadline_misses": loop.action_misses + loop.servo_misses,
-            "action_misses": loop.action_misses,
-            "servo_misses": loop.servo_misses,
-            "held_steps": loop.held_steps,
-            "committee_mean": float(committee.mean()) if committee.size else 0.0,
-            "committee_age_mean": float(ages.mean()) if ages.size else None,
-            "translation_mm_per_step": float(step_mm.mean()) if step_mm.size else None,
-            "waiting_steps": int(loop.action["waiting"].sum()),
-            "chunks": self.run.planner.chunks,
-            "policy_errors": self.run.planner.errors,
-            "invalid_chunks": int(sum(self.run.planner.invalid.values())),
-            "invalid_reasons": dict(self.run.planner.invalid),
-            "last_policy_error": self.run.planner.last_error or None,
-            "stale_dropped": self.run.history.stale_predictions_dropped,
-            "safety_interventions": self.servo_counters.interventions,
-            "safety_brakes": (
-                self.servo_counters.filter_brakes + self.servo_counters.smoother_brakes
-            ),
-            "ik_unreachable": self.extra.get("ik_unreachable", 0),
-            "latency_p50_ms": round(pl.p50_us / 1e3, 3) if pl else None,
-            "latency_p99_ms": round(pl.p99_us / 1e3, 3) if pl else None,
-            "faults": [f"{f.kind}: {f.message}" for f in loop.faults],
-            "stopped_by": loop.stopped_by,
-            "interrupted": loop.interrupted,
-            "started": self.run.started,
-            "rested": self.rested,
-            "policy_worker_exits": self.run.planner.worker_exits,
-            "policy_hung": self.run.planner.hung,
-        }
+        return self.record().row()
+
+    def write(self, run_dir: Path, index: int, config: Config) -> Path:
+        """Write the episode under ``run_dir/episode_NNN/`` (see
+        :func:`vote_ctrl.record.write_episode`)."""
+        return write_episode(
+            run_dir,
+            index,
+            self.run,
+            (self.action_stage, self.servo_stage),
+            self.servo_counters,
+            self.record(),
+            config,
+        )
 
 
 def run_episode(
@@ -195,39 +170,3 @@ def run_episode(
             "ee_clipped": stack.action_stage.clipped,
         },
     )
-
-
-def write_episode(run_dir: Path, index: int, ep: EpisodeResult, config: Config) -> Path:
-    """Write one episode's arrays and records under ``run_dir/episode_NNN/``."""
-    from vote_ctrl.runlog import RunLog
-
-    log = RunLog(run_dir / f"episode_{index:03d}")
-    loop = ep.run.loop
-    ticks = {f"loop_{k}": v for k, v in loop.action.as_arrays().items()}
-    ticks.update({f"arm_{k}": v for k, v in ep.action_stage.items()})
-    ticks["t0_s"] = np.array(loop.t0_s)
-    log.write_arrays("ticks", ticks)
-    servo = {f"loop_{k}": v for k, v in loop.servo.as_arrays().items()}
-    servo.update({f"arm_{k}": v for k, v in ep.servo_stage.items()})
-    log.write_arrays("servo", servo)
-    log.write_chunks(ep.run.chunks)
-    log.write_json("faults", [dataclasses.asdict(f) for f in loop.faults])
-    log.write_json(
-        "summary",
-        ep.summary()
-        | {
-            "servo_counters": dataclasses.asdict(ep.servo_counters),
-            "planner": dataclasses.asdict(ep.run.planner),
-            "history": {
-                "added": ep.run.history.added,
-                "rejected": dict(ep.run.history.rejected),
-                "stale_predictions_dropped": ep.run.history.stale_predictions_dropped,
-            },
-            "action_jitter": loop.action_jitter(config.control.action_hz).to_dict(),
-            "servo_jitter": loop.servo_jitter(config.control.servo_hz).to_dict(),
-            "cpus": ep.run.cpus.to_dict() if ep.run.cpus else None,
-            "inference": ep.run.inference,
-            "realtime": ep.run.realtime.to_dict() if ep.run.realtime else None,
-        },
-    )
-    return log.path

@@ -1,10 +1,11 @@
-"""``--video FILE.mp4``: an H.264 MP4 of the first episode, seen by the scene's ``video``
-camera, with a text band below the image (step, time, committee size, gripper, seed, result,
-instruction).
+"""``--video FILE.mp4``: an H.264 MP4 of every episode of the run, one after the other, seen
+by the scene's ``video`` camera, with a text band below the image (step, time, committee size,
+gripper; episode, seed and the result so far; instruction).
 
-Frames are state snapshots taken on the control thread during the episode (a copy of
-qpos/qvel, see :class:`~vote_ctrl.sim.session.FrameTap`); they are rendered here, after the
-episode, on the calling thread, never on the control thread.
+Frames are state snapshots taken on the control thread during an episode (a copy of
+qpos/qvel, see :class:`~vote_ctrl.sim.session.FrameTap`); they are rendered here right after
+that episode, on the calling thread, never on the control thread, and let go
+(:class:`VideoRecorder`). The band says "success at step N" from step N on, never before.
 
 Camera: ``video`` when the scene has one (sim/scenes/tabletop.xml: the whole workspace from
 the side, at a distance), else ``third_person``.
@@ -29,7 +30,7 @@ import math
 import struct
 from collections.abc import Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -41,9 +42,6 @@ from vote_ctrl.sim.render import ImageArray, SnapshotRenderer
 from vote_ctrl.sim.scene import THIRD_PERSON_CAMERA, SimScene
 from vote_ctrl.sim.session import EpisodeResult
 from vote_ctrl.sim.variation import SceneBase, SceneDraw, SceneVariation
-
-if TYPE_CHECKING:
-    from vote_ctrl.sim.app import SimSetup
 
 VIDEO_CAMERA = "video"
 """The scene camera the video uses when the scene has it (else ``third_person``)."""
@@ -164,12 +162,18 @@ def add_text_band(image: ImageArray, lines: list[str]) -> ImageArray:
     return frame
 
 
-def result_text(ep: EpisodeResult) -> str:
-    """The episode's seed and outcome (known: the video is rendered after the episode)."""
+def result_text(ep: EpisodeResult, step: int | None = None) -> str:
+    """The episode's seed and outcome as known at action step ``step`` (None: at its end):
+    a success shows from the step it happened, the final outcome from the last step."""
     loop = ep.run.loop
-    if ep.success:
-        at = f" at step {ep.steps_to_success}" if ep.steps_to_success is not None else ""
+    last = step is None or step >= ep.steps - 1
+    # steps_to_success counts the steps run: the success came during step steps_to_success - 1
+    sts = ep.steps_to_success
+    if ep.success and (step is None or sts is None or step >= sts - 1):
+        at = f" at step {sts}" if sts is not None else ""
         outcome = f"success{at}"
+    elif not last:
+        outcome = "running"
     elif loop.interrupted:
         outcome = f"interrupted ({loop.stopped_by}) at step {ep.steps}"
     else:
@@ -177,10 +181,10 @@ def result_text(ep: EpisodeResult) -> str:
     return f"seed {ep.seed}   result: {outcome}"
 
 
-def frame_lines(ep: EpisodeResult, t_s: float, action_hz: float) -> list[str]:
+def frame_lines(ep: EpisodeResult, t_s: float, action_hz: float, episode: str = "") -> list[str]:
     """Band text for clock time ``t_s`` (s): step, time since the loop start (s), committee
-    size (HOLD when the arm held its pose), commanded gripper; the seed and result; the
-    instruction."""
+    size (HOLD when the arm held its pose), commanded gripper; the episode (``episode``, e.g.
+    ``"episode 2/5   "``), seed and result so far; the instruction."""
     loop = ep.run.loop
     k = math.floor((t_s - loop.t0_s) * action_hz + 1e-9)
     steps = loop.action["step"]
@@ -194,7 +198,7 @@ def frame_lines(ep: EpisodeResult, t_s: float, action_hz: float) -> list[str]:
     return [
         f"step {max(k, 0)}   t {t_s - loop.t0_s:5.2f} s   committee {committee}"
         f"{'  HOLD' if held else ''}   gripper {gtext}",
-        result_text(ep),
+        episode + result_text(ep, max(k, 0)),
         ep.episode.instruction,
     ]
 
@@ -230,95 +234,151 @@ def _first_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
 
 
-def write_video(path: str | Path, s: SimSetup, ep: EpisodeResult, config: Config) -> Path:
-    """Render ``ep``'s frames to an H.264 MP4 at ``config.sim.video_fps`` (frames per second
-    of simulated time) and return its absolute path.
+class VideoRecorder:
+    """One MP4 for a series of episodes: :meth:`add` renders an episode's frames right after
+    it ends (in its scene draw) and appends them; :meth:`close` finishes the file.
 
-    The path is checked again (:func:`check_video_path`; the folder may have changed while
-    the episodes ran); an existing file is replaced. Frames: :func:`frame_size` of
-    ``sim.video_width`` x ``sim.video_height`` (the camera image, then the text band).
+    Failures are :class:`VideoError` naming the path (never a traceback); after one, what was
+    written is removed and the recorder refuses further episodes (``error`` keeps why), so the
+    run goes on and is recorded while the video is reported lost.
+    """
+
+    def __init__(self, path: str | Path, scene: SimScene, camera: str, config: Config) -> None:
+        self.target = check_video_path(path)
+        self.shown = f"--video {path}"
+        self.scene = scene
+        self.policy_camera = camera
+        self.config = config
+        self.fps = config.sim.video_fps
+        self.error: str | None = None
+        self.episodes = 0
+        self.total: int | None = None
+        """Episodes the run asked for (the band says "episode i/total")."""
+        self._renderer: SnapshotRenderer | None = None
+        self._writer: Any = None
+
+    def _open(self) -> None:
+        import imageio_ffmpeg  # type: ignore[import-untyped]  # no stubs, no py.typed
+
+        w, h = self.config.sim.video_width, self.config.sim.video_height
+        try:
+            self._renderer = SnapshotRenderer(self.scene, w, h, camera=video_camera(self.scene))
+        except ValueError as exc:
+            raise VideoError(f"{self.shown}: {exc}") from None
+        out_w, out_h = frame_size(w, h)
+        self._writer = imageio_ffmpeg.write_frames(
+            f"file:{self.target}",  # "file:": no ffmpeg protocol is read from "a:b.mp4"
+            (out_w, out_h),
+            fps=self.fps,
+            codec="libx264",
+            pix_fmt_in="rgb24",
+            pix_fmt_out="yuv420p",
+            quality=7,
+            macro_block_size=1,  # the size is already even; never let ffmpeg rescale
+            ffmpeg_log_level="error",
+        )
+        self._writer.send(None)  # starts ffmpeg
+
+    def add(self, ep: EpisodeResult) -> None:
+        """Render and append ``ep``'s frames (nothing after an error)."""
+        if self.error is not None:
+            return
+        try:
+            if self._writer is None:
+                self._open()
+            assert self._renderer is not None
+            self.episodes += 1
+            of = f"/{self.total}" if self.total else ""
+            label = f"episode {self.episodes}{of}   "
+            with _episode_scene(self.scene, self.policy_camera, ep, self.config):
+                for snap in ep.frames:
+                    image = self._renderer.render(snap)
+                    lines = frame_lines(ep, snap.t_s, self.config.control.action_hz, label)
+                    self._writer.send(np.ascontiguousarray(add_text_band(image, lines)))
+        except VideoError as exc:
+            self._fail(str(exc))
+        except (OSError, RuntimeError, ValueError) as exc:
+            self._fail(self._why(exc))
+
+    def close(self) -> Path | None:
+        """Finish the file: its path, or None (no episode recorded a frame, or an error)."""
+        if self._writer is None:
+            if self.error is None and not self.episodes:
+                return None
+            if self.error is None:
+                self._fail(f"{self.shown}: the episodes recorded no frames")
+            return None
+        try:
+            self._writer.close()  # waits for ffmpeg to write the file's end
+            self._writer = None
+            if not _has_movie_box(self.target):
+                self._fail(
+                    f"{self.shown}: the encoder did not finish the file (see ffmpeg's messages "
+                    "above)"
+                )
+        except (OSError, RuntimeError, ValueError) as exc:
+            self._writer = None
+            self._fail(self._why(exc))
+        finally:
+            if self._renderer is not None:
+                self._renderer.close()
+                self._renderer = None
+        return self.target if self.error is None else None
+
+    def _why(self, exc: BaseException) -> str:
+        why = _first_line(exc)
+        if "Broken pipe" in why:  # ffmpeg quit (it printed why, above)
+            why += "; the encoder quit, see its messages above"
+        return f"{self.shown}: cannot write the video ({why})"
+
+    def _fail(self, message: str) -> None:
+        self.error = message
+        if self._writer is not None:
+            with contextlib.suppress(Exception):
+                self._writer.close()
+            self._writer = None
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        with contextlib.suppress(OSError):
+            self.target.unlink()
+
+
+def write_video(
+    path: str | Path, scene: SimScene, camera: str, ep: EpisodeResult, config: Config
+) -> Path:
+    """Render one episode ``ep`` to an H.264 MP4 at ``config.sim.video_fps`` and return its
+    absolute path (:class:`VideoRecorder` for one episode).
 
     Raises:
         VideoError: the path is refused, the episode recorded no frames, or rendering or
-            encoding failed (an OSError, the encoder quitting, an unfinished file); what was
-            written of the file is removed. The message names the path; never a traceback.
+            encoding failed; what was written of the file is removed.
     """
-    target = check_video_path(path)
-    shown = f"--video {path}"
+    rec = VideoRecorder(path, scene, camera, config)
     if not ep.frames:
-        raise VideoError(f"{shown}: the episode recorded no frames")
-    w, h = config.sim.video_width, config.sim.video_height
-    with _episode_scene(s, ep, config):
-        return _write(target, shown, s, ep, config, w, h)
+        raise VideoError(f"{rec.shown}: the episode recorded no frames")
+    rec.add(ep)
+    out = rec.close()
+    if out is None:
+        raise VideoError(rec.error or f"{rec.shown}: no video written")
+    return out
 
 
 @contextlib.contextmanager
-def _episode_scene(s: SimSetup, ep: EpisodeResult, config: Config) -> Iterator[None]:
-    """``s.scene``'s model as the policy saw episode ``ep`` (``[scene]``: lights, colours,
+def _episode_scene(
+    scene: SimScene, camera_name: str, ep: EpisodeResult, config: Config
+) -> Iterator[None]:
+    """``scene``'s model as the policy saw episode ``ep`` (``[scene]``: lights, colours,
     textures, distractors; the policy camera moved, not the video's) for the block, then as
     the scene file has it."""
     variation = SceneVariation(config.scene)
     if variation.is_identity:
         yield
         return
-    model, camera = s.scene.model, s.scene.camera_id(s.camera)
-    base = SceneBase.of_scene(s.scene)
+    model, camera = scene.model, scene.camera_id(camera_name)
+    base = SceneBase.of_scene(scene)
     try:
         variation.draw(ep.seed, ep.episode).apply(model, base, camera)
         yield
     finally:
         SceneDraw().apply(model, base, camera)
-
-
-def _write(
-    target: Path, shown: str, s: SimSetup, ep: EpisodeResult, config: Config, w: int, h: int
-) -> Path:
-    try:
-        renderer = SnapshotRenderer(s.scene, w, h, camera=video_camera(s.scene))
-    except ValueError as exc:
-        raise VideoError(f"{shown}: {exc}") from None
-    finished = False
-    try:
-        _encode(target, renderer, ep, config)
-        if not _has_movie_box(target):
-            raise VideoError(
-                f"{shown}: the encoder did not finish the file (see ffmpeg's messages above)"
-            )
-        finished = True
-    except (OSError, RuntimeError, ValueError) as exc:
-        why = _first_line(exc)
-        if "Broken pipe" in why:  # ffmpeg quit (it printed why, above)
-            why += "; the encoder quit, see its messages above"
-        raise VideoError(f"{shown}: cannot write the video ({why})") from None
-    finally:
-        renderer.close()
-        if not finished:
-            with contextlib.suppress(OSError):
-                target.unlink()
-    return target
-
-
-def _encode(target: Path, renderer: SnapshotRenderer, ep: EpisodeResult, config: Config) -> None:
-    """Render and encode every frame of ``ep`` into ``target`` (errors propagate)."""
-    import imageio_ffmpeg  # type: ignore[import-untyped]  # no stubs, no py.typed
-
-    out_w, out_h = frame_size(renderer.width, renderer.height)
-    writer = imageio_ffmpeg.write_frames(
-        f"file:{target}",  # "file:": no ffmpeg protocol is read from a name like "a:b.mp4"
-        (out_w, out_h),
-        fps=config.sim.video_fps,
-        codec="libx264",
-        pix_fmt_in="rgb24",
-        pix_fmt_out="yuv420p",
-        quality=7,
-        macro_block_size=1,  # the size is already even; never let ffmpeg rescale
-        ffmpeg_log_level="error",
-    )
-    try:
-        writer.send(None)  # starts ffmpeg
-        for snap in ep.frames:
-            image = renderer.render(snap)
-            frame = add_text_band(image, frame_lines(ep, snap.t_s, config.control.action_hz))
-            writer.send(np.ascontiguousarray(frame))
-    finally:
-        writer.close()  # waits for ffmpeg to write the file's end

@@ -5,7 +5,7 @@ differences in success come from the ensembles alone. The table is printed and s
 Markdown and JSON: rows are policies, columns ensembles, cells success % over the episodes.
 
 A sweep (``--latency-ms`` with several values, ``--execution sync,async``; see
-:mod:`vote_ctrl.sim.sweep`) runs every ensemble in every (latency, execution) cell on the same
+:mod:`vote_ctrl.app.sweep`) runs every ensemble in every (latency, execution) cell on the same
 seeds; the table's rows are then ``policy @ latency execution``, and the sweep's Markdown table
 and PNG plot show success (Wilson 95 %) and steps to success against latency.
 """
@@ -21,6 +21,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from vote_ctrl.app.policy import policy_inference
+from vote_ctrl.app.sim import run_episodes, setup
+from vote_ctrl.app.summary import summarize
+from vote_ctrl.app.sweep import LatencySpec, sweep_markdown, sweep_plot, wilson_interval
 from vote_ctrl.config import Config, ResolvedConfig
 from vote_ctrl.ensemble import ENSEMBLES
 from vote_ctrl.errors import VoteCtrlError
@@ -29,9 +33,6 @@ from vote_ctrl.policy.remote.client import is_remote
 from vote_ctrl.runlog import RunLog
 from vote_ctrl.runtime.signals import StopRequest, stop_signals
 from vote_ctrl.schema import SchemaError
-from vote_ctrl.sim.app import policy_inference, run_episodes, setup, summarize
-from vote_ctrl.sim.session import write_episode
-from vote_ctrl.sim.sweep import LatencySpec, sweep_markdown, sweep_plot, wilson_interval
 
 
 def parse_noise(text: str | None) -> dict[str, float]:
@@ -217,7 +218,7 @@ def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
                     if is_remote(s.policy_name)
                     else Path(s.policy_name).name
                 )
-                with policy_inference(s) as inference:
+                with policy_inference(s.config, s.host) as inference:
                     for lat, exe in cells:
                         if stop.requested:
                             break
@@ -245,21 +246,20 @@ def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
                             if sweep:
                                 name += "-" + cell.replace(" ", "_").replace(",", "")
                             sub = log.path / name
-                            results, ep_rows = run_episodes(
+                            sub.mkdir(parents=True, exist_ok=True)
+                            series = run_episodes(
                                 s,
                                 seeds,
                                 inference,
-                                run_dir=None,
+                                run_dir=sub,
+                                # the failures are kept (and an interrupted one)
+                                keep=lambda ep: not ep.success,
                                 stop=stop,
                                 label=f"{row_label} {ens}",
                                 quiet=args.quiet,
                             )
-                            sm = summarize(ep_rows, results)
-                            sub.mkdir(parents=True, exist_ok=True)
-                            for i, ep in enumerate(results):
-                                if not ep.success:  # keep the failures (and an interrupted one)
-                                    write_episode(sub, i, ep, s.config)
-                            RunLog(sub).write_json("summary", sm | {"per_episode": ep_rows})
+                            sm = summarize(series)
+                            RunLog(sub).write_json("summary", sm | {"per_episode": series.rows})
                             row["success"][ens] = sm["success_rate"]
                             row["episodes"][ens] = sm["episodes"]
                             row["steps_to_success"][ens] = sm["steps_to_success_mean"]

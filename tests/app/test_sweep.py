@@ -11,8 +11,8 @@ from typing import Any
 import pytest
 from cli_runner import run_cli
 
+from vote_ctrl.app.sweep import parse_executions, parse_latencies, parse_latency, wilson_interval
 from vote_ctrl.errors import VoteCtrlError
-from vote_ctrl.sim.sweep import parse_executions, parse_latencies, parse_latency, wilson_interval
 
 SWEEP = (
     "eval",

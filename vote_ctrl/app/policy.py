@@ -1,0 +1,151 @@
+"""Which policy a command runs and how it starts, for every command that runs one (``sim``,
+``eval``, ``hw``, ``bench``): ``--policy`` resolved (``scripted``, ``default``, a checkpoint
+directory, a server), what a checkpoint's own settings replace of what was asked (warned,
+recorded), and the inference started before any episode and closed after the last.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from vote_ctrl.config import DEFAULT_TASK, DEFAULTS, Config, ResolvedConfig
+from vote_ctrl.errors import VoteCtrlError
+from vote_ctrl.policy.remote.client import RemoteError, is_remote, parse_endpoint
+from vote_ctrl.resources import robot_dir
+from vote_ctrl.runtime.host import HostSpec
+from vote_ctrl.runtime.inference import Inference, PolicyStartError, start_inference
+
+
+class PolicyChoiceError(VoteCtrlError):
+    """``--policy`` names nothing usable."""
+
+
+def default_checkpoint(robot: str, task: str) -> Path | None:
+    """The checkpoint shipped for ``robot`` and ``task`` (robots/<robot>/policies/<task>/)."""
+    path = robot_dir(robot) / "policies" / task
+    return path if (path / "config.json").is_file() else None
+
+
+def resolve_policy(config: Config) -> str:
+    """``scripted``, a server (``ws://...``, ``http://...``: checked, not yet connected) or a
+    checkpoint directory, from ``sim.policy``."""
+    choice = config.sim.policy
+    if is_remote(choice):
+        try:
+            return parse_endpoint(choice).url
+        except RemoteError as exc:
+            raise PolicyChoiceError(str(exc)) from None
+    if choice == "default":
+        ckpt = default_checkpoint(config.run.robot, config.run.task or DEFAULT_TASK)
+        return str(ckpt) if ckpt is not None else "scripted"
+    if choice == "scripted":
+        return "scripted"
+    path = Path(choice).expanduser()
+    if path.is_dir():
+        return str(path)
+    expected = (
+        "expected 'scripted', 'default', a checkpoint directory or a server (ws://HOST:PORT "
+        "for openpi, http://HOST:PORT/act for OpenVLA)"
+    )
+    if path.exists():
+        raise PolicyChoiceError(
+            f"--policy {choice!r}: is a file, not a checkpoint directory (a checkpoint is the "
+            f"folder holding config.json and model.safetensors: give {str(path.parent)!r}?)"
+        )
+    if "/" in choice or "." in choice:  # meant as a path
+        raise PolicyChoiceError(f"--policy {choice!r}: no such file or directory ({expected})")
+    raise PolicyChoiceError(f"--policy {choice!r}: {expected}")
+
+
+def given(resolved: ResolvedConfig, key: str) -> str | None:
+    """Where ``key`` was set (``--chunk``, a file), or None when it is the default."""
+    origin = resolved.origin.get(key, DEFAULTS)
+    return None if origin == DEFAULTS else origin
+
+
+def in_effect(resolved: ResolvedConfig, values: dict[str, Any], why: str) -> ResolvedConfig:
+    """``resolved`` with ``values`` (dotted keys) replacing what was asked: a key the user set
+    to something else gets a warning naming where it was set, and the record says ``why``
+    (``config.toml`` in the run directory is the configuration that ran)."""
+    config, origin = resolved.config, dict(resolved.origin)
+    for key, value in values.items():
+        section, name = key.split(".")
+        asked = getattr(getattr(config, section), name)
+        if asked == value:
+            continue
+        where = given(resolved, key)
+        if where is not None:
+            print(
+                f"vote-ctrl: warning: {key} = {asked!r} (from {where}) does not apply: {why} "
+                f"gives {value!r}, which is what runs and is recorded",
+                file=sys.stderr,
+            )
+        part = dataclasses.replace(getattr(config, section), **{name: value})
+        config = dataclasses.replace(config, **{section: part})
+        origin[key] = why
+    return dataclasses.replace(resolved, config=config, origin=origin)
+
+
+def policy_warnings(resolved: ResolvedConfig, policy: str) -> list[str]:
+    """What the user asked that the resolved ``policy`` does not honour, one line each:
+    ``[remote]`` keys set for a local policy, and ``--policy default`` where no checkpoint
+    ships (the scripted expert runs: it reads the simulator's state, not images)."""
+    out = []
+    if not is_remote(policy):
+        for f in dataclasses.fields(resolved.config.remote):
+            where = given(resolved, f"remote.{f.name}")
+            if where is not None:
+                out.append(
+                    f"remote.{f.name} (from {where}) does not apply: the policy is not a server "
+                    f"({policy}); [remote] configures ws:// and http:// policies only"
+                )
+    cfg = resolved.config
+    if policy == "scripted" and cfg.sim.policy == "default":
+        out.append(
+            f"no policy ships for robot {cfg.run.robot} and task {cfg.run.task or DEFAULT_TASK}: "
+            "--policy default runs the scripted expert, which reads the simulator's privileged "
+            "state (object poses), not the cameras; give a checkpoint or a server to run a "
+            "learned policy"
+        )
+    return out
+
+
+def warn_policy(resolved: ResolvedConfig, policy: str) -> None:
+    """Print :func:`policy_warnings` on stderr."""
+    for line in policy_warnings(resolved, policy):
+        print(f"vote-ctrl: warning: {line}", file=sys.stderr)
+
+
+def one_action_warning(config: Config, chunk_size: int) -> str | None:
+    """A policy answering one action per request (OpenVLA's server) predicts the action of the
+    observation's own step, which is past once the answer arrives: with ``control.step_offset
+    = 0`` every such action would be dropped as stale. The warning, or None."""
+    if chunk_size == 1 and config.control.step_offset == 0:
+        return (
+            "the policy answers one action per request, for the step of its observation: that "
+            "step is past when the answer arrives, so every action would be dropped as stale; "
+            "set control.step_offset=1 to execute each at the next step"
+        )
+    return None
+
+
+@contextlib.contextmanager
+def policy_inference(config: Config, host: HostSpec) -> Iterator[Inference]:
+    """The command's inference (worker process or thread, ``planner.mode``), started and
+    loaded before any episode; stopped at the end whatever happens."""
+    try:
+        inference = start_inference(config, host)
+    except PolicyStartError as exc:
+        raise VoteCtrlError(f"the policy could not start: {exc}") from None
+    warning = one_action_warning(config, inference.chunk_size)
+    if warning:
+        print(f"vote-ctrl: warning: {warning}", file=sys.stderr)
+    try:
+        yield inference
+    finally:
+        inference.close()
