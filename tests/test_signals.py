@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from watch import LineWatcher
 
 from vote_ctrl.policy.vote.data import DemoDataset
 from vote_ctrl.runlog import read_arrays
@@ -65,6 +66,7 @@ def gone(pid: int, timeout: float = 5.0) -> bool:
 
 def test_sigterm_to_a_wall_clock_sim_rests_the_arm_and_exits_143(tmp_path: Path) -> None:
     proc = launch(
+        "-v",  # the planner says when each chunk is ready: the wait below is on that
         "sim",
         "--robot",
         "widowx",
@@ -78,10 +80,13 @@ def test_sigterm_to_a_wall_clock_sim_rests_the_arm_and_exits_143(tmp_path: Path)
         cwd=tmp_path,
     )
     worker = wait_for_worker(proc)
-    time.sleep(2.5)  # the worker started, warmed, primed; the loop is running
+    assert proc.stderr is not None and proc.stdout is not None
+    err_lines = LineWatcher(proc, proc.stderr)
+    # the first episode's loop runs and its arm moves: its fourth chunk is in
+    err_lines.wait_for("ready for step 4,")
     proc.send_signal(signal.SIGTERM)
-    out, err = proc.communicate(timeout=60)
-    assert proc.returncode == 143, err
+    out = proc.stdout.read()
+    assert proc.wait(timeout=60) == 143, err_lines.close()
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["stopped_by"] == "SIGTERM" and summary["rested"] is True
     assert summary["interrupted_episodes"] == 1 and summary["episodes"] == 0
@@ -115,11 +120,11 @@ def interrupt_collect(cwd: Path, out_dir: Path, written: str, *args: str) -> str
         *args,
         cwd=cwd,
     )
-    t_end = time.monotonic() + 120
-    while not list(out_dir.glob(written)) and time.monotonic() < t_end:
+    t_end = time.monotonic() + 300
+    while not list(out_dir.glob(written)):  # an episode is kept: the next one is under way
         assert proc.poll() is None, proc.communicate()
-        time.sleep(0.1)
-    time.sleep(1.0)
+        assert time.monotonic() < t_end, "no episode was written"
+        time.sleep(0.1)  # polls for the file (the wait is on the file, not on this)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=90)
     assert proc.returncode == 130, err
@@ -166,10 +171,12 @@ def test_sighup_stops_an_eval_series_and_marks_the_table(tmp_path: Path) -> None
         cwd=tmp_path,
     )
     wait_for_worker(proc)
-    time.sleep(3.0)
+    assert proc.stderr is not None and proc.stdout is not None
+    err_lines = LineWatcher(proc, proc.stderr)
+    err_lines.wait_for("none  [")  # the first episode of the first cell is done
     proc.send_signal(signal.SIGHUP)
-    out, err = proc.communicate(timeout=60)
-    assert proc.returncode == 129, err
+    out = proc.stdout.read()
+    assert proc.wait(timeout=60) == 129, err_lines.close()
     table = json.loads(out.strip().splitlines()[-1])
     assert table["stopped_by"] == "SIGHUP"
     row = table["rows"][0]

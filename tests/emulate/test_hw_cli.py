@@ -11,15 +11,15 @@ import os
 import signal
 import subprocess
 import sys
-import time
 import uuid
 from pathlib import Path
 
 import can
 import pytest
+from cli_runner import run_cli
+from emulated_bus import TIMING_SLACK, emulator
+from watch import LineWatcher
 
-from tests.cli_runner import run_cli
-from tests.emulated_bus import TIMING_SLACK, emulator
 from vote_ctrl.config import CanConfig
 from vote_ctrl.emulate.emulator import Emulator
 from vote_ctrl.robot import load_robot
@@ -42,8 +42,10 @@ def test_check_reads_the_joints_and_enables_nothing(tmp_path: Path) -> None:
         )
         assert res.returncode == 0, res.stderr
         out = json.loads(res.stdout.strip().splitlines()[-1])
-        assert [j["joint"] for j in out["joints"]] == list(load_robot("openarm").joint_names)
+        names = [*load_robot("openarm").joint_names, "gripper"]
+        assert [j["joint"] for j in out["joints"]] == names  # the gripper has its row
         assert all(j["error"] is None and len(j["temperature_c"]) == 2 for j in out["joints"])
+        assert 0.0 <= out["joints"][-1]["opening"] <= 1.0
         assert not any(m.enabled for m in emu.firmware.motors.values())  # type: ignore[attr-defined]
         text = run_cli(
             "hw",
@@ -57,6 +59,8 @@ def test_check_reads_the_joints_and_enables_nothing(tmp_path: Path) -> None:
             cwd=tmp_path,
         )
         assert "nothing enabled" in text.stdout and "joint1" in text.stdout
+        assert "7 joints and the gripper answered" in text.stdout
+        assert any(ln.startswith("gripper ") and " open " in ln for ln in text.stdout.splitlines())
 
 
 def test_a_missing_arm_is_one_line_and_exit_2(tmp_path: Path) -> None:
@@ -146,15 +150,13 @@ def test_sigint_during_a_hw_run_rests_disables_and_records(tmp_path: Path) -> No
             cwd=tmp_path,
             env=env,
         )
-        # Wait until the policy runs (the record directory exists and homing is done), then
-        # interrupt.
-        deadline = time.monotonic() + 40
-        while time.monotonic() < deadline and not list(tmp_path.glob("runs/*-hw/bus.log")):
-            time.sleep(0.2)
-        time.sleep(9.0)
+        # Wait until it says the policy runs (homed, primed), then interrupt.
+        assert hw.stderr is not None and hw.stdout is not None
+        err_lines = LineWatcher(hw, hw.stderr)
+        err_lines.wait_for("policy ready: running")
         hw.send_signal(signal.SIGINT)
-        out, err = hw.communicate(timeout=40)
-    assert hw.returncode == 130, err
+        out = hw.stdout.read()
+        assert hw.wait(timeout=60) == 130, err_lines.close()
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["interrupted"] and summary["stopped_by"] == "SIGINT", summary
     run_dir = Path(summary["run_dir"])

@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_runner import run_cli
+from emulated_bus import TIMING_SLACK
 
-from tests.cli_runner import run_cli
-from tests.emulated_bus import TIMING_SLACK
 from vote_ctrl.config import CanConfig
 from vote_ctrl.emulate.emulator import Emulator
 from vote_ctrl.hw.cameras import CameraError, OpenCVCamera, parse_source

@@ -131,6 +131,13 @@ def _connect_enable(rig: Rig) -> np.ndarray:
 # -- bring-up -----------------------------------------------------------------------------------
 
 
+def test_a_second_connect_is_an_error(rig: Rig) -> None:
+    """One owner of the life cycle: connecting a connected driver is a mistake, said."""
+    rig.driver.connect()
+    with pytest.raises(DriverError, match=r"connect\(\) in state 'connected'"):
+        rig.driver.connect()
+
+
 def test_firmware_limits_match_robot_toml(robot: Robot) -> None:
     lo = np.radians([a for a, _ in FIRMWARE_LIMITS_DEG])
     hi = np.radians([b for _, b in FIRMWARE_LIMITS_DEG])

@@ -497,6 +497,14 @@ class Planner:
                 execution="sync" if p.sync else "async",
             )
         )
+        if status == "ok" and log.isEnabledFor(logging.INFO):  # `vote-ctrl -v`
+            log.info(
+                "planner: chunk %d (observed at step %d) ready for step %d, %.1f ms",
+                res.request_id,
+                p.step,
+                start,
+                (t_ready - p.t_obs_s) * 1e3,
+            )
 
     def _record(
         self, rid: int, p: _Pending, t_ready: float, compute_s: float, status: str, detail: str

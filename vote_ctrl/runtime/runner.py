@@ -1,16 +1,19 @@
 """One episode through the whole stack: the life cycle shared by ``sim``, ``eval``,
-``collect``, ``bench`` and ``hw`` (DESIGN.md sections 2, 3 and 5).
+``collect``, ``bench`` and ``hw`` (docs/design.md, 'Data flow', 'Time' and 'Safety').
 
 Life cycle of :meth:`Runner.run`, in order:
 
-1. ``driver.connect()`` (reads the joints, never moves), ``stack.warm_up(q)``: Ruckig, the QP
-   filter and the IK pay their first-call costs.
+1. ``driver.connect()`` (reads the joints, never moves; a driver connects once). With a
+   :class:`~vote_ctrl.runtime.homing.Homing` phase (hardware): ``driver.enable()``, the slow
+   move home, ``driver.hold()``. Then ``stack.warm_up(q)``: Ruckig, the QP filter and the IK
+   pay their first-call costs.
 2. ``inference.reset(episode)``; the first real observation; ``planner.prime``: the policy
    warms up on it (renderer, first forward pass) and computes its chunk. If that fails, the
-   arm is never enabled (fault ``policy_not_ready``).
-3. ``driver.enable()``; the stack starts from the joints measured now; the primed chunk is
-   put in the history for step 0 at ``t0``; the episode's clock starts at ``t0``. So no stage
-   is cold when tick 0 runs.
+   policy never takes the arm (fault ``policy_not_ready``; without homing it was never
+   enabled).
+3. ``driver.enable()`` (unless homing enabled it); the stack starts from the joints measured
+   now; the primed chunk is put in the history for step 0 at ``t0``; the episode's clock
+   starts at ``t0``. So no stage is cold when tick 0 runs.
 4. The control loop, on the wall clock with the real-time measures of ``[realtime]`` (the
    control thread pinned away from the worker, SCHED_FIFO where allowed, the garbage collector
    paused), until the episode ends, a fault, or a stop request (a signal).
@@ -48,6 +51,7 @@ from vote_ctrl.drivers.base import Driver, JointState
 from vote_ctrl.ensemble import ensemble_from_config
 from vote_ctrl.runtime.clocks import build_clock
 from vote_ctrl.runtime.cpus import CpuPlan, plan_cpus
+from vote_ctrl.runtime.homing import Homing, move_to
 from vote_ctrl.runtime.inference import Inference, PolicyStartError
 from vote_ctrl.runtime.planner import ChunkRecord, Planner, PlannerStats
 from vote_ctrl.runtime.signals import EmergencyStop, StopRequest
@@ -95,6 +99,9 @@ class RunResult:
     cpus: CpuPlan | None = None
     inference: dict[str, Any] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
+    homed: bool | None = None
+    """With a homing phase: whether the arm reached home (False: a signal cut the move);
+    None without one."""
 
     @property
     def faults(self) -> list[Fault]:
@@ -151,8 +158,13 @@ class Runner:
         source: ObservationSource,
         driver: Driver | None = None,
         clock: Clock | None = None,
+        homing: Homing | None = None,
     ) -> None:
         self.config = config
+        self.homing = homing
+        self.homed: bool | None = None
+        self._enabled = False
+        self._episode: dict[str, Any] = {}
         self.stack = stack
         self.inference = inference
         self.source = source
@@ -199,16 +211,23 @@ class Runner:
         max_steps: int | None = None,
         until: Callable[[], bool] | None = None,
         stop: StopRequest | None = None,
+        on_start: Callable[[], None] | None = None,
     ) -> RunResult:
-        """Run one episode (``episode``: what ``inference.reset`` gets, e.g. the seed)."""
+        """Run one episode (``episode``: what ``inference.reset`` gets, e.g. the seed);
+        ``on_start`` is called once the arm is enabled and the policy primed, just before the
+        loop's first tick (a command says there that the arm runs)."""
         stop = stop if stop is not None else StopRequest()
+        self._episode = dict(episode or {})
         clock, driver, cfg = self.clock, self.driver, self.config
         plan = plan_cpus(cfg)
         initial: JointState | None = None
         try:
             if driver is not None:
                 initial = driver.connect()
-                self.stack.warm_up(initial.q)
+                q = initial.q
+                if self.homing is not None:
+                    q = self._home(driver, stop)
+                self.stack.warm_up(q)
             self.inference.reset(dict(episode or {}))
             self.planner.prime(
                 self.source.observe(0, clock.now()), cfg.watchdog.first_chunk_timeout_s
@@ -224,13 +243,39 @@ class Runner:
                 with contextlib.suppress(Exception):
                     driver.close()
             raise
-        if stop.requested:  # a signal during set-up: never enable the arm
+        if stop.requested:  # a signal during set-up: the policy never takes the arm
             loop = _empty_loop(clock.now(), cfg.chunks.action_dim)
             loop.stopped_by, loop.interrupted = str(stop.reason), True
-            return self._finish(loop, initial, None, plan, started=False, rested=True, estop=False)
+            # never enabled: at rest; cut while homing: it held where the signal found it
+            rested = not self._enabled
+            return self._finish(
+                loop, initial, None, plan, started=False, rested=rested, estop=False
+            )
         return self._run_enabled(
-            initial, plan, stop, duration_s=duration_s, max_steps=max_steps, until=until
+            initial,
+            plan,
+            stop,
+            duration_s=duration_s,
+            max_steps=max_steps,
+            until=until,
+            on_start=on_start,
         )
+
+    def _home(self, driver: Driver, stop: StopRequest) -> Any:
+        """The homing phase: enable, the slow move home, hold; the joints measured after."""
+        assert self.homing is not None
+        h = self.homing
+        driver.enable()
+        self._enabled = True
+        stop.moving = True
+        try:
+            self.homed = move_to(
+                driver, self.clock, h.target_q, h.servo_hz, h.speed_rad_s, stop=stop
+            )
+        finally:
+            stop.moving = False
+        driver.hold()  # the keeper holds home while the policy is primed
+        return driver.read().q
 
     def _run_enabled(
         self,
@@ -241,13 +286,15 @@ class Runner:
         duration_s: float | None,
         max_steps: int | None,
         until: Callable[[], bool] | None,
+        on_start: Callable[[], None] | None = None,
     ) -> RunResult:
         clock, driver, cfg = self.clock, self.driver, self.config
         estop = rested = False
         rt_report: RealtimeReport | None = None
         loop: LoopResult | None = None
-        if driver is not None:
+        if driver is not None and not self._enabled:
             driver.enable()
+            self._enabled = True
         stop.moving = True
         try:
             if driver is not None:
@@ -257,6 +304,9 @@ class Runner:
                 self._realtime(plan) as rt_report,
                 paused_gc(cfg.realtime.gc_freeze and not clock.is_virtual),
             ):
+                if on_start is not None:
+                    on_start()
+                log.info("runner: episode %s: the loop starts", dict(self._episode))
                 t0 = clock.now() + lead  # after the collection: tick 0 is not late
                 self.planner.begin(t0)
                 loop = self.loop.run(
@@ -330,6 +380,7 @@ class Runner:
             initial_state=initial,
             realtime=rt_report,
             planner_stopped_cleanly=clean,
+            homed=self.homed,
             started=started,
             rested=rested,
             estopped=estop,

@@ -1,5 +1,6 @@
 """The arm stack, built in one place: EE -> IK at action ticks, Ruckig -> safety filter ->
-watchdogs -> driver at servo ticks, and the wind-down to rest (DESIGN.md sections 2 and 5).
+watchdogs -> driver at servo ticks, and the wind-down to rest (docs/design.md, 'Data flow'
+and 'Safety').
 
 :meth:`ArmStack.build` makes it from the configuration, the robot and the driver (MuJoCo or a
 CAN arm: the stack does not know which). The runner drives it through a small protocol

@@ -129,9 +129,8 @@ class DamiaoDriver(CanDriver):
 
     def connect(self) -> JointState:
         """Read every motor (refresh + range registers); never moves, enables nothing.
-        Connected already: the latest feedback."""
-        if self.mode in ("connected", "enabled", "estopped"):
-            return self.state()
+        A driver connects once: a second connect is a DriverError (one owner of the life
+        cycle, the Runner)."""
         self._require("connect", "created")
         for m in self.motors.all:
             self.bus.send(dm.encode_refresh(m.motor_id))

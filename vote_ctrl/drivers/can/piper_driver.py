@@ -69,7 +69,8 @@ from vote_ctrl.robot.motors import MotorSpec, MotorsSpec
 FIRMWARE_LIMITS_DEG = pp.FIRMWARE_LIMITS_DEG
 FEEDBACK_FRAMES_PER_S = 11 * 200 + 6 * 40
 """Frames the arm publishes per second: 0x2A1, 0x2A5-0x2A8, 0x251-0x256 at 200 Hz and
-0x261-0x266 at 40 Hz (the emulator's rates; can-arms.md puts the real total at ~3000/s)."""
+0x261-0x266 at 40 Hz (the emulator's rates; docs/can-protocols.md, 'PiPER behaviour and
+rates', puts the real total at ~3000/s)."""
 SPEED_PCT = 100
 """0x151 speed percentage: the arm's setpoint may move at its full joint speed (3 rad/s)."""
 GRIPPER_EFFORT_NM = 1.0
@@ -342,10 +343,8 @@ class PiperDriver(CanDriver):
 
     def connect(self) -> JointState:
         """Listen for every joint's feedback and read the firmware version; sends nothing that
-        moves, enables or changes a mode (only the 0x4AF query). Connected already: the
-        latest feedback."""
-        if self.mode in ("connected", "enabled", "estopped"):
-            return self.state()
+        moves, enables or changes a mode (only the 0x4AF query). A driver connects once: a
+        second connect is a DriverError (one owner of the life cycle, the Runner)."""
         self._require("connect", "created")
         with self._lock:
             self._fw_buffer.clear()

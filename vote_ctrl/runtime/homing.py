@@ -1,4 +1,5 @@
-"""A slow move from the measured pose to a target pose, before a policy takes over.
+"""Homing, a phase of :class:`~vote_ctrl.runtime.runner.Runner` on hardware: a slow move from
+the measured pose to a target pose, before the policy takes over.
 
 Joint-space cosine blend ``q(s) = q0 + (q1 - q0) (1 - cos(pi s)) / 2``, ``s = t / T``: zero
 velocity at both ends, peak joint speed ``pi |q1 - q0| / (2 T)``; ``T`` makes the fastest
@@ -9,6 +10,7 @@ gripper opens. A stop request (a signal) ends the move where it is, holding.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
@@ -16,6 +18,18 @@ import numpy.typing as npt
 from vote_ctrl.drivers.base import Driver
 from vote_ctrl.runtime.signals import StopRequest
 from vote_ctrl.timing.clock import Clock
+
+
+@dataclass(frozen=True)
+class Homing:
+    """Where and how fast the Runner moves the enabled arm before priming the policy."""
+
+    target_q: npt.NDArray[np.float64]
+    """Joint targets, rad (the robot's home)."""
+    speed_rad_s: float
+    """Peak joint speed of the move, rad/s."""
+    servo_hz: float
+    """Command rate of the move, Hz."""
 
 
 def move_duration_s(q0: npt.ArrayLike, q1: npt.ArrayLike, speed_rad_s: float) -> float:
