@@ -24,6 +24,7 @@ nav:
       - Decoding speed: measurements/decoding.md
       - CAN bus: measurements/can.md
       - Remote policies: measurements/remote.md
+      - Memory over long runs: measurements/memory.md
   - Reference:
       - The VOTE method: vote-method.md
       - CAN protocols: can-protocols.md

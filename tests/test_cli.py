@@ -32,7 +32,7 @@ def test_config_show_prints_resolved_toml(capsys: pytest.CaptureFixture[str]) ->
     assert main(["config", "show", "--robot", "widowx", "--set", "ensemble.tau=0.3"]) == 0
     out = capsys.readouterr().out
     assert 'robot = "widowx"' in out and "tau = 0.3  # from --set ensemble.tau=0.3" in out
-    assert "action_hz = 5.0  # from robots/widowx/robot.toml" in out or "robot.toml" in out
+    assert "action_hz = 5.0  # from robots/widowx/robot.toml" in out
     assert main(["config", "show", "--json"]) == 0
     data = json.loads(capsys.readouterr().out)
     assert data["ensemble"]["kind"] == "vote" and data["control"]["servo_hz"] == 500.0

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -197,7 +198,8 @@ def test_the_table_and_summary_say_what_they_count(tmp_path: Path) -> None:
     head = next(ln for ln in res.stderr.splitlines() if "seed" in ln and "success" in ln)
     assert "act miss" in head and "servo miss" in head and "servo ticks" in head
     assert "act ticks: action steps run (5 Hz)" in res.stderr
-    assert "action ticks (0 late)" in res.stderr or "action ticks (" in res.stderr
+    # the late count is said, whatever it is on this machine
+    assert re.search(r"\d+ action ticks \(\d+ late\)", res.stderr), res.stderr
     line = json.loads(res.stdout.strip().splitlines()[-1])
     assert line["interrupted"] is False
     assert line["servo_ticks"] > 50 * line["action_ticks"]
@@ -321,7 +323,7 @@ def test_report_out_writes_the_plots_elsewhere(tmp_path: Path) -> None:
         ["bench", "pipeline", "--repeats", "0"],
         ["bench", "remote", "--warmup", "-1"],
         ["bench", "remote", "--protocols", "carrier-pigeon"],
-        ["emulate", "--robot", "piper", "--duration", "-1"],
+        ["emulate", "--robot", "piper", "--seconds", "-1"],
         ["serve", "--port", "70000"],
         ["hw", "--robot", "piper", "--scene-port", "-3"],
         ["report", "runs", "--episode", "-1"],

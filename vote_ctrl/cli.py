@@ -17,7 +17,14 @@ from pathlib import Path
 from typing import Any, Literal
 
 from vote_ctrl import __version__
-from vote_ctrl.config import DEFAULT_ROBOT, DEFAULT_TASK, ClockKind, ResolvedConfig, load_config
+from vote_ctrl.config import (
+    DEFAULT_ROBOT,
+    DEFAULT_TASK,
+    ClockKind,
+    Flag,
+    ResolvedConfig,
+    load_config,
+)
 from vote_ctrl.ensemble import ENSEMBLES
 from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.schema import SchemaError
@@ -54,6 +61,7 @@ def _resolve(args: argparse.Namespace) -> ResolvedConfig:
         preset=args.preset,
         config_file=args.config_file,
         overrides=args.overrides,
+        flags=getattr(args, "flags", ()),
     )
 
 
@@ -187,7 +195,7 @@ def _cmd_bench_loop(args: argparse.Namespace) -> int:
     from vote_ctrl.bench.loop import format_table, run_loop_bench
 
     if args.policy:
-        args.overrides = [f'sim.policy="{args.policy}"', *args.overrides]
+        args.flags = [Flag("sim.policy", args.policy, f"--policy {args.policy}")]
     res = run_loop_bench(
         _resolve(args),
         seconds=args.seconds,
@@ -231,21 +239,23 @@ def _cmd_bench_policy(args: argparse.Namespace) -> int:
 # -- CAN arms: hw, emulate ---------------------------------------------------------------------
 
 
-def _can_overrides(args: argparse.Namespace) -> list[str]:
-    """--set flags for --can/--channel and --interface (they beat the files, like --set)."""
-    extra: list[str] = []
-    channel = getattr(args, "can", None) or getattr(args, "channel", None)
-    if channel:
-        extra.append(f'can.channel="{channel}"')
+def _can_flags(args: argparse.Namespace) -> list[Flag]:
+    """The typed values of --can and --interface (they beat the files; --set beats them)."""
+    extra: list[Flag] = []
+    if getattr(args, "can", None):
+        extra.append(Flag("can.channel", args.can, f"--can {args.can}"))
     if getattr(args, "interface", None):
-        extra.append(f'can.interface="{args.interface}"')
+        extra.append(Flag("can.interface", args.interface, f"--interface {args.interface}"))
     return extra
 
 
 def _cmd_hw(args: argparse.Namespace) -> int:
     from vote_ctrl.hw.app import HwOptions, check_command, hw_command
 
-    args.overrides = [*_can_overrides(args), *_sim_overrides(args), *args.overrides]
+    args.flags = [*_can_flags(args), *_sim_flags(args)]
+    if args.camera:
+        args.flags.append(Flag("hw.policy_camera", args.camera, f"--camera {args.camera}"))
+    args.overrides = [*_shift_overrides(args), *args.overrides]
     resolved = _resolve(args)
     if not resolved.config.run.robot:
         raise VoteCtrlError("hw needs --robot (piper or openarm)")
@@ -256,11 +266,12 @@ def _cmd_hw(args: argparse.Namespace) -> int:
 def _cmd_emulate(args: argparse.Namespace) -> int:
     from vote_ctrl.emulate.app import EmulateOptions, emulate_command
 
-    args.overrides = [*_can_overrides(args), *_sim_overrides(args), *args.overrides]
+    args.flags = [*_can_flags(args), *_sim_flags(args)]
+    args.overrides = [*_shift_overrides(args), *args.overrides]
     opts = EmulateOptions(
         faults=tuple(args.fault),
         scene_port=args.scene_port,
-        duration_s=args.duration,
+        duration_s=args.seconds,
         json=args.json,
     )
     return emulate_command(_resolve(args), opts)
@@ -281,6 +292,12 @@ def _can_parsers(sub: Any) -> None:
         help="scripted, a checkpoint, replay:FILE, ws://HOST:PORT (openpi) or "
         "http://HOST:PORT/act (OpenVLA) (sim.policy)",
     )
+    hw.add_argument(
+        "--camera",
+        metavar="SOURCE",
+        help="the policy's main camera: opencv:/dev/video0, opencv:INDEX, opencv:FILE.mp4 or "
+        "emulator (an emulated arm's scene) (hw.policy_camera)",
+    )
     hw.add_argument("--seed", type=int, help=argparse.SUPPRESS)
     hw.add_argument(
         "--check", action="store_true", help="bring-up: read the joints, enable nothing"
@@ -294,7 +311,7 @@ def _can_parsers(sub: Any) -> None:
     em = sub.add_parser("emulate", help="an arm's firmware on a CAN bus (MuJoCo physics)")
     _add_config_args(em)
     em.add_argument("--interface", choices=interfaces, help="python-can interface (can.interface)")
-    em.add_argument("--channel", metavar="NAME", help="bus channel (can.channel)")
+    em.add_argument("--can", metavar="CHANNEL", help="bus channel, e.g. can0 (can.channel)")
     em.add_argument("--seed", type=int, help="seed of the task's object placement (run.seed)")
     em.add_argument(
         "--fault",
@@ -307,7 +324,7 @@ def _can_parsers(sub: Any) -> None:
     em.add_argument(
         "--scene-port", type=_port, default=DEFAULT_PORT, help="loopback port of the scene service"
     )
-    em.add_argument("--duration", type=_positive(float), help="stop after this many seconds")
+    em.add_argument("--seconds", type=_positive(float), help="stop after this many seconds")
     _json_flag(em)
     em.set_defaults(handler=_cmd_emulate)
 
@@ -315,47 +332,52 @@ def _can_parsers(sub: Any) -> None:
 # -- simulation --------------------------------------------------------------------------------
 
 
-def _sim_overrides(args: argparse.Namespace) -> list[str]:
-    """--set flags for the sim/eval/collect shortcuts (they beat the files, like --set)."""
-    extra: list[str] = []
-    if getattr(args, "seed", None) is not None:
-        extra.append(f"run.seed={args.seed}")
-    if getattr(args, "clock", None):
-        extra.append(f"run.clock={args.clock}")
-    if getattr(args, "ensemble", None):
-        extra.append(f"ensemble.kind={args.ensemble}")
-    if getattr(args, "episodes", None) is not None:
-        extra.append(f"sim.episodes={args.episodes}")
+def _sim_flags(args: argparse.Namespace) -> list[Flag]:
+    """The typed values of the sim/eval/collect/hw shortcut flags, each named as typed (they
+    beat the files; --set beats them)."""
+    extra: list[Flag] = []
+
+    def add(key: str, attr: str, flag: str) -> None:
+        value = getattr(args, attr, None)
+        if value is not None and value != "":
+            extra.append(Flag(key, value, f"{flag} {value}"))
+
+    add("run.seed", "seed", "--seed")
+    add("run.clock", "clock", "--clock")
+    add("ensemble.kind", "ensemble", "--ensemble")
+    add("sim.episodes", "episodes", "--episodes")
     if getattr(args, "latency_ms", None) is not None and args.command != "eval":
         from vote_ctrl.app.sweep import parse_latency
 
         spec = parse_latency(args.latency_ms)
-        extra += [
-            f"latency.{k}={v!r}" if isinstance(v, str) else f"latency.{k}={v}"
-            for k, v in spec.keys.items()
-        ]
+        shown = f"--latency-ms {args.latency_ms}"
+        extra += [Flag(f"latency.{k}", v, shown) for k, v in spec.keys.items()]
     if getattr(args, "execution", None) is not None and args.command != "eval":
         from vote_ctrl.app.sweep import parse_executions
 
         modes = parse_executions(args.execution)
         if len(modes) > 1:
             raise VoteCtrlError("--execution: sim runs one mode (eval sweeps several)")
-        extra.append(f'execution.mode="{modes[0]}"')
-    if getattr(args, "chunk", None) is not None:
-        extra.append(f"sim.chunk={args.chunk}")
-    if getattr(args, "policy", None):
-        extra.append(f'sim.policy="{args.policy}"')
-    if getattr(args, "shift", None):
-        from vote_ctrl.sim.variation import shift_overrides
-
-        extra += shift_overrides(args.shift)
+        extra.append(Flag("execution.mode", modes[0], f"--execution {args.execution}"))
+    add("sim.chunk", "chunk", "--chunk")
+    add("sim.policy", "policy", "--policy")
     return extra
+
+
+def _shift_overrides(args: argparse.Namespace) -> list[str]:
+    """The ``[scene]`` assignments of --shift (built from the validated shift, not user text)."""
+    if not getattr(args, "shift", None):
+        return []
+    from vote_ctrl.sim.variation import shift_overrides
+
+    return shift_overrides(args.shift)
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
     from vote_ctrl.app.sim import SimOptions, sim_command
 
-    args.overrides = [*_sim_overrides(args), *args.overrides]
+    args.flags = _sim_flags(args)
+    args.overrides = [*_shift_overrides(args), *args.overrides]
     opts = SimOptions(
         video=Path(args.video) if args.video else None, json=args.json, quiet=args.quiet
     )
@@ -365,7 +387,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 def _cmd_eval(args: argparse.Namespace) -> int:
     from vote_ctrl.app.evaluate import EvalOptions, eval_command
 
-    args.overrides = [*_sim_overrides(args), *args.overrides]
+    args.flags = _sim_flags(args)
+    args.overrides = [*_shift_overrides(args), *args.overrides]
     from vote_ctrl.app.sweep import parse_executions, parse_latencies
 
     opts = EvalOptions(
@@ -398,7 +421,8 @@ def _cmd_collect(args: argparse.Namespace) -> int:
                 f"with --preset {args.preset} (put its [scene] ranges in your own preset)"
             )
         args.preset = RANDOMIZED_PRESET
-    args.overrides = [*_sim_overrides(args), *args.overrides]
+    args.flags = _sim_flags(args)
+    args.overrides = [*_shift_overrides(args), *args.overrides]
     opts = CollectOptions(
         out=Path(args.out),
         episodes=args.episodes,
@@ -828,7 +852,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     from vote_ctrl.serve.app import ServeOptions, serve_command
 
     if args.variant:
-        args.overrides = [f"remote.variant={args.variant!r}", *args.overrides]
+        args.flags = [Flag("remote.variant", args.variant, f"--variant {args.variant}")]
     opts = ServeOptions(
         policy=args.policy,
         protocol=args.protocol,

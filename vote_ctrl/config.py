@@ -679,11 +679,12 @@ class HwSection:
         Field(
             min_length=1,
             description=(
-                "the policy's main camera: emulator (an emulator's scene) | opencv:/dev/video0 "
-                "| opencv:INDEX | opencv:FILE.mp4 | none"
+                "the policy's main camera: opencv:/dev/video0 | opencv:INDEX | opencv:FILE.mp4 "
+                "| emulator (an emulated arm's scene, vote-ctrl emulate --task) | none (not set: "
+                "a policy that sees a camera is refused); set by --camera"
             ),
         ),
-    ] = "emulator"
+    ] = "none"
     wrist_camera: Annotated[
         str,
         Field(min_length=1, description="the wrist camera (same forms; none: no wrist view)"),
@@ -1099,6 +1100,28 @@ def _parse_override_value(text: str) -> Any:
         return text
 
 
+@dataclass(frozen=True)
+class Flag:
+    """A command-line flag's typed value for one key: ``--chunk 16`` is
+    ``Flag("sim.chunk", 16, "--chunk 16")``. No TOML text is built from it, so a quote or a
+    backslash in a path stays what it is; the record names the flag as typed."""
+
+    key: str
+    value: Any
+    shown: str
+
+
+def flag_layers(flags: Sequence[Flag]) -> list[Layer]:
+    """One layer per flag (an error names the flag as the user typed it)."""
+    layers = []
+    for f in flags:
+        section_name, _, name = f.key.partition(".")
+        if section_name not in SECTIONS or not name:
+            raise ValueError(f"flag {f.shown!r}: {f.key!r} is not a section.key")
+        layers.append(Layer(f.shown, {section_name: {name: f.value}}))
+    return layers
+
+
 def override_layer(assignments: Sequence[str]) -> list[Layer]:
     """Layers from ``--set section.key=value`` flags, one per flag so errors name the flag."""
     layers = []
@@ -1215,6 +1238,7 @@ def load_config(
     preset: str | None = None,
     config_file: str | Path | None = None,
     overrides: Sequence[str] = (),
+    flags: Sequence[Flag] = (),
 ) -> ResolvedConfig:
     """Resolve the configuration from its layers (see the module docstring for precedence)."""
     layers: list[Layer] = []
@@ -1228,6 +1252,7 @@ def load_config(
         layers.append(Layer("--task", {"run": {"task": task}}))
     if config_file:
         layers.append(file_layer(Path(config_file)))
+    layers.extend(flag_layers(flags))  # the shortcut flags beat the files; --set beats them
     layers.extend(override_layer(overrides))
     config, origin = merge_layers(layers)
     return ResolvedConfig(config, origin, (DEFAULTS, *(layer.source for layer in layers)))

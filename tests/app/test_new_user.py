@@ -3,6 +3,7 @@ each test failed on the code as it was."""
 
 from __future__ import annotations
 
+import argparse
 import ast
 import json
 import os
@@ -18,7 +19,9 @@ import pytest
 from cli_runner import run_cli
 
 import vote_ctrl
+from vote_ctrl.app.policy import policy_warnings, resolve_policy
 from vote_ctrl.app.summary import episode_table, stop_words, summary_text
+from vote_ctrl.config import load_config
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -164,8 +167,8 @@ def test_default_where_no_policy_ships_warns_that_the_expert_runs(tmp_path: Path
     assert res.returncode == 0, res.stderr
     assert "no policy ships for robot piper and task pick_cube" in res.stderr
     assert "scripted expert" in res.stderr and "privileged" in res.stderr
-    shipped = run_cli("sim", "--robot", "widowx", "--episodes", "0", cwd=tmp_path)
-    assert "no policy ships" not in shipped.stderr
+    widowx = load_config(robot="widowx")  # a policy ships: nothing to warn about
+    assert policy_warnings(widowx, resolve_policy(widowx.config)) == []
 
 
 def test_a_missing_policy_path_says_it_does_not_exist(tmp_path: Path) -> None:
@@ -235,3 +238,44 @@ def test_every_imported_package_is_declared() -> None:
     missing = {top: sorted(d) for top, d in imported.items() if d and not d & declared}
     assert not missing, f"imported but not declared in pyproject.toml: {missing}"
     assert "annotated-types" in imported["annotated_types"]  # the walk sees a direct import
+
+
+def test_flags_are_typed_values_recorded_as_typed(tmp_path: Path) -> None:
+    odd = 'my"ckpt\\v2'  # a quote and a backslash: once TOML text, now the value itself
+    res = run_cli("sim", "--robot", "widowx", "--policy", odd, cwd=tmp_path)
+    assert res.returncode == 2 and repr(odd) in res.stderr, res.stderr
+    res = run_cli(
+        "sim",
+        "--robot",
+        "widowx",
+        "--policy",
+        "scripted",
+        "--chunk",
+        "4",
+        "--episodes",
+        "1",
+        "--quiet",
+        "--json",
+        "--set",
+        "planner.mode=thread",
+        cwd=tmp_path,
+    )
+    assert res.returncode == 0, res.stderr
+    run_dir = tmp_path / json.loads(res.stdout.splitlines()[-1])["run_dir"]
+    recorded = (run_dir / "config.toml").read_text()
+    assert "chunk = 4  # from --chunk 4" in recorded
+    assert 'policy = "scripted"  # from --policy scripted' in recorded
+    assert "--set sim." not in recorded
+
+
+def test_one_flag_name_per_key_across_commands() -> None:
+    from vote_ctrl.cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    flags = {
+        name: {o for a in p._actions for o in a.option_strings} for name, p in sub.choices.items()
+    }
+    assert "--can" in flags["hw"] and "--can" in flags["emulate"]
+    assert not any("--channel" in f for f in flags.values())
+    assert "--seconds" in flags["emulate"] and "--duration" not in flags["emulate"]

@@ -1,4 +1,4 @@
-"""``vote-ctrl emulate``: an arm's firmware on a bus until SIGINT/SIGTERM (or ``--duration``)."""
+"""``vote-ctrl emulate``: an arm's firmware on a bus until SIGINT/SIGTERM (or ``--seconds``)."""
 
 from __future__ import annotations
 

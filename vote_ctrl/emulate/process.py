@@ -52,12 +52,12 @@ def emulate_argv(
     must model too (None: the robot's own, as ``vote-ctrl hw`` uses them).
     """
     cmd = [sys.executable, "-m", "vote_ctrl.cli", "emulate", "--robot", robot]
-    cmd += ["--interface", interface, "--channel", channel]
+    cmd += ["--interface", interface, "--can", channel]
     if bus is not None:
         cmd += ["--set", f"can.fd={str(bus.fd).lower()}", "--set", f"can.bitrate={bus.bitrate}"]
         cmd += ["--set", f"can.data_bitrate={bus.data_bitrate}"]
     if duration_s is not None:
-        cmd += ["--duration", f"{duration_s:g}"]
+        cmd += ["--seconds", f"{duration_s:g}"]
     if task is not None:
         cmd += ["--task", task]
     if scene_port is not None:

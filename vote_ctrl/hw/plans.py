@@ -1,6 +1,7 @@
 """What a hw run feeds its policy, by policy and camera source: a :class:`RunPlan`.
 
-- ``scripted``, or a checkpoint with ``hw.policy_camera = "emulator"``: the emulator's scene
+- ``scripted``, or a checkpoint with ``hw.policy_camera = "emulator"`` (chosen explicitly:
+  ``--camera emulator``; the default ``none`` refuses a policy that sees a camera): the scene
   (``vote-ctrl emulate --task``) over loopback: proprio from the CAN driver, the scene state
   for rendering and the scripted expert (emulator-only), success from the scene.
 - a checkpoint with ``opencv:`` cameras: proprio from the driver, images from the cameras
@@ -203,8 +204,14 @@ def plan_for(cfg: Config, robot: Robot, scene_port: int) -> RunPlan:
     policy = resolve_policy(cfg)
     main = parse_source(cfg.hw.policy_camera, "hw.policy_camera")
     wrist = parse_source(cfg.hw.wrist_camera, "hw.wrist_camera")
-    if policy == "scripted" or main.kind == "emulator":
+    if policy == "scripted" or main.kind == "emulator":  # the expert reads an emulator's scene
         return emulator_plan(cfg, robot, policy, scene_port)
+    if main.kind == "none":
+        raise VoteCtrlError(
+            f"--policy {cfg.sim.policy}: the policy sees a camera and none is configured: give "
+            "--camera opencv:/dev/video0 (a camera), or --camera emulator for an emulated "
+            "arm's scene (vote-ctrl emulate --task)"
+        )
     return camera_plan(cfg, robot, policy, main, wrist)
 
 

@@ -90,6 +90,19 @@ def test_a_bad_replay_file_is_exit_2_and_nothing_enabled(
     assert not any(m.enabled for m in emu.firmware.motors.values())  # type: ignore[attr-defined]
 
 
+def test_a_policy_that_sees_a_camera_needs_one_configured(
+    emulator: tuple[Emulator, str], tmp_path: Path
+) -> None:
+    """The emulator's scene is a source chosen by name, never a silent default: without
+    --camera a checkpoint is refused in one line, before anything is enabled."""
+    emu, channel = emulator
+    ckpt = robot_dir("widowx") / "policies" / "pick_cube"
+    code, _, err = hw(channel, tmp_path, "--policy", str(ckpt))
+    assert code == 2 and "Traceback" not in err
+    assert "the policy sees a camera and none is configured" in err and "--camera" in err
+    assert not any(m.enabled for m in emu.firmware.motors.values())  # type: ignore[attr-defined]
+
+
 @pytest.mark.slow
 def test_a_replay_moves_the_arm_down_through_the_can_path(
     emulator: tuple[Emulator, str], tmp_path: Path

@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
+from peers import openpi_observation
 from vote_fixtures import INSTRUCTIONS, TINY_ARCH, write_dataset
 
-from remote.peers import openpi_observation
 from vote_ctrl.config import RemoteConfig
 from vote_ctrl.policy.base import Observation
 from vote_ctrl.policy.remote.client import RemoteError, RemotePolicy, parse_endpoint, server_info

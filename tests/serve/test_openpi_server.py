@@ -19,8 +19,8 @@ import pytest
 import websockets.exceptions
 import websockets.sync.client as ws_client
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
+from peers import observation, openpi_observation
 
-from remote.peers import observation, openpi_observation
 from vote_ctrl.policy.remote.msgpack_arrays import packb, unpackb
 from vote_ctrl.serve.openpi import OpenpiServer
 from vote_ctrl.serve.policy import Busy, PolicyRequest, ServedPolicy, _FifoGate

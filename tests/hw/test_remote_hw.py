@@ -63,6 +63,8 @@ def test_hw_runs_a_remote_policy_on_the_emulated_piper(tmp_path: Path) -> None:
                 f"ws://127.0.0.1:{server.port}",
                 "--scene-port",
                 scene_port,
+                "--camera",
+                "emulator",
                 "--yes",
                 "--json",
                 "--set",

@@ -16,8 +16,8 @@ import pytest
 import websockets.exceptions
 import websockets.sync.server as ws_server
 from openpi_client import image_tools
+from peers import observation
 
-from remote.peers import observation
 from vote_ctrl.chunks import ChunkRejected
 from vote_ctrl.config import RemoteConfig
 from vote_ctrl.policy.base import Observation

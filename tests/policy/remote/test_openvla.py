@@ -44,7 +44,7 @@ TIMEOUT_S = 10.0  # socket timeouts of the tests: a hang fails a test instead of
 # -- fixtures -----------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def policy(served: ServedPolicy) -> ServedPolicy:
-    """The session's served policy (tests/remote/conftest.py), loaded once for every file."""
+    """The session's served policy (tests/conftest.py), loaded once for every file."""
     return served
 
 

@@ -95,11 +95,11 @@ def test_emulate_refuses_a_bad_fault(tmp_path: Path) -> None:
         "openarm",
         "--interface",
         "virtual",
-        "--channel",
+        "--can",
         "x",
         "--fault",
         "melt:3",
-        "--duration",
+        "--seconds",
         "0.1",
         cwd=tmp_path,
     )
