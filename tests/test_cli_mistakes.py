@@ -129,7 +129,7 @@ def test_options_a_checkpoint_overrides_are_warned_and_recorded_as_run(tmp_path:
         "--chunk",
         "16",
         "--set",
-        "sim.image_width=32",
+        "policy.image_width=32",
         "--quiet",
         "--json",
         "--set",
@@ -139,11 +139,11 @@ def test_options_a_checkpoint_overrides_are_warned_and_recorded_as_run(tmp_path:
         cwd=tmp_path,
     )
     assert res.returncode == 0, res.stderr
-    assert "sim.chunk = 16" in res.stderr and "does not apply" in res.stderr
-    assert "sim.image_width = 32" in res.stderr
+    assert "policy.chunk = 16" in res.stderr and "does not apply" in res.stderr
+    assert "policy.image_width = 32" in res.stderr
     run_dir = tmp_path / json.loads(res.stdout.strip().splitlines()[-1])["run_dir"]
     recorded = load_config(config_file=run_dir / "config.toml").config
-    assert recorded.sim.chunk == 8 and recorded.sim.image_width == 64
+    assert recorded.policy.chunk == 8 and recorded.policy.image_width == 64
     assert "from the checkpoint pick_cube" in (run_dir / "config.toml").read_text()
 
 

@@ -174,3 +174,14 @@ def test_sections_built_in_python_are_validated_too() -> None:
     with pytest.raises(ValueError, match=r"planner\.mode: expected one of"):
         PlannerConfig(mode="fork")  # type: ignore[arg-type]
     assert SafetyConfig(kp_1_s=5).kp_1_s == 5.0 and isinstance(SafetyConfig(kp_1_s=5).kp_1_s, float)
+
+
+def test_the_policy_keys_have_their_own_section_and_old_names_say_where_they_went() -> None:
+    from vote_ctrl.config import ConfigError
+
+    cfg = load_config(robot="widowx", overrides=["policy.name=scripted", "policy.chunk=4"])
+    assert cfg.config.policy.name == "scripted" and cfg.config.policy.chunk == 4
+    assert cfg.origin["policy.chunk"] == "--set policy.chunk=4"
+    for old, new in (("sim.policy", "policy.name"), ("sim.camera", "policy.camera")):
+        with pytest.raises(ConfigError, match=f"{old}: moved: it is {new} now"):
+            load_config(overrides=[f"{old}=x"])

@@ -195,7 +195,7 @@ def _cmd_bench_loop(args: argparse.Namespace) -> int:
     from vote_ctrl.bench.loop import format_table, run_loop_bench
 
     if args.policy:
-        args.flags = [Flag("sim.policy", args.policy, f"--policy {args.policy}")]
+        args.flags = [Flag("policy.name", args.policy, f"--policy {args.policy}")]
     res = run_loop_bench(
         _resolve(args),
         seconds=args.seconds,
@@ -290,7 +290,7 @@ def _can_parsers(sub: Any) -> None:
         "--policy",
         metavar="scripted|PATH|URL",
         help="scripted, a checkpoint, replay:FILE, ws://HOST:PORT (openpi) or "
-        "http://HOST:PORT/act (OpenVLA) (sim.policy)",
+        "http://HOST:PORT/act (OpenVLA) (policy.name)",
     )
     hw.add_argument(
         "--camera",
@@ -359,8 +359,8 @@ def _sim_flags(args: argparse.Namespace) -> list[Flag]:
         if len(modes) > 1:
             raise VoteCtrlError("--execution: sim runs one mode (eval sweeps several)")
         extra.append(Flag("execution.mode", modes[0], f"--execution {args.execution}"))
-    add("sim.chunk", "chunk", "--chunk")
-    add("sim.policy", "policy", "--policy")
+    add("policy.chunk", "chunk", "--chunk")
+    add("policy.name", "policy", "--policy")
     return extra
 
 
@@ -719,7 +719,7 @@ def _episode_args(p: argparse.ArgumentParser, *, policy_help: str) -> None:
         "auto (sync once the delay passes execution.auto_async_max_fraction of the chunk); "
         "eval takes a list, one cell each (execution.mode)",
     )
-    p.add_argument("--chunk", type=int, help="scripted expert chunk size (sim.chunk)")
+    p.add_argument("--chunk", type=int, help="scripted expert chunk size (policy.chunk)")
     p.add_argument(
         "--shift",
         action="append",
@@ -786,7 +786,7 @@ def _collect_parser(sub: Any) -> None:
     )
     col.add_argument("--out", metavar="DIR", required=True, help="dataset directory")
     col.add_argument("--seed", type=int, default=None, help="first episode seed (run.seed; 0)")
-    col.add_argument("--chunk", type=int, default=None, help="expert chunk size (sim.chunk)")
+    col.add_argument("--chunk", type=int, default=None, help="expert chunk size (policy.chunk)")
     col.add_argument(
         "--image-size",
         type=_image_side,

@@ -953,22 +953,32 @@ class RemoteConfig:
     ] = "VOTE_CTRL_TOKEN"
 
 
-@section("sim")
-class SimSection:
-    """`vote-ctrl sim` / `eval` / `collect`: policy, episodes, rendering, expert noise."""
+@section("policy")
+class PolicySection:
+    """Which policy a command runs and what it sees (``sim``, ``eval``, ``collect``, ``hw``,
+    ``bench``); a checkpoint's own chunk size, camera and image size win (warned)."""
 
-    policy: Annotated[
+    name: Annotated[
         str,
         Field(
             description=(
                 "default (the shipped checkpoint of the robot and task, else scripted) | scripted "
                 "| a checkpoint directory | ws://HOST:PORT (openpi server) | http://HOST:PORT/act "
-                "(OpenVLA server) | replay:FILE (hw)"
+                "(OpenVLA server) | replay:FILE (hw); set by --policy"
             )
         ),
     ] = "default"
-    episodes: Annotated[int, Field(ge=1, le=100000, description="episodes per run")] = 1
-    chunk: Annotated[int, Field(ge=1, le=256, description="scripted expert: actions per chunk")] = 8
+    chunk: Annotated[
+        int,
+        Field(
+            ge=1,
+            le=256,
+            description=(
+                "actions per chunk of the scripted expert and of a replay (a checkpoint says "
+                "its own); set by --chunk"
+            ),
+        ),
+    ] = 8
     camera: Annotated[
         str,
         Field(
@@ -987,6 +997,14 @@ class SimSection:
     image_height: Annotated[
         int, Field(ge=8, le=480, description="policy camera image height, px")
     ] = 64
+
+
+@section("sim")
+class SimSection:
+    """`vote-ctrl sim` / `eval` / `collect`: episodes, video, the scripted expert's noise and
+    motion (the policy and what it sees: ``[policy]``)."""
+
+    episodes: Annotated[int, Field(ge=1, le=100000, description="episodes per run")] = 1
     video_width: Annotated[int, Field(ge=16, le=640, description="--video frame width, px")] = 320
     video_height: Annotated[int, Field(ge=16, le=480, description="--video frame height, px")] = 240
     video_fps: Annotated[
@@ -1036,6 +1054,7 @@ class Config:
     ik: IKConfig = field(default_factory=IKConfig)
     smoothing: SmoothingConfig = field(default_factory=SmoothingConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
+    policy: PolicySection = field(default_factory=PolicySection)
     sim: SimSection = field(default_factory=SimSection)
     can: CanConfig = field(default_factory=CanConfig)
     hw: HwSection = field(default_factory=HwSection)
@@ -1103,7 +1122,7 @@ def _parse_override_value(text: str) -> Any:
 @dataclass(frozen=True)
 class Flag:
     """A command-line flag's typed value for one key: ``--chunk 16`` is
-    ``Flag("sim.chunk", 16, "--chunk 16")``. No TOML text is built from it, so a quote or a
+    ``Flag("policy.chunk", 16, "--chunk 16")``. No TOML text is built from it, so a quote or a
     backslash in a path stays what it is; the record names the flag as typed."""
 
     key: str
@@ -1139,10 +1158,24 @@ def override_layer(assignments: Sequence[str]) -> list[Layer]:
     return layers
 
 
+MOVED_KEYS = {
+    "sim.policy": "policy.name",
+    "sim.chunk": "policy.chunk",
+    "sim.camera": "policy.camera",
+    "sim.image_width": "policy.image_width",
+    "sim.image_height": "policy.image_height",
+}
+"""Keys that moved to another section: a file or --set that still uses one is told where."""
+
+
 def _merge_section(name: str, raw: Any, source: str, base: Any) -> Any:
     """Merge ``raw`` (a table from one layer) over the section instance ``base``."""
     if not isinstance(raw, dict):
         raise ConfigError(source, name, f"expected a table [{name}], got {type(raw).__name__}")
+    for old, new in MOVED_KEYS.items():
+        section, key = old.split(".")
+        if section == name and key in raw:
+            raise ConfigError(source, old, f"moved: it is {new} now")
     return build(
         SECTIONS[name],
         dataclasses.asdict(base) | raw,

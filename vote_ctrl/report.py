@@ -230,7 +230,7 @@ def load_run_info(run_dir: Path, episode: int = 0) -> RunInfo:
     if not isinstance(seed, int) or isinstance(seed, bool):
         seed = config.run.seed + episode if "run.seed" in origin else None
     task = run_summary.get("task") or config.run.task or "(default)"
-    policy = run_summary.get("policy") or config.sim.policy or "(default)"
+    policy = run_summary.get("policy") or config.policy.name or "(default)"
     return RunInfo(
         run_dir=run_dir,
         name=run_dir.resolve().name,

@@ -264,7 +264,7 @@ def test_flags_are_typed_values_recorded_as_typed(tmp_path: Path) -> None:
     run_dir = tmp_path / json.loads(res.stdout.splitlines()[-1])["run_dir"]
     recorded = (run_dir / "config.toml").read_text()
     assert "chunk = 4  # from --chunk 4" in recorded
-    assert 'policy = "scripted"  # from --policy scripted' in recorded
+    assert 'name = "scripted"  # from --policy scripted' in recorded
     assert "--set sim." not in recorded
 
 

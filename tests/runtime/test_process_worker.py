@@ -84,7 +84,12 @@ def scripted(*overrides: str):  # type: ignore[no-untyped-def]
         load_config(
             robot="widowx",
             task="pick_cube",
-            overrides=["sim.policy=scripted", "run.clock=wall", "planner.mode=process", *overrides],
+            overrides=[
+                "policy.name=scripted",
+                "run.clock=wall",
+                "planner.mode=process",
+                *overrides,
+            ],
         )
     )
 

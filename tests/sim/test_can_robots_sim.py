@@ -30,7 +30,7 @@ def test_scripted_expert_picks_the_cube(robots: dict[str, Robot], name: str, see
     task = load_task("pick_cube")
     scene = build_scene(robot, task)
     cfg = load_config(robot=name, task="pick_cube", overrides=["planner.mode=thread"]).config
-    inference = start_inference(cfg, host_spec(robot=name, task=task.name, chunk=cfg.sim.chunk))
+    inference = start_inference(cfg, host_spec(robot=name, task=task.name, chunk=cfg.policy.chunk))
     try:
         ep = run_episode(cfg, robot, scene, task, inference, seed)
     finally:

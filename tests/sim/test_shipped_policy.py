@@ -52,7 +52,7 @@ def test_sim_uses_the_shipped_checkpoint_by_default_and_scripted_on_request() ->
         return resolve_policy(r.config)
 
     assert policy() == str(SHIPPED)
-    assert policy('sim.policy="scripted"') == "scripted"
+    assert policy('policy.name="scripted"') == "scripted"
     bowl = load_config(robot="widowx", task="put_in_bowl").config
     assert resolve_policy(bowl) == str(robot_dir("widowx") / "policies" / "put_in_bowl")
     # each task's default ensemble: the one its shipped policy was measured best with

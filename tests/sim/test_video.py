@@ -148,7 +148,7 @@ class Recorded:
 
 @pytest.fixture(scope="module")
 def rec(tmp_path_factory: pytest.TempPathFactory) -> Recorded:
-    overrides = ["sim.policy=scripted", "planner.mode=thread", "sim.video_fps=10"]
+    overrides = ["policy.name=scripted", "planner.mode=thread", "sim.video_fps=10"]
     s = setup(load_config(robot="widowx", overrides=overrides))
     with policy_inference(s.config, s.host) as inference:
         ep = run_episode(
@@ -403,7 +403,7 @@ def test_the_video_shows_the_episodes_varied_scene_and_restores_the_model(
 ) -> None:
     """Under ``[scene]`` the video shows what the policy saw (dimmer lights, two distractors)
     and the control scene's model is as the scene file has it afterwards."""
-    overrides = ["sim.policy=scripted", "sim.video_fps=10"]
+    overrides = ["policy.name=scripted", "sim.video_fps=10"]
     overrides += ["scene.light_scale=[0.6, 0.6]", "scene.distractors=[2, 2]"]
     s = setup(load_config(robot="widowx", overrides=overrides))
     model = s.scene.model

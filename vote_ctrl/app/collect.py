@@ -53,9 +53,9 @@ def collect_command(resolved: ResolvedConfig, args: CollectOptions) -> int:
 
     t0 = time.perf_counter()
     try:
-        scene.camera_id(cfg.sim.camera)
+        scene.camera_id(cfg.policy.camera)
     except ValueError as exc:
-        raise VoteCtrlError(f"sim.camera: {exc}") from None
+        raise VoteCtrlError(f"policy.camera: {exc}") from None
     job = CollectJob(
         config=cfg,
         robot=robot.ref,
@@ -64,10 +64,10 @@ def collect_command(resolved: ResolvedConfig, args: CollectOptions) -> int:
         seed0=cfg.run.seed,
         seed_step=1,
         image_size=args.image_size,
-        chunk=cfg.sim.chunk,
+        chunk=cfg.policy.chunk,
         noise=expert_noise(cfg),
         motion=expert_config(cfg),
-        camera=cfg.sim.camera,
+        camera=cfg.policy.camera,
         wrist=args.wrist,
     )
     with stop_signals() as stop:

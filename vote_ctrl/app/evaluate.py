@@ -182,7 +182,7 @@ def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
     noise = parse_noise(args.noise)
     if args.out is not None:
         check_output_dir(args.out, "eval --out", may_exist=True)
-    policies = [p.strip() for p in (resolved.config.sim.policy).split(",") if p.strip()]
+    policies = [p.strip() for p in (resolved.config.policy.name).split(",") if p.strip()]
     try:
         base = _with(resolved.config, sim=noise) if noise else resolved.config
     except SchemaError as exc:
@@ -205,7 +205,7 @@ def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
             for policy in policies:
                 if stop.requested:
                     break
-                cfg = _with(base, sim={"policy": policy})
+                cfg = _with(base, policy={"name": policy})
                 s = setup(dataclasses.replace(resolved, config=cfg))
                 if len(policies) == 1 and s.resolved is not None:
                     # what ran: a checkpoint's own chunk size, image size and camera

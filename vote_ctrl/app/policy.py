@@ -33,8 +33,8 @@ def default_checkpoint(robot: str, task: str) -> Path | None:
 
 def resolve_policy(config: Config) -> str:
     """``scripted``, a server (``ws://...``, ``http://...``: checked, not yet connected) or a
-    checkpoint directory, from ``sim.policy``."""
-    choice = config.sim.policy
+    checkpoint directory, from ``policy.name``."""
+    choice = config.policy.name
     if is_remote(choice):
         try:
             return parse_endpoint(choice).url
@@ -105,7 +105,7 @@ def policy_warnings(resolved: ResolvedConfig, policy: str) -> list[str]:
                     f"({policy}); [remote] configures ws:// and http:// policies only"
                 )
     cfg = resolved.config
-    if policy == "scripted" and cfg.sim.policy == "default":
+    if policy == "scripted" and cfg.policy.name == "default":
         out.append(
             f"no policy ships for robot {cfg.run.robot} and task {cfg.run.task or DEFAULT_TASK}: "
             "--policy default runs the scripted expert, which reads the simulator's privileged "

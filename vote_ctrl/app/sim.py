@@ -115,8 +115,8 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
     warn_policy(resolved, policy_name)
     image_size: tuple[int, int] | None = None
     wrist_size: tuple[int, int] | None = None
-    camera = config.sim.camera
-    chunk: int | None = config.sim.chunk
+    camera = config.policy.camera
+    chunk: int | None = config.policy.chunk
     if is_remote(policy_name):
         chunk = None  # sizes and chunk size: the server's metadata, read where the policy runs
     elif policy_name != "scripted":
@@ -128,10 +128,10 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
         resolved = in_effect(
             resolved,
             {
-                "sim.chunk": info.chunk_size,
-                "sim.camera": camera,
-                "sim.image_width": image_size[1],
-                "sim.image_height": image_size[0],
+                "policy.chunk": info.chunk_size,
+                "policy.camera": camera,
+                "policy.image_width": image_size[1],
+                "policy.image_height": image_size[0],
             },
             f"the checkpoint {Path(policy_name).name}",
         )
@@ -140,7 +140,7 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
     try:
         scene.camera_id(camera)
     except ValueError as exc:
-        raise VoteCtrlError(f"sim.camera: {exc}") from None
+        raise VoteCtrlError(f"policy.camera: {exc}") from None
     if image_size is not None:
         try:
             check_image_size(scene, width=image_size[1], height=image_size[0])
@@ -153,7 +153,7 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
         camera=camera,
         image_size=image_size,
         wrist_size=wrist_size,
-        chunk=config.sim.chunk,
+        chunk=config.policy.chunk,
         expert=expert_config(config),
         noise=expert_noise(config),
         remote=config.remote if is_remote(policy_name) else None,

@@ -64,7 +64,7 @@ def record_trajectory(config: Config, robot: Robot, episodes: int) -> list[np.nd
     task = load_task(DEFAULT_TASK)
     scene = build_scene(robot, task)
     config = dataclasses.replace(config, planner=dataclasses.replace(config.planner, mode="thread"))
-    spec = host_spec(robot=robot.ref, task=task.ref, chunk=config.sim.chunk)
+    spec = host_spec(robot=robot.ref, task=task.ref, chunk=config.policy.chunk)
     inference = start_inference(config, spec)
     out = []
     try:

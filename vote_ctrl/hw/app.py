@@ -146,7 +146,7 @@ def hw_command(resolved: ResolvedConfig, opts: HwOptions) -> int:
     cfg = _wall(resolved.config)
     robot = load_robot(cfg.run.robot)
     plan = plan_for(cfg, robot, opts.scene_port)
-    if replay_path(cfg.sim.policy) is None:
+    if replay_path(cfg.policy.name) is None:
         warn_policy(resolved, resolve_policy(cfg))
     try:
         return _run(resolved, cfg, robot, plan, opts)
@@ -170,7 +170,7 @@ def _run(
         from vote_ctrl.runtime.inference import start_inference
 
         print(
-            f"vote-ctrl hw: {robot.name} on {driver.bus.label}, policy {cfg.sim.policy}, "
+            f"vote-ctrl hw: {robot.name} on {driver.bus.label}, policy {cfg.policy.name}, "
             f"{plan.describe}, {cfg.control.servo_hz:g} Hz servo, bus load "
             f"{100 * driver.bus_load:.0f} %",
             file=out,
@@ -227,7 +227,7 @@ def _run(
             summary: dict[str, Any] = {
                 "robot": robot.name,
                 "task": plan.task or None,
-                "policy": cfg.sim.policy,
+                "policy": cfg.policy.name,
                 "inputs": plan.describe,
                 "seed": plan.seed,
                 "success": bool(success) if plan.success is not None else None,

@@ -99,7 +99,7 @@ def emulator_plan(cfg: Config, robot: Robot, policy: str, scene_port: int) -> Ru
     seed = int(info["seed"])
     episode = sample_episode(task, seed)
     image_size = wrist_size = None
-    camera = cfg.sim.camera
+    camera = cfg.policy.camera
     remote = is_remote(policy)
     if policy != "scripted" and not remote:  # a server's sizes: its metadata, in the worker
         pinfo = read_policy_info(policy)
@@ -108,7 +108,7 @@ def emulator_plan(cfg: Config, robot: Robot, policy: str, scene_port: int) -> Ru
         robot=robot.ref,
         task=task.ref,
         policy=policy,
-        chunk=cfg.sim.chunk,
+        chunk=cfg.policy.chunk,
         camera=camera,
         image_size=image_size,
         wrist_size=wrist_size,
@@ -187,18 +187,18 @@ def replay_plan(cfg: Config, path: Path) -> RunPlan:
     actions = load_actions(path)  # checked before anything moves
     return RunPlan(
         describe=f"replay of {len(actions)} actions from {path}",
-        host=replay_spec(str(path), cfg.sim.chunk),
+        host=replay_spec(str(path), cfg.policy.chunk),
         instruction="replay",
         max_steps=cfg.hw.max_steps or len(actions),
     )
 
 
 def plan_for(cfg: Config, robot: Robot, scene_port: int) -> RunPlan:
-    """The plan of ``cfg.sim.policy`` and the ``[hw]`` camera sources."""
+    """The plan of ``cfg.policy.name`` and the ``[hw]`` camera sources."""
     from vote_ctrl.app.policy import resolve_policy
     from vote_ctrl.policy.replay import replay_path
 
-    replay = replay_path(cfg.sim.policy)
+    replay = replay_path(cfg.policy.name)
     if replay is not None:
         return replay_plan(cfg, replay)
     policy = resolve_policy(cfg)
@@ -208,7 +208,7 @@ def plan_for(cfg: Config, robot: Robot, scene_port: int) -> RunPlan:
         return emulator_plan(cfg, robot, policy, scene_port)
     if main.kind == "none":
         raise VoteCtrlError(
-            f"--policy {cfg.sim.policy}: the policy sees a camera and none is configured: give "
+            f"--policy {cfg.policy.name}: the policy sees a camera and none is configured: give "
             "--camera opencv:/dev/video0 (a camera), or --camera emulator for an emulated "
             "arm's scene (vote-ctrl emulate --task)"
         )
