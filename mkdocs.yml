@@ -12,6 +12,7 @@ nav:
   - Commands: commands.md
   - Design: design.md
   - Execution under latency: execution.md
+  - Action spaces: action-spaces.md
   - Scenes and training: scenes.md
   - "Hardware: CAN arms": hardware.md
   - Remote policies: remote.md

@@ -79,8 +79,11 @@ def check_actions(
     *,
     chunk_size: int | None = None,
     max_abs: np.ndarray | None = None,
+    bounds: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """Validate a policy output; return it as a read-only float64 ``[N, action_dim]`` copy.
+    ``max_abs [d]``: a bound on |value| per dim; ``bounds`` (low, high) ``[d]`` each: the
+    range per dim (an absolute space: joint limits), checked instead when given.
 
     Raises :class:`ChunkRejected` naming what was wrong.
     """
@@ -99,7 +102,16 @@ def check_actions(
     if not finite.all():
         i, j = np.argwhere(~finite)[0]
         raise ChunkRejected("nonfinite", f"non-finite value {arr[i, j]} at action {i}, dim {j}")
-    if max_abs is not None:
+    if bounds is not None:
+        lo, hi = bounds
+        out = (arr < lo) | (arr > hi)
+        if out.any():
+            i, j = np.argwhere(out)[0]
+            raise ChunkRejected(
+                "out_of_range",
+                f"{arr[i, j]:.6g} at action {i}, dim {j} is outside [{lo[j]:.6g}, {hi[j]:.6g}]",
+            )
+    elif max_abs is not None:
         over = np.abs(arr) > max_abs
         if over.any():
             i, j = np.argwhere(over)[0]
@@ -137,8 +149,11 @@ class ChunkHistory:
         capacity: int = 64,
         *,
         max_abs: np.ndarray | list[float] | None = None,
+        bounds: tuple[np.ndarray, np.ndarray] | None = None,
         chunk_size: int | None = None,
     ) -> None:
+        """``max_abs``: |value| bound per dim; ``bounds``: (low, high) per dim instead (an
+        absolute action space)."""
         if action_dim < 1 or capacity < 1:
             raise ValueError("action_dim and capacity must be >= 1")
         self.action_dim = action_dim
@@ -147,6 +162,9 @@ class ChunkHistory:
         self.max_abs = None if max_abs is None else np.asarray(max_abs, dtype=np.float64)
         if self.max_abs is not None and self.max_abs.shape != (action_dim,):
             raise ValueError(f"max_abs must have {action_dim} values, got {self.max_abs.shape}")
+        self.bounds = bounds
+        if bounds is not None and not (bounds[0].shape == bounds[1].shape == (action_dim,)):
+            raise ValueError(f"bounds must have {action_dim} values each")
         self.stats = HistoryStats()
         self._lock = threading.Lock()
         self._pending: list[ActionChunk] = []  # not ready yet, ordered by ready time
@@ -169,7 +187,11 @@ class ChunkHistory:
         """
         try:
             actions = check_actions(
-                chunk.actions, self.action_dim, chunk_size=self.chunk_size, max_abs=self.max_abs
+                chunk.actions,
+                self.action_dim,
+                chunk_size=self.chunk_size,
+                max_abs=self.max_abs,
+                bounds=self.bounds,
             )
         except ChunkRejected as exc:
             with self._lock:

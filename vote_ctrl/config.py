@@ -95,6 +95,17 @@ class ControlConfig:
     step_offset: Annotated[
         int, Field(ge=0, le=64, description="chunk action i is for step k_obs + i + step_offset")
     ] = 0
+    max_joint_step_rad: Annotated[
+        float,
+        Field(
+            gt=0.0,
+            le=3.2,
+            description=(
+                "joint action spaces: the most a joint target moves in one action step, rad "
+                "(a farther target is clipped toward it and counted)"
+            ),
+        ),
+    ] = 0.15
 
 
 @section("ensemble")
@@ -953,6 +964,13 @@ class RemoteConfig:
     ] = "VOTE_CTRL_TOKEN"
 
 
+ActionSpaceKind = Literal["ee_delta", "joint_position", "joint_relative", "joint_velocity"]
+"""What a policy's actions mean (see :mod:`vote_ctrl.control.action_space`)."""
+GripperKind = Literal["open1", "closed1", "binary", "width_m"]
+"""A policy's gripper number: 1 = open (Bridge), 1 = closed, open above a threshold, or the jaw
+opening in metres."""
+
+
 @section("policy")
 class PolicySection:
     """Which policy a command runs and what it sees (``sim``, ``eval``, ``collect``, ``hw``,
@@ -997,6 +1015,28 @@ class PolicySection:
     image_height: Annotated[
         int, Field(ge=8, le=480, description="policy camera image height, px")
     ] = 64
+    action_space: Annotated[
+        ActionSpaceKind,
+        Field(
+            description=(
+                "what the actions mean: ee_delta (Bridge [dx dy dz droll dpitch dyaw g]) | "
+                "joint_position (absolute, rad) | joint_relative (offsets from the joints at the "
+                "observation) | joint_velocity (rad/s over each step); a checkpoint says its own"
+            )
+        ),
+    ] = "ee_delta"
+    gripper: Annotated[
+        GripperKind,
+        Field(
+            description=(
+                "the gripper number: open1 (1 open, 0 closed) | closed1 (1 closed) | binary "
+                "(open above gripper_threshold) | width_m (jaw opening, m)"
+            )
+        ),
+    ] = "open1"
+    gripper_threshold: Annotated[
+        float, Field(ge=-10.0, le=10.0, description="binary gripper: open above this value")
+    ] = 0.5
 
 
 @section("sim")

@@ -38,7 +38,7 @@ prediction's observation, i.e. its index in its chunk) reach :meth:`Ensemble.com
 from __future__ import annotations
 
 import typing
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
@@ -245,7 +245,8 @@ class FreshVoteEnsemble(_Base):
         window: steps of age beyond the newest's that still count as fresh (0: the agreeing
             newest alone).
         tau, tie, dims: VOTE's threshold, tie rule and cosine dims.
-        gripper_dim: the gripper's dim (None: none; voted like the others).
+        gripper_dim: the gripper's dim (-1: the last, Bridge's 6 and a joint space's n; None:
+            none, voted like the others).
         gripper: ``voted`` (the motion's weights: gripper and motion stay in step),
             ``newest`` (the newest prediction's value) or ``majority`` (the newest row of the
             larger side of the weighted rows, open ``>= threshold`` vs closed; ties: newest).
@@ -260,7 +261,7 @@ class FreshVoteEnsemble(_Base):
         tau: float = 0.5,
         tie: TieRule = "upstream",
         dims: Sequence[int] | None = None,
-        gripper_dim: int | None = 6,
+        gripper_dim: int | None = -1,
         gripper: GripperRule = "voted",
         threshold: float = 0.5,
     ) -> None:
@@ -326,6 +327,32 @@ class FreshVoteEnsemble(_Base):
             g = self.gripper_dim
             out[g] = self.gripper_weights(c, ages) @ c[:, g]
         return out
+
+
+class DisplacementEnsemble:
+    """An ensemble over absolute targets (joint positions): the rule sees each prediction's
+    displacement from ``origin()``, the current commanded target, and the output is that
+    origin plus the rule's combination, the same convex combination of the absolute
+    predictions. Why: two nearby absolute joint vectors have a cosine near 1 whatever they
+    do, so voting on them would always agree; their displacements from where the arm is
+    commanded are what disagree (docs/design.md, 'Policies and ensembles')."""
+
+    def __init__(self, inner: Ensemble, origin: Callable[[], np.ndarray]) -> None:
+        self.inner = inner
+        self.origin = origin
+        self.name = inner.name
+
+    def weights(self, committee: np.ndarray) -> np.ndarray:
+        c = _check(committee)
+        return self.inner.weights(c - self.origin())
+
+    def combine(self, committee: np.ndarray, ages: np.ndarray | None = None) -> np.ndarray:
+        c = _check(committee)
+        o = np.asarray(self.origin(), dtype=np.float64)
+        return o + self.inner.combine(c - o, ages)
+
+    def __repr__(self) -> str:
+        return f"DisplacementEnsemble({self.inner!r})"
 
 
 ENSEMBLES: dict[str, type[_Base]] = {

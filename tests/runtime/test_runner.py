@@ -235,7 +235,10 @@ def test_wall_clock_run_is_real_time(mode: str) -> None:
     assert elapsed >= 1.0 - 1e-3
     act = res.loop.action
     assert 1 <= len(act) <= 46
-    np.testing.assert_allclose(act["t_deadline_s"] - res.loop.t0_s, act["step"] / 46.0, atol=1e-9)
+    # a tick's deadline is the one it was due at; woken late, it runs the step of its wake-up
+    # and counts the steps it skipped (a loaded machine skips some)
+    due = act["step"] - act["missed"]
+    np.testing.assert_allclose(act["t_deadline_s"] - res.loop.t0_s, due / 46.0, atol=1e-9)
     assert (act["t_start_s"] >= act["t_deadline_s"]).all()
     assert np.all(np.diff(act["step"]) >= 1)
     assert res.realtime is not None and res.cpus is not None

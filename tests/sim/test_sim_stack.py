@@ -255,7 +255,8 @@ def test_wall_clock_episode_runs_in_real_time(robot: Robot, worlds) -> None:  # 
     # than it has.
     act, servo = loop.action, loop.servo
     assert len(act) == 10 and elapsed >= 1.8
-    np.testing.assert_allclose(act["t_deadline_s"] - loop.t0_s, act["step"] / 5.0, atol=1e-9)
+    due = act["step"] - act["missed"]  # a tick woken late runs its wake-up's step
+    np.testing.assert_allclose(act["t_deadline_s"] - loop.t0_s, due / 5.0, atol=1e-9)
     assert (act["t_start_s"] >= act["t_deadline_s"]).all()
     ticks = (servo["t_deadline_s"] - loop.t0_s) * 500.0
     np.testing.assert_allclose(ticks, np.round(ticks), atol=1e-6)

@@ -91,6 +91,27 @@ def in_effect(resolved: ResolvedConfig, values: dict[str, Any], why: str) -> Res
     return dataclasses.replace(resolved, config=config, origin=origin)
 
 
+def check_action_space(config: Config, policy: str) -> None:
+    """A joint action space needs a policy that answers in it. The scripted expert does
+    (through its joint-space wrapper); the shipped checkpoints, replay files and servers
+    answer in end-effector deltas here, so with them a joint space is refused in one line
+    before anything moves."""
+    space = config.policy.action_space
+    if space == "ee_delta" or policy == "scripted":
+        return
+    what = (
+        "a server"
+        if is_remote(policy)
+        else "a replay"
+        if policy.startswith("replay:")
+        else ("a checkpoint")
+    )
+    raise VoteCtrlError(
+        f"policy.action_space = {space!r} with {what} ({policy}): it answers in end-effector "
+        "deltas (ee_delta); the joint spaces run the scripted expert for now"
+    )
+
+
 def policy_warnings(resolved: ResolvedConfig, policy: str) -> list[str]:
     """What the user asked that the resolved ``policy`` does not honour, one line each:
     ``[remote]`` keys set for a local policy, and ``--policy default`` where no checkpoint

@@ -16,9 +16,17 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from vote_ctrl.app.policy import given, in_effect, policy_inference, resolve_policy, warn_policy
+from vote_ctrl.app.policy import (
+    check_action_space,
+    given,
+    in_effect,
+    policy_inference,
+    resolve_policy,
+    warn_policy,
+)
 from vote_ctrl.app.summary import UNITS, Series, episode_table, summarize, summary_text
 from vote_ctrl.config import DEFAULT_TASK, Config, ResolvedConfig
+from vote_ctrl.control.action_space import ActionSpace
 from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.policy.remote.client import is_remote
 from vote_ctrl.policy.vote.meta import read_policy_info
@@ -113,6 +121,7 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
     scene = build_scene(robot, task, variation=None if variation.is_identity else variation)
     policy_name = resolve_policy(config)
     warn_policy(resolved, policy_name)
+    check_action_space(config, policy_name)
     image_size: tuple[int, int] | None = None
     wrist_size: tuple[int, int] | None = None
     camera = config.policy.camera
@@ -137,6 +146,7 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
         )
         config = resolved.config
     check_latency(resolved, chunk)
+    space = ActionSpace.from_config(config.policy, robot)
     try:
         scene.camera_id(camera)
     except ValueError as exc:
@@ -158,6 +168,8 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
         noise=expert_noise(config),
         remote=config.remote if is_remote(policy_name) else None,
         scene_variation=None if variation.is_identity else config.scene,
+        action_space=space if policy_name == "scripted" and space.joint else None,
+        action_hz=config.control.action_hz,
     )
     return SimSetup(
         config,

@@ -21,6 +21,7 @@ import mujoco
 import numpy as np
 
 from vote_ctrl.config import Config
+from vote_ctrl.control.action_space import ActionSpace
 from vote_ctrl.drivers.base import Driver
 from vote_ctrl.emulate.scene_link import SceneClient, SceneLinkError
 from vote_ctrl.errors import VoteCtrlError
@@ -101,6 +102,7 @@ def emulator_plan(cfg: Config, robot: Robot, policy: str, scene_port: int) -> Ru
     image_size = wrist_size = None
     camera = cfg.policy.camera
     remote = is_remote(policy)
+    space = ActionSpace.from_config(cfg.policy, robot)
     if policy != "scripted" and not remote:  # a server's sizes: its metadata, in the worker
         pinfo = read_policy_info(policy)
         image_size, wrist_size, camera = pinfo.image_size, pinfo.wrist_size, pinfo.camera or camera
@@ -114,6 +116,8 @@ def emulator_plan(cfg: Config, robot: Robot, policy: str, scene_port: int) -> Ru
         wrist_size=wrist_size,
         expert=expert_config(cfg),
         remote=cfg.remote if remote else None,
+        action_space=space if policy == "scripted" and space.joint else None,
+        action_hz=cfg.control.action_hz,
     )
     scene = build_scene(robot, task)
     data = scene.new_data()
@@ -195,13 +199,15 @@ def replay_plan(cfg: Config, path: Path) -> RunPlan:
 
 def plan_for(cfg: Config, robot: Robot, scene_port: int) -> RunPlan:
     """The plan of ``cfg.policy.name`` and the ``[hw]`` camera sources."""
-    from vote_ctrl.app.policy import resolve_policy
+    from vote_ctrl.app.policy import check_action_space, resolve_policy
     from vote_ctrl.policy.replay import replay_path
 
     replay = replay_path(cfg.policy.name)
     if replay is not None:
+        check_action_space(cfg, cfg.policy.name)
         return replay_plan(cfg, replay)
     policy = resolve_policy(cfg)
+    check_action_space(cfg, policy)
     main = parse_source(cfg.hw.policy_camera, "hw.policy_camera")
     wrist = parse_source(cfg.hw.wrist_camera, "hw.wrist_camera")
     if policy == "scripted" or main.kind == "emulator":  # the expert reads an emulator's scene

@@ -60,6 +60,7 @@ import numpy as np
 
 from vote_ctrl.chunks import ActionChunk, ChunkHistory, ChunkRejected, check_actions
 from vote_ctrl.config import ExecutionConfig, PlannerConfig
+from vote_ctrl.control.action_space import ActionSpace
 from vote_ctrl.control.commit import Commitments
 from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.policy.base import Observation
@@ -131,6 +132,7 @@ class _Pending:
     delay_steps: int = 0
     committed: int = 0
     sync: bool = False
+    q_obs: np.ndarray | None = None  # the joints read at the observation (joint spaces)
 
 
 class Planner:
@@ -160,7 +162,11 @@ class Planner:
         execution: ExecutionConfig | None = None,
         action_hz: float = 5.0,
         commitments: Commitments | None = None,
+        action_space: ActionSpace | None = None,
     ) -> None:
+        """``action_space``: what the policy's actions mean (None: Bridge deltas, executed as
+        they are); a joint space's chunks become absolute joint targets as they enter the
+        history (:meth:`ActionSpace.executed`)."""
         chunk_size = int(inference.chunk_size)
         if chunk_size < 1:
             raise ValueError(f"policy chunk_size must be >= 1, got {chunk_size}")
@@ -201,6 +207,8 @@ class Planner:
             self.action_hz, e.delay_percentile, e.delay_window, e.initial_delay_s
         )
         self.commitments = commitments
+        space = action_space
+        self.action_space = space if space is not None and space != ActionSpace() else None
         self._t0: float | None = None
         self._sent_s = -math.inf  # when the request in flight was sent (sync's allowance)
 
@@ -253,7 +261,9 @@ class Planner:
         self.records.append(rec)
         sync = self.execution.mode == "sync"  # auto starts async: nothing measured yet
         self.history.add(
-            ActionChunk(start, self._executed(actions, sync), t0_s, t0_s, rec.request_id)
+            ActionChunk(
+                start, self._executed(actions, sync, self._q_obs(obs)), t0_s, t0_s, rec.request_id
+            )
         )
         self.stats.chunks += 1
         self._last_offer_step = obs.step
@@ -353,7 +363,13 @@ class Planner:
         rid = self._new_id()
         self.stats.requests += 1
         self._pending[rid] = _Pending(
-            obs.step, obs.t_obs_s, self.clock.now(), obs.delay_steps, obs.committed.shape[0], sync
+            obs.step,
+            obs.t_obs_s,
+            self.clock.now(),
+            obs.delay_steps,
+            obs.committed.shape[0],
+            sync,
+            self._q_obs(obs),
         )
         self.inference.submit(rid, obs)
 
@@ -391,11 +407,13 @@ class Planner:
         return rid
 
     def _validate(self, actions: object) -> np.ndarray:
+        """Shape and finiteness of a policy output; its range too for Bridge deltas (a joint
+        space's range is checked once absolute, by the history)."""
         return check_actions(
             actions,
             self.history.action_dim,
             chunk_size=self.chunk_size,
-            max_abs=self.history.max_abs,
+            max_abs=self.history.max_abs if self.action_space is None else None,
         )
 
     def _take_results(self, now_s: float) -> None:
@@ -424,9 +442,22 @@ class Planner:
         t_ready = min(res.t_done_s, now_s) if math.isfinite(res.t_done_s) else now_s
         self._finish(res, p, t_ready, res.t_start_s, now_s)
 
-    def _executed(self, actions: np.ndarray, sync: bool) -> np.ndarray:
-        """The part of a chunk that may execute: sync keeps ``replan_steps`` actions."""
-        return actions[: self.replan_steps] if sync else actions
+    def _executed(
+        self, actions: np.ndarray, sync: bool, q_obs: np.ndarray | None = None
+    ) -> np.ndarray:
+        """The part of a chunk that may execute (sync keeps ``replan_steps`` actions), in the
+        form the stage executes (a joint space: absolute targets from ``q_obs``, rad)."""
+        part = actions[: self.replan_steps] if sync else actions
+        if self.action_space is None:
+            return part
+        q0 = q_obs if q_obs is not None else np.zeros(self.history.action_dim - 1)
+        return self.action_space.executed(part, q0, self.action_hz)
+
+    def _q_obs(self, obs: Observation) -> np.ndarray | None:
+        """The arm joints of ``obs`` (its proprio less the gripper), for a joint space."""
+        if self.action_space is None or not self.action_space.joint:
+            return None
+        return np.array(obs.proprio[: self.history.action_dim - 1], dtype=np.float64)
 
     def _start_step(self, p: _Pending, t_ready: float) -> int:
         """Step of a chunk's first action: its observation's (async) or, sync, the first
@@ -460,7 +491,11 @@ class Planner:
             else:
                 start = self._start_step(p, t_ready)
                 chunk = ActionChunk(
-                    start, self._executed(actions, p.sync), p.t_obs_s, t_ready, res.request_id
+                    start,
+                    self._executed(actions, p.sync, p.q_obs),
+                    p.t_obs_s,
+                    t_ready,
+                    res.request_id,
                 )
                 try:
                     self.history.add(chunk)
@@ -530,6 +565,7 @@ class Planner:
             obs.delay_steps,
             obs.committed.shape[0],
             self._last_sync,
+            self._q_obs(obs),
         )
         self.inference.submit(rid, obs)
         res = self.inference.wait(rid, self.config.virtual_timeout_s)

@@ -34,11 +34,15 @@ from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from vote_ctrl.chunks import ChunkHistory, HistoryStats
 from vote_ctrl.config import Config
+from vote_ctrl.control.action_space import ActionSpace
 from vote_ctrl.control.arm import ArmActionStage
 from vote_ctrl.control.commit import Commitments
 from vote_ctrl.control.faults import ControlFault, Fault
+from vote_ctrl.control.joint import JointActionStage
 from vote_ctrl.control.loop import (
     SERVO_COLUMNS,
     ControlLoop,
@@ -48,7 +52,8 @@ from vote_ctrl.control.loop import (
 )
 from vote_ctrl.control.record import TickRecord
 from vote_ctrl.drivers.base import Driver, JointState
-from vote_ctrl.ensemble import ensemble_from_config
+from vote_ctrl.ensemble import DisplacementEnsemble, Ensemble, ensemble_from_config
+from vote_ctrl.robot.model import Robot
 from vote_ctrl.runtime.clocks import build_clock
 from vote_ctrl.runtime.cpus import CpuPlan, plan_cpus
 from vote_ctrl.runtime.homing import Homing, move_to
@@ -62,13 +67,27 @@ from vote_ctrl.timing.realtime import RealtimeReport, realtime_from_config
 log = logging.getLogger(__name__)
 
 
-def build_history(config: Config, chunk_size: int | None = None) -> ChunkHistory:
+def build_history(
+    config: Config, chunk_size: int | None = None, robot: Robot | None = None
+) -> ChunkHistory:
     """The chunk history of ``[chunks]`` (safety layer 1: reject). Sync execution stores the
-    ``replan_steps`` actions of a chunk that execute (the planner checked the policy's size)."""
+    ``replan_steps`` actions of a chunk that execute (the planner checked the policy's size).
+    A joint action space (``[policy]``, needs the ``robot``) stores absolute joint targets,
+    ``n + 1`` numbers, bounded by the joint limits."""
     if chunk_size is not None and config.execution.mode == "sync":
         chunk_size = min(chunk_size, config.execution.replan_steps)
     elif config.execution.mode == "auto":
         chunk_size = None  # both lengths enter; the planner checks the policy's own size
+    space = ActionSpace.from_config(config.policy, robot)
+    if space.joint:
+        if robot is None:
+            raise ValueError(f"policy.action_space {space.kind!r} needs the robot's joints")
+        return ChunkHistory(
+            space.dim(robot.n_joints),
+            config.chunks.capacity,
+            bounds=space.bounds(robot, np.asarray(config.chunks.max_abs)),
+            chunk_size=chunk_size,
+        )
     return ChunkHistory(
         config.chunks.action_dim,
         config.chunks.capacity,
@@ -170,12 +189,19 @@ class Runner:
         self.source = source
         self.driver = driver
         self.clock = clock if clock is not None else build_clock(config)
-        self.history = build_history(config, inference.chunk_size)
-        ensemble = ensemble_from_config(config.ensemble)
         stage = stack.action_stage
+        robot = stage.robot if isinstance(stage, ArmActionStage | JointActionStage) else None
+        self.history = build_history(config, inference.chunk_size, robot)
+        ensemble: Ensemble = ensemble_from_config(config.ensemble)
         roll = None  # bare stages (timing runs) cannot roll the state forward
         if isinstance(stage, ArmActionStage) and stage.preview is not None:
             roll = stage.roll_forward
+        space = None
+        if isinstance(stage, JointActionStage):
+            roll = stage.roll_forward
+            # absolute targets: the rule votes on displacements from the commanded target
+            ensemble = DisplacementEnsemble(ensemble, stage.origin)
+            space = ActionSpace.from_config(config.policy, stage.robot)
         self.planner = Planner(
             inference,
             self.history,
@@ -185,6 +211,7 @@ class Runner:
             execution=config.execution,
             action_hz=config.control.action_hz,
             commitments=Commitments(self.history, ensemble, config.control.max_committee, roll),
+            action_space=space,
         )
         self.loop = ControlLoop(
             self.clock,
@@ -234,7 +261,7 @@ class Runner:
             )
         except PolicyStartError as exc:
             log.error("the policy is not ready: %s; the arm was not enabled", exc)
-            loop = _empty_loop(clock.now(), cfg.chunks.action_dim)
+            loop = _empty_loop(clock.now(), self.history.action_dim)
             loop.faults.append(Fault(clock.now(), -1, "policy_not_ready", str(exc), False))
             loop.stopped_by = "fault:policy_not_ready"
             return self._finish(loop, initial, None, plan, started=False, rested=False, estop=False)
@@ -244,7 +271,7 @@ class Runner:
                     driver.close()
             raise
         if stop.requested:  # a signal during set-up: the policy never takes the arm
-            loop = _empty_loop(clock.now(), cfg.chunks.action_dim)
+            loop = _empty_loop(clock.now(), self.history.action_dim)
             loop.stopped_by, loop.interrupted = str(stop.reason), True
             # never enabled: at rest; cut while homing: it held where the signal found it
             rested = not self._enabled
@@ -321,7 +348,7 @@ class Runner:
                         loop.faults.append(Fault(clock.now(), -1, exc.kind, str(exc), True))
         except EmergencyStop as exc:
             estop, rested = True, False
-            loop = loop or self.loop.result or _empty_loop(clock.now(), cfg.chunks.action_dim)
+            loop = loop or self.loop.result or _empty_loop(clock.now(), self.history.action_dim)
             loop.faults.append(Fault(clock.now(), -1, "emergency_stop", str(exc), True))
             loop.interrupted = True
             loop.stopped_by = loop.stopped_by if stop.reason is None else str(stop.reason)

@@ -16,10 +16,13 @@ from typing import Protocol
 
 import numpy as np
 
+from vote_ctrl.chunks import ACTION_DIM
 from vote_ctrl.config import Config
+from vote_ctrl.control.action_space import ActionSpace
 from vote_ctrl.control.arm import ArmActionStage, ArmServoStage, wind_down
 from vote_ctrl.control.ee import EndEffectorStage
 from vote_ctrl.control.ik import IKSolver, make_ik
+from vote_ctrl.control.joint import JointActionStage
 from vote_ctrl.control.loop import ActionStage, ServoStage
 from vote_ctrl.control.servo import ServoCounters, ServoPath
 from vote_ctrl.control.watchdog import FeedbackWatchdog, TrackingWatchdog
@@ -88,20 +91,32 @@ class ArmStack:
     servo: ServoPath
     ee: EndEffectorStage
     ik: IKSolver
-    action_stage: ArmActionStage
+    action_stage: ArmActionStage | JointActionStage
     servo_stage: ArmServoStage
 
     @classmethod
     def build(cls, config: Config, robot: Robot, driver: Driver, *, max_steps: int) -> ArmStack:
         """The stack for an episode of at most ``max_steps`` action steps (its records are
-        sized for that, so they never grow inside the loop)."""
+        sized for that, so they never grow inside the loop). The action stage follows
+        ``[policy] action_space``: EE -> IK for ``ee_delta``, joint targets for the joint
+        spaces."""
         servo = build_servo_path(config, robot)
         ee = EndEffectorStage.from_robot(robot)
         ik = build_ik(config, robot)
-        preview = (EndEffectorStage.from_robot(robot), build_ik(config, robot))
-        action = ArmActionStage(
-            robot, ee, ik, servo, driver, capacity=max_steps + 16, preview=preview
-        )
+        action: ArmActionStage | JointActionStage
+        if ActionSpace.from_config(config.policy).joint:
+            action = JointActionStage(
+                robot,
+                servo,
+                driver,
+                max_step_rad=config.control.max_joint_step_rad,
+                capacity=max_steps + 16,
+            )
+        else:
+            preview = (EndEffectorStage.from_robot(robot), build_ik(config, robot))
+            action = ArmActionStage(
+                robot, ee, ik, servo, driver, capacity=max_steps + 16, preview=preview
+            )
         wd = config.watchdog
         c = config.control
         servo_stage = ArmServoStage(
@@ -126,7 +141,7 @@ class ArmStack:
         self.ik.reset(q)
         self.ik.solve(target)
         self.ee.reset(pose)
-        self.ee.apply(np.zeros(self.config.chunks.action_dim))
+        self.ee.apply(np.zeros(ACTION_DIM))
         self.start(q)
 
     def start(self, q: np.ndarray) -> None:

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from vote_ctrl.config import RemoteConfig, SceneVariationConfig
+from vote_ctrl.control.action_space import ActionSpace
 from vote_ctrl.policy.base import Observation, Policy, check_policy
 from vote_ctrl.policy.remote.client import RemoteError, is_remote
 from vote_ctrl.robot import load_robot
@@ -113,6 +114,8 @@ def build(
     torch_threads: int = 1,
     remote: Mapping[str, Any] | None = None,
     scene_variation: Mapping[str, Any] | None = None,
+    action_space: Mapping[str, Any] | None = None,
+    action_hz: float = 5.0,
 ) -> SimPolicyHost:
     """The host :func:`host_spec` describes, built in this process (the worker).
 
@@ -120,7 +123,8 @@ def build(
     ``expert`` (ExpertConfig fields) and ``noise`` (ExpertNoise fields) apply), a server
     (``ws://...`` or ``http://...``: connected here with ``remote``, the ``[remote]`` fields;
     its metadata sets the image sizes) or a checkpoint directory (loaded once; torch limited to
-    ``torch_threads``)."""
+    ``torch_threads``). ``action_space`` (ActionSpace fields, a joint space): the scripted
+    expert answers in it (:class:`~vote_ctrl.sim.joint_expert.JointSpaceExpert`)."""
     r = load_robot(robot)
     variation = SceneVariation(SceneVariationConfig(**dict(scene_variation or {})))
     t = varied_task(load_task(task), variation.config)
@@ -153,6 +157,11 @@ def build(
         source = ScriptedExpert.from_robot(
             t, r, chunk_size=int(chunk), config=motion, noise=noise_model
         )
+        if action_space:
+            from vote_ctrl.control.action_space import ActionSpace
+            from vote_ctrl.sim.joint_expert import JointSpaceExpert
+
+            source = JointSpaceExpert(source, r, ActionSpace(**dict(action_space)), action_hz)
     else:
         from vote_ctrl.policy.vote.policy import VotePolicy
 
@@ -178,6 +187,8 @@ def host_spec(
     torch_threads: int = 1,
     remote: RemoteConfig | None = None,
     scene_variation: SceneVariationConfig | None = None,
+    action_space: ActionSpace | None = None,
+    action_hz: float = 5.0,
 ) -> HostSpec:
     """The JSON description of a :class:`SimPolicyHost` (sizes are ``(height, width)``; the
     defaults: the scripted expert with its default motion, no noise, no images)."""
@@ -200,5 +211,7 @@ def host_spec(
             "torch_threads": torch_threads,
             "remote": asdict(remote) if remote is not None else None,
             "scene_variation": asdict(scene_variation) if scene_variation is not None else None,
+            "action_space": asdict(action_space) if action_space is not None else None,
+            "action_hz": action_hz,
         },
     )

@@ -1,0 +1,134 @@
+"""Every joint action space end to end in simulation: the scripted expert answering in joint
+positions, offsets or velocities picks the cube on the CAN arms; hostile joint chunks are
+refused and counted and the arm holds inside its limits."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from cli_runner import run_cli
+
+from vote_ctrl.config import load_config
+from vote_ctrl.robot import load_robot
+from vote_ctrl.runlog import read_arrays
+from vote_ctrl.runtime.inference import start_inference
+from vote_ctrl.sim.expert import ScriptedExpert
+from vote_ctrl.sim.host import SimPolicyHost
+from vote_ctrl.sim.joint_expert import JointSpaceExpert
+from vote_ctrl.sim.scene import build_scene
+from vote_ctrl.sim.session import run_episode
+from vote_ctrl.sim.tasks import load_task
+
+pytestmark = pytest.mark.slow
+
+
+def sim(tmp_path: Path, robot: str, space: str, episodes: int, *extra: str) -> dict:  # type: ignore[type-arg]
+    res = run_cli(
+        "sim",
+        "--robot",
+        robot,
+        "--policy",
+        "scripted",
+        "--episodes",
+        str(episodes),
+        "--quiet",
+        "--json",
+        "--set",
+        "planner.mode=thread",
+        "--set",
+        f'policy.action_space="{space}"',
+        *extra,
+        cwd=tmp_path,
+    )
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout.splitlines()[-1])
+    return json.loads((tmp_path / out["run_dir"] / "summary.json").read_text()) | {
+        "dir": tmp_path / out["run_dir"]
+    }
+
+
+@pytest.mark.parametrize("space", ["joint_position", "joint_relative", "joint_velocity"])
+def test_the_expert_in_each_joint_space_picks_the_cube_on_piper(tmp_path: Path, space: str) -> None:
+    run = sim(tmp_path, "piper", space, 2)
+    assert run["success_rate"] == 1.0 and run["invalid_chunks"] == 0, run["per_episode"]
+    ticks = read_arrays(run["dir"] / "episode_000" / "ticks.npz")
+    robot = load_robot("piper")
+    q = ticks["arm_q_target_rad"]
+    assert np.all(q >= robot.joints.lower_rad) and np.all(q <= robot.joints.upper_rad)
+    assert ticks["loop_action"].shape[1] == robot.n_joints + 1  # joints + gripper, no IK
+
+
+def test_the_openarm_runs_eight_numbers_per_action(tmp_path: Path) -> None:
+    run = sim(tmp_path, "openarm", "joint_position", 1, "--ensemble", "vote")
+    assert run["success_rate"] == 1.0, run["per_episode"]
+    ticks = read_arrays(run["dir"] / "episode_000" / "ticks.npz")
+    assert ticks["loop_action"].shape[1] == 8
+
+
+class GoesWildAfterTheFirst:
+    """A joint-space policy whose first chunk is the expert's and every later one asks a joint
+    far past its limit."""
+
+    def __init__(self, inner: JointSpaceExpert) -> None:
+        self.inner = inner
+        self.chunk_size = inner.chunk_size
+        self.calls = 0
+
+    def reset(self, seed: int = 0) -> None:
+        self.inner.reset(seed)
+        self.calls = 0
+
+    def predict(self, obs: object) -> np.ndarray:
+        out = self.inner.predict(obs)  # type: ignore[arg-type]
+        self.calls += 1
+        if self.calls > 1:
+            out[:, 1] = 10.0  # rad
+        return out
+
+
+def test_hostile_joint_chunks_are_refused_and_the_arm_holds_inside_its_limits() -> None:
+    robot = load_robot("piper")
+    task = load_task("pick_cube")
+    cfg = load_config(
+        robot="piper",
+        task="pick_cube",
+        overrides=["planner.mode=thread", 'policy.action_space="joint_position"'],
+    ).config
+    from vote_ctrl.control.action_space import ActionSpace
+
+    space = ActionSpace.from_config(cfg.policy, robot)
+    expert = JointSpaceExpert(
+        ScriptedExpert.from_robot(task, robot), robot, space, cfg.control.action_hz
+    )
+    pol = GoesWildAfterTheFirst(expert)
+    inference = start_inference(cfg, SimPolicyHost(build_scene(robot, task), task, pol))
+    try:
+        ep = run_episode(cfg, robot, build_scene(robot, task), task, inference, 0)
+    finally:
+        inference.close()
+    assert ep.run.planner.invalid["out_of_range"] > 0
+    assert not ep.success
+    servo = ep.servo_stage
+    assert np.all(servo["q_cmd_rad"] <= robot.joints.upper_rad + 1e-9)
+    assert np.all(servo["q_cmd_rad"] >= robot.joints.lower_rad - 1e-9)
+    assert ep.run.loop.stopped_by == "fault:stale_policy"  # held, then gave up on the policy
+
+
+def test_a_joint_space_with_a_policy_that_answers_in_deltas_is_refused(tmp_path: Path) -> None:
+    for policy in ("default", "ws://127.0.0.1:9"):
+        res = run_cli(
+            "sim",
+            "--robot",
+            "widowx",
+            "--policy",
+            policy,
+            "--set",
+            'policy.action_space="joint_position"',
+            cwd=tmp_path,
+        )
+        assert res.returncode == 2 and "Traceback" not in res.stderr
+        assert "it answers in end-effector deltas" in res.stderr.splitlines()[-1]
+    assert not (tmp_path / "runs").exists()  # refused before a run directory was made
