@@ -128,6 +128,7 @@ def test_serve_then_sim_over_websocket_matches_the_local_run(tmp_path: Path) -> 
 
 OPENPI_SERVER = textwrap.dedent(
     """
+    import json
     import sys
     import numpy as np
     from openpi_server.websocket_policy_server import WebsocketPolicyServer
@@ -144,16 +145,19 @@ OPENPI_SERVER = textwrap.dedent(
 
     print("openpi-server up", flush=True)
     WebsocketPolicyServer(Up(), host="127.0.0.1", port=int(sys.argv[1]),
-                          metadata={"action_horizon": 8}).serve_forever()
+                          metadata=json.loads(sys.argv[2])).serve_forever()
     """
 )
 
 
-def test_sim_runs_against_the_pypi_openpi_server(tmp_path: Path) -> None:
+@pytest.mark.parametrize("metadata", ['{"action_horizon": 8}', "{}"])
+def test_sim_runs_against_the_pypi_openpi_server(tmp_path: Path, metadata: str) -> None:
+    """As openpi serves a checkpoint: metadata with the horizon, or (its serve script's
+    usual case) none at all: then the first chunk, before the arm is enabled, tells."""
     port = free_port()
     script = tmp_path / "server.py"
     script.write_text(OPENPI_SERVER)
-    with process(str(script), str(port), ready="openpi-server up", cwd=tmp_path):
+    with process(str(script), str(port), metadata, ready="openpi-server up", cwd=tmp_path):
         deadline = time.monotonic() + 20
         while True:  # its port opens after the print
             try:

@@ -200,5 +200,53 @@ def test_bad_planner_arguments(running: list[Inference]) -> None:
     with pytest.raises(PolicyStartError, match="chunk_size must be a positive int, got 0"):
         make(running, "thread", "step_tagged", chunk_size=0)  # refused when the host is built
     unstarted = ThreadInference(PolicyAsHost(StepTaggedPolicy(4)))  # chunk size not known yet
-    with pytest.raises(ValueError, match="chunk_size must be >= 1, got 0"):
+    assert Planner(unstarted, ChunkHistory(7, 16), SimClock(), PlannerConfig()).chunk_size == 0
+    unstarted.chunk_size = -1
+    with pytest.raises(ValueError, match="chunk_size must be >= 1"):
         Planner(unstarted, ChunkHistory(7, 16), SimClock(), PlannerConfig())
+
+
+class UnsaidChunk:
+    """A policy that does not say its chunk size (a server with empty metadata): 5 actions,
+    then 4 from its third answer on."""
+
+    chunk_size = 0
+    learns_chunk_size = True
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def predict(self, o: Observation) -> np.ndarray:
+        self.calls += 1
+        n = 5 if self.calls <= 2 else 4
+        return np.stack([step_action(o.step + i) for i in range(n)])
+
+    def reset(self, seed: int = 0) -> None:
+        self.calls = 0
+
+
+def test_a_chunk_size_nobody_said_is_learned_from_the_first_chunk() -> None:
+    from vote_ctrl.config import ExecutionConfig
+
+    inf = ThreadInference(PolicyAsHost(UnsaidChunk())).start()  # type: ignore[arg-type]
+    try:
+        assert inf.chunk_size == 0
+        history = ChunkHistory(7, 16)
+        clock = SimClock()
+        p = Planner(
+            inf,
+            history,
+            clock,
+            PlannerConfig(trigger="every", every_steps=1),
+            execution=ExecutionConfig(mode="async"),
+        )
+        p.prime(obs(0), 10.0)
+        assert p.chunk_size == 5 and history.chunk_size == 5
+        p.begin(0.0)
+        for k in (1, 2):  # on the simulated clock a request runs when it is offered
+            clock.advance(0.2)
+            p.offer(obs(k, clock.now()))
+        assert p.stats.chunks >= 2  # the primed one and the second answer (5 actions)
+        assert p.stats.invalid["shape"] >= 1  # the third answered 4: refused, counted
+    finally:
+        inf.close()

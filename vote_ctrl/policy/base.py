@@ -92,6 +92,7 @@ def check_policy(policy: object) -> Policy:
             f"{', '.join(missing)} (see vote_ctrl.policy.base.Policy)"
         )
     size = policy.chunk_size
-    if isinstance(size, bool) or not isinstance(size, int) or size < 1:
+    learned = size == 0 and getattr(policy, "learns_chunk_size", False)
+    if isinstance(size, bool) or not isinstance(size, int) or (size < 1 and not learned):
         raise TypeError(f"{type(policy).__name__}.chunk_size must be a positive int, got {size!r}")
     return policy

@@ -168,8 +168,8 @@ class Planner:
         they are); a joint space's chunks become absolute joint targets as they enter the
         history (:meth:`ActionSpace.executed`)."""
         chunk_size = int(inference.chunk_size)
-        if chunk_size < 1:
-            raise ValueError(f"policy chunk_size must be >= 1, got {chunk_size}")
+        if chunk_size < 0:
+            raise ValueError(f"policy chunk_size must be >= 1 (0: learned), got {chunk_size}")
         self._sim = clock if isinstance(clock, SimClock) else None  # its latency model
         if clock.is_virtual and self._sim is None:
             raise TypeError(f"a virtual clock must be a SimClock, got {type(clock).__name__}")
@@ -194,13 +194,9 @@ class Planner:
         # passes ``[execution]``, whose default is auto)
         self.execution = execution if execution is not None else ExecutionConfig(mode="async")
         self._last_sync = self.execution.mode == "sync"  # the mode of the latest request
-        # auto (the default) executes a short chunk whole; an explicit sync must fit
-        self.replan_steps = min(self.execution.replan_steps, chunk_size)
-        if self.execution.mode == "sync" and self.execution.replan_steps > chunk_size:
-            raise VoteCtrlError(
-                f"execution.replan_steps {self.execution.replan_steps} exceeds the policy's "
-                f"chunk of {chunk_size} actions"
-            )
+        self.replan_steps = self.execution.replan_steps
+        if chunk_size:  # 0: a server that did not say; the first chunk tells (prime)
+            self._set_chunk_size(chunk_size)
         self.action_hz = float(action_hz)
         e = self.execution
         self.delay = DelayEstimate(
@@ -211,6 +207,17 @@ class Planner:
         self.action_space = space if space is not None and space != ActionSpace() else None
         self._t0: float | None = None
         self._sent_s = -math.inf  # when the request in flight was sent (sync's allowance)
+
+    def _set_chunk_size(self, n: int) -> None:
+        """The policy's chunk size ``n``: auto (the default) executes a shorter chunk whole;
+        an explicit sync must fit its ``replan_steps``."""
+        self.chunk_size = n
+        self.replan_steps = min(self.execution.replan_steps, n)
+        if self.execution.mode == "sync" and self.execution.replan_steps > n:
+            raise VoteCtrlError(
+                f"execution.replan_steps {self.execution.replan_steps} exceeds the policy's "
+                f"chunk of {n} actions"
+            )
 
     # -- warm start ----------------------------------------------------------------------------
     def prime(self, obs: Observation, timeout_s: float) -> None:
@@ -231,6 +238,12 @@ class Planner:
             actions = self._validate(res.actions)
         except ChunkRejected as exc:
             raise PolicyStartError(f"the first chunk is invalid ({exc.reason}): {exc}") from None
+        if not self.chunk_size:  # learned: every later chunk must have this length
+            self._set_chunk_size(int(actions.shape[0]))
+            if self.history.chunk_size is None and self.execution.mode != "auto":
+                sync = self.execution.mode == "sync"
+                self.history.chunk_size = self.replan_steps if sync else self.chunk_size
+            log.info("planner: the policy's chunk size is %d (its first chunk)", self.chunk_size)
         self.stats.requests += 1
         self._primed = (obs, actions)
         self._primed_record = ChunkRecord(
@@ -412,7 +425,7 @@ class Planner:
         return check_actions(
             actions,
             self.history.action_dim,
-            chunk_size=self.chunk_size,
+            chunk_size=self.chunk_size or None,
             max_abs=self.history.max_abs if self.action_space is None else None,
         )
 

@@ -191,7 +191,7 @@ class Runner:
         self.clock = clock if clock is not None else build_clock(config)
         stage = stack.action_stage
         robot = stage.robot if isinstance(stage, ArmActionStage | JointActionStage) else None
-        self.history = build_history(config, inference.chunk_size, robot)
+        self.history = build_history(config, inference.chunk_size or None, robot)
         ensemble: Ensemble = ensemble_from_config(config.ensemble)
         roll = None  # bare stages (timing runs) cannot roll the state forward
         if isinstance(stage, ArmActionStage) and stage.preview is not None:

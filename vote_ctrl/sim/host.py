@@ -161,7 +161,11 @@ def build(
             from vote_ctrl.control.action_space import ActionSpace
             from vote_ctrl.sim.joint_expert import JointSpaceExpert
 
-            source = JointSpaceExpert(source, r, ActionSpace(**dict(action_space)), action_hz)
+            clean = None
+            if noise_model is not None:  # its noise-free twin carries the chain of starts
+                clean = ScriptedExpert.from_robot(t, r, chunk_size=int(chunk), config=motion)
+            space = ActionSpace(**dict(action_space))
+            source = JointSpaceExpert(source, r, space, action_hz, clean=clean)
     else:
         from vote_ctrl.policy.vote.policy import VotePolicy
 

@@ -9,6 +9,10 @@ that step (the first chunk, after a gap). Sent as ``joint_position`` (the target
 ``joint_relative`` (``q_i - q_obs``) or ``joint_velocity`` (``(q_i - q_{i-1}) * action_hz``,
 ``q_0 = q_obs``, rad/s), with the gripper in the space's convention. It lets every joint space
 be checked end to end in simulation, and collects joint-space demonstrations.
+
+With a noisy expert, ``clean`` is its noise-free twin (same seed): the targets it plans carry
+the start of the next chunk, so each chunk's noise stays in that chunk, as a learned policy's
+errors do, instead of adding up along the chain of starts.
 """
 
 from __future__ import annotations
@@ -26,10 +30,18 @@ from vote_ctrl.robot.model import Robot
 class JointSpaceExpert:
     """``expert`` (a Bridge-delta policy) answering in ``space`` (a joint space)."""
 
-    def __init__(self, expert: Policy, robot: Robot, space: ActionSpace, action_hz: float):
+    def __init__(
+        self,
+        expert: Policy,
+        robot: Robot,
+        space: ActionSpace,
+        action_hz: float,
+        clean: Policy | None = None,
+    ):
         if not space.joint:
             raise ValueError(f"JointSpaceExpert needs a joint space, got {space.kind!r}")
         self.expert = expert
+        self.clean = clean
         self.robot = robot
         self.space = space
         self.action_hz = float(action_hz)
@@ -40,6 +52,8 @@ class JointSpaceExpert:
 
     def reset(self, seed: int = 0) -> None:
         self.expert.reset(seed)
+        if self.clean is not None:
+            self.clean.reset(seed)
         self._planned = None
 
     def _start(self, step: int, q_obs: np.ndarray) -> np.ndarray:
@@ -68,8 +82,13 @@ class JointSpaceExpert:
         deltas = np.asarray(self.expert.predict(obs), dtype=np.float64)
         n = self.robot.n_joints
         q_obs = np.asarray(obs.proprio[:n], dtype=np.float64)
-        q, grip = self.targets(deltas, self._start(obs.step, q_obs))
-        self._planned = (obs.step, q)
+        start = self._start(obs.step, q_obs)
+        q, grip = self.targets(deltas, start)
+        if self.clean is not None:  # the chain of starts follows the noise-free plan
+            plan, _ = self.targets(np.asarray(self.clean.predict(obs), dtype=np.float64), start)
+            self._planned = (obs.step, plan)
+        else:
+            self._planned = (obs.step, q)
         if self.space.kind == "joint_relative":
             joints = q - q_obs
         elif self.space.kind == "joint_velocity":

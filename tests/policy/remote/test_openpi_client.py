@@ -185,11 +185,20 @@ def test_nothing_listening_is_a_clear_error_at_connect() -> None:
         connect_remote("ws://127.0.0.1:9", fast())
 
 
-def test_metadata_without_a_chunk_size_needs_remote_chunk_size(peer: Any) -> None:
-    p = peer(answering(lambda r: {"actions": CHUNK}, meta={}))
-    with pytest.raises(RemoteError, match=r"set remote\.chunk_size"):
-        connect_remote(p.url, fast())
-    assert connect_remote(p.url, fast(chunk_size=8)).chunk_size == 8
+def test_metadata_without_a_chunk_size_learns_it_from_the_first_answer(peer: Any) -> None:
+    """openpi's own server sends its train config's metadata, usually without a horizon: the
+    first answer says it, and an answer of another length later is refused (shape)."""
+    answers = [CHUNK, CHUNK, CHUNK[:6]]
+    p = peer(answering(lambda r: {"actions": answers.pop(0)}, meta={}))
+    policy = connect_remote(p.url, fast())
+    assert policy.chunk_size == 0 and policy.learns_chunk_size
+    o = obs(wrist=True)  # the default [remote] keys ask for a wrist image
+    assert policy.predict(o).shape == (8, 7) and policy.chunk_size == 8
+    assert policy.predict(o).shape == (8, 7)
+    with pytest.raises(ChunkRejected, match="its first answer had 8") as err:
+        policy.predict(o)
+    assert err.value.reason == "shape"
+    assert connect_remote(p.url, fast(chunk_size=8)).chunk_size == 8  # remote.chunk_size wins
 
 
 @pytest.mark.parametrize(
@@ -370,8 +379,9 @@ def test_server_info_reads_metadata_and_config_wins() -> None:
     info = server_info({"chunk_size": 10}, RemoteConfig(chunk_size=4), "openpi")
     assert info.chunk_size == 4 and info.image_size == (224, 224)
     assert server_info({}, RemoteConfig(), "openvla").chunk_size == 1  # one action per POST
-    with pytest.raises(RemoteError, match=r"remote\.chunk_size"):
-        server_info({}, RemoteConfig(variant="oft"), "openvla")
+    # nothing says: 0, learned from the first answer
+    assert server_info({}, RemoteConfig(variant="oft"), "openvla").chunk_size == 0
+    assert server_info({}, RemoteConfig(), "openpi").chunk_size == 0
     with pytest.raises(RemoteError, match="leaves nothing"):
         server_info({"chunk_size": 2}, RemoteConfig(action_skip=2), "openpi")
 

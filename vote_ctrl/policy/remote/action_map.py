@@ -42,6 +42,9 @@ class ActionMap:
     scale: tuple[float, ...] = (1.0,) * (ACTION_DIM - 1)
     gripper: GripperConvention = "bridge"
     tool_frame: bool = False
+    exact: bool = False
+    """Every answer must hold exactly ``skip + chunk_size`` actions (a chunk size learned
+    from the first answer: a server's chunk length does not change)."""
 
     @classmethod
     def from_config(cls, remote: RemoteConfig, chunk_size: int) -> ActionMap:
@@ -68,6 +71,12 @@ class ActionMap:
                 "shape",
                 f"server actions: expected [N, >= {need}] (remote.action_dims), "
                 f"got {list(actions.shape)}",
+            )
+        if self.exact and arr.shape[0] != self.skip + self.chunk_size:
+            raise ChunkRejected(
+                "shape",
+                f"server actions: {arr.shape[0]} actions, its first answer had "
+                f"{self.skip + self.chunk_size} (a server's chunk length is fixed)",
             )
         if arr.shape[0] < self.skip + self.chunk_size:
             raise ChunkRejected(

@@ -16,6 +16,7 @@ doubling up to ``max_backoff_s``). Nothing received is ever unpickled.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import os
@@ -28,6 +29,7 @@ from urllib.parse import urlsplit
 import numpy as np
 import numpy.typing as npt
 
+from vote_ctrl.chunks import ChunkRejected
 from vote_ctrl.config import RemoteConfig
 from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.policy.base import MAIN_CAMERA, WRIST_CAMERA, Observation
@@ -188,22 +190,20 @@ def server_info(metadata: Mapping[str, Any], remote: RemoteConfig, protocol: str
     """Read ``metadata`` (untrusted: every value is checked) against ``remote``. Keys read:
     ``chunk_size`` (or openpi's ``action_horizon``), ``image_size`` ``[h, w]``, ``cameras``
     (a list; ``"wrist"`` in it: a wrist image is wanted). ``remote.chunk_size`` wins; without
-    either the run is refused (for openvla: 1)."""
+    either the chunk size is 0, learned from the first answer (openpi's own server sends the
+    train config's metadata, usually without one; for openvla: 1)."""
     meta = dict(metadata)
     chunk = remote.chunk_size
     if chunk == 0:
         raw = meta.get("chunk_size", meta.get("action_horizon"))
         if raw is None and protocol == "openvla" and remote.variant == "openvla":
             raw = 1
-        if raw is None:
-            raise RemoteError(
-                "the server's metadata gives no chunk size (chunk_size / action_horizon): set "
-                "remote.chunk_size to the number of actions it returns"
-            )
-        if isinstance(raw, bool) or not isinstance(raw, int) or not 1 <= raw <= 256:
+        if raw is None:  # learned from the first answer (taken before the arm is enabled)
+            raw = 0
+        elif isinstance(raw, bool) or not isinstance(raw, int) or not 1 <= raw <= 256:
             raise RemoteError(f"server metadata: chunk_size must be an int in 1..256, got {raw!r}")
-        chunk = int(raw) - remote.action_skip
-        if chunk < 1:
+        chunk = int(raw) - remote.action_skip if raw else 0
+        if raw and chunk < 1:
             raise RemoteError(
                 f"remote.action_skip = {remote.action_skip} leaves nothing of the server's "
                 f"{raw} actions"
@@ -263,9 +263,12 @@ class RemotePolicy:
         metadata = self._connect()
         self.info_ = server_info(metadata, remote, self.endpoint.protocol)
         self.chunk_size = self.info_.chunk_size
+        self.learns_chunk_size = self.chunk_size == 0
+        """The server said no chunk size: the first answer's length is it, and a later
+        answer of another length is rejected (``shape``, counted)."""
         self.image_size = self.info_.image_size
         self.wrist_size = self.info_.wrist_size
-        self.map = ActionMap.from_config(remote, self.chunk_size)
+        self.map = ActionMap.from_config(remote, max(self.chunk_size, 1))
         conv = metadata.get("action_convention")
         if isinstance(conv, str) and conv != "bridge" and remote.gripper == "bridge":
             log.warning(
@@ -350,7 +353,24 @@ class RemotePolicy:
         rot = None
         if self._tool_rotation is not None and self.remote.frame == "tool":
             rot = self._tool_rotation(payload.state)
+        if self.chunk_size == 0:
+            self._learn_chunk_size(answer.actions)
         return self.map(answer.actions, rot)
+
+    def _learn_chunk_size(self, actions: object) -> None:
+        """The chunk size from the first answer ``[N, D]`` (less ``remote.action_skip``);
+        from then on every answer must have that length."""
+        rows = actions.shape[0] if isinstance(actions, np.ndarray) and actions.ndim == 2 else 1
+        n = rows - self.remote.action_skip
+        if n < 1:
+            raise ChunkRejected(
+                "shape",
+                f"server actions: {rows} actions leave none after remote.action_skip = "
+                f"{self.remote.action_skip}",
+            )
+        self.chunk_size = n
+        self.map = dataclasses.replace(ActionMap.from_config(self.remote, n), exact=True)
+        log.info("remote policy %s: %d actions per chunk (its first answer)", self.endpoint.url, n)
 
     def reset(self, seed: int = 0) -> None:
         """Nothing to reset on the client; a dropped connection is retried at once."""
