@@ -521,3 +521,15 @@ def test_a_record_at_the_top_of_the_run_dir(run_copy: Path, tmp_path: Path) -> N
     assert f"seed {SEED}" in plots[0].title  # from the run summary's per-episode rows
     line = _one_clear_error(run_cli("report", str(run_copy), "--episode", "1"), str(run_copy))
     assert "this run recorded one (0)" in line
+
+
+def test_the_episode_summary_is_read_back_as_the_typed_row(run_copy: Path) -> None:
+    from vote_ctrl.record import EpisodeSummary
+
+    path = run_copy / "episode_000" / "summary.json"
+    row = EpisodeSummary.model_validate(json.loads(path.read_text()))
+    assert row.seed == SEED and row.steps > 0  # what every command writes
+    data = json.loads(path.read_text())
+    data["steps"] = "many"
+    path.write_text(json.dumps(data))
+    _one_clear_error(run_cli("report", str(run_copy)), "episode_000/summary.json", "steps")

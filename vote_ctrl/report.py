@@ -37,9 +37,11 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+from pydantic import ValidationError
 
 from vote_ctrl.config import Config, LatenessConfig, file_layer, merge_layers
 from vote_ctrl.errors import FileError, VoteCtrlError
+from vote_ctrl.record import EpisodeSummary
 from vote_ctrl.runlog import read_chunks
 from vote_ctrl.schema import read_json
 from vote_ctrl.timing.jitter import Percentiles
@@ -145,6 +147,20 @@ def _read_config(path: Path) -> tuple[Config, dict[str, str]]:
     return config, origin
 
 
+def _episode_row(path: Path, data: dict[str, Any]) -> EpisodeSummary | None:
+    """An episode's summary read back as the typed row every command writes
+    (:class:`vote_ctrl.record.EpisodeSummary`); None for a record from before it (no
+    ``steps``), which is read by its keys. A malformed row is a ReportError naming it."""
+    if "steps" not in data:
+        return None
+    try:
+        return EpisodeSummary.model_validate(data)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        key = ".".join(str(p) for p in err["loc"])
+        raise ReportError(str(path), key, f"{err['msg']} (got {err.get('input')!r})") from None
+
+
 def _read_summary(path: Path) -> dict[str, Any]:
     """A summary.json as a dict ({} when there is none: a run cut short may lack it)."""
     if not path.exists():
@@ -222,7 +238,8 @@ def load_run_info(run_dir: Path, episode: int = 0) -> RunInfo:
     ep_dir = _episode_dir(run_dir, episode)
     run_summary = _read_summary(run_dir / "summary.json")
     ep_summary = _read_summary(ep_dir / "summary.json") if ep_dir != run_dir else run_summary
-    seed = ep_summary.get("seed")
+    row = _episode_row(ep_dir / "summary.json", ep_summary) if ep_dir != run_dir else None
+    seed = row.seed if row is not None else ep_summary.get("seed")
     if seed is None:
         rows = run_summary.get("per_episode")
         row = rows[episode] if isinstance(rows, list) and 0 <= episode < len(rows) else None

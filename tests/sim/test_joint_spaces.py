@@ -132,3 +132,89 @@ def test_a_joint_space_with_a_policy_that_answers_in_deltas_is_refused(tmp_path:
         assert res.returncode == 2 and "Traceback" not in res.stderr
         assert "it answers in end-effector deltas" in res.stderr.splitlines()[-1]
     assert not (tmp_path / "runs").exists()  # refused before a run directory was made
+
+
+def test_collect_train_and_run_a_joint_space_policy(tmp_path: Path) -> None:
+    """collect in a joint space -> train -> sim --policy CKPT: the checkpoint answers in the
+    space its data was recorded in (absolute joint targets), and the run executes it as such
+    (plumbing at tiny sizes, not success). On the WidowX: 6 joints, 7 numbers per action."""
+    from vote_fixtures import TINY_ARCH
+
+    from vote_ctrl.policy.vote.data import DemoDataset
+    from vote_ctrl.policy.vote.meta import read_policy_info
+    from vote_ctrl.policy.vote.train import TrainConfig, train
+
+    space = ["--set", 'policy.action_space="joint_velocity"']
+    p = run_cli(
+        "collect",
+        "--robot",
+        "widowx",
+        "--episodes",
+        "2",
+        "--out",
+        "demos",
+        "--image-size",
+        "16",
+        "16",
+        *space,
+        cwd=tmp_path,
+    )
+    assert p.returncode == 0, p.stderr
+    data = DemoDataset(tmp_path / "demos")
+    assert data.meta.info["action_space"] == "joint_position"  # recorded absolute
+    robot = load_robot("widowx")
+    ep = data.episode(0)
+    assert np.all(ep.actions[:, :6] >= robot.joints.lower_rad - 0.05)  # joint targets, rad
+    np.testing.assert_allclose(ep.actions[1:, :6], ep.proprio[1:, :6], atol=0.35)
+    cfg = TrainConfig.from_flat(
+        dataset=str(tmp_path / "demos"),
+        out_dir=str(tmp_path / "train"),
+        steps=2,
+        batch_size=4,
+        val_every=2,
+        save_every=2,
+        log_every=1,
+        num_threads=1,
+        **{k: v for k, v in TINY_ARCH.items() if k != "max_text_len"},
+    )
+    ckpt = train(cfg).best
+    assert read_policy_info(ckpt).action_space == "joint_position"
+    res = run_cli(
+        "sim",
+        "--robot",
+        "widowx",
+        "--policy",
+        str(ckpt),
+        "--episodes",
+        "1",
+        "--json",
+        "--quiet",
+        "--set",
+        "watchdog.on_fault=hold",
+        cwd=tmp_path,
+    )
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout.splitlines()[-1])
+    run = tmp_path / out["run_dir"]
+    assert (
+        'action_space = "joint_position"  # from the checkpoint'
+        in (run / "config.toml").read_text()
+    )
+    ticks = read_arrays(run / "episode_000" / "ticks.npz")
+    assert ticks["loop_action"].shape[1] == 7 and out["invalid_chunks"] == 0
+
+
+def test_collecting_joints_on_an_arm_of_another_size_is_refused(tmp_path: Path) -> None:
+    res = run_cli(
+        "collect",
+        "--robot",
+        "openarm",
+        "--episodes",
+        "1",
+        "--out",
+        "d",
+        "--set",
+        'policy.action_space="joint_position"',
+        cwd=tmp_path,
+    )
+    assert res.returncode == 2 and "6-joint arms only for now" in res.stderr

@@ -91,13 +91,33 @@ def in_effect(resolved: ResolvedConfig, values: dict[str, Any], why: str) -> Res
     return dataclasses.replace(resolved, config=config, origin=origin)
 
 
-def check_action_space(config: Config, policy: str) -> None:
+def checkpoint_space(policy: str) -> str | None:
+    """The action space a checkpoint directory answers in (None for anything else)."""
+    if policy == "scripted" or is_remote(policy) or policy.startswith("replay:"):
+        return None
+    from vote_ctrl.policy.vote.meta import read_policy_info
+
+    return read_policy_info(policy).action_space
+
+
+def with_checkpoint_space(resolved: ResolvedConfig, policy: str) -> ResolvedConfig:
+    """``resolved`` with a checkpoint's own action space in effect (warned when another was
+    asked), as its chunk size and camera are."""
+    space = checkpoint_space(policy)
+    if space is None:
+        return resolved
+    return in_effect(
+        resolved, {"policy.action_space": space}, f"the checkpoint {Path(policy).name}"
+    )
+
+
+def check_action_space(config: Config, policy: str, checkpoint_space: str | None = None) -> None:
     """A joint action space needs a policy that answers in it. The scripted expert does
     (through its joint-space wrapper); the shipped checkpoints, replay files and servers
     answer in end-effector deltas here, so with them a joint space is refused in one line
     before anything moves."""
     space = config.policy.action_space
-    if space == "ee_delta" or policy == "scripted":
+    if space == "ee_delta" or policy == "scripted" or space == checkpoint_space:
         return
     what = (
         "a server"

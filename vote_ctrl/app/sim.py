@@ -121,15 +121,16 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
     scene = build_scene(robot, task, variation=None if variation.is_identity else variation)
     policy_name = resolve_policy(config)
     warn_policy(resolved, policy_name)
-    check_action_space(config, policy_name)
     image_size: tuple[int, int] | None = None
     wrist_size: tuple[int, int] | None = None
     camera = config.policy.camera
+    ckpt_space: str | None = None
     chunk: int | None = config.policy.chunk
     if is_remote(policy_name):
         chunk = None  # sizes and chunk size: the server's metadata, read where the policy runs
     elif policy_name != "scripted":
         info = read_policy_info(policy_name)
+        ckpt_space = info.action_space
         image_size = info.image_size
         wrist_size = info.wrist_size
         camera = info.camera or camera  # the camera the checkpoint was trained on wins
@@ -141,10 +142,12 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
                 "policy.camera": camera,
                 "policy.image_width": image_size[1],
                 "policy.image_height": image_size[0],
+                "policy.action_space": info.action_space,
             },
             f"the checkpoint {Path(policy_name).name}",
         )
         config = resolved.config
+    check_action_space(config, policy_name, ckpt_space)
     check_latency(resolved, chunk)
     space = ActionSpace.from_config(config.policy, robot)
     try:

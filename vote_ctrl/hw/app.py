@@ -26,7 +26,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from vote_ctrl.app.policy import one_action_warning, resolve_policy, warn_policy
+from vote_ctrl.app.policy import (
+    one_action_warning,
+    resolve_policy,
+    warn_policy,
+    with_checkpoint_space,
+)
 from vote_ctrl.app.summary import stop_words
 from vote_ctrl.config import Config, ResolvedConfig
 from vote_ctrl.drivers.can.base import CanDriver
@@ -143,11 +148,13 @@ def _confirm(robot: Robot, cfg: Config, opts: HwOptions) -> None:
 
 def hw_command(resolved: ResolvedConfig, opts: HwOptions) -> int:
     """Run the policy on the CAN arm (see the module docstring)."""
+    if replay_path(resolved.config.policy.name) is None:
+        policy = resolve_policy(resolved.config)
+        warn_policy(resolved, policy)
+        resolved = with_checkpoint_space(resolved, policy)
     cfg = _wall(resolved.config)
     robot = load_robot(cfg.run.robot)
     plan = plan_for(cfg, robot, opts.scene_port)
-    if replay_path(cfg.policy.name) is None:
-        warn_policy(resolved, resolve_policy(cfg))
     try:
         return _run(resolved, cfg, robot, plan, opts)
     finally:

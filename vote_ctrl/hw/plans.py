@@ -199,7 +199,7 @@ def replay_plan(cfg: Config, path: Path) -> RunPlan:
 
 def plan_for(cfg: Config, robot: Robot, scene_port: int) -> RunPlan:
     """The plan of ``cfg.policy.name`` and the ``[hw]`` camera sources."""
-    from vote_ctrl.app.policy import check_action_space, resolve_policy
+    from vote_ctrl.app.policy import check_action_space, checkpoint_space, resolve_policy
     from vote_ctrl.policy.replay import replay_path
 
     replay = replay_path(cfg.policy.name)
@@ -207,7 +207,7 @@ def plan_for(cfg: Config, robot: Robot, scene_port: int) -> RunPlan:
         check_action_space(cfg, cfg.policy.name)
         return replay_plan(cfg, replay)
     policy = resolve_policy(cfg)
-    check_action_space(cfg, policy)
+    check_action_space(cfg, policy, checkpoint_space(policy))
     main = parse_source(cfg.hw.policy_camera, "hw.policy_camera")
     wrist = parse_source(cfg.hw.wrist_camera, "hw.wrist_camera")
     if policy == "scripted" or main.kind == "emulator":  # the expert reads an emulator's scene

@@ -52,8 +52,9 @@ from typing import Any
 import numpy as np
 
 from vote_ctrl.config import Config
+from vote_ctrl.control.action_space import ActionSpace
 from vote_ctrl.errors import VoteCtrlError
-from vote_ctrl.policy.base import WRIST_CAMERA, Observation
+from vote_ctrl.policy.base import WRIST_CAMERA, Observation, Policy
 from vote_ctrl.policy.vote.data import DatasetWriter, DemoDataset
 from vote_ctrl.robot.model import Robot
 from vote_ctrl.runtime.inference import ThreadInference
@@ -66,6 +67,7 @@ from vote_ctrl.sim.expert import (
     gripper_yaw,
     square_up_offset,
 )
+from vote_ctrl.sim.joint_expert import JointSpaceExpert
 from vote_ctrl.sim.observe import SimInputs, SimState
 from vote_ctrl.sim.scene import SimScene, task_for_robot
 from vote_ctrl.sim.session import EpisodeResult, run_episode
@@ -116,8 +118,14 @@ class RecordingHost:
         noise: ExpertNoise | None,
         motion: ExpertConfig | None,
         variation: SceneVariation | None = None,
+        space: ActionSpace | None = None,
+        action_hz: float = 5.0,
     ) -> None:
+        """``space``: a joint space the expert answers in (its joint-space wrapper); the
+        labels are then absolute joint targets and the gripper's open fraction."""
         self.robot, self.task = robot, task_for_robot(task, robot)
+        self.space = space if space is not None and space.joint else None
+        self.action_hz = action_hz
         self.inputs = SimInputs(
             scene,
             image_size=image_size,
@@ -129,10 +137,16 @@ class RecordingHost:
         self.has_bowl = task.bowl is not None
         self.chunk_size = chunk
 
-        def expert(noise: ExpertNoise | None) -> ScriptedExpert:
-            return ScriptedExpert.from_robot(
+        def expert(noise: ExpertNoise | None) -> Policy:
+            scripted = ScriptedExpert.from_robot(
                 task, robot, chunk_size=chunk, config=motion, noise=noise
             )
+            if self.space is None:
+                return scripted
+            clean = None
+            if noise is not None:  # its chain of starts follows the noise-free plan
+                clean = ScriptedExpert.from_robot(task, robot, chunk_size=chunk, config=motion)
+            return JointSpaceExpert(scripted, robot, self.space, action_hz, clean=clean)
 
         self.expert = expert(noise)  # drives the arm (noisy with DART)
         self.labeller = expert(None) if noise is not None else None  # labels it (clean)
@@ -168,7 +182,11 @@ class RecordingHost:
         if self.has_bowl:
             self.bowl[obs.step] = bowl_features(out.privileged)
         if self.labeller is not None:
-            self.labels[obs.step] = self.labeller.predict(out)[0].copy()
+            label = np.asarray(self.labeller.predict(out), dtype=np.float64)
+            if self.space is not None:  # recorded as executed: absolute joint targets
+                q_obs = np.asarray(obs.proprio[: self.robot.n_joints], dtype=np.float64)
+                label = self.space.executed(label, q_obs, self.action_hz)
+            self.labels[obs.step] = label[0].copy()
         return self.expert.predict(out)
 
     def close(self) -> None:
@@ -246,6 +264,10 @@ def collect(
     }
     if not SceneVariation(config.scene).is_identity:  # what the images were rendered under
         info["scene"] = dataclasses.asdict(config.scene)
+    space = ActionSpace.from_config(config.policy, robot)
+    if space.joint:  # recorded as executed: absolute joint targets, gripper open fraction
+        info["action_space"] = "joint_position"
+        info["labels_space"] = f"absolute joint targets (the expert answered in {space.kind})"
     seed = seed0
     with DatasetWriter(
         out,
@@ -267,6 +289,8 @@ def collect(
             noise=noise,
             motion=motion,
             variation=SceneVariation(config.scene),
+            space=space,
+            action_hz=cfg.control.action_hz,
         )
         inference = ThreadInference(host).start()
         try:

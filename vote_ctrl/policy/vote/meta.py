@@ -145,6 +145,8 @@ class PolicyInfo:
     camera: str | None
     proprio_dim: int
     max_delay: int = 0
+    action_space: str = "ee_delta"
+    """What its actions mean (its dataset's ``action_space``; Bridge deltas when unsaid)."""
 
 
 def read_policy_info(path: str | os.PathLike[str]) -> PolicyInfo:
@@ -161,10 +163,13 @@ def read_policy_info(path: str | os.PathLike[str]) -> PolicyInfo:
         max_delay = int(model.get("max_delay", 0))
         info = (d.get("training") or {}).get("dataset_info") or {}
         camera = info.get("camera")
+        space = str(info.get("action_space") or "ee_delta")
     except (KeyError, TypeError, ValueError, AttributeError) as e:
         raise CheckpointError(cfg_path, f"malformed entry: {e!r}") from None
     if chunk < 1 or size < 1:
         raise CheckpointError(cfg_path, f"chunk_size {chunk} and image_size {size} must be >= 1")
+    if space not in ("ee_delta", "joint_position", "joint_relative", "joint_velocity"):
+        raise CheckpointError(cfg_path, f"training.dataset_info.action_space: unknown {space!r}")
     return PolicyInfo(
         root,
         chunk,
@@ -173,4 +178,5 @@ def read_policy_info(path: str | os.PathLike[str]) -> PolicyInfo:
         str(camera) if camera is not None else None,
         proprio,
         max_delay,
+        space,
     )
