@@ -157,6 +157,16 @@ class EnsembleConfig:
             description="fresh: the gripper with the motion's weights, the newest's, or by majority"
         ),
     ] = "voted"
+    absolute: Annotated[
+        Literal["displacement", "raw"],
+        Field(
+            description=(
+                "joint action spaces: the rule sees the absolute targets as they are (raw, "
+                "measured best) or each one's displacement from the commanded target "
+                "(displacement)"
+            )
+        ),
+    ] = "raw"
 
 
 @section("chunks")

@@ -117,21 +117,26 @@ def test_hostile_joint_chunks_are_refused_and_the_arm_holds_inside_its_limits() 
     assert ep.run.loop.stopped_by == "fault:stale_policy"  # held, then gave up on the policy
 
 
-def test_a_joint_space_with_a_policy_that_answers_in_deltas_is_refused(tmp_path: Path) -> None:
-    for policy in ("default", "ws://127.0.0.1:9"):
-        res = run_cli(
-            "sim",
-            "--robot",
-            "widowx",
-            "--policy",
-            policy,
-            "--set",
-            'policy.action_space="joint_position"',
-            cwd=tmp_path,
-        )
-        assert res.returncode == 2 and "Traceback" not in res.stderr
-        assert "it answers in end-effector deltas" in res.stderr.splitlines()[-1]
+def test_a_joint_space_with_a_policy_that_answers_in_deltas_is_refused_or_overridden(
+    tmp_path: Path,
+) -> None:
+    """A server answers in deltas here: refused before anything runs. A checkpoint says its
+    own space, which wins with a warning (as its chunk size and camera do)."""
+    asked = ["--set", 'policy.action_space="joint_position"']
+    res = run_cli("sim", "--robot", "widowx", "--policy", "ws://127.0.0.1:9", *asked, cwd=tmp_path)
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert "it answers in end-effector deltas" in res.stderr.splitlines()[-1]
     assert not (tmp_path / "runs").exists()  # refused before a run directory was made
+    res = run_cli(
+        "sim", "--robot", "widowx", "--episodes", "1", "--quiet", "--json", *asked, cwd=tmp_path
+    )
+    assert res.returncode == 0, res.stderr
+    assert "policy.action_space = 'joint_position'" in res.stderr and "does not apply" in res.stderr
+    run = tmp_path / json.loads(res.stdout.splitlines()[-1])["run_dir"]
+    assert (
+        'action_space = "ee_delta"  # from the checkpoint pick_cube'
+        in (run / "config.toml").read_text()
+    )
 
 
 def test_collect_train_and_run_a_joint_space_policy(tmp_path: Path) -> None:
@@ -218,3 +223,47 @@ def test_collecting_joints_on_an_arm_of_another_size_is_refused(tmp_path: Path) 
         cwd=tmp_path,
     )
     assert res.returncode == 2 and "6-joint arms only for now" in res.stderr
+
+
+@pytest.mark.parametrize(("absolute", "wrapped"), [("displacement", True), ("raw", False)])
+def test_the_vote_over_joint_targets_sees_displacements_unless_asked_raw(
+    absolute: str, wrapped: bool
+) -> None:
+    from vote_ctrl.ensemble import DisplacementEnsemble
+    from vote_ctrl.runtime.clocks import build_clock
+    from vote_ctrl.runtime.runner import Runner
+    from vote_ctrl.runtime.stack import ArmStack
+    from vote_ctrl.sim.driver import MujocoDriver
+    from vote_ctrl.sim.host import host_spec
+    from vote_ctrl.sim.observe import SimObservationSource
+    from vote_ctrl.sim.tasks import sample_episode
+
+    robot = load_robot("piper")
+    task = load_task("pick_cube")
+    cfg = load_config(
+        robot="piper",
+        task="pick_cube",
+        overrides=[
+            "planner.mode=thread",
+            'policy.action_space="joint_position"',
+            f'ensemble.absolute="{absolute}"',
+        ],
+    ).config
+    scene = build_scene(robot, task)
+    episode = sample_episode(task, 0)
+    clock = build_clock(cfg)
+    driver = MujocoDriver(scene, clock, episode=episode)
+    inference = start_inference(cfg, host_spec(robot=robot.ref, task=task.ref, chunk=8))
+    try:
+        runner = Runner(
+            cfg,
+            ArmStack.build(cfg, robot, driver, max_steps=10),
+            inference,
+            source=SimObservationSource(driver, episode),
+            driver=driver,
+            clock=clock,
+        )
+        assert isinstance(runner.loop.ensemble, DisplacementEnsemble) is wrapped
+        assert runner.history.action_dim == robot.n_joints + 1
+    finally:
+        inference.close()

@@ -200,7 +200,8 @@ class Runner:
         if isinstance(stage, JointActionStage):
             roll = stage.roll_forward
             # absolute targets: the rule votes on displacements from the commanded target
-            ensemble = DisplacementEnsemble(ensemble, stage.origin)
+            if config.ensemble.absolute == "displacement":
+                ensemble = DisplacementEnsemble(ensemble, stage.origin)
             space = ActionSpace.from_config(config.policy, stage.robot)
         self.planner = Planner(
             inference,
