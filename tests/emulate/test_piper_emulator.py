@@ -219,17 +219,19 @@ def test_first_target_is_the_measured_pose(rig: Rig) -> None:
     targets = [pp.decode_joint_pair(d) for i, d in sent if i in pp.JOINT_CTRL_IDS]
     assert len(targets) == 3  # enable's targets only: the refused command sent none
     first = np.array([x for pair in targets for x in pair])
-    # against the feedback the driver had read when it sent them (from the same log, so
-    # however long a loaded machine took between enable and the next read)
+    # a pose the driver measured (a feedback frame it received before sending them: on a
+    # loaded machine newer feedback may already be in the log, the arm sagging meanwhile)
     log = list(can.LogReader(str(rig.log_path)))
     i_first = next(
         i for i, m in enumerate(log) if not m.is_rx and m.arbitration_id in pp.JOINT_CTRL_IDS
     )
-    measured = np.zeros(6)
     for k, fid in enumerate(pp.JOINT_FB_IDS):
-        fb = next(m for m in reversed(log[:i_first]) if m.is_rx and m.arbitration_id == fid)
-        measured[2 * k : 2 * k + 2] = pp.decode_joint_pair(bytes(fb.data))
-    assert np.abs(first - measured).max() < 1e-4  # the pose it measured, to the wire's LSB
+        seen = [
+            np.array(pp.decode_joint_pair(bytes(m.data)))
+            for m in log[:i_first]
+            if m.is_rx and m.arbitration_id == fid
+        ]
+        assert seen and min(np.abs(first[2 * k : 2 * k + 2] - v).max() for v in seen) < 1e-4
     assert np.abs(first - q0).max() < 0.05  # and the arm is still there
 
 
