@@ -74,6 +74,14 @@ def servo_stage_columns(n: int) -> dict[str, tuple[type, tuple[int, ...]]]:
     }
 
 
+def record_hold(record: TickRecord, k: int, gripper: float) -> None:
+    """One action-stage row for a held step ``k`` (the gripper command kept)."""
+    i = record.next_row()
+    record.col("step")[i] = k
+    record.col("held")[i] = True
+    record.col("gripper_open")[i] = gripper
+
+
 class ArmActionStage:
     """Ensemble action -> EE target -> IK joint target (one per action tick)."""
 
@@ -165,11 +173,7 @@ class ArmActionStage:
     def hold(self, k: int, now_s: float) -> None:
         self.path.hold()
         self._resync = True
-        rec = self.record
-        i = rec.next_row()
-        rec.col("step")[i] = k
-        rec.col("held")[i] = True
-        rec.col("gripper_open")[i] = self._gripper
+        record_hold(self.record, k, self._gripper)
 
 
 class ArmServoStage:

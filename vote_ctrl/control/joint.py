@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from vote_ctrl.control.arm import action_stage_columns
+from vote_ctrl.control.arm import action_stage_columns, record_hold
 from vote_ctrl.control.faults import ControlFault
 from vote_ctrl.control.record import TickRecord
 from vote_ctrl.control.servo import ServoPath
@@ -123,8 +123,4 @@ class JointActionStage:
     def hold(self, k: int, now_s: float) -> None:
         self.path.hold()
         self._resync = True
-        rec = self.record
-        i = rec.next_row()
-        rec.col("step")[i] = k
-        rec.col("held")[i] = True
-        rec.col("gripper_open")[i] = self._gripper
+        record_hold(self.record, k, self._gripper)
