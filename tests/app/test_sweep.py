@@ -11,7 +11,14 @@ from typing import Any
 import pytest
 from cli_runner import run_cli
 
-from vote_ctrl.app.sweep import parse_executions, parse_latencies, parse_latency, wilson_interval
+from vote_ctrl.app.sweep import (
+    SWEEP_PLOT,
+    SWEEP_TABLE,
+    parse_executions,
+    parse_latencies,
+    parse_latency,
+    wilson_interval,
+)
 from vote_ctrl.errors import VoteCtrlError
 
 SWEEP = (
@@ -57,10 +64,10 @@ def test_a_sweep_is_one_cell_per_value_and_repeats_bit_for_bit(tmp_path: Path) -
     s, x = by[("450 ms", "sync", "none")], by[("450 ms", "async", "none")]
     if s["successes"] and x["successes"]:
         assert s["steps_to_success_mean"] > x["steps_to_success_mean"]
-    for name in ("table.md", "table.json", "sweep.md", "sweep.png"):
+    for name in ("table.md", "table.json", SWEEP_TABLE, SWEEP_PLOT):
         assert (tmp_path / "a" / name).is_file()
-    assert (tmp_path / "a" / "sweep.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    md = (tmp_path / "a" / "sweep.md").read_text()
+    assert (tmp_path / "a" / SWEEP_PLOT).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    md = (tmp_path / "a" / SWEEP_TABLE).read_text()
     assert "| 450 ms |" in md and "scripted expert sync none" in md
 
 

@@ -24,7 +24,14 @@ from typing import Any
 from vote_ctrl.app.policy import policy_inference
 from vote_ctrl.app.sim import run_episodes, setup
 from vote_ctrl.app.summary import summarize
-from vote_ctrl.app.sweep import LatencySpec, sweep_markdown, sweep_plot, wilson_interval
+from vote_ctrl.app.sweep import (
+    SWEEP_PLOT,
+    SWEEP_TABLE,
+    LatencySpec,
+    sweep_markdown,
+    sweep_plot,
+    wilson_interval,
+)
 from vote_ctrl.config import Config, ResolvedConfig
 from vote_ctrl.ensemble import ENSEMBLES
 from vote_ctrl.errors import VoteCtrlError
@@ -317,10 +324,8 @@ def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
         if sweep and sweep_cells:
             smd = sweep_markdown(sweep_cells)
             for d in {dest, log.path}:
-                (d / "sweep.md").write_text(smd + "\n")
-                sweep_plot(
-                    sweep_cells, d / "sweep.png", f"{task_name}: {len(seeds)} seeds per cell"
-                )
+                (d / SWEEP_TABLE).write_text(smd + "\n")
+                sweep_plot(sweep_cells, d / SWEEP_PLOT, f"{task_name}: {len(seeds)} seeds per cell")
             md = smd
         print(md, file=out)
         print(f"saved {dest / 'table.md'} and table.json; run: {log.path}", file=out)

@@ -16,6 +16,11 @@ from typing import Any
 
 from vote_ctrl.errors import VoteCtrlError
 
+SWEEP_TABLE = "sweep.md"
+"""The sweep's Markdown table, written into the eval run directory."""
+SWEEP_PLOT = "sweep.png"
+"""The sweep's plot (success with Wilson 95 % intervals, steps to success), same directory."""
+
 EXECUTIONS = ("async", "sync", "auto")
 
 
