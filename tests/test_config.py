@@ -167,7 +167,8 @@ def test_rates_and_gains_are_cross_checked() -> None:
 
 
 def test_sections_built_in_python_are_validated_too() -> None:
-    from vote_ctrl.config import IKConfig, PlannerConfig, SafetyConfig
+    from vote_ctrl.control.settings import IKConfig, SafetyConfig
+    from vote_ctrl.runtime.settings import PlannerConfig
 
     with pytest.raises(ValueError, match=r"ik\.max_iterations: expected an integer"):
         IKConfig(max_iterations=0)
@@ -185,3 +186,29 @@ def test_the_policy_keys_have_their_own_section_and_old_names_say_where_they_wen
     for old, new in (("sim.policy", "policy.name"), ("sim.camera", "policy.camera")):
         with pytest.raises(ConfigError, match=f"{old}: moved: it is {new} now"):
             load_config(overrides=[f"{old}=x"])
+
+
+def test_each_section_is_declared_beside_its_component() -> None:
+    """Config collects the sections; each but [run] lives in its component's package."""
+    homes = {name: cls.__module__ for name, cls in SECTIONS.items()}
+    assert homes.pop("run") == "vote_ctrl.config"
+    assert homes == {
+        "control": "vote_ctrl.control.settings",
+        "ensemble": "vote_ctrl.ensemble",
+        "chunks": "vote_ctrl.chunks",
+        "planner": "vote_ctrl.runtime.settings",
+        "execution": "vote_ctrl.runtime.settings",
+        "latency": "vote_ctrl.runtime.settings",
+        "lateness": "vote_ctrl.runtime.settings",
+        "watchdog": "vote_ctrl.control.settings",
+        "realtime": "vote_ctrl.timing.settings",
+        "ik": "vote_ctrl.control.settings",
+        "smoothing": "vote_ctrl.control.settings",
+        "safety": "vote_ctrl.control.settings",
+        "policy": "vote_ctrl.policy.settings",
+        "sim": "vote_ctrl.sim.settings",
+        "can": "vote_ctrl.drivers.can.settings",
+        "hw": "vote_ctrl.hw.settings",
+        "remote": "vote_ctrl.policy.remote.settings",
+        "scene": "vote_ctrl.sim.settings",
+    }

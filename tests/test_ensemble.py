@@ -10,9 +10,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from vote_ctrl.config import EnsembleConfig
 from vote_ctrl.ensemble import (
     COSINE_EPS,
+    EnsembleConfig,
     cosine_to_reference,
     ensemble_from_config,
     make_ensemble,

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import ast
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import vote_ctrl
@@ -104,6 +106,21 @@ def _top(module: str) -> str:
     return parts[1] if len(parts) > 1 else "__init__"
 
 
+def _is_settings(module: str) -> bool:
+    """A package's configuration sections (``<package>.settings``): collected by
+    vote_ctrl.config (layer 0), so they are layer 0 wherever they live."""
+    return module.rsplit(".", 1)[-1] == "settings"
+
+
+def _layer(module: str) -> int:
+    return 0 if _is_settings(module) else LAYERS[_top(module)]
+
+
+def _unit(module: str) -> str:
+    """The unit of the package graph: a settings module stands apart from its package."""
+    return module if _is_settings(module) else _top(module)
+
+
 def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
     state: dict[str, int] = {}
     stack: list[str] = []
@@ -139,16 +156,29 @@ def test_imports_point_down_only() -> None:
     bad = []
     for mod, deps in _graph().items():
         for dep in deps:
-            a, b = _top(mod), _top(dep)
-            if a != b and LAYERS[b] > LAYERS[a]:
-                bad.append(f"{mod} (layer {LAYERS[a]}) imports {dep} (layer {LAYERS[b]})")
+            # a settings module imports layer 0 only, even from its own package
+            same = _top(mod) == _top(dep) and not _is_settings(mod)
+            if not same and _layer(dep) > _layer(mod):
+                bad.append(f"{mod} (layer {_layer(mod)}) imports {dep} (layer {_layer(dep)})")
     assert not bad, "\n".join(sorted(bad))
+
+
+def test_configuration_loads_no_component() -> None:
+    """Collecting every section (vote_ctrl.config) imports none of the heavy libraries the
+    components use: a settings module and its packages' __init__ stay light."""
+    code = (
+        "import sys, vote_ctrl.config\n"
+        "heavy = ('torch', 'mujoco', 'pinocchio', 'mink', 'ruckig', 'osqp', 'can', 'cv2')\n"
+        "print(sorted({m.split('.')[0] for m in sys.modules} & set(heavy)))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout
 
 
 def test_no_package_cycle() -> None:
     pkgs: dict[str, set[str]] = {}
     for mod, deps in _graph().items():
-        pkgs.setdefault(_top(mod), set()).update(_top(d) for d in deps if _top(d) != _top(mod))
+        pkgs.setdefault(_unit(mod), set()).update(_unit(d) for d in deps if _unit(d) != _unit(mod))
     assert _cycle(pkgs) is None, f"package import cycle: {' -> '.join(_cycle(pkgs) or [])}"
 
 
@@ -275,6 +305,8 @@ def test_the_citation_rule_tells_inside_from_outside() -> None:
 def test_the_walk_sees_imports() -> None:
     """The walk itself works: it finds a known import and would flag an upward one."""
     graph = _graph()
-    assert "vote_ctrl.config" in graph["vote_ctrl.ensemble"]
+    assert "vote_ctrl.ensemble" in graph["vote_ctrl.config"]
+    assert "vote_ctrl.control.settings" in graph["vote_ctrl.config"]
+    assert _layer("vote_ctrl.hw.settings") == 0 and _layer("vote_ctrl.hw.app") == LAYERS["hw"]
     assert "vote_ctrl.app.sim" in graph["vote_ctrl.cli"]
     assert any(_top(d) == "sim" for d in graph["vote_ctrl.app.sim"])

@@ -22,7 +22,6 @@ import pytest
 from cli_runner import CliResult, run_cli
 
 from vote_ctrl import report
-from vote_ctrl.config import LatenessConfig
 from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.report import (
     PLOT_NAMES,
@@ -42,6 +41,7 @@ from vote_ctrl.report import (
     plot_title,
     report_command,
 )
+from vote_ctrl.runtime.settings import LatenessConfig
 
 SEED = 7
 

@@ -12,11 +12,16 @@ Predictions for steps already past are never returned.
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 from collections import Counter
 from dataclasses import dataclass, field
+from typing import Annotated
 
 import numpy as np
+from pydantic import Field
+
+from vote_ctrl.schema import section
 
 ACTION_DIM = 7
 """Numbers per action in the Bridge convention: ``[dx, dy, dz, droll, dpitch, dyaw, gripper]``
@@ -319,3 +324,21 @@ class ChunkHistory:
         """Whether any visible chunk covers step ``k``."""
         with self._lock:
             return any(c.covers(k) for c in self._chunks)
+
+
+@section("chunks")
+class ChunksConfig:
+    """Admission of chunks into the history (safety layer 1: reject)."""
+
+    action_dim: Annotated[int, Field(ge=1, le=64, description="numbers per action")] = ACTION_DIM
+    capacity: Annotated[int, Field(ge=1, le=4096, description="chunks kept in the history")] = 64
+    max_abs: Annotated[
+        list[Annotated[float, Field(gt=0.0)]],
+        Field(
+            min_length=1,
+            description=(
+                "per-dim |value| above which a chunk is rejected as far outside the action "
+                "statistics"
+            ),
+        ),
+    ] = dataclasses.field(default_factory=lambda: [1.0, 1.0, 1.0, 3.2, 3.2, 3.2, 1.0])

@@ -37,13 +37,18 @@ prediction's observation, i.e. its index in its chunk) reach :meth:`Ensemble.com
 
 from __future__ import annotations
 
+import dataclasses
 import typing
 from collections.abc import Callable, Sequence
-from typing import Any, Literal, Protocol, runtime_checkable
+from typing import Annotated, Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
+from pydantic import Field
 
-from vote_ctrl.config import EnsembleKind
+from vote_ctrl.schema import Unique, section
+
+EnsembleKind = Literal["vote", "none", "temporal", "adaptive", "average", "blend", "fresh"]
+"""The combination rules, by name (``[ensemble] kind``)."""
 
 COSINE_EPS = 1e-7
 """Guard of the cosine similarity's denominator (upstream value)."""
@@ -389,8 +394,8 @@ def make_ensemble(kind: str, **params: Any) -> Ensemble:
         raise ValueError(f"ensemble {kind!r}: {exc}") from None
 
 
-def ensemble_from_config(cfg: Any) -> Ensemble:
-    """Build the ensemble described by a :class:`vote_ctrl.config.EnsembleConfig`."""
+def ensemble_from_config(cfg: EnsembleConfig) -> Ensemble:
+    """Build the ensemble an ``[ensemble]`` section describes."""
     dims = None if list(cfg.dims) == list(range(7)) else list(cfg.dims)
     kind = cfg.kind
     if kind == "vote":
@@ -411,3 +416,64 @@ def ensemble_from_config(cfg: Any) -> Ensemble:
             gripper=cfg.fresh_gripper,
         )
     return make_ensemble(kind)
+
+
+@section("ensemble")
+class EnsembleConfig:
+    """How the committee of predictions for one step becomes one action (docs/vote-method.md,
+    'Ensemble voting')."""
+
+    kind: Annotated[
+        EnsembleKind,
+        Field(description="vote | none | temporal | adaptive | average | blend | fresh"),
+    ] = "vote"
+    tau: Annotated[
+        float, Field(ge=-1.0, le=1.0, description="vote: cosine threshold of the agreeing set")
+    ] = 0.5
+    tie: Annotated[
+        Literal["upstream", "paper"],
+        Field(
+            description="vote: upstream = M wins if |M| >= floor(n/2); paper = M wins if |M| > |N|"
+        ),
+    ] = "upstream"
+    dims: Annotated[
+        list[Annotated[int, Field(ge=0, le=63)]],
+        Field(min_length=1, description="action dims used by cosine similarities"),
+        Unique,
+    ] = dataclasses.field(default_factory=lambda: [0, 1, 2, 3, 4, 5, 6])
+    temporal_m: Annotated[
+        float, Field(ge=-100.0, le=100.0, description="temporal: w_i = exp(-m i), i = 0 the oldest")
+    ] = 0.01
+    adaptive_alpha: Annotated[
+        float, Field(ge=-100.0, le=100.0, description="adaptive: w_j = exp(alpha cos(a_j, newest))")
+    ] = 0.1
+    blend_w_new: Annotated[
+        float, Field(ge=0.0, le=1.0, description="blend: weight of the newer prediction, pairwise")
+    ] = 0.7
+    fresh_window: Annotated[
+        int,
+        Field(
+            ge=0,
+            le=256,
+            description=(
+                "fresh: when the agreeing set wins, its members at most this many steps older "
+                "than the newest are averaged"
+            ),
+        ),
+    ] = 2
+    fresh_gripper: Annotated[
+        Literal["voted", "newest", "majority"],
+        Field(
+            description="fresh: the gripper with the motion's weights, the newest's, or by majority"
+        ),
+    ] = "voted"
+    absolute: Annotated[
+        Literal["displacement", "raw"],
+        Field(
+            description=(
+                "joint action spaces: the rule sees the absolute targets as they are (raw, "
+                "measured best) or each one's displacement from the commanded target "
+                "(displacement)"
+            )
+        ),
+    ] = "raw"

@@ -39,10 +39,11 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import ValidationError
 
-from vote_ctrl.config import Config, LatenessConfig, file_layer, merge_layers
+from vote_ctrl.config import Config, file_layer, merge_layers
 from vote_ctrl.errors import FileError, VoteCtrlError
 from vote_ctrl.record import EpisodeSummary
 from vote_ctrl.runlog import read_chunks
+from vote_ctrl.runtime.settings import LatenessConfig
 from vote_ctrl.schema import read_json
 from vote_ctrl.timing.jitter import Percentiles
 

@@ -28,10 +28,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from vote_ctrl.config import ControlConfig, IKConfig, SafetyBackend, SafetyConfig
 from vote_ctrl.control.ee import EndEffectorStage
 from vote_ctrl.control.ik import make_ik
 from vote_ctrl.control.servo import ServoPath
+from vote_ctrl.control.settings import ControlConfig, IKConfig, SafetyBackend, SafetyConfig
 from vote_ctrl.control.watchdog import FeedbackWatchdog, TrackingWatchdog
 from vote_ctrl.robot import Robot, load_robot
 

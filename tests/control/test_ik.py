@@ -7,7 +7,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from vote_ctrl.config import IKConfig
 from vote_ctrl.control.ik import (
     IKResult,
     IKSolver,
@@ -16,6 +15,7 @@ from vote_ctrl.control.ik import (
     make_ik,
     rotation_angle,
 )
+from vote_ctrl.control.settings import IKConfig
 from vote_ctrl.robot import Robot, load_robot
 
 POS_TOL_M = 1e-3

@@ -15,12 +15,13 @@ import pytest
 from doubles import RecordingStage, StepSource, StepTaggedPolicy, decode_step
 
 from vote_ctrl.chunks import ChunkHistory
-from vote_ctrl.config import ControlConfig, ExecutionConfig, PlannerConfig, WatchdogConfig
 from vote_ctrl.control.loop import ControlLoop, LoopResult
+from vote_ctrl.control.settings import ControlConfig, WatchdogConfig
 from vote_ctrl.ensemble import make_ensemble
 from vote_ctrl.runtime.host import PolicyAsHost
 from vote_ctrl.runtime.inference import ThreadInference
 from vote_ctrl.runtime.planner import Planner
+from vote_ctrl.runtime.settings import ExecutionConfig, PlannerConfig
 from vote_ctrl.timing import Constant, Exponential, LogNormal, Normal, SimClock, TimeModel
 
 HZ = 46.0

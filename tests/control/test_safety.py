@@ -7,9 +7,9 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from vote_ctrl.config import SafetyBackend, SafetyConfig
 from vote_ctrl.control.faults import ControlFault
 from vote_ctrl.control.safety import SafetyFilter
+from vote_ctrl.control.settings import SafetyBackend, SafetyConfig
 from vote_ctrl.robot import Robot, load_robot
 
 DT = 0.002

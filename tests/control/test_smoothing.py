@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vote_ctrl.config import SmoothingConfig
+from vote_ctrl.control.settings import SmoothingConfig
 from vote_ctrl.control.smoothing import JointSmoother
 from vote_ctrl.robot import Robot, load_robot
 

@@ -16,11 +16,11 @@ import can
 import numpy as np
 import pytest
 
-from vote_ctrl.config import CanConfig
 from vote_ctrl.drivers.can import damiao as dm
 from vote_ctrl.drivers.can.base import FAULT_BUS_OFF, DriverError
 from vote_ctrl.drivers.can.bus import BusError, CanBus
 from vote_ctrl.drivers.can.damiao_driver import DamiaoDriver
+from vote_ctrl.drivers.can.settings import CanConfig
 from vote_ctrl.emulate.damiao import QUIET_S
 from vote_ctrl.emulate.emulator import Emulator
 from vote_ctrl.emulate.faults import parse_fault

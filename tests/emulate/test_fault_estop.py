@@ -18,8 +18,9 @@ import can
 import numpy as np
 import pytest
 
-from vote_ctrl.config import CanConfig, load_config
+from vote_ctrl.config import load_config
 from vote_ctrl.drivers.can.damiao_driver import DamiaoDriver
+from vote_ctrl.drivers.can.settings import CanConfig
 from vote_ctrl.emulate.emulator import Emulator
 from vote_ctrl.emulate.faults import parse_fault
 from vote_ctrl.policy.replay import ReplayPolicy

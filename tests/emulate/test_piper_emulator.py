@@ -19,7 +19,6 @@ import can
 import numpy as np
 import pytest
 
-from vote_ctrl.config import CanConfig
 from vote_ctrl.drivers.can import piper as pp
 from vote_ctrl.drivers.can.base import FAULT_DISABLED, DriverError
 from vote_ctrl.drivers.can.piper_driver import (
@@ -29,6 +28,7 @@ from vote_ctrl.drivers.can.piper_driver import (
     FIRMWARE_LIMITS_DEG,
     PiperDriver,
 )
+from vote_ctrl.drivers.can.settings import CanConfig
 from vote_ctrl.emulate import piper as piper_fw
 from vote_ctrl.emulate.emulator import Emulator
 from vote_ctrl.emulate.faults import parse_fault

@@ -10,9 +10,9 @@ import uuid
 import can
 import pytest
 
-from vote_ctrl.config import CanConfig
 from vote_ctrl.drivers.can import damiao as dm
 from vote_ctrl.drivers.can.airtime import frame_time_s
+from vote_ctrl.drivers.can.settings import CanConfig
 from vote_ctrl.emulate.emulator import Emulator
 from vote_ctrl.emulate.timeline import TURNAROUND_S, WireTimeline
 from vote_ctrl.robot import load_robot

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from emulated_bus import emulator
 
-from vote_ctrl.config import CanConfig
 from vote_ctrl.drivers.can.base import DriverError
 from vote_ctrl.drivers.can.damiao_driver import DamiaoDriver
+from vote_ctrl.drivers.can.settings import CanConfig
 from vote_ctrl.robot import load_robot
 from vote_ctrl.timing.clock import WallClock
 

@@ -14,7 +14,7 @@ from collections.abc import Iterator
 
 import pytest
 
-from vote_ctrl.config import CanConfig
+from vote_ctrl.drivers.can.settings import CanConfig
 from vote_ctrl.emulate.emulator import Emulator
 from vote_ctrl.robot import load_robot
 

@@ -20,7 +20,7 @@ from cli_runner import run_cli
 from emulated_bus import TIMING_SLACK, emulator
 from watch import LineWatcher
 
-from vote_ctrl.config import CanConfig
+from vote_ctrl.drivers.can.settings import CanConfig
 from vote_ctrl.emulate.emulator import Emulator
 from vote_ctrl.robot import load_robot
 

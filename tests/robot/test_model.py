@@ -9,8 +9,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from vote_ctrl.config import IKConfig
 from vote_ctrl.control.ik import PinocchioIK
+from vote_ctrl.control.settings import IKConfig
 from vote_ctrl.resources import robot_dir
 from vote_ctrl.robot import Robot, RobotDescriptionError, load_description, load_robot
 

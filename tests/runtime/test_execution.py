@@ -218,12 +218,13 @@ def test_sync_on_the_wall_clock_restarts_each_chunk_from_its_first_action() -> N
     from doubles import RecordingStage, SleepyPolicy, StepSource, decode_step
 
     from vote_ctrl.chunks import ChunkHistory
-    from vote_ctrl.config import ControlConfig, ExecutionConfig, PlannerConfig, WatchdogConfig
     from vote_ctrl.control.loop import ControlLoop
+    from vote_ctrl.control.settings import ControlConfig, WatchdogConfig
     from vote_ctrl.ensemble import make_ensemble
     from vote_ctrl.runtime.host import PolicyAsHost
     from vote_ctrl.runtime.inference import ThreadInference
     from vote_ctrl.runtime.planner import Planner
+    from vote_ctrl.runtime.settings import ExecutionConfig, PlannerConfig
     from vote_ctrl.timing import WallClock
 
     clock = WallClock()

@@ -11,11 +11,11 @@ import pytest
 from doubles import StepTaggedPolicy, start, step_action
 
 from vote_ctrl.chunks import ChunkHistory
-from vote_ctrl.config import PlannerConfig
 from vote_ctrl.policy.base import Observation
 from vote_ctrl.runtime.host import PolicyAsHost
 from vote_ctrl.runtime.inference import Inference, PolicyStartError, ThreadInference
 from vote_ctrl.runtime.planner import Planner
+from vote_ctrl.runtime.settings import PlannerConfig
 from vote_ctrl.timing import Constant, SimClock, WallClock
 
 MODES = ["thread", "process"]
@@ -226,7 +226,7 @@ class UnsaidChunk:
 
 
 def test_a_chunk_size_nobody_said_is_learned_from_the_first_chunk() -> None:
-    from vote_ctrl.config import ExecutionConfig
+    from vote_ctrl.runtime.settings import ExecutionConfig
 
     inf = ThreadInference(PolicyAsHost(UnsaidChunk())).start()  # type: ignore[arg-type]
     try:

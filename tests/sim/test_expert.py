@@ -20,9 +20,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from vote_ctrl.config import IKConfig, load_config
+from vote_ctrl.config import load_config
 from vote_ctrl.control.ee import EndEffectorStage
 from vote_ctrl.control.ik import IKSolver, make_ik
+from vote_ctrl.control.settings import IKConfig
 from vote_ctrl.policy.base import Observation, Policy
 from vote_ctrl.robot import Robot, load_robot
 from vote_ctrl.runtime.clocks import build_clock

@@ -10,8 +10,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from vote_ctrl.config import IKConfig
 from vote_ctrl.control.ik import PinocchioIK
+from vote_ctrl.control.settings import IKConfig
 from vote_ctrl.drivers.base import Driver
 from vote_ctrl.policy.base import WRIST_CAMERA, Observation
 from vote_ctrl.robot import Robot, load_robot

@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 from cli_runner import run_cli
 
-from vote_ctrl.config import SceneVariationConfig
 from vote_ctrl.robot import load_robot
 from vote_ctrl.sim.host import build
 from vote_ctrl.sim.observe import SimInputs
 from vote_ctrl.sim.scene import build_scene, task_for_robot
+from vote_ctrl.sim.settings import SceneVariationConfig
 from vote_ctrl.sim.tasks import load_task, sample_episode
 from vote_ctrl.sim.variation import (
     COLOR_CLEARANCE,

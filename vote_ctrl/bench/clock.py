@@ -25,10 +25,10 @@ from typing import Any
 import numpy as np
 
 from vote_ctrl.bench.load import BackgroundLoad, LoadKind
-from vote_ctrl.config import RealtimeConfig
 from vote_ctrl.timing.clock import WallClock, step_at, step_time
 from vote_ctrl.timing.jitter import Percentiles
 from vote_ctrl.timing.realtime import realtime_from_config
+from vote_ctrl.timing.settings import RealtimeConfig
 
 
 class Work:

@@ -32,9 +32,10 @@ from typing import Any
 import numpy as np
 
 from vote_ctrl.chunks import ACTION_DIM
-from vote_ctrl.config import DEFAULT_ROBOT, DEFAULT_TASK, Config, SafetyBackend, load_config
+from vote_ctrl.config import DEFAULT_ROBOT, DEFAULT_TASK, Config, load_config
 from vote_ctrl.control.ee import EndEffectorStage
 from vote_ctrl.control.ik import make_ik
+from vote_ctrl.control.settings import SafetyBackend
 from vote_ctrl.control.watchdog import LimitWatchdog
 from vote_ctrl.ensemble import ensemble_from_config
 from vote_ctrl.robot import Robot, load_robot

@@ -32,7 +32,6 @@ from typing import Any
 
 import numpy as np
 
-from vote_ctrl.config import RemoteConfig, RemoteVariant
 from vote_ctrl.policy.remote.client import (
     Endpoint,
     RemoteObservation,
@@ -41,6 +40,7 @@ from vote_ctrl.policy.remote.client import (
     server_info,
 )
 from vote_ctrl.policy.remote.openpi import OpenpiTransport
+from vote_ctrl.policy.remote.settings import RemoteConfig, RemoteVariant
 from vote_ctrl.resources import robot_dir
 from vote_ctrl.serve.policy import PolicyRequest, ServedPolicy
 from vote_ctrl.timing.jitter import Percentiles

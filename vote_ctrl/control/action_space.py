@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from vote_ctrl.config import ActionSpaceKind, GripperKind, PolicySection
+from vote_ctrl.policy.settings import ActionSpaceKind, GripperKind, PolicySection
 from vote_ctrl.robot.model import Robot
 
 FloatArray = npt.NDArray[np.float64]

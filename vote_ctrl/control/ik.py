@@ -49,7 +49,7 @@ import numpy.typing as npt
 import pinocchio as pin
 from qpsolvers.warnings import SparseConversionWarning
 
-from vote_ctrl.config import IKConfig
+from vote_ctrl.control.settings import IKConfig
 from vote_ctrl.control.vectors import joint_vector, rigid_transform
 from vote_ctrl.robot.model import Robot
 

@@ -34,9 +34,9 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from vote_ctrl.chunks import ChunkHistory
-from vote_ctrl.config import ControlConfig, WatchdogConfig
 from vote_ctrl.control.faults import ControlFault, Fault
 from vote_ctrl.control.record import TickRecord
+from vote_ctrl.control.settings import ControlConfig, WatchdogConfig
 from vote_ctrl.control.watchdog import PolicyState, StalePolicyWatchdog
 from vote_ctrl.ensemble import Ensemble
 from vote_ctrl.policy.base import Observation

@@ -101,9 +101,9 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
-from vote_ctrl.config import SafetyBackend, SafetyConfig
 from vote_ctrl.control.faults import ControlFault
 from vote_ctrl.control.qp import INF, DaqpBackend, OsqpBackend, QPBackend
+from vote_ctrl.control.settings import SafetyBackend, SafetyConfig
 from vote_ctrl.control.vectors import BrakingBound, joint_vector
 from vote_ctrl.robot.model import Robot
 

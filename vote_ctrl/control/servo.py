@@ -37,9 +37,9 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
-from vote_ctrl.config import ControlConfig, SafetyConfig, SmoothingConfig
 from vote_ctrl.control.faults import ControlFault
 from vote_ctrl.control.safety import SafetyFilter
+from vote_ctrl.control.settings import ControlConfig, SafetyConfig, SmoothingConfig
 from vote_ctrl.control.smoothing import JointSmoother
 from vote_ctrl.control.vectors import joint_vector
 from vote_ctrl.robot.model import Robot

@@ -71,7 +71,7 @@ import numpy as np
 import numpy.typing as npt
 import ruckig
 
-from vote_ctrl.config import SmoothingConfig
+from vote_ctrl.control.settings import SmoothingConfig
 from vote_ctrl.control.vectors import BrakingBound, joint_vector
 from vote_ctrl.robot.model import Robot
 

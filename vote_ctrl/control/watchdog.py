@@ -1,9 +1,10 @@
 """Watchdogs of the control loop.
 
 Servo rate (e-stop): stale feedback, tracking error, a limit breach after filtering, a motor
-fault. Thresholds come from ``[watchdog]`` (:class:`vote_ctrl.config.WatchdogConfig`, where
-their defaults live). Each ``check`` returns None or a message; the servo stage turns a
-message into a ``ControlFault`` so the runner e-stops the driver.
+fault. Thresholds come from ``[watchdog]``
+(:class:`~vote_ctrl.control.settings.WatchdogConfig`, where their defaults live). Each
+``check`` returns None or a message; the servo stage turns a message into a ``ControlFault`` so
+the runner e-stops the driver.
 
 Stale policy (docs/design.md, 'Safety', layer 6): when no prediction covers the current step the
 loop holds (the arm decelerates to rest at its last target) and counts the step; if that lasts

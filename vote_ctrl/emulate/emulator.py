@@ -24,9 +24,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
-from vote_ctrl.config import CanConfig
 from vote_ctrl.drivers.can.bus import CAN_ERR_BUSOFF, CanBus
 from vote_ctrl.drivers.can.frames import Frame
+from vote_ctrl.drivers.can.settings import CanConfig
 from vote_ctrl.emulate.faults import Fault, FaultPlan
 from vote_ctrl.emulate.physics import ArmPhysics
 from vote_ctrl.emulate.timeline import TURNAROUND_S, FrameSender, WireTimeline

@@ -21,7 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from types import TracebackType
 
-from vote_ctrl.config import CanConfig
+from vote_ctrl.drivers.can.settings import CanConfig
 from vote_ctrl.errors import VoteCtrlError
 
 READY_MARK = "Ctrl-C stops"

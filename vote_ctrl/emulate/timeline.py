@@ -16,9 +16,9 @@ import threading
 import time
 from collections.abc import Callable
 
-from vote_ctrl.config import CanConfig
 from vote_ctrl.drivers.can.airtime import frame_time_s
 from vote_ctrl.drivers.can.frames import Frame
+from vote_ctrl.drivers.can.settings import CanConfig
 
 TURNAROUND_S = 20e-6
 """A motor controller's time from the end of a command to the start of its reply, s."""

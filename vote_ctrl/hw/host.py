@@ -11,8 +11,8 @@ from collections.abc import Mapping
 from dataclasses import asdict
 from typing import Any
 
-from vote_ctrl.config import RemoteConfig
 from vote_ctrl.errors import VoteCtrlError
+from vote_ctrl.policy.remote.settings import RemoteConfig
 from vote_ctrl.policy.replay import ReplayPolicy, load_actions
 from vote_ctrl.robot import load_robot
 from vote_ctrl.runtime.host import HostSpec, PolicyAsHost

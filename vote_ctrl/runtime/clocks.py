@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from vote_ctrl.config import Config, LatencyConfig, LatenessConfig
+from vote_ctrl.config import Config
 from vote_ctrl.errors import ConfigError
+from vote_ctrl.runtime.settings import LatencyConfig, LatenessConfig
 from vote_ctrl.timing.clock import Clock, SimClock, WallClock
 from vote_ctrl.timing.models import (
     Constant,

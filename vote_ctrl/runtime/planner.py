@@ -59,13 +59,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vote_ctrl.chunks import ActionChunk, ChunkHistory, ChunkRejected, check_actions
-from vote_ctrl.config import ExecutionConfig, PlannerConfig
 from vote_ctrl.control.action_space import ActionSpace
 from vote_ctrl.control.commit import Commitments
 from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.policy.base import Observation
 from vote_ctrl.runtime.delay import DelayEstimate
 from vote_ctrl.runtime.inference import Inference, PolicyStartError
+from vote_ctrl.runtime.settings import ExecutionConfig, PlannerConfig
 from vote_ctrl.runtime.wire import Result
 from vote_ctrl.timing.clock import Clock, SimClock
 

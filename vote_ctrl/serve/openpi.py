@@ -29,8 +29,8 @@ import websockets.exceptions
 import websockets.sync.server as ws_server
 from websockets.http11 import Request, Response
 
-from vote_ctrl.config import RemoteConfig
 from vote_ctrl.policy.remote.msgpack_arrays import PayloadError, packb, unpackb
+from vote_ctrl.policy.remote.settings import RemoteConfig
 from vote_ctrl.serve.access import token_ok
 from vote_ctrl.serve.policy import (
     COMMITTED_KEY,

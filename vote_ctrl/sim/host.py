@@ -16,16 +16,17 @@ from typing import Any
 
 import numpy as np
 
-from vote_ctrl.config import RemoteConfig, SceneVariationConfig
 from vote_ctrl.control.action_space import ActionSpace
 from vote_ctrl.policy.base import Observation, Policy, check_policy
 from vote_ctrl.policy.remote.client import RemoteError, is_remote
+from vote_ctrl.policy.remote.settings import RemoteConfig
 from vote_ctrl.robot import load_robot
 from vote_ctrl.runtime.host import HostSpec
 from vote_ctrl.sim.expert import ExpertConfig, ExpertNoise, ScriptedExpert
 from vote_ctrl.sim.observe import SimInputs
 from vote_ctrl.sim.render import check_image_size
 from vote_ctrl.sim.scene import SimScene, build_scene, task_for_robot
+from vote_ctrl.sim.settings import SceneVariationConfig
 from vote_ctrl.sim.tasks import TaskSpec, load_task, sample_episode
 from vote_ctrl.sim.variation import SceneVariation, varied_task
 

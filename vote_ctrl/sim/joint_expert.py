@@ -19,10 +19,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from vote_ctrl.config import IKConfig
 from vote_ctrl.control.action_space import ActionSpace
 from vote_ctrl.control.ee import EndEffectorStage
 from vote_ctrl.control.ik import make_ik
+from vote_ctrl.control.settings import IKConfig
 from vote_ctrl.policy.base import Observation, Policy
 from vote_ctrl.robot.model import Robot
 

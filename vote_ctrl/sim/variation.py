@@ -37,9 +37,9 @@ import mujoco
 import numpy as np
 import numpy.typing as npt
 
-from vote_ctrl.config import SceneVariationConfig
 from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.resources import data_dir
+from vote_ctrl.sim.settings import SceneVariationConfig
 from vote_ctrl.sim.tasks import BOWL_NAME, Episode, TaskSpec
 
 if TYPE_CHECKING:
@@ -205,7 +205,7 @@ class Distractor:
 
 @dataclass(frozen=True)
 class SceneDraw:
-    """One episode's numbers (see :class:`~vote_ctrl.config.SceneVariationConfig`)."""
+    """One episode's numbers (see :class:`~vote_ctrl.sim.settings.SceneVariationConfig`)."""
 
     light_scale: float = 1.0
     light_tilt_rad: float = 0.0

@@ -73,7 +73,7 @@ class WallClock:
         hold_switch_interval_s: float | None = None,
     ) -> None:
         if spin_s is None:  # the default of [realtime] (one place)
-            from vote_ctrl.config import RealtimeConfig
+            from vote_ctrl.timing.settings import RealtimeConfig
 
             spin_s = RealtimeConfig().spin_s
         if not (math.isfinite(spin_s) and spin_s >= 0):
@@ -111,7 +111,7 @@ class WallClock:
 
     @classmethod
     def from_config(cls, rt: object) -> WallClock:
-        """Build from a :class:`vote_ctrl.config.RealtimeConfig`."""
+        """Build from a :class:`vote_ctrl.timing.settings.RealtimeConfig`."""
         wake = getattr(rt, "switch_interval_s", None)
         hold = getattr(rt, "hold_switch_interval_s", None)
         if wake is None or hold is None:

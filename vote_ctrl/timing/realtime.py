@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from vote_ctrl.config import RealtimeConfig
+    from vote_ctrl.timing.settings import RealtimeConfig
 
 _PR_SET_TIMERSLACK = 29
 _PR_GET_TIMERSLACK = 30

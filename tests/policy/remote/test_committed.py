@@ -12,10 +12,10 @@ from openpi_client.websocket_client_policy import WebsocketClientPolicy
 from peers import openpi_observation
 from vote_fixtures import INSTRUCTIONS, TINY_ARCH, write_dataset
 
-from vote_ctrl.config import RemoteConfig
 from vote_ctrl.policy.base import Observation
 from vote_ctrl.policy.remote.client import RemoteError, RemotePolicy, parse_endpoint, server_info
 from vote_ctrl.policy.remote.openpi import OpenpiTransport
+from vote_ctrl.policy.remote.settings import RemoteConfig
 from vote_ctrl.policy.vote.train import TrainConfig, train
 from vote_ctrl.serve.openpi import OpenpiServer
 from vote_ctrl.serve.policy import COMMITTED_KEY, ServedPolicy

@@ -19,7 +19,6 @@ from openpi_client import image_tools
 from peers import observation
 
 from vote_ctrl.chunks import ChunkRejected
-from vote_ctrl.config import RemoteConfig
 from vote_ctrl.policy.base import Observation
 from vote_ctrl.policy.remote.action_map import ActionMap
 from vote_ctrl.policy.remote.client import (
@@ -33,6 +32,7 @@ from vote_ctrl.policy.remote.client import (
 from vote_ctrl.policy.remote.connect import connect_remote
 from vote_ctrl.policy.remote.images import ImageError, as_uint8_rgb, resize_with_pad
 from vote_ctrl.policy.remote.msgpack_arrays import packb, unpackb
+from vote_ctrl.policy.remote.settings import RemoteConfig
 from vote_ctrl.robot import load_robot
 
 META = {"chunk_size": 8, "image_size": [32, 32], "cameras": ["main"]}

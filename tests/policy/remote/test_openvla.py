@@ -23,7 +23,6 @@ import numpy as np
 import pytest
 import requests
 
-from vote_ctrl.config import RemoteConfig
 from vote_ctrl.policy.base import MAIN_CAMERA, WRIST_CAMERA, Observation
 from vote_ctrl.policy.remote.client import (
     RemoteError,
@@ -34,6 +33,7 @@ from vote_ctrl.policy.remote.client import (
 )
 from vote_ctrl.policy.remote.json_arrays import dumps, loads
 from vote_ctrl.policy.remote.openvla import OpenvlaTransport
+from vote_ctrl.policy.remote.settings import RemoteConfig
 from vote_ctrl.serve.openvla import OpenvlaServer
 from vote_ctrl.serve.policy import Busy, PolicyRequest, ServedPolicy
 

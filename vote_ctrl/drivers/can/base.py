@@ -30,10 +30,10 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from vote_ctrl.config import CanConfig
 from vote_ctrl.drivers.base import JointState
 from vote_ctrl.drivers.can.airtime import bus_load, max_rate_hz
 from vote_ctrl.drivers.can.bus import CanBus
+from vote_ctrl.drivers.can.settings import CanConfig
 from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.robot.model import Robot
 from vote_ctrl.robot.motors import MotorSpec, MotorsSpec

@@ -1,7 +1,7 @@
 """The bus adapter: one python-can bus, received through a Notifier, recorded as candump.
 
 :class:`CanBus` opens any interface python-can supports (socketcan, virtual, udp_multicast,
-pcan, slcan, ...) from the ``[can]`` section (:class:`vote_ctrl.config.CanConfig`) and hands
+pcan, slcan, ...) from the ``[can]`` section (:class:`~.settings.CanConfig`) and hands
 every received frame to one handler on the Notifier's thread. What it guarantees to that
 handler:
 
@@ -44,8 +44,8 @@ from typing import Any
 
 import can
 
-from vote_ctrl.config import CanConfig
 from vote_ctrl.drivers.can.frames import Frame
+from vote_ctrl.drivers.can.settings import CanConfig
 from vote_ctrl.errors import VoteCtrlError
 
 CAN_ERR_BUSOFF = 0x00000040

@@ -17,7 +17,7 @@ import numpy as np
 import numpy.typing as npt
 
 from vote_ctrl.chunks import ACTION_DIM, ChunkRejected
-from vote_ctrl.config import GripperConvention, RemoteConfig
+from vote_ctrl.policy.remote.settings import GripperConvention, RemoteConfig
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -31,7 +31,7 @@ class ActionMap:
         skip: leading actions dropped (a server whose chunk starts before the observation).
         dims: server dim of each of the 7 robot dims.
         scale: factor of each delta dim (server units -> m, rad).
-        gripper: the server's gripper convention (see :data:`~vote_ctrl.config.RemoteConfig`).
+        gripper: the server's gripper convention (``[remote] gripper``).
         tool_frame: the server's deltas are in the tool frame (rotated into the base frame
             with the tool's orientation at the observation).
     """

@@ -30,11 +30,11 @@ import numpy as np
 import numpy.typing as npt
 
 from vote_ctrl.chunks import ChunkRejected
-from vote_ctrl.config import RemoteConfig
 from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.policy.base import MAIN_CAMERA, WRIST_CAMERA, Observation
 from vote_ctrl.policy.remote.action_map import ActionMap
 from vote_ctrl.policy.remote.images import as_uint8_rgb, resize_with_pad
+from vote_ctrl.policy.remote.settings import RemoteConfig
 
 log = logging.getLogger(__name__)
 

@@ -7,8 +7,8 @@ from collections.abc import Callable
 import numpy as np
 import numpy.typing as npt
 
-from vote_ctrl.config import RemoteConfig
 from vote_ctrl.policy.remote.client import RemotePolicy, Transport, parse_endpoint, token_from_env
+from vote_ctrl.policy.remote.settings import RemoteConfig
 from vote_ctrl.robot import Robot
 
 

@@ -24,7 +24,6 @@ import numpy as np
 import websockets.exceptions
 import websockets.sync.client
 
-from vote_ctrl.config import RemoteConfig
 from vote_ctrl.policy.remote.client import (
     Answer,
     Endpoint,
@@ -33,6 +32,7 @@ from vote_ctrl.policy.remote.client import (
     RemoteTimeout,
 )
 from vote_ctrl.policy.remote.msgpack_arrays import PayloadError, packb, unpackb
+from vote_ctrl.policy.remote.settings import RemoteConfig
 
 
 def _closed(exc: websockets.exceptions.ConnectionClosed) -> str:

@@ -54,7 +54,6 @@ import urllib3.connection
 import urllib3.connectionpool
 import urllib3.exceptions
 
-from vote_ctrl.config import RemoteConfig
 from vote_ctrl.policy.base import WRIST_CAMERA
 from vote_ctrl.policy.remote import json_arrays
 from vote_ctrl.policy.remote.client import (
@@ -65,6 +64,7 @@ from vote_ctrl.policy.remote.client import (
     RemoteTimeout,
 )
 from vote_ctrl.policy.remote.msgpack_arrays import PayloadError
+from vote_ctrl.policy.remote.settings import RemoteConfig
 
 log = logging.getLogger(__name__)
 

@@ -12,14 +12,16 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from pydantic import Field
 
 from vote_ctrl.chunks import ACTION_DIM
 from vote_ctrl.errors import VoteCtrlError
-from vote_ctrl.policy.vote.tokenizer import Tokenizer
 from vote_ctrl.schema import section
+
+if TYPE_CHECKING:
+    from vote_ctrl.policy.vote.tokenizer import Tokenizer
 
 NUM_BINS = 256
 """Action-bin tokens of the autoregressive baseline (OpenVLA: 256 per dimension)."""
