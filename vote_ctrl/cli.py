@@ -278,7 +278,7 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
 
 
 def _can_parsers(sub: Any) -> None:
-    from vote_ctrl.config import CanInterface
+    from vote_ctrl.drivers.can.settings import CanInterface
     from vote_ctrl.emulate.scene_link import DEFAULT_PORT
 
     interfaces = typing.get_args(CanInterface)
@@ -836,7 +836,7 @@ def _train_parser(sub: Any) -> None:
 
 
 def _cmd_list(args: argparse.Namespace) -> int:
-    from vote_ctrl.sim.catalog import KINDS, listing
+    from vote_ctrl.app.catalog import KINDS, listing
 
     if args.kind is not None:
         print(listing(args.kind))
@@ -933,12 +933,14 @@ def build_parser() -> argparse.ArgumentParser:
     _train_parser(sub)
     _can_parsers(sub)
     _serve_parser(sub)
-    ls = sub.add_parser("list", help="what can be named: robots, tasks or policies, a line each")
+    ls = sub.add_parser(
+        "list", help="what can be named: robots, tasks, policies or sources, a line each"
+    )
     ls.add_argument(
         "kind",
         nargs="?",
-        choices=("robots", "tasks", "policies"),
-        help="what to list (default: all three)",
+        choices=("robots", "tasks", "policies", "sources"),
+        help="what to list (default: all four)",
     )
     ls.set_defaults(handler=_cmd_list)
     parser.set_defaults(handler=lambda a: _usage(parser))

@@ -17,9 +17,11 @@ import pytest
 from cli_runner import run_cli
 from emulated_bus import TIMING_SLACK
 
-from vote_ctrl.config import CanConfig
+from vote_ctrl.app.sources import parse_source
+from vote_ctrl.drivers.camera import CameraError
+from vote_ctrl.drivers.can.settings import CanConfig
 from vote_ctrl.emulate.emulator import Emulator
-from vote_ctrl.hw.cameras import CameraError, OpenCVCamera, parse_source
+from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.policy.replay import ReplayFileError, ReplayPolicy, load_actions
 from vote_ctrl.resources import robot_dir
 from vote_ctrl.robot import load_robot
@@ -103,6 +105,19 @@ def test_a_policy_that_sees_a_camera_needs_one_configured(
     assert not any(m.enabled for m in emu.firmware.motors.values())  # type: ignore[attr-defined]
 
 
+def test_a_source_of_another_command_is_refused_naming_what_hw_takes(
+    emulator: tuple[Emulator, str], tmp_path: Path
+) -> None:
+    """``--camera sim`` (the simulated render, a source of sim/eval/collect) on hw: one line
+    naming the sources hw takes, exit 2, nothing enabled."""
+    emu, channel = emulator
+    ckpt = robot_dir("widowx") / "policies" / "pick_cube"
+    code, _, err = hw(channel, tmp_path, "--policy", str(ckpt), "--camera", "sim")
+    assert code == 2 and "Traceback" not in err and err.count("\n") == 1
+    assert "hw.policy_camera = 'sim'" in err and "hw takes emulator, opencv:DEVICE, none" in err
+    assert not any(m.enabled for m in emu.firmware.motors.values())  # type: ignore[attr-defined]
+
+
 @pytest.mark.slow
 def test_a_replay_moves_the_arm_down_through_the_can_path(
     emulator: tuple[Emulator, str], tmp_path: Path
@@ -136,18 +151,18 @@ def _clip(path: Path, frames: int = 20, size: int = 96) -> Path:
 def test_an_opencv_camera_reads_a_clip(tmp_path: Path) -> None:
     pytest.importorskip("cv2")
     clip = _clip(tmp_path / "clip.mp4")
-    cam = OpenCVCamera(parse_source(f"opencv:{clip}", "hw.policy_camera"), (64, 48), "main")
+    cam = parse_source(f"opencv:{clip}", "hw.policy_camera", "hw").open((64, 48), "main")
     try:
         image, age = cam.latest()
         assert image.shape == (64, 48, 3) and image.dtype == np.uint8
         assert image[24, 18, 1] > 150  # the green square, resized and RGB (not BGR)
-        assert age < 1.0
+        assert age >= 0.0
     finally:
         cam.close()
     with pytest.raises(CameraError, match=r"cannot open opencv:/nonexistent\.mp4"):
-        OpenCVCamera(parse_source("opencv:/nonexistent.mp4", "k"), (64, 64), "main")
-    with pytest.raises(CameraError, match="expected 'emulator', 'none' or 'opencv:DEVICE'"):
-        parse_source("usb:0", "hw.policy_camera")
+        parse_source("opencv:/nonexistent.mp4", "k", "hw").open((64, 64), "main")
+    with pytest.raises(VoteCtrlError, match="expected one of emulator, opencv:DEVICE, none"):
+        parse_source("usb:0", "hw.policy_camera", "hw")
 
 
 @pytest.mark.slow

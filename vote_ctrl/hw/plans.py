@@ -5,8 +5,8 @@
   (``vote-ctrl emulate --task``) over loopback: proprio from the CAN driver, the scene state
   for rendering and the scripted expert (emulator-only), success from the scene.
 - a checkpoint with ``opencv:`` cameras: proprio from the driver, images from the cameras
-  (:mod:`vote_ctrl.hw.cameras`), the instruction from ``hw.instruction``; no success check
-  (nothing knows the objects).
+  (sources by name: :mod:`vote_ctrl.app.sources`), the instruction from ``hw.instruction``;
+  no success check (nothing knows the objects).
 - ``replay:FILE``: proprio only; the recorded actions; the run lasts the replay.
 """
 
@@ -20,12 +20,12 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from vote_ctrl.app.sources import Camera, Source, parse_source
 from vote_ctrl.config import Config
 from vote_ctrl.control.action_space import ActionSpace
 from vote_ctrl.drivers.base import Driver
 from vote_ctrl.emulate.scene_link import SceneClient, SceneLinkError
 from vote_ctrl.errors import VoteCtrlError
-from vote_ctrl.hw.cameras import CameraSource, OpenCVCamera, parse_source
 from vote_ctrl.hw.host import checkpoint_spec, remote_spec, replay_spec
 from vote_ctrl.policy.base import MAIN_CAMERA, WRIST_CAMERA, Observation
 from vote_ctrl.policy.remote.client import is_remote
@@ -43,7 +43,7 @@ DEFAULT_STEPS = 60
 """Action steps of a camera run without a task (12 s at 5 Hz), unless hw.max_steps says."""
 
 
-class Source:
+class ArmObservations:
     """``observe(k, now_s)``: proprio from the driver plus what the plan adds."""
 
     def __init__(self, driver: Driver, instruction: str, extra: Callable[[], dict[str, Any]]):
@@ -76,8 +76,8 @@ class RunPlan:
     success: Callable[[float], bool] | None = None
     closers: list[Callable[[], None]] = field(default_factory=list)
 
-    def source(self, driver: Driver) -> Source:
-        return Source(driver, self.instruction, self.extra)
+    def source(self, driver: Driver) -> ArmObservations:
+        return ArmObservations(driver, self.instruction, self.extra)
 
     def close(self) -> None:
         for close in self.closers:
@@ -141,37 +141,35 @@ def emulator_plan(cfg: Config, robot: Robot, policy: str, scene_port: int) -> Ru
     )
 
 
-def camera_plan(
-    cfg: Config, robot: Robot, policy: str, main: CameraSource, wrist: CameraSource
-) -> RunPlan:
-    """A checkpoint or a server fed by OpenCV cameras (see the module docstring)."""
-    if main.kind != "opencv":
-        raise VoteCtrlError(f"hw.policy_camera = {main.kind!r}: a camera run needs opencv:DEVICE")
+def camera_plan(cfg: Config, robot: Robot, policy: str, main: Source, wrist: Source) -> RunPlan:
+    """A checkpoint or a server fed by device cameras (see the module docstring)."""
+    if main.kind.opener is None:
+        raise VoteCtrlError(f"hw.policy_camera = {main.name!r}: a camera run needs opencv:DEVICE")
     if is_remote(policy):
         # The server's sizes are known once connected (in the worker): the cameras hand out
         # their own frames and the client resizes them with padding.
-        cams = {MAIN_CAMERA: OpenCVCamera(main, None, MAIN_CAMERA)}
-        if wrist.kind == "opencv":
-            cams[WRIST_CAMERA] = OpenCVCamera(wrist, None, WRIST_CAMERA)
+        cams = {MAIN_CAMERA: main.open(None, MAIN_CAMERA)}
+        if wrist.kind.opener is not None:
+            cams[WRIST_CAMERA] = wrist.open(None, WRIST_CAMERA)
         host = remote_spec(policy, cfg.remote, robot.ref, WRIST_CAMERA in cams)
         return _camera_run(cfg, cams, host)
     pinfo = read_policy_info(policy)
     if pinfo.image_size is None:
         raise VoteCtrlError(f"{policy}: the checkpoint takes no image; nothing to show it")
-    cams = {MAIN_CAMERA: OpenCVCamera(main, pinfo.image_size, MAIN_CAMERA)}
+    cams = {MAIN_CAMERA: main.open(pinfo.image_size, MAIN_CAMERA)}
     if pinfo.wrist_size is not None:
-        if wrist.kind != "opencv":
+        if wrist.kind.opener is None:
             for c in cams.values():
                 c.close()
             raise VoteCtrlError(
                 f"{policy}: the checkpoint also takes a wrist view: set hw.wrist_camera = "
                 '"opencv:DEVICE"'
             )
-        cams[WRIST_CAMERA] = OpenCVCamera(wrist, pinfo.wrist_size, WRIST_CAMERA)
+        cams[WRIST_CAMERA] = wrist.open(pinfo.wrist_size, WRIST_CAMERA)
     return _camera_run(cfg, cams, checkpoint_spec(policy))
 
 
-def _camera_run(cfg: Config, cams: dict[str, OpenCVCamera], host: HostSpec) -> RunPlan:
+def _camera_run(cfg: Config, cams: dict[str, Camera], host: HostSpec) -> RunPlan:
     def images() -> dict[str, Any]:
         return {"images": {name: cam.latest()[0] for name, cam in cams.items()}}
 
@@ -208,11 +206,11 @@ def plan_for(cfg: Config, robot: Robot, scene_port: int) -> RunPlan:
         return replay_plan(cfg, replay)
     policy = resolve_policy(cfg)
     check_action_space(cfg, policy, checkpoint_space(policy))
-    main = parse_source(cfg.hw.policy_camera, "hw.policy_camera")
-    wrist = parse_source(cfg.hw.wrist_camera, "hw.wrist_camera")
-    if policy == "scripted" or main.kind == "emulator":  # the expert reads an emulator's scene
+    main = parse_source(cfg.hw.policy_camera, "hw.policy_camera", "hw")
+    wrist = parse_source(cfg.hw.wrist_camera, "hw.wrist_camera", "hw")
+    if policy == "scripted" or main.kind.renders:  # the expert reads an emulator's scene
         return emulator_plan(cfg, robot, policy, scene_port)
-    if main.kind == "none":
+    if not main.sees:
         raise VoteCtrlError(
             f"--policy {cfg.policy.name}: the policy sees a camera and none is configured: give "
             "--camera opencv:/dev/video0 (a camera), or --camera emulator for an emulated "

@@ -1,18 +1,15 @@
-"""Camera sources of a hardware run: ``opencv:DEVICE`` (opencv-python-headless) or ``emulator``.
-
-``opencv:/dev/video0``, ``opencv:0`` (a device index) or ``opencv:/path/clip.mp4`` (a video
-file: for tests and dry runs). A grabber thread reads frames continuously so the newest frame
-is at hand when an observation is taken (latest wins; frames are never queued). Frames are
-converted to RGB uint8 and resized to the policy's image size (``cv2.INTER_AREA``); a video
-file loops. ``emulator`` means the policy worker renders the view from an emulator's scene
-(``vote-ctrl emulate --task``), so there is nothing to open here.
+"""An OpenCV camera (opencv-python-headless): ``/dev/video0``, ``0`` (a device index) or
+``/path/clip.mp4`` (a video file: for tests and dry runs). A grabber thread reads frames
+continuously so the newest frame is at hand when an observation is taken (latest wins; frames
+are never queued). Frames are converted to RGB uint8 and resized to the policy's image size
+(``cv2.INTER_AREA``); a video file loops. Chosen by name as ``opencv:DEVICE``
+(:mod:`vote_ctrl.app.sources`).
 """
 
 from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -20,60 +17,37 @@ import numpy.typing as npt
 
 from vote_ctrl.errors import VoteCtrlError
 
-EMULATOR = "emulator"
-NONE = "none"
 OPENCV = "opencv:"
 
 
 class CameraError(VoteCtrlError):
-    """A camera source that cannot be parsed, opened or read."""
-
-
-@dataclass(frozen=True)
-class CameraSource:
-    """A parsed source: ``kind`` (opencv | emulator | none) and the OpenCV device or file."""
-
-    kind: str
-    device: str = ""
-
-    @property
-    def index_or_path(self) -> int | str:
-        return int(self.device) if self.device.isdigit() else self.device
-
-
-def parse_source(text: str, key: str) -> CameraSource:
-    """Parse a camera source (``key`` names the setting in errors)."""
-    if text in (EMULATOR, NONE):
-        return CameraSource(text)
-    if text.startswith(OPENCV) and len(text) > len(OPENCV):
-        return CameraSource("opencv", text[len(OPENCV) :])
-    raise CameraError(f"{key} = {text!r}: expected 'emulator', 'none' or 'opencv:DEVICE'")
+    """A camera that cannot be opened or read."""
 
 
 class OpenCVCamera:
     """One OpenCV capture with a grabber thread (see the module docstring).
 
     Args:
-        source: an ``opencv`` source.
+        device: ``/dev/videoN``, a device index or a video file.
         size: ``(height, width)`` of the images handed out; None: the camera's own (a remote
             policy resizes with padding to its server's size).
         name: for messages.
     """
 
-    def __init__(self, source: CameraSource, size: tuple[int, int] | None, name: str) -> None:
+    def __init__(self, device: str, size: tuple[int, int] | None, name: str) -> None:
         try:
             import cv2
         except ImportError:
             raise CameraError(
-                f"camera {name!r} ({OPENCV}{source.device}) needs opencv-python-headless: "
+                f"camera {name!r} ({OPENCV}{device}) needs opencv-python-headless: "
                 "pip install opencv-python-headless"
             ) from None
         self._cv2: Any = cv2
         self.name = name
         self.size = size
-        self.label = f"{OPENCV}{source.device}"
-        self._is_file = not source.device.isdigit() and not source.device.startswith("/dev/")
-        self._cap = cv2.VideoCapture(source.index_or_path)
+        self.label = f"{OPENCV}{device}"
+        self._is_file = not device.isdigit() and not device.startswith("/dev/")
+        self._cap = cv2.VideoCapture(int(device) if device.isdigit() else device)
         if not self._cap.isOpened():
             raise CameraError(f"camera {name!r}: cannot open {self.label}")
         ok, frame = self._cap.read()

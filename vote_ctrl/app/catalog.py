@@ -1,23 +1,26 @@
-"""``vote-ctrl list robots|tasks|policies``: what can be named on the command line, a line each.
+"""``vote-ctrl list robots|tasks|policies|sources``: what can be named on the command line, a
+line each.
 
 Robots and tasks are the shipped data folders (``robots/<name>/``, ``sim/tasks/<name>.toml``);
 each description is the first sentence of the file's opening comment. A robot or a task of
 your own is a path: ``--robot ./myrobot`` (a folder with robot.toml and its MJCF), ``--task
 ./mytask.toml``. Policies: the shipped checkpoints (``robots/<robot>/policies/<task>/``, what
-``--policy default`` picks), ``scripted``, any checkpoint directory, a server URL.
+``--policy default`` picks), ``scripted``, any checkpoint directory, a server URL. Sources:
+the observation sources of :mod:`vote_ctrl.app.sources`.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
+from vote_ctrl.app.sources import source_rows
 from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.policy.vote.meta import read_policy_info
 from vote_ctrl.resources import data_dir
 from vote_ctrl.robot import load_robot
 from vote_ctrl.sim.tasks import load_task
 
-KINDS = ("robots", "tasks", "policies")
+KINDS = ("robots", "tasks", "policies", "sources")
 
 
 def _first_sentence(path: Path) -> str:
@@ -80,7 +83,9 @@ def policies() -> list[tuple[str, str]]:
 
 def listing(kind: str) -> str:
     """The lines of ``vote-ctrl list KIND``."""
-    table = {"robots": robots, "tasks": tasks, "policies": policies}.get(kind)
+    table = {"robots": robots, "tasks": tasks, "policies": policies, "sources": source_rows}.get(
+        kind
+    )
     if table is None:
         raise VoteCtrlError(f"list {kind!r}: expected one of {', '.join(KINDS)}")
     rows = table()
