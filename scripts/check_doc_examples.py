@@ -16,7 +16,8 @@ the block line for line (trailing whitespace ignored). A marker ``exit=N`` befor
 (``<!-- check_doc_examples: exit=2 vote-ctrl config show --set ensemble.tau=2 -->``) expects
 that exit status instead, and the block shows stdout followed by stderr (an error line is
 part of the example). What differs from run to run by design is compared as a placeholder:
-the checkout's own path and a run directory's time stamp (``runs/20261225-042021-sim``).
+where the checkout lies (an absolute path up to its ``robots/``, ``sim/``, ``config/``, ``runs/``
+or ``docs/``) and a run directory's time stamp (``runs/20261225-042021-sim``).
 Only commands that take seconds belong here.
 
 Exit status: 0 when every example matches (or was written), 1 with a unified diff per
@@ -40,6 +41,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 MARKER = re.compile(r"^<!-- check_doc_examples: (?:exit=(?P<exit>\d+) )?(?P<cmd>.+?) -->\s*$")
 RUN_DIR = re.compile(r"runs/\d{8}-\d{6}(?:-\d+)?-(?P<kind>[a-z]+)")
+CHECKOUT = re.compile(r"(?:/[\w.+-]+)+?(?=/(?:robots|sim|config|runs|docs)/)")
+"""An absolute path up to one of the checkout's folders: where the checkout lies."""
 TIMEOUT_S = 600  # generous: CI runs this on a loaded machine; the examples take seconds
 
 
@@ -103,7 +106,7 @@ def normalized(lines: list[str]) -> list[str]:
     """``lines`` with what differs by design from run to run replaced by placeholders."""
     out = []
     for s in lines:
-        s = s.rstrip().replace(str(ROOT), "<checkout>")
+        s = CHECKOUT.sub("<checkout>", s.rstrip().replace(str(ROOT), "<checkout>"))
         out.append(RUN_DIR.sub(r"runs/<time>-\g<kind>", s))
     return out
 

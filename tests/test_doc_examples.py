@@ -62,3 +62,13 @@ def test_a_malformed_marker_is_exit_2(tmp_path: Path) -> None:
     p = _check(page)
     assert p.returncode == 2 and "expected '$ echo a'" in p.stderr
     assert _check(_page(tmp_path, "no examples\n")).returncode == 2
+
+
+def test_where_the_checkout_lies_compares_as_a_placeholder(tmp_path: Path) -> None:
+    """A page written in one checkout still matches in a clone elsewhere."""
+    cmd = "echo policy /tmp/clone-7/robots/widowx/policies/pick_cube"
+    shown = "policy /work/main/robots/widowx/policies/pick_cube"
+    page = _page(tmp_path, f"<!-- check_doc_examples: {cmd} -->\n```\n$ {cmd}\n{shown}\n```\n")
+    assert _check(page).returncode == 0
+    other = page.read_text().replace("main/robots/widowx", "main/robots/piper")
+    assert _check(_page(tmp_path, other)).returncode == 1
