@@ -27,8 +27,9 @@ ACTION_DIM = 7
 """Numbers per action in the Bridge convention: ``[dx, dy, dz, droll, dpitch, dyaw, gripper]``
 (metres and radians in the base frame, gripper 1 = open). The one definition."""
 
-REJECT_REASONS = ("not_array", "shape", "nonfinite", "out_of_range", "stale")
-"""Why a chunk can be refused. ``stale``: every one of its steps was already past on arrival."""
+REJECT_REASONS = ("not_array", "shape", "nonfinite", "out_of_range", "rotation", "stale")
+"""Why a chunk can be refused. ``stale``: every one of its steps was already past on arrival;
+``rotation``: an ``ee_pose`` rotation that is none (a non-unit quaternion, a degenerate 6D)."""
 
 
 @dataclass(frozen=True)

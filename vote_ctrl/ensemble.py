@@ -471,9 +471,9 @@ class EnsembleConfig:
         Literal["displacement", "raw"],
         Field(
             description=(
-                "joint action spaces: the rule sees the absolute targets as they are (raw, "
-                "measured best) or each one's displacement from the commanded target "
-                "(displacement)"
+                "absolute action spaces (joints, ee_pose): the rule sees the targets as they "
+                "are (raw, measured best on joints) or each one's displacement from the "
+                "commanded target (displacement)"
             )
         ),
     ] = "raw"

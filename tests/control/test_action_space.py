@@ -170,3 +170,69 @@ def test_the_joint_stage_refuses_malformed_actions_and_rolls_forward_like_it_app
         stage.apply(k, a, 0.0)
     np.testing.assert_allclose(rolled, stage.q)
     assert stage.driver.commands == [0.0]  # type: ignore[attr-defined]  # binarized, once
+
+
+def test_a_pose_enters_as_position_6d_rotation_and_open_fraction() -> None:
+    from vote_ctrl.control.rotations import matrices, written
+
+    rng = np.random.default_rng(3)
+    rot = matrices("axis_angle", rng.normal(size=(4, 3)))
+    xyz = rng.uniform(0.1, 0.3, size=(4, 3))
+    for form, width in (("rpy", 3), ("axis_angle", 3), ("quat", 4), ("rot6d", 6)):
+        space = ActionSpace("ee_pose", gripper="closed1", rotation=form)
+        assert space.dim(6) == 3 + width + 1 and space.executed_dim(6) == 10
+        raw = np.column_stack([xyz, written(form, rot), [0.0, 1.0, 0.25, 1.0]])
+        out = space.executed(raw, np.zeros(6), HZ)
+        np.testing.assert_allclose(out[:, :3], xyz)
+        np.testing.assert_allclose(out[:, 3:6], rot[:, :, 0], atol=1e-12)  # R's columns
+        np.testing.assert_allclose(out[:, 6:9], rot[:, :, 1], atol=1e-12)
+        np.testing.assert_allclose(out[:, 9], [1.0, 0.0, 0.75, 0.0])  # closed1 -> open fraction
+    with pytest.raises(ChunkRejected, match="quaternion norm") as e:
+        ActionSpace("ee_pose", rotation="quat").executed(
+            np.array([[0, 0, 0.2, 0, 0, 0, 2.0, 1]]), np.zeros(6), HZ
+        )
+    assert e.value.reason == "rotation"
+
+
+def test_a_pose_far_outside_the_workspace_is_out_of_range() -> None:
+    robot = load_robot("widowx")
+    space = ActionSpace("ee_pose")
+    lo, hi = space.bounds(robot, np.ones(7))
+    box = robot.workspace.tcp
+    np.testing.assert_allclose(lo[:3], np.asarray(box.lo_m) - 0.1)
+    history = ChunkHistory(10, 4, bounds=(lo, hi))
+    inside = np.concatenate([np.asarray(box.lo_m) + 0.01, [1, 0, 0, 0, 1, 0], [1.0]])
+    history.add(ActionChunk(0, inside[None, :], 0.0, 0.0, 0))
+    far = inside.copy()
+    far[2] = box.hi_m[2] + 0.5
+    with pytest.raises(ChunkRejected) as e:
+        history.add(ActionChunk(1, far[None, :], 0.0, 0.0, 1))
+    assert e.value.reason == "out_of_range"
+
+
+def test_the_ee_stage_reaches_a_pose_through_its_step_limits() -> None:
+    """An absolute pose becomes the delta that reaches it: a near pose is reached exactly, a
+    far one only by the step limit (the same clip as a Bridge delta)."""
+    import pinocchio as pin
+
+    from vote_ctrl.control.ee import EndEffectorStage
+    from vote_ctrl.control.rotations import to_rot6d
+
+    robot = load_robot("widowx")
+    ee = EndEffectorStage.from_robot(robot)
+    start = robot.tcp_pose(robot.home_q)
+    ee.reset(start)
+    near_rot = pin.exp3(np.array([0.0, 0.02, 0.01])) @ start[:3, :3]
+    near = np.concatenate([start[:3, 3] + [0.005, 0.0, -0.004], to_rot6d(near_rot[None])[0], [1]])
+    out = ee.apply(ee.delta_to(near))
+    np.testing.assert_allclose(out.pose[:3, 3], near[:3], atol=1e-12)
+    np.testing.assert_allclose(out.pose[:3, :3], near_rot, atol=1e-9)
+    assert not out.clipped
+    far = near.copy()
+    far[0] += 0.5
+    out = ee.apply(ee.delta_to(far))
+    assert out.translation_clipped
+    step = robot.action.max_step_m
+    assert out.pose[0, 3] == pytest.approx(near[0] + step, abs=1e-12)
+    with pytest.raises(ValueError, match="degenerate"):
+        ee.delta_to(np.concatenate([near[:3], np.zeros(6), [1.0]]))

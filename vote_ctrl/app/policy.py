@@ -106,16 +106,19 @@ def with_checkpoint_space(resolved: ResolvedConfig, policy: str) -> ResolvedConf
     space = checkpoint_space(policy)
     if space is None:
         return resolved
-    return in_effect(
-        resolved, {"policy.action_space": space}, f"the checkpoint {Path(policy).name}"
-    )
+    values: dict[str, Any] = {"policy.action_space": space}
+    if space == "ee_pose":
+        from vote_ctrl.policy.vote.meta import read_policy_info
+
+        values["policy.rotation"] = read_policy_info(policy).rotation
+    return in_effect(resolved, values, f"the checkpoint {Path(policy).name}")
 
 
 def check_action_space(config: Config, policy: str, checkpoint_space: str | None = None) -> None:
-    """A joint action space needs a policy that answers in it. The scripted expert does
-    (through its joint-space wrapper); the shipped checkpoints, replay files and servers
-    answer in end-effector deltas here, so with them a joint space is refused in one line
-    before anything moves."""
+    """An action space other than ``ee_delta`` needs a policy that answers in it. The
+    scripted expert does (through its joint-space and pose wrappers), and so does a checkpoint
+    trained in it; the shipped checkpoints, replay files and servers answer in end-effector
+    deltas here, so with them another space is refused in one line before anything moves."""
     space = config.policy.action_space
     if space == "ee_delta" or policy == "scripted" or space == checkpoint_space:
         return
@@ -128,7 +131,8 @@ def check_action_space(config: Config, policy: str, checkpoint_space: str | None
     )
     raise VoteCtrlError(
         f"policy.action_space = {space!r} with {what} ({policy}): it answers in end-effector "
-        "deltas (ee_delta); the joint spaces run the scripted expert for now"
+        "deltas (ee_delta); the other spaces run the scripted expert or a checkpoint trained "
+        "in them"
     )
 
 

@@ -143,6 +143,7 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
                 "policy.image_width": image_size[1],
                 "policy.image_height": image_size[0],
                 "policy.action_space": info.action_space,
+                **({"policy.rotation": info.rotation} if info.action_space == "ee_pose" else {}),
             },
             f"the checkpoint {Path(policy_name).name}",
         )
@@ -171,7 +172,7 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
         noise=expert_noise(config),
         remote=config.remote if is_remote(policy_name) else None,
         scene_variation=None if variation.is_identity else config.scene,
-        action_space=space if policy_name == "scripted" and space.joint else None,
+        action_space=space if policy_name == "scripted" and space.absolute else None,
         action_hz=config.control.action_hz,
     )
     return SimSetup(

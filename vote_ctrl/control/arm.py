@@ -95,8 +95,13 @@ class ArmActionStage:
         *,
         capacity: int = 4096,
         preview: tuple[EndEffectorStage, IKSolver] | None = None,
+        poses: bool = False,
     ) -> None:
-        """``preview``: a second EE stage and IK (never the loop's) for :meth:`roll_forward`."""
+        """``preview``: a second EE stage and IK (never the loop's) for :meth:`roll_forward`;
+        ``poses``: actions are absolute poses ``[x, y, z, r6 (6), g]`` (``ee_pose``), turned
+        into the delta that reaches them (:meth:`EndEffectorStage.delta_to`), so they meet the
+        same per-step limits."""
+        self.poses = poses
         self.robot = robot
         self.ee = ee
         self.ik = ik
@@ -126,7 +131,7 @@ class ArmActionStage:
             self.resyncs += 1
         t0 = perf()
         try:
-            target = self.ee.apply(action)
+            target = self.ee.apply(self.ee.delta_to(action) if self.poses else action)
         except ValueError as exc:  # non-finite or malformed: never a move
             raise ControlFault("invalid_action", f"step {k}: {exc}", estop=False) from None
         t1 = perf()
@@ -167,8 +172,16 @@ class ArmActionStage:
             ee.reset(self.ee.target)
         ik.reset(q)
         for a in np.asarray(actions, dtype=np.float64):
-            ik.solve(ee.apply(a).pose)
+            ik.solve(ee.apply(ee.delta_to(a) if self.poses else a).pose)
         return ik.q
+
+    def origin(self) -> np.ndarray:
+        """The commanded target as a pose action ``[x, y, z, r6 (6), g]`` (where the arm came
+        to rest after a hold): what an ensemble over absolute poses measures displacements
+        from."""
+        pose = self.robot.tcp_pose(self.path.q_cmd) if self._resync else self.ee.target
+        g = self._gripper if self._gripper == self._gripper else 1.0
+        return np.concatenate([pose[:3, 3], pose[:3, 0], pose[:3, 1], [g]])
 
     def hold(self, k: int, now_s: float) -> None:
         self.path.hold()

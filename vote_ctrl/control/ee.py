@@ -33,6 +33,7 @@ import numpy.typing as npt
 import pinocchio as pin
 
 from vote_ctrl.chunks import ACTION_DIM
+from vote_ctrl.control.rotations import RotationError, rot6d_matrix
 from vote_ctrl.control.vectors import rigid_transform
 from vote_ctrl.robot.description import ActionSpec, Box, GripperSpec, StepClip
 from vote_ctrl.robot.model import Robot
@@ -210,4 +211,25 @@ class EndEffectorStage:
             self.finger_open_m - self.finger_closed_m
         )
         out.pose[:] = self._target
+        return out
+
+    def delta_to(self, pose_action: npt.ArrayLike) -> FloatArray:
+        """The Bridge action ``[d (3), rpy (3), g]`` that moves the commanded target to the
+        absolute pose ``pose_action [x, y, z, r6 (6), g]`` (m, base frame; the rotation's 6D
+        form, orthonormalized here): so an absolute pose passes the same per-step clip and
+        workspace clamp as a delta (:meth:`apply`). ValueError: malformed, or no target yet.
+        """
+        a = np.asarray(pose_action, dtype=np.float64)
+        if a.shape != (10,) or not np.isfinite(a).all():
+            raise ValueError(f"a pose action is 10 finite numbers, got {a.tolist()}")
+        if not self._has_target:
+            raise ValueError("no target yet: call reset(pose) with the measured TCP pose first")
+        try:
+            rot = rot6d_matrix(a[3:9])
+        except RotationError as exc:
+            raise ValueError(str(exc)) from None
+        out = np.empty(ACTION_DIM)
+        out[0:3] = a[0:3] - self._target[:3, 3]
+        out[3:6] = pin.rpy.matrixToRpy(rot @ self._target[:3, :3].T)
+        out[6] = a[9]
         return out

@@ -116,7 +116,7 @@ def emulator_plan(cfg: Config, robot: Robot, policy: str, scene_port: int) -> Ru
         wrist_size=wrist_size,
         expert=expert_config(cfg),
         remote=cfg.remote if remote else None,
-        action_space=space if policy == "scripted" and space.joint else None,
+        action_space=space if policy == "scripted" and space.absolute else None,
         action_hz=cfg.control.action_hz,
     )
     scene = build_scene(robot, task)

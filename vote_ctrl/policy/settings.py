@@ -9,8 +9,12 @@ from pydantic import Field
 
 from vote_ctrl.schema import section
 
-ActionSpaceKind = Literal["ee_delta", "joint_position", "joint_relative", "joint_velocity"]
+ActionSpaceKind = Literal[
+    "ee_delta", "ee_pose", "joint_position", "joint_relative", "joint_velocity"
+]
 """What a policy's actions mean (see :mod:`vote_ctrl.control.action_space`)."""
+RotationKind = Literal["rpy", "axis_angle", "quat", "rot6d"]
+"""How an ``ee_pose`` action writes its rotation (see :mod:`vote_ctrl.control.rotations`)."""
 GripperKind = Literal["open1", "closed1", "binary", "width_m"]
 """A policy's gripper number: 1 = open (Bridge), 1 = closed, open above a threshold, or the jaw
 opening in metres."""
@@ -65,11 +69,22 @@ class PolicySection:
         Field(
             description=(
                 "what the actions mean: ee_delta (Bridge [dx dy dz droll dpitch dyaw g]) | "
+                "ee_pose (absolute TCP pose [x y z, rotation, g], m, base frame) | "
                 "joint_position (absolute, rad) | joint_relative (offsets from the joints at the "
                 "observation) | joint_velocity (rad/s over each step); a checkpoint says its own"
             )
         ),
     ] = "ee_delta"
+    rotation: Annotated[
+        RotationKind,
+        Field(
+            description=(
+                "ee_pose: the rotation's form: rpy (R = Rz(yaw) Ry(pitch) Rx(roll), rad) | "
+                "axis_angle (rotation vector, rad) | quat (qx qy qz qw, unit) | rot6d (R's "
+                "first two columns)"
+            )
+        ),
+    ] = "rpy"
     gripper: Annotated[
         GripperKind,
         Field(

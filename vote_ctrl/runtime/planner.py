@@ -205,6 +205,11 @@ class Planner:
         self.commitments = commitments
         space = action_space
         self.action_space = space if space is not None and space != ActionSpace() else None
+        # numbers per action as the policy writes them (a pose's rotation form; the history
+        # holds them as executed)
+        self._raw_dim = history.action_dim
+        if self.action_space is not None and self.action_space.pose:
+            self._raw_dim = self.action_space.dim(0)
         self._t0: float | None = None
         self._sent_s = -math.inf  # when the request in flight was sent (sync's allowance)
 
@@ -421,13 +426,17 @@ class Planner:
 
     def _validate(self, actions: object) -> np.ndarray:
         """Shape and finiteness of a policy output; its range too for Bridge deltas (a joint
-        space's range is checked once absolute, by the history)."""
-        return check_actions(
+        space's or a pose's range is checked once absolute, by the history); a pose's
+        rotation is a rotation."""
+        checked = check_actions(
             actions,
-            self.history.action_dim,
+            self._raw_dim,
             chunk_size=self.chunk_size or None,
             max_abs=self.history.max_abs if self.action_space is None else None,
         )
+        if self.action_space is not None and self.action_space.pose:
+            self.action_space.executed(checked, np.zeros(0), self.action_hz)  # raises
+        return checked
 
     def _take_results(self, now_s: float) -> None:
         for res in self.inference.poll():

@@ -73,17 +73,18 @@ def build_history(
     """The chunk history of ``[chunks]`` (safety layer 1: reject). Sync execution stores the
     ``replan_steps`` actions of a chunk that execute (the planner checked the policy's size).
     A joint action space (``[policy]``, needs the ``robot``) stores absolute joint targets,
-    ``n + 1`` numbers, bounded by the joint limits."""
+    ``n + 1`` numbers, bounded by the joint limits; ``ee_pose`` stores ``[x, y, z, r6, g]``
+    poses bounded by the TCP workspace."""
     if chunk_size is not None and config.execution.mode == "sync":
         chunk_size = min(chunk_size, config.execution.replan_steps)
     elif config.execution.mode == "auto":
         chunk_size = None  # both lengths enter; the planner checks the policy's own size
     space = ActionSpace.from_config(config.policy, robot)
-    if space.joint:
+    if space.absolute:
         if robot is None:
-            raise ValueError(f"policy.action_space {space.kind!r} needs the robot's joints")
+            raise ValueError(f"policy.action_space {space.kind!r} needs the robot")
         return ChunkHistory(
-            space.dim(robot.n_joints),
+            space.executed_dim(robot.n_joints),
             config.chunks.capacity,
             bounds=space.bounds(robot, np.asarray(config.chunks.max_abs)),
             chunk_size=chunk_size,
@@ -197,9 +198,12 @@ class Runner:
         if isinstance(stage, ArmActionStage) and stage.preview is not None:
             roll = stage.roll_forward
         space = None
-        if isinstance(stage, JointActionStage):
-            roll = stage.roll_forward
-            # absolute targets: the rule votes on displacements from the commanded target
+        if isinstance(stage, JointActionStage) or (
+            isinstance(stage, ArmActionStage) and stage.poses
+        ):
+            if isinstance(stage, JointActionStage):
+                roll = stage.roll_forward
+            # absolute targets: the rule may vote on displacements from the commanded target
             if config.ensemble.absolute == "displacement":
                 ensemble = DisplacementEnsemble(ensemble, stage.origin)
             space = ActionSpace.from_config(config.policy, stage.robot)

@@ -98,8 +98,8 @@ class ArmStack:
     def build(cls, config: Config, robot: Robot, driver: Driver, *, max_steps: int) -> ArmStack:
         """The stack for an episode of at most ``max_steps`` action steps (its records are
         sized for that, so they never grow inside the loop). The action stage follows
-        ``[policy] action_space``: EE -> IK for ``ee_delta``, joint targets for the joint
-        spaces."""
+        ``[policy] action_space``: EE -> IK for ``ee_delta`` and ``ee_pose`` (a pose through
+        the delta that reaches it), joint targets for the joint spaces."""
         servo = build_servo_path(config, robot)
         ee = EndEffectorStage.from_robot(robot)
         ik = build_ik(config, robot)
@@ -115,7 +115,14 @@ class ArmStack:
         else:
             preview = (EndEffectorStage.from_robot(robot), build_ik(config, robot))
             action = ArmActionStage(
-                robot, ee, ik, servo, driver, capacity=max_steps + 16, preview=preview
+                robot,
+                ee,
+                ik,
+                servo,
+                driver,
+                capacity=max_steps + 16,
+                preview=preview,
+                poses=config.policy.action_space == "ee_pose",
             )
         wd = config.watchdog
         c = config.control

@@ -124,8 +124,9 @@ def build(
     ``expert`` (ExpertConfig fields) and ``noise`` (ExpertNoise fields) apply), a server
     (``ws://...`` or ``http://...``: connected here with ``remote``, the ``[remote]`` fields;
     its metadata sets the image sizes) or a checkpoint directory (loaded once; torch limited to
-    ``torch_threads``). ``action_space`` (ActionSpace fields, a joint space): the scripted
-    expert answers in it (:class:`~vote_ctrl.sim.joint_expert.JointSpaceExpert`)."""
+    ``torch_threads``). ``action_space`` (ActionSpace fields, a joint space or ``ee_pose``):
+    the scripted expert answers in it (:class:`~vote_ctrl.sim.joint_expert.JointSpaceExpert`,
+    :class:`~vote_ctrl.sim.pose_expert.PoseSpaceExpert`)."""
     r = load_robot(robot)
     variation = SceneVariation(SceneVariationConfig(**dict(scene_variation or {})))
     t = varied_task(load_task(task), variation.config)
@@ -161,12 +162,16 @@ def build(
         if action_space:
             from vote_ctrl.control.action_space import ActionSpace
             from vote_ctrl.sim.joint_expert import JointSpaceExpert
+            from vote_ctrl.sim.pose_expert import PoseSpaceExpert
 
             clean = None
             if noise_model is not None:  # its noise-free twin carries the chain of starts
                 clean = ScriptedExpert.from_robot(t, r, chunk_size=int(chunk), config=motion)
             space = ActionSpace(**dict(action_space))
-            source = JointSpaceExpert(source, r, space, action_hz, clean=clean)
+            if space.pose:
+                source = PoseSpaceExpert(source, r, space, clean=clean)
+            else:
+                source = JointSpaceExpert(source, r, space, action_hz, clean=clean)
     else:
         from vote_ctrl.policy.vote.policy import VotePolicy
 

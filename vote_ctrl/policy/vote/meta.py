@@ -17,7 +17,6 @@ from typing import Annotated, Any, Literal
 
 from pydantic import Field
 
-from vote_ctrl.chunks import ACTION_DIM
 from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.schema import ImageSize, NonEmptyStr, Schema, read_json, validate
 
@@ -47,9 +46,9 @@ class _Tokenizer(Schema):
 
 _Finite = Annotated[float, Field(allow_inf_nan=False)]
 """A statistic must be a real number: a NaN scale would turn every chunk into NaN."""
-_PerDim = Annotated[list[_Finite], Field(min_length=ACTION_DIM, max_length=ACTION_DIM)]
-"""One number per action dimension."""
-_MaskPerDim = Annotated[list[bool], Field(min_length=ACTION_DIM, max_length=ACTION_DIM)]
+_PerDim = Annotated[list[_Finite], Field(min_length=2, max_length=64)]
+"""One number per action dimension (as many as the model's ``action_dim``: checked on load)."""
+_MaskPerDim = Annotated[list[bool], Field(min_length=2, max_length=64)]
 
 
 class _Normalization(Schema):
@@ -147,6 +146,8 @@ class PolicyInfo:
     max_delay: int = 0
     action_space: str = "ee_delta"
     """What its actions mean (its dataset's ``action_space``; Bridge deltas when unsaid)."""
+    rotation: str = "rpy"
+    """``ee_pose``: how its rotation is written (its dataset's ``rotation``)."""
 
 
 def read_policy_info(path: str | os.PathLike[str]) -> PolicyInfo:
@@ -164,12 +165,15 @@ def read_policy_info(path: str | os.PathLike[str]) -> PolicyInfo:
         info = (d.get("training") or {}).get("dataset_info") or {}
         camera = info.get("camera")
         space = str(info.get("action_space") or "ee_delta")
+        rotation = str(info.get("rotation") or "rpy")
     except (KeyError, TypeError, ValueError, AttributeError) as e:
         raise CheckpointError(cfg_path, f"malformed entry: {e!r}") from None
     if chunk < 1 or size < 1:
         raise CheckpointError(cfg_path, f"chunk_size {chunk} and image_size {size} must be >= 1")
-    if space not in ("ee_delta", "joint_position", "joint_relative", "joint_velocity"):
+    if space not in ("ee_delta", "ee_pose", "joint_position", "joint_relative", "joint_velocity"):
         raise CheckpointError(cfg_path, f"training.dataset_info.action_space: unknown {space!r}")
+    if rotation not in ("rpy", "axis_angle", "quat", "rot6d"):
+        raise CheckpointError(cfg_path, f"training.dataset_info.rotation: unknown {rotation!r}")
     return PolicyInfo(
         root,
         chunk,
@@ -179,4 +183,5 @@ def read_policy_info(path: str | os.PathLike[str]) -> PolicyInfo:
         proprio,
         max_delay,
         space,
+        rotation,
     )
