@@ -222,10 +222,12 @@ def test_stats_from_data_and_json_round_trip(tmp_path: Path) -> None:
     back = NormStats.from_dict(json.loads(json.dumps(s.to_dict())))
     for k in s.__dataclass_fields__:
         assert np.array_equal(getattr(back, k), getattr(s, k))
-    with pytest.raises(ValueError, match="7 entries"):
+    with pytest.raises(ValueError, match=r"normalization q99 must have one entry per action dim"):
         NormStats.from_dict({**s.to_dict(), "q01": [0.0] * 6})
     s2 = compute_stats(np.zeros((3, 7)), np.zeros((3, 0)))
     assert s2.proprio_mean.shape == (0,)
+    s10 = compute_stats(np.zeros((3, 10)), np.zeros((3, 8)))  # a 6D pose: all but g normalized
+    assert s10.mask.tolist() == [True] * 9 + [False]
 
 
 # -- chunk dataset -----------------------------------------------------------------------------

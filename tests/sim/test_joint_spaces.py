@@ -139,21 +139,37 @@ def test_a_joint_space_with_a_policy_that_answers_in_deltas_is_refused_or_overri
     )
 
 
-def test_collect_train_and_run_a_joint_space_policy(tmp_path: Path) -> None:
-    """collect in a joint space -> train -> sim --policy CKPT: the checkpoint answers in the
-    space its data was recorded in (absolute joint targets), and the run executes it as such
-    (plumbing at tiny sizes, not success). On the WidowX: 6 joints, 7 numbers per action."""
+@pytest.mark.parametrize(
+    ("robot_name", "space", "recorded", "dims"),
+    [
+        ("widowx", ['policy.action_space="joint_velocity"'], "joint_position", 7),
+        ("openarm", ['policy.action_space="joint_position"'], "joint_position", 8),
+        (
+            "widowx",
+            ['policy.action_space="ee_pose"', 'policy.rotation="quat"'],
+            "ee_pose",
+            10,
+        ),
+    ],
+)
+def test_collect_train_and_run_a_policy_in_its_space(
+    tmp_path: Path, robot_name: str, space: list[str], recorded: str, dims: int
+) -> None:
+    """collect in a space -> train -> sim --policy CKPT: the data holds what the stack
+    executes (absolute joint targets; poses with a 6D rotation), the checkpoint answers in it
+    with as many numbers per action (7 on the WidowX's 6 joints, 8 on the OpenArm's 7, 10 for
+    a pose), and the run executes it as such (plumbing at tiny sizes, not success)."""
     from vote_fixtures import TINY_ARCH
 
     from vote_ctrl.policy.vote.data import DemoDataset
     from vote_ctrl.policy.vote.meta import read_policy_info
     from vote_ctrl.policy.vote.train import TrainConfig, train
 
-    space = ["--set", 'policy.action_space="joint_velocity"']
+    sets = [arg for kv in space for arg in ("--set", kv)]
     p = run_cli(
         "collect",
         "--robot",
-        "widowx",
+        robot_name,
         "--episodes",
         "2",
         "--out",
@@ -161,16 +177,23 @@ def test_collect_train_and_run_a_joint_space_policy(tmp_path: Path) -> None:
         "--image-size",
         "16",
         "16",
-        *space,
+        *sets,
         cwd=tmp_path,
     )
     assert p.returncode == 0, p.stderr
     data = DemoDataset(tmp_path / "demos")
-    assert data.meta.info["action_space"] == "joint_position"  # recorded absolute
-    robot = load_robot("widowx")
+    assert data.meta.info["action_space"] == recorded and data.meta.action_dim == dims
+    robot = load_robot(robot_name)
     ep = data.episode(0)
-    assert np.all(ep.actions[:, :6] >= robot.joints.lower_rad - 0.05)  # joint targets, rad
-    np.testing.assert_allclose(ep.actions[1:, :6], ep.proprio[1:, :6], atol=0.35)
+    n = robot.n_joints
+    if recorded == "joint_position":
+        assert np.all(ep.actions[:, :n] >= robot.joints.lower_rad - 0.05)  # joint targets, rad
+        np.testing.assert_allclose(ep.actions[1:, :n], ep.proprio[1:, :n], atol=0.35)
+    else:  # the pose of the TCP a step ahead of the observed joints, rotation as 6D columns
+        assert data.meta.info["rotation"] == "rot6d"
+        tcp = np.array([robot.tcp_pose(q)[:3, 3] for q in ep.proprio[:, :n]])
+        np.testing.assert_allclose(ep.actions[1:, :3], tcp[1:], atol=0.03)
+        np.testing.assert_allclose(np.linalg.norm(ep.actions[:, 3:6], axis=1), 1.0, atol=1e-9)
     cfg = TrainConfig.from_flat(
         dataset=str(tmp_path / "demos"),
         out_dir=str(tmp_path / "train"),
@@ -183,11 +206,11 @@ def test_collect_train_and_run_a_joint_space_policy(tmp_path: Path) -> None:
         **{k: v for k, v in TINY_ARCH.items() if k != "max_text_len"},
     )
     ckpt = train(cfg).best
-    assert read_policy_info(ckpt).action_space == "joint_position"
+    assert read_policy_info(ckpt).action_space == recorded
     res = run_cli(
         "sim",
         "--robot",
-        "widowx",
+        robot_name,
         "--policy",
         str(ckpt),
         "--episodes",
@@ -201,28 +224,12 @@ def test_collect_train_and_run_a_joint_space_policy(tmp_path: Path) -> None:
     assert res.returncode == 0, res.stderr
     out = json.loads(res.stdout.splitlines()[-1])
     run = tmp_path / out["run_dir"]
-    assert (
-        'action_space = "joint_position"  # from the checkpoint'
-        in (run / "config.toml").read_text()
-    )
+    toml = (run / "config.toml").read_text()
+    assert f'action_space = "{recorded}"  # from the checkpoint' in toml
+    if recorded == "ee_pose":  # asked quat, the checkpoint writes 6D
+        assert 'rotation = "rot6d"  # from the checkpoint' in toml
     ticks = read_arrays(run / "episode_000" / "ticks.npz")
-    assert ticks["loop_action"].shape[1] == 7 and out["invalid_chunks"] == 0
-
-
-def test_collecting_joints_on_an_arm_of_another_size_is_refused(tmp_path: Path) -> None:
-    res = run_cli(
-        "collect",
-        "--robot",
-        "openarm",
-        "--episodes",
-        "1",
-        "--out",
-        "d",
-        "--set",
-        'policy.action_space="joint_position"',
-        cwd=tmp_path,
-    )
-    assert res.returncode == 2 and "6-joint arms only for now" in res.stderr
+    assert ticks["loop_action"].shape[1] == dims and out["invalid_chunks"] == 0
 
 
 @pytest.mark.parametrize(("absolute", "wrapped"), [("displacement", True), ("raw", False)])

@@ -9,7 +9,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from vote_ctrl.chunks import ACTION_DIM
 from vote_ctrl.config import DEFAULT_ROBOT, DEFAULT_TASK, ResolvedConfig
 from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.paths import check_output_dir
@@ -45,12 +44,6 @@ def collect_command(resolved: ResolvedConfig, args: CollectOptions) -> int:
         hint="add --overwrite to replace the dataset there",
     )
     robot = load_robot(cfg.run.robot or DEFAULT_ROBOT)
-    if cfg.policy.action_space != "ee_delta" and robot.n_joints + 1 != ACTION_DIM:
-        raise VoteCtrlError(
-            f"collect: policy.action_space = {cfg.policy.action_space!r} on {robot.name} "
-            f"({robot.n_joints} joints): a joint-space dataset holds {ACTION_DIM} numbers per "
-            f"action (the VOTE model's), so {ACTION_DIM - 1}-joint arms only for now"
-        )
     task = load_task(cfg.run.task or DEFAULT_TASK)
     scene = build_scene(robot, task)
     bar = TextProgressBar(args.episodes, label=f"collect {task.name}", stream=sys.stderr)

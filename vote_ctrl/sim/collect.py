@@ -69,6 +69,7 @@ from vote_ctrl.sim.expert import (
 )
 from vote_ctrl.sim.joint_expert import JointSpaceExpert
 from vote_ctrl.sim.observe import SimInputs, SimState
+from vote_ctrl.sim.pose_expert import PoseSpaceExpert
 from vote_ctrl.sim.scene import SimScene, task_for_robot
 from vote_ctrl.sim.session import EpisodeResult, run_episode
 from vote_ctrl.sim.tasks import TaskSpec, sample_episode
@@ -121,10 +122,11 @@ class RecordingHost:
         space: ActionSpace | None = None,
         action_hz: float = 5.0,
     ) -> None:
-        """``space``: a joint space the expert answers in (its joint-space wrapper); the
-        labels are then absolute joint targets and the gripper's open fraction."""
+        """``space``: a joint space or ``ee_pose`` the expert answers in (its wrapper); the
+        labels are then what the stack executes (absolute joint targets, or poses with a 6D
+        rotation) and the gripper's open fraction."""
         self.robot, self.task = robot, task_for_robot(task, robot)
-        self.space = space if space is not None and space.joint else None
+        self.space = space if space is not None and space.absolute else None
         self.action_hz = action_hz
         self.inputs = SimInputs(
             scene,
@@ -146,6 +148,8 @@ class RecordingHost:
             clean = None
             if noise is not None:  # its chain of starts follows the noise-free plan
                 clean = ScriptedExpert.from_robot(task, robot, chunk_size=chunk, config=motion)
+            if self.space.pose:
+                return PoseSpaceExpert(scripted, robot, self.space, clean=clean)
             return JointSpaceExpert(scripted, robot, self.space, action_hz, clean=clean)
 
         self.expert = expert(noise)  # drives the arm (noisy with DART)
@@ -183,7 +187,7 @@ class RecordingHost:
             self.bowl[obs.step] = bowl_features(out.privileged)
         if self.labeller is not None:
             label = np.asarray(self.labeller.predict(out), dtype=np.float64)
-            if self.space is not None:  # recorded as executed: absolute joint targets
+            if self.space is not None:  # recorded as executed: absolute targets
                 q_obs = np.asarray(obs.proprio[: self.robot.n_joints], dtype=np.float64)
                 label = self.space.executed(label, q_obs, self.action_hz)
             self.labels[obs.step] = label[0].copy()
@@ -268,6 +272,12 @@ def collect(
     if space.joint:  # recorded as executed: absolute joint targets, gripper open fraction
         info["action_space"] = "joint_position"
         info["labels_space"] = f"absolute joint targets (the expert answered in {space.kind})"
+    elif space.pose:  # as executed: [x, y, z, r6, g], whatever rotation the expert wrote
+        info["action_space"] = "ee_pose"
+        info["rotation"] = "rot6d"
+        info["labels_space"] = (
+            f"absolute TCP poses, 6D rotation (the expert wrote {space.rotation})"
+        )
     seed = seed0
     with DatasetWriter(
         out,
@@ -277,6 +287,7 @@ def collect(
         info=info,
         overwrite=overwrite,
         wrist_image_size=(height, width) if wrist else None,
+        action_dim=space.executed_dim(robot.n_joints),
     ) as writer:
         host = RecordingHost(
             robot,
@@ -451,6 +462,7 @@ def merge_shards(out: Path, shards: list[Path], *, overwrite: bool = False) -> i
         info=first.info,
         overwrite=overwrite,
         wrist_image_size=first.wrist_image_size,
+        action_dim=first.action_dim,
     ) as writer:
         for _, d, e in entries:
             writer.adopt_episode(d.root / e.file, e)

@@ -132,8 +132,12 @@ def save_checkpoint(
         "chunk_size": cfg.chunk_size,
         "image_size": [cfg.image_size, cfg.image_size],
         "proprio_dim": cfg.proprio_dim,
-        "action_dim": 7,
-        "action_convention": "bridge [dx, dy, dz, droll, dpitch, dyaw, gripper], gripper 1=open",
+        "action_dim": cfg.action_dim,
+        "action_convention": (
+            "bridge [dx, dy, dz, droll, dpitch, dyaw, gripper], gripper 1=open"
+            if cfg.action_dim == 7
+            else "training.dataset_info.action_space, the gripper open fraction last"
+        ),
         "act_position": "the <ACT> token itself (last prompt position)",
         "tokenizer": tokenizer.to_dict(),
         "normalization": {"method": "bounds_q99", **stats.to_dict()},
@@ -185,6 +189,12 @@ def load_checkpoint(path: str | os.PathLike[str]) -> Checkpoint:
             cfg_path,
             f"tokenizer has {tokenizer.size} tokens but the model's "
             f"text vocabulary holds {cfg.text_vocab_limit}",
+        )
+    if stats.q01.shape != (cfg.action_dim,) or int(d["action_dim"]) != cfg.action_dim:
+        raise CheckpointError(
+            cfg_path,
+            f"action statistics have {stats.q01.shape[0]} entries and action_dim says "
+            f"{d['action_dim']}, model expects {cfg.action_dim}",
         )
     if cfg.proprio_dim and stats.proprio_mean.shape != (cfg.proprio_dim,):
         raise CheckpointError(

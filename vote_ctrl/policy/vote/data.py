@@ -28,8 +28,9 @@ Each ``episode_XXXXX.npz`` holds (T = steps of the episode):
   camera's image at step t, the same instant as ``images``;
 - ``proprio``  float64 ``[T, P]``        proprioception at step t (WidowX: 6 joint angles, rad,
   then the gripper opening);
-- ``actions``  float64 ``[T, 7]``        action taken at step t, Bridge convention
-  ``[dx, dy, dz, droll, dpitch, dyaw, gripper]`` (m, rad, base frame; gripper 1 = open);
+- ``actions``  float64 ``[T, D]``        action taken at step t in the dataset's action space,
+  the gripper last (``meta.json`` ``action_dim``; D = 7 for Bridge deltas ``[dx, dy, dz,
+  droll, dpitch, dyaw, gripper]``, m, rad, base frame, gripper 1 = open);
 - ``instruction``, ``task``: 0-d unicode arrays; ``seed``: 0-d int64; ``success``: 0-d bool;
 - ``extra_<name>``: optional fixed-dtype arrays from the collector (never object arrays).
   ``vote-ctrl collect`` writes ``extra_target`` float64 ``[T, 4]``, the instructed cube
@@ -73,8 +74,11 @@ from vote_ctrl.schema import ImageSize, NonEmptyStr, Positive, Schema, read_json
 
 FORMAT = "vote-ctrl-demos"
 VERSION = 1
-# dims normalized by bounds_q99: translation and rotation yes, gripper no
-NORMALIZE_MASK = np.array([True] * 6 + [False])
+
+
+def normalize_mask(action_dim: int) -> np.ndarray:
+    """Dims normalized by bounds_q99: every one but the gripper (the last)."""
+    return np.arange(action_dim) < action_dim - 1
 
 
 class DatasetError(FileError):
@@ -117,7 +121,7 @@ class Demonstration:
 
     images: np.ndarray  # uint8 [T, H, W, 3]
     proprio: np.ndarray  # float64 [T, P]
-    actions: np.ndarray  # float64 [T, 7]
+    actions: np.ndarray  # float64 [T, D]
     instruction: str
     task: str
     seed: int
@@ -195,8 +199,10 @@ class DatasetWriter:
         overwrite: bool = False,
         append: bool = False,
         wrist_image_size: tuple[int, int] | None = None,
+        action_dim: int = ACTION_DIM,
     ) -> None:
         self.root = Path(root)
+        self.action_dim = int(action_dim)
         self.image_size = (int(image_size[0]), int(image_size[1]))
         self.wrist_image_size = (
             None
@@ -214,14 +220,16 @@ class DatasetWriter:
                     meta.image_size != self.image_size
                     or meta.proprio_dim != self.proprio_dim
                     or meta.wrist_image_size != self.wrist_image_size
+                    or meta.action_dim != self.action_dim
                 ):
                     raise DatasetError(
                         self.root,
                         f"cannot append: dataset has images "
                         f"{meta.image_size}, wrist images "
-                        f"{meta.wrist_image_size} and proprio "
-                        f"{meta.proprio_dim}, writer has {self.image_size}, "
-                        f"{self.wrist_image_size} and {self.proprio_dim}",
+                        f"{meta.wrist_image_size}, proprio "
+                        f"{meta.proprio_dim} and {meta.action_dim} numbers per action, writer "
+                        f"has {self.image_size}, {self.wrist_image_size}, {self.proprio_dim} "
+                        f"and {self.action_dim}",
                     )
                 self.episodes = list(meta.episodes)
                 self.info = {**meta.info, **self.info}
@@ -259,8 +267,9 @@ class DatasetWriter:
     ) -> int:
         """Validate and write one episode; returns its index.
 
-        ``images`` uint8 ``[T, H, W, 3]``, ``proprio`` ``[T, P]``, ``actions`` ``[T, 7]``;
-        ``wrist_images`` uint8 ``[T, h, w, 3]`` exactly when the writer has a wrist size.
+        ``images`` uint8 ``[T, H, W, 3]``, ``proprio`` ``[T, P]``, ``actions`` ``[T, D]`` (D:
+        the writer's ``action_dim``); ``wrist_images`` uint8 ``[T, h, w, 3]`` exactly when the
+        writer has a wrist size.
         """
         images = np.asarray(images)
         proprio = np.asarray(proprio, dtype=np.float64)
@@ -268,8 +277,8 @@ class DatasetWriter:
         t = actions.shape[0] if actions.ndim == 2 else -1
         h, w = self.image_size
         problems = []
-        if actions.ndim != 2 or actions.shape[1] != ACTION_DIM or t < 1:
-            problems.append(f"actions must be [T>=1, 7], got {actions.shape}")
+        if actions.ndim != 2 or actions.shape[1] != self.action_dim or t < 1:
+            problems.append(f"actions must be [T>=1, {self.action_dim}], got {actions.shape}")
         if images.dtype != np.uint8 or images.shape != (t, h, w, 3):
             problems.append(
                 f"images must be uint8 [{t}, {h}, {w}, 3], got {images.dtype} {images.shape}"
@@ -344,6 +353,7 @@ class DatasetWriter:
             episodes=tuple(self.episodes),
             info=self.info,
             wrist_image_size=self.wrist_image_size,
+            action_dim=self.action_dim,
         )
         _atomic_write_text(self.root / "meta.json", json.dumps(meta.to_dict(), indent=1))
 
@@ -449,7 +459,7 @@ class DemoDataset:
                     f"(meta.json wrist_image_size), got {got}",
                 )
         if (
-            ep.actions.shape != (t, ACTION_DIM)
+            ep.actions.shape != (t, self.meta.action_dim)
             or ep.images.shape != (t, h, w, 3)
             or ep.images.dtype != np.uint8
             or ep.proprio.shape != (t, self.meta.proprio_dim)
@@ -473,7 +483,7 @@ class DemoDataset:
 class NormStats:
     """Normalization statistics (travel with the checkpoint).
 
-    Attributes (float64 ``[7]`` for actions, ``[P]`` for proprio):
+    Attributes (float64 ``[D]`` for actions, ``[P]`` for proprio):
         q01, q99: 1st/99th percentiles of each action dim (bounds_q99).
         mean, std, min, max: of each action dim (informative; the safety layer may use them).
         mask: True for dims normalized by bounds_q99 (0..5), False for the gripper.
@@ -500,10 +510,12 @@ class NormStats:
             k: np.asarray(d[k], dtype=bool if k == "mask" else np.float64)
             for k in cls.__dataclass_fields__
         }
+        dims = vals["q01"].shape
         for k in ("q01", "q99", "mean", "std", "min", "max", "mask"):
-            if vals[k].shape != (ACTION_DIM,):
+            if vals[k].ndim != 1 or vals[k].shape != dims or dims[0] < 2:
                 raise ValueError(
-                    f"normalization {k} must have {ACTION_DIM} entries, got shape {vals[k].shape}"
+                    f"normalization {k} must have one entry per action dim ({dims}), got "
+                    f"shape {vals[k].shape}"
                 )
         if vals["proprio_mean"].shape != vals["proprio_std"].shape:
             raise ValueError("proprio_mean and proprio_std differ in shape")
@@ -514,7 +526,7 @@ class NormStats:
 
 
 def compute_stats(actions: np.ndarray, proprio: np.ndarray) -> NormStats:
-    """Statistics of stacked ``actions [M, 7]`` and ``proprio [M, P]`` (all steps)."""
+    """Statistics of stacked ``actions [M, D]`` and ``proprio [M, P]`` (all steps)."""
     a = np.asarray(actions, dtype=np.float64)
     p = np.asarray(proprio, dtype=np.float64)
     return NormStats(
@@ -524,7 +536,7 @@ def compute_stats(actions: np.ndarray, proprio: np.ndarray) -> NormStats:
         std=a.std(0),
         min=a.min(0),
         max=a.max(0),
-        mask=NORMALIZE_MASK.copy(),
+        mask=normalize_mask(a.shape[1]),
         proprio_mean=p.mean(0) if p.shape[1] else np.zeros(0),
         proprio_std=p.std(0) if p.shape[1] else np.zeros(0),
     )
@@ -540,7 +552,7 @@ def dataset_stats(episodes: Sequence[Demonstration]) -> NormStats:
 def normalize_actions(a: np.ndarray, stats: NormStats) -> np.ndarray:
     """bounds_q99: ``clip(2 (a - q01) / (q99 - q01 + 1e-8) - 1, -1, 1)`` on masked dims.
 
-    ``a [..., 7]``; the gripper passes through; a dim with q01 == q99 normalizes to 0.
+    ``a [..., D]``; the gripper passes through; a dim with q01 == q99 normalizes to 0.
     """
     a = np.asarray(a, dtype=np.float64)
     lo, hi = stats.q01, stats.q99
@@ -571,7 +583,7 @@ class Batch:
     images uint8 ``[B, H, W, 3]`` (``[B, 2, H, W, 3]`` with the wrist view); prompt_ids
     int64 ``[B, L]`` (right-padded with ``<pad>``);
     act_index int64 ``[B]`` column of ``<ACT>``; proprio float32 ``[B, P]`` (normalized);
-    actions float32 ``[B, N, 7]`` normalized; action_mask bool ``[B, N]``; aux float32
+    actions float32 ``[B, N, D]`` normalized; action_mask bool ``[B, N]``; aux float32
     ``[B, D]`` standardized auxiliary targets (None unless the dataset was built with them);
     delay int64 ``[B]`` committed-prefix lengths (None: no conditioning; their steps are already
     out of ``action_mask``).
@@ -594,7 +606,7 @@ class ChunkDataset(torch.utils.data.Dataset):
     """Every step of the given episodes as a training sample.
 
     Item ``i`` is a tuple ``(image uint8 [H, W, 3], prompt ids int64 [L_i], proprio float32 [P],
-    actions float32 [N, 7] normalized, action_mask bool [N])`` (see the module docstring for
+    actions float32 [N, D] normalized, action_mask bool [N])`` (see the module docstring for
     the padding at episode ends). Everything is normalized once at construction.
 
     ``aux_key`` names an episode extra (e.g. ``"target"``) to serve as standardized auxiliary

@@ -130,13 +130,13 @@ def rank_seed(seed: int, rank: int, step: int = 0) -> int:
 def loss_counts(batch: Batch, cfg: ModelConfig) -> torch.Tensor:
     """float64 ``[3]``: how many targets :meth:`VoteModel.losses` averages over in ``batch``
     for the token, action and auxiliary terms (mirrors its normalizers: non-padding
-    next-token targets of the prompt; 7 x unmasked chunk steps, or 7 bins per sample for the
-    AR head; one row per sample for the probe)."""
+    next-token targets of the prompt; D x unmasked chunk steps (D = ``action_dim``), or 7 bins
+    per sample for the AR head; one row per sample for the probe)."""
     tok = (batch.prompt_ids[:, 1:] != PAD_ID).sum()
     if cfg.is_ar:
-        act = torch.tensor(7 * len(batch))
+        act = torch.tensor(cfg.action_dim * len(batch))
     else:
-        act = 7 * batch.action_mask[:, : cfg.chunk_size].sum()
+        act = cfg.action_dim * batch.action_mask[:, : cfg.chunk_size].sum()
     return torch.stack([tok.double(), act.double(), torch.tensor(float(len(batch)))]).double()
 
 

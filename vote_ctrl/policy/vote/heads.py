@@ -44,49 +44,67 @@ class ResidualBlock(nn.Module):
 
 
 class ResidualMLPHead(nn.Module):
-    """``[B, H]`` hidden state -> ``[B, N, 7]`` action chunk through a residual MLP of width W.
+    """``[B, H]`` hidden state -> ``[B, N, D]`` action chunk through a residual MLP of width W.
 
     Args:
         hidden: H, the decoder width.  width: W (H/4 bottleneck, H isotropic).
         chunk_size: N.  num_blocks: residual blocks.  dropout: inside the blocks only.
+        action_dim: D, numbers per action (7: Bridge deltas).
     """
 
     def __init__(
-        self, hidden: int, width: int, chunk_size: int, num_blocks: int, dropout: float = 0.1
+        self,
+        hidden: int,
+        width: int,
+        chunk_size: int,
+        num_blocks: int,
+        dropout: float = 0.1,
+        action_dim: int = ACTION_DIM,
     ) -> None:
         super().__init__()
         self.chunk_size = chunk_size
+        self.action_dim = action_dim
         self.in_norm = nn.LayerNorm(hidden)
         self.in_proj = nn.Linear(hidden, width)
         self.in_act = nn.SiLU()
         self.blocks = nn.ModuleList(ResidualBlock(width, dropout) for _ in range(num_blocks))
         self.out_norm = nn.LayerNorm(width)
-        self.out_proj = nn.Linear(width, chunk_size * ACTION_DIM)
+        self.out_proj = nn.Linear(width, chunk_size * action_dim)
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
         x = self.in_act(self.in_proj(self.in_norm(h)))
         for block in self.blocks:
             x = block(x)
-        return self.out_proj(self.out_norm(x)).view(h.shape[0], self.chunk_size, ACTION_DIM)
+        return self.out_proj(self.out_norm(x)).view(h.shape[0], self.chunk_size, self.action_dim)
 
 
 def bottleneck_head(
-    hidden: int, chunk_size: int, num_blocks: int, dropout: float = 0.1
+    hidden: int,
+    chunk_size: int,
+    num_blocks: int,
+    dropout: float = 0.1,
+    action_dim: int = ACTION_DIM,
 ) -> ResidualMLPHead:
     """The paper's head: width W = H / 4."""
     if hidden % 4:
         raise ValueError(f"bottleneck head needs H divisible by 4, got {hidden}")
-    return ResidualMLPHead(hidden, hidden // 4, chunk_size, num_blocks, dropout)
+    return ResidualMLPHead(hidden, hidden // 4, chunk_size, num_blocks, dropout, action_dim)
 
 
 def isotropic_head(
-    hidden: int, chunk_size: int, num_blocks: int, dropout: float = 0.1
+    hidden: int,
+    chunk_size: int,
+    num_blocks: int,
+    dropout: float = 0.1,
+    action_dim: int = ACTION_DIM,
 ) -> ResidualMLPHead:
     """The ablation: every layer at width H."""
-    return ResidualMLPHead(hidden, hidden, chunk_size, num_blocks, dropout)
+    return ResidualMLPHead(hidden, hidden, chunk_size, num_blocks, dropout, action_dim)
 
 
-def head_param_count(hidden: int, width: int, chunk_size: int, num_blocks: int) -> int:
+def head_param_count(
+    hidden: int, width: int, chunk_size: int, num_blocks: int, action_dim: int = ACTION_DIM
+) -> int:
     """Closed-form parameter count of :class:`ResidualMLPHead` (see the module docstring)."""
     w = width
     block = 2 * w + (w * 4 * w + 4 * w) + (4 * w * w + w)
@@ -96,8 +114,8 @@ def head_param_count(hidden: int, width: int, chunk_size: int, num_blocks: int) 
         + w
         + num_blocks * block
         + 2 * w
-        + ACTION_DIM * chunk_size * w
-        + ACTION_DIM * chunk_size
+        + action_dim * chunk_size * w
+        + action_dim * chunk_size
     )
 
 

@@ -16,12 +16,13 @@ which a 64 px over-the-shoulder image barely resolves (README).
 
 VOTE heads (``head = "bottleneck" | "isotropic"``): one forward pass; the last-layer hidden
 state (after the final RMSNorm) **at the ``<ACT>`` position itself** goes to the action head,
-which outputs the whole chunk ``[B, N, 7]`` (normalized). We take the ``<ACT>`` position rather
-than upstream's "position that predicts ``<ACT>``" (one before it) so that ``<ACT>`` acts as a
-learned query token whose own embedding matters, and the position that precedes it stays a
-plain language-model position trained by L_token to predict ``<ACT>``. Batches are right-padded
-after ``<ACT>``; causal attention means no real token ever sees a pad, so no padding mask is
-needed. At inference the language-model output layer is never evaluated.
+which outputs the whole chunk ``[B, N, D]`` (normalized, D = ``action_dim``). We take the
+``<ACT>`` position rather than upstream's "position that predicts ``<ACT>``" (one before it) so
+that ``<ACT>`` acts as a learned query token whose own embedding matters, and the position
+that precedes it stays a plain language-model position trained by L_token to predict
+``<ACT>``. Batches are right-padded after ``<ACT>``; causal attention means no real token ever
+sees a pad, so no padding mask is needed. At inference the language-model output layer is
+never evaluated.
 
 Autoregressive baseline (``head = "ar"``, OpenVLA style) on the same backbone: the LM output
 layer over the full vocabulary predicts 7 action-bin tokens, one forward step each: a prefill
@@ -67,14 +68,15 @@ IGNORE = -100  # cross-entropy ignore index
 
 
 def encode_commit(prefix: torch.Tensor, delay: torch.Tensor, max_delay: int) -> torch.Tensor:
-    """The committed-prefix input ``[B, max_delay * 7 + max_delay + 1]``.
+    """The committed-prefix input ``[B, max_delay * D + max_delay + 1]``.
 
-    ``prefix [B, n, 7]`` normalized actions, row b's first ``delay[b]`` are committed (n >= the
-    largest delay; rows past ``delay[b]`` are ignored); ``delay [B]`` int in ``0..max_delay``.
+    ``prefix [B, n, D]`` normalized actions of D numbers, row b's first ``delay[b]`` are
+    committed (n >= the largest delay; rows past ``delay[b]`` are ignored); ``delay [B]`` int in
+    ``0..max_delay``.
     """
     b = prefix.shape[0]
     d = delay.long().clamp(0, max_delay)
-    vals = torch.zeros(b, max_delay, ACTION_DIM, dtype=torch.float32, device=prefix.device)
+    vals = torch.zeros(b, max_delay, prefix.shape[-1], dtype=torch.float32, device=prefix.device)
     n = min(max_delay, prefix.shape[1])
     if n:
         keep = torch.arange(n, device=prefix.device)[None, :] < d[:, None]
@@ -152,9 +154,13 @@ class VoteModel(nn.Module):
         self.lm_head = nn.Linear(h, cfg.vocab_size, bias=False)
         self.head: nn.Module | None = None
         if cfg.head == "bottleneck":
-            self.head = bottleneck_head(h, cfg.chunk_size, cfg.head_blocks, cfg.head_dropout)
+            self.head = bottleneck_head(
+                h, cfg.chunk_size, cfg.head_blocks, cfg.head_dropout, cfg.action_dim
+            )
         elif cfg.head == "isotropic":
-            self.head = isotropic_head(h, cfg.chunk_size, cfg.head_blocks, cfg.head_dropout)
+            self.head = isotropic_head(
+                h, cfg.chunk_size, cfg.head_blocks, cfg.head_dropout, cfg.action_dim
+            )
         self.aux_head = nn.Linear(h, cfg.aux_dim) if cfg.aux_dim > 0 else None
         self.aux_kp_head = (
             nn.Linear(h, cfg.aux_dim) if cfg.aux_dim > 0 and cfg.keypoints > 0 else None
@@ -201,7 +207,9 @@ class VoteModel(nn.Module):
                 if commit is None:
                     zero = torch.zeros(proprio.shape[0], dtype=torch.long, device=proprio.device)
                     commit = encode_commit(
-                        proprio.new_zeros(proprio.shape[0], 0, ACTION_DIM), zero, self.cfg.max_delay
+                        proprio.new_zeros(proprio.shape[0], 0, self.cfg.action_dim),
+                        zero,
+                        self.cfg.max_delay,
                     )
                 tok = tok + self.commit_proj(commit.to(tok.dtype))
             parts.append(tok[:, None])
@@ -238,7 +246,7 @@ class VoteModel(nn.Module):
         act_index: torch.Tensor | None = None,
         commit: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """One forward pass -> normalized chunk ``[B, N, 7]`` (VOTE heads only)."""
+        """One forward pass -> normalized chunk ``[B, N, D]`` (VOTE heads only)."""
         if self.head is None:
             raise TypeError("predict_chunk needs a VOTE head; use generate_actions for 'ar'")
         return self.head(self.act_hidden(images, proprio, prompt_ids, act_index, commit))
@@ -313,7 +321,7 @@ class VoteModel(nn.Module):
     ) -> LossTerms:
         """Training losses of one batch (docs/vote-method.md, 'Training losses').
 
-        ``actions [B, N', 7]`` normalized targets (N' >= chunk_size; the first chunk_size are
+        ``actions [B, N', D]`` normalized targets (N' >= chunk_size; the first chunk_size are
         used), ``action_mask [B, N']`` True where the target is a real step (False = padded past
         the episode end, excluded from L1). L_token: cross-entropy of the LM output layer on the
         instruction words and ``<ACT>`` (each predicted from the position before it).
@@ -363,7 +371,7 @@ class VoteModel(nn.Module):
             )
             act_h = hs[torch.arange(b), act_index]
             # errors in float32 even under bf16 autocast (targets keep their precision)
-            pred = self.head(act_h).float()  # [B, N, 7]
+            pred = self.head(act_h).float()  # [B, N, D]
             target = actions[:, : cfg.chunk_size].float()
             err = (pred - target).abs()
             if action_mask is None:

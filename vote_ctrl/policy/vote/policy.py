@@ -4,9 +4,10 @@
 ``predict(obs)`` takes the observation's camera image (uint8 ``[S, S, 3]`` exactly at
 ``image_size``: the simulator renders at that size; nothing is resized here, a wrong size is an
 error), its instruction and (if the model uses it) its proprio vector, and returns the chunk
-``[chunk_size, 7]`` float64, unnormalized, Bridge convention ``[dx, dy, dz, droll, dpitch,
-dyaw, gripper]``: dims 0..5 clipped to [-1, 1] in normalized space, then unnormalized with the
-checkpoint's bounds_q99 statistics; the gripper clipped to [0, 1] (1 = open). A checkpoint
+``[chunk_size, D]`` float64, unnormalized, in the action space it was trained in (D = 7 for
+Bridge deltas ``[dx, dy, dz, droll, dpitch, dyaw, gripper]``): every dim but the gripper
+clipped to [-1, 1] in normalized space, then unnormalized with the checkpoint's bounds_q99
+statistics; the gripper (the last dim) clipped to [0, 1] (1 = open). A checkpoint
 with a wrist view also needs ``obs.images["wrist"]`` (uint8 ``[S, S, 3]``, the same
 instant; the simulator's ``SimInputs`` renders it when ``wrist_size`` is set).
 
@@ -97,6 +98,7 @@ class VotePolicy:
         self.wrist_size = self.image_size if cfg.num_views == 2 else None
         self.proprio_dim = cfg.proprio_dim
         self.max_delay = cfg.max_delay
+        self.action_dim = cfg.action_dim
         self.head = cfg.head
         self._prompt_text: str | None = None
         self._prompt_ids = torch.zeros(1, 0, dtype=torch.long)
@@ -141,18 +143,20 @@ class VotePolicy:
         return image, torch.from_numpy(normalize_proprio(p, self.stats)).float()[None]
 
     def _committed(self, obs: Observation) -> np.ndarray:
-        """The committed prefix this model is given: ``[d, 7]``, d <= max_delay."""
+        """The committed prefix this model is given: ``[d, D]``, d <= max_delay."""
         c = np.asarray(obs.committed, dtype=np.float64)
+        d = self.action_dim
         if c.size == 0:
-            return np.zeros((0, 7))
-        if c.ndim != 2 or c.shape[1] != 7 or not np.isfinite(c).all():
+            return np.zeros((0, d))
+        if c.ndim != 2 or c.shape[1] != d or not np.isfinite(c).all():
             raise PolicyInputError(
-                f"committed actions must be finite [n, 7] (Bridge convention), got {c.shape}"
+                f"committed actions must be finite [n, {d}] (as the policy's actions), got "
+                f"{c.shape}"
             )
         return c[: self.max_delay]
 
     def predict_normalized(self, obs: Observation) -> torch.Tensor:
-        """The model's raw output for ``obs``: ``[chunk_size, 7]`` float32, normalized."""
+        """The model's raw output for ``obs``: ``[chunk_size, D]`` float32, normalized."""
         image, proprio = self._inputs(obs)
         ids = self._prompt(obs.instruction)
         commit = None
@@ -176,12 +180,12 @@ class VotePolicy:
             self.predict_normalized(obs)
 
     def predict(self, obs: Observation) -> np.ndarray:
-        """Chunk ``[chunk_size, 7]`` float64, unnormalized; ``actions[i]`` is for step
-        ``obs.step + i``."""
+        """Chunk ``[chunk_size, D]`` float64, unnormalized (the gripper last, clipped to
+        [0, 1]); ``actions[i]`` is for step ``obs.step + i``."""
         out = self.predict_normalized(obs).numpy().astype(np.float64)
-        out[:, :6] = np.clip(out[:, :6], -1.0, 1.0)
+        out[:, :-1] = np.clip(out[:, :-1], -1.0, 1.0)
         actions = unnormalize_actions(out, self.stats)
-        actions[:, 6] = np.clip(actions[:, 6], 0.0, 1.0)
+        actions[:, -1] = np.clip(actions[:, -1], 0.0, 1.0)
         if self.max_delay:
             prefix = self._committed(obs)
             actions[: prefix.shape[0]] = prefix  # what will execute for those steps

@@ -105,6 +105,17 @@ class ModelConfig:
     proprio_dim: Annotated[
         int, Field(ge=0, description="proprio vector length (from the dataset; 0 = none)")
     ] = 7
+    action_dim: Annotated[
+        int,
+        Field(
+            ge=2,
+            le=64,
+            description=(
+                "numbers per action, the gripper last (from the dataset: 7 for Bridge deltas, "
+                "n joints + 1, 10 for a pose with a 6D rotation)"
+            ),
+        ),
+    ] = ACTION_DIM
     max_text_len: Annotated[int, Field(ge=3, description="longest prompt in tokens")] = 32
     num_action_bins: Annotated[
         int, Field(ge=2, description="action-bin tokens at the end of the vocabulary")
@@ -151,6 +162,11 @@ class ModelConfig:
             )
         if self.head == "ar" and self.num_action_bins != NUM_BINS:
             raise ValueError(f"the autoregressive head needs {NUM_BINS} action bins")
+        if self.head == "ar" and self.action_dim != ACTION_DIM:
+            raise ValueError(
+                f"the autoregressive baseline decodes {ACTION_DIM} action tokens (Bridge "
+                f"deltas), not {self.action_dim}"
+            )
         if self.vocab_size and self.vocab_size < 4 + self.num_action_bins:
             raise ValueError(
                 f"vocab_size {self.vocab_size} leaves no room for the 4 special "
@@ -182,8 +198,9 @@ class ModelConfig:
 
     @property
     def commit_width(self) -> int:
-        """Inputs of the prefix embedding: ``max_delay`` x 7 actions and a one-hot ``d``."""
-        return self.max_delay * ACTION_DIM + self.max_delay + 1 if self.max_delay else 0
+        """Inputs of the prefix embedding: ``max_delay`` actions of ``action_dim`` numbers
+        and a one-hot ``d``."""
+        return self.max_delay * self.action_dim + self.max_delay + 1 if self.max_delay else 0
 
     @property
     def mlp_width(self) -> int:
@@ -248,7 +265,7 @@ class ModelConfig:
         return cls(**d)
 
 
-DATA_FIELDS = ("vocab_size", "image_size", "proprio_dim", "aux_dim")
+DATA_FIELDS = ("vocab_size", "image_size", "proprio_dim", "aux_dim", "action_dim")
 """ModelConfig fields a training run takes from the tokenizer and the dataset, not from flags."""
 
 
@@ -337,7 +354,12 @@ class TrainConfig:
         return cls(**run, model=ModelConfig(**model))
 
     def model_config(
-        self, tokenizer: Tokenizer, image_size: int, proprio_dim: int, aux_dim: int = 0
+        self,
+        tokenizer: Tokenizer,
+        image_size: int,
+        proprio_dim: int,
+        aux_dim: int = 0,
+        action_dim: int = ACTION_DIM,
     ) -> ModelConfig:
         """The model of this run: the architecture with the data's sizes."""
         text = max(tokenizer.size, self.text_vocab_size)
@@ -348,6 +370,7 @@ class TrainConfig:
                 image_size=image_size,
                 proprio_dim=proprio_dim if self.use_proprio else 0,
                 aux_dim=aux_dim if self.aux_weight > 0 else 0,
+                action_dim=action_dim,
             )
         except ValueError as e:
             raise TrainError(f"train config: {e}") from None

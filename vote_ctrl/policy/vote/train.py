@@ -485,7 +485,9 @@ def _init_from(
     for text in sorted(set(data.demos.instructions)):  # every word must be in its vocabulary
         if UNK_ID in tokenizer.encode(text):
             raise TrainError(f"--init-from {src}: its tokenizer lacks words of {text!r}")
-    mcfg = cfg.model_config(tokenizer, data.image_side, proprio_dim, data.aux_dim)
+    mcfg = cfg.model_config(
+        tokenizer, data.image_side, proprio_dim, data.aux_dim, data.demos.meta.action_dim
+    )
     base = dataclasses.replace(mcfg, max_delay=ckpt.config.max_delay)
     if ckpt.config != base:
         diff = {
@@ -518,7 +520,9 @@ def _start(cfg: TrainConfig, data: _Data, last_dir: Path, resume: bool, dist: Di
     if resumed:
         ckpt = load_checkpoint(last_dir)
         tokenizer, stats = ckpt.tokenizer, ckpt.stats
-        mcfg = cfg.model_config(tokenizer, data.image_side, proprio_dim, data.aux_dim)
+        mcfg = cfg.model_config(
+            tokenizer, data.image_side, proprio_dim, data.aux_dim, data.demos.meta.action_dim
+        )
         _check_resume(ckpt.config, mcfg, last_dir)
         model = ckpt.model
     elif cfg.init_from:
@@ -526,7 +530,9 @@ def _start(cfg: TrainConfig, data: _Data, last_dir: Path, resume: bool, dist: Di
     else:
         tokenizer = Tokenizer.from_texts(data.demos.instructions, max_len=cfg.model.max_text_len)
         stats = dataset_stats(data.episodes)
-        mcfg = cfg.model_config(tokenizer, data.image_side, proprio_dim, data.aux_dim)
+        mcfg = cfg.model_config(
+            tokenizer, data.image_side, proprio_dim, data.aux_dim, data.demos.meta.action_dim
+        )
         model = build_model(mcfg, seed=cfg.seed)
     model.train()
     model.to(dist.device)  # before the optimizer: its state lands on the parameters' device
