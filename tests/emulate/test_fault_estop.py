@@ -52,7 +52,14 @@ def test_a_motor_error_e_stops_within_two_servo_periods(fault: str, tmp_path: Pa
     robot = load_robot("openarm")
     cfg = load_config(
         robot="openarm",
-        overrides=["run.clock=wall", "planner.mode=thread", f"control.servo_hz={SERVO_HZ}"],
+        overrides=[
+            "run.clock=wall",
+            "planner.mode=thread",
+            f"control.servo_hz={SERVO_HZ}",
+            # the motor's error is the fault under test: a loaded machine that starves the
+            # loop for a few hundred ms must not end the run on stale feedback first
+            "watchdog.feedback_timeout_s=5.0",
+        ],
     ).config
     can_cfg = CanConfig(interface="virtual", channel=f"estop-{uuid.uuid4().hex}", fd=True)
     cfg = dataclasses.replace(cfg, can=can_cfg)
