@@ -146,7 +146,9 @@ def test_bad_json_version_and_missing_files(tmp_path: Path) -> None:
     with pytest.raises(CheckpointError, match="unsupported checkpoint version 99"):
         load_checkpoint(path)
     (path / "config.json").write_text(json.dumps({**cfg, "model": {**cfg["model"], "x": 1}}))
-    with pytest.raises(CheckpointError, match=r"model\.x: unknown key; \[model\] has: action_dim, aux_dim"):
+    with pytest.raises(
+        CheckpointError, match=r"model\.x: unknown key; \[model\] has: action_dim, "
+    ):
         load_checkpoint(path)
     (path / "config.json").write_text(good)
     (path / "model.safetensors").unlink()

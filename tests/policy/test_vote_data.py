@@ -275,3 +275,35 @@ def test_split_by_episode_is_seeded_and_disjoint() -> None:
     assert split_episodes(2, 0.1, seed=0)[1] != []  # at least one val episode
     assert split_episodes(1, 0.1, seed=0) == ([0], [])
     assert split_episodes(5, 0.0, seed=0) == ([0, 1, 2, 3, 4], [])
+
+
+@pytest.mark.parametrize("space", ["joint_relative", "joint_velocity"])
+def test_converted_chunk_targets_execute_back_to_the_recorded_joint_targets(space: str) -> None:
+    """train --action-space: targets made from absolute joint recordings, read back the way
+    the stack executes that space (ActionSpace.executed from the observed joints), are the
+    recorded targets again, window by window."""
+    from vote_ctrl.control.action_space import ActionSpace
+    from vote_ctrl.policy.vote.data import Demonstration, chunk_stats, chunk_targets
+
+    rng = np.random.default_rng(5)
+    t, n, hz = 9, 6, 5.0
+    q = np.cumsum(rng.normal(scale=0.05, size=(t, n)), axis=0)
+    actions = np.column_stack([q + 0.03, rng.uniform(0, 1, t)])  # targets lead the joints
+    ep = Demonstration(
+        images=np.zeros((t, 4, 4, 3), dtype=np.uint8),
+        proprio=np.column_stack([q, np.ones(t)]),
+        actions=actions,
+        instruction="pick",
+        task="pick_cube",
+        seed=0,
+    )
+    absolute = chunk_targets(ep, 4)
+    converted = chunk_targets(ep, 4, space, hz)
+    assert not np.allclose(converted[:, :, :n], absolute[:, :, :n])
+    for step in range(t):
+        back = ActionSpace(space).executed(converted[step], q[step], hz)
+        np.testing.assert_allclose(back, absolute[step], atol=1e-12)
+    stats = chunk_stats([ep], 4, space, hz)
+    assert stats.q01.shape == (n + 1,) and stats.mask.tolist() == [True] * n + [False]
+    with pytest.raises(ValueError, match="unknown training action space"):
+        chunk_targets(ep, 4, "ee_pose")

@@ -139,26 +139,32 @@ def test_a_joint_space_with_a_policy_that_answers_in_deltas_is_refused_or_overri
     )
 
 
+JOINTS = 'policy.action_space="joint_position"'
+
+
 @pytest.mark.parametrize(
-    ("robot_name", "space", "recorded", "dims"),
+    ("robot_name", "space", "recorded", "dims", "train_space"),
     [
-        ("widowx", ['policy.action_space="joint_velocity"'], "joint_position", 7),
-        ("openarm", ['policy.action_space="joint_position"'], "joint_position", 8),
+        ("widowx", ['policy.action_space="joint_velocity"'], "joint_position", 7, "recorded"),
+        ("openarm", [JOINTS], "joint_position", 8, "recorded"),
         (
             "widowx",
             ['policy.action_space="ee_pose"', 'policy.rotation="quat"'],
             "ee_pose",
             10,
+            "recorded",
         ),
+        ("widowx", [JOINTS], "joint_position", 7, "joint_relative"),
     ],
 )
 def test_collect_train_and_run_a_policy_in_its_space(
-    tmp_path: Path, robot_name: str, space: list[str], recorded: str, dims: int
+    tmp_path: Path, robot_name: str, space: list[str], recorded: str, dims: int, train_space: str
 ) -> None:
     """collect in a space -> train -> sim --policy CKPT: the data holds what the stack
     executes (absolute joint targets; poses with a 6D rotation), the checkpoint answers in it
-    with as many numbers per action (7 on the WidowX's 6 joints, 8 on the OpenArm's 7, 10 for
-    a pose), and the run executes it as such (plumbing at tiny sizes, not success)."""
+    (or in the space train --action-space made from it) with as many numbers per action (7 on
+    the 6-joint arms, 8 on the OpenArm's 7, 10 for a pose), and the run executes it as such
+    (plumbing at tiny sizes, not success)."""
     from vote_fixtures import TINY_ARCH
 
     from vote_ctrl.policy.vote.data import DemoDataset
@@ -203,10 +209,12 @@ def test_collect_train_and_run_a_policy_in_its_space(
         save_every=2,
         log_every=1,
         num_threads=1,
+        action_space=train_space,
         **{k: v for k, v in TINY_ARCH.items() if k != "max_text_len"},
     )
     ckpt = train(cfg).best
-    assert read_policy_info(ckpt).action_space == recorded
+    answers = recorded if train_space == "recorded" else train_space
+    assert read_policy_info(ckpt).action_space == answers
     res = run_cli(
         "sim",
         "--robot",
@@ -225,11 +233,21 @@ def test_collect_train_and_run_a_policy_in_its_space(
     out = json.loads(res.stdout.splitlines()[-1])
     run = tmp_path / out["run_dir"]
     toml = (run / "config.toml").read_text()
-    assert f'action_space = "{recorded}"  # from the checkpoint' in toml
+    assert f'action_space = "{answers}"  # from the checkpoint' in toml
     if recorded == "ee_pose":  # asked quat, the checkpoint writes 6D
         assert 'rotation = "rot6d"  # from the checkpoint' in toml
     ticks = read_arrays(run / "episode_000" / "ticks.npz")
-    assert ticks["loop_action"].shape[1] == dims and out["invalid_chunks"] == 0
+    assert ticks["loop_action"].shape[1] == dims
+    if train_space == "recorded":
+        assert out["invalid_chunks"] == 0
+    else:  # an untrained offset policy drifts: the limits refuse what passes them, nothing else
+        import csv
+
+        with (run / "episode_000" / "chunks.csv").open() as f:
+            statuses = {row["status"] for row in csv.DictReader(f)}
+        assert statuses <= {"ok", "out_of_range", "stale", "superseded"}, statuses
+        q = ticks["arm_q_target_rad"]
+        assert np.all(q >= robot.joints.lower_rad) and np.all(q <= robot.joints.upper_rad)
 
 
 @pytest.mark.parametrize(("absolute", "wrapped"), [("displacement", True), ("raw", False)])
@@ -274,3 +292,22 @@ def test_the_vote_over_joint_targets_sees_displacements_unless_asked_raw(
         assert runner.history.action_dim == robot.n_joints + 1
     finally:
         inference.close()
+
+
+def test_a_converted_space_needs_absolute_joint_recordings(tmp_path: Path) -> None:
+    from vote_fixtures import TINY_ARCH, write_dataset
+
+    from vote_ctrl.policy.vote.settings import TrainError
+    from vote_ctrl.policy.vote.train import TrainConfig, train
+
+    cfg = TrainConfig.from_flat(
+        dataset=str(write_dataset(tmp_path / "deltas", episodes=2, length=6)),
+        out_dir=str(tmp_path / "train"),
+        steps=1,
+        action_space="joint_velocity",
+        **{k: v for k, v in TINY_ARCH.items() if k != "max_text_len"},
+    )
+    with pytest.raises(
+        TrainError, match=r"made from absolute joint targets: .* records 'ee_delta'"
+    ):
+        train(cfg)

@@ -549,6 +549,48 @@ def dataset_stats(episodes: Sequence[Demonstration]) -> NormStats:
     )
 
 
+CONVERTED_SPACES = ("joint_relative", "joint_velocity")
+"""Spaces a policy can be trained in from absolute joint recordings (``train --action-space``)."""
+
+
+def chunk_targets(
+    ep: Demonstration, chunk_size: int, space: str = "recorded", action_hz: float = 5.0
+) -> np.ndarray:
+    """The raw chunk targets ``[T, N, D]`` of every step of ``ep``: the recorded actions of
+    steps ``t .. t + N - 1`` (the last repeated past the end), in ``space``: ``recorded`` as
+    they are; from absolute joint targets ``joint_relative`` subtracts the joints observed at
+    ``t`` (``proprio[t, :D - 1]``, rad) and ``joint_velocity`` differences them from those
+    joints, times ``action_hz`` (rad/s). The gripper (the last dim) stays as recorded."""
+    t = ep.length
+    idx = np.minimum(np.arange(t)[:, None] + np.arange(chunk_size)[None, :], t - 1)
+    w = np.array(ep.actions[idx], dtype=np.float64)  # [T, N, D]
+    if space == "recorded":
+        return w
+    n = w.shape[2] - 1
+    q_obs = np.asarray(ep.proprio[:, :n], dtype=np.float64)[:, None, :]  # [T, 1, n]
+    if space == "joint_relative":
+        w[:, :, :n] -= q_obs
+    elif space == "joint_velocity":
+        q = w[:, :, :n].copy()
+        w[:, :, :n] = np.diff(np.concatenate([q_obs, q], axis=1), axis=1) * action_hz
+    else:
+        raise ValueError(f"unknown training action space {space!r}")
+    return w
+
+
+def chunk_stats(
+    episodes: Sequence[Demonstration], chunk_size: int, space: str, action_hz: float
+) -> NormStats:
+    """:func:`compute_stats` of the chunk targets in ``space`` (every in-episode window row):
+    the statistics a policy answering in a converted space is normalized with."""
+    rows = []
+    for ep in episodes:
+        w = chunk_targets(ep, chunk_size, space, action_hz)
+        valid = (np.arange(ep.length)[:, None] + np.arange(chunk_size)[None, :]) < ep.length
+        rows.append(w[valid])
+    return compute_stats(np.concatenate(rows), np.concatenate([e.proprio for e in episodes]))
+
+
 def normalize_actions(a: np.ndarray, stats: NormStats) -> np.ndarray:
     """bounds_q99: ``clip(2 (a - q01) / (q99 - q01 + 1e-8) - 1, -1, 1)`` on masked dims.
 
@@ -613,6 +655,7 @@ class ChunkDataset(torch.utils.data.Dataset):
     targets ``(x - mean) / std`` with ``aux_norm = (mean, std)`` (in :meth:`batch` only).
 
     ``wrist=True`` stacks each step's camera and wrist images: images ``[2, H, W, 3]``.
+    ``space`` / ``action_hz``: the targets' space (:func:`chunk_targets`).
     """
 
     def __init__(
@@ -626,6 +669,8 @@ class ChunkDataset(torch.utils.data.Dataset):
         aux_key: str | None = None,
         aux_norm: tuple[np.ndarray, np.ndarray] | None = None,
         wrist: bool = False,
+        space: str = "recorded",
+        action_hz: float = 5.0,
     ) -> None:
         if pad not in ("mask", "repeat"):
             raise ValueError(f"pad must be 'mask' or 'repeat', got {pad!r}")
@@ -643,8 +688,9 @@ class ChunkDataset(torch.utils.data.Dataset):
             t = ep.length
             idx = np.arange(t)[:, None] + np.arange(chunk_size)[None, :]  # [T, N]
             valid = idx < t
-            norm = normalize_actions(ep.actions, stats)
-            actions.append(norm[np.minimum(idx, t - 1)])
+            actions.append(
+                normalize_actions(chunk_targets(ep, chunk_size, space, action_hz), stats)
+            )
             masks.append(valid if pad == "mask" else np.ones_like(valid))
             if wrist:
                 if ep.wrist_images is None:

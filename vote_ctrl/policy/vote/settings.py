@@ -30,6 +30,7 @@ HEAD_TYPES: tuple[str, ...] = ("bottleneck", "isotropic", "ar")
 AR_STEPS = ACTION_DIM  # forward passes per action of the autoregressive baseline
 PadMode = Literal["mask", "repeat"]
 Precision = Literal["fp32", "bf16", "fp16"]
+TrainSpace = Literal["recorded", "joint_relative", "joint_velocity"]
 
 
 class TrainError(VoteCtrlError):
@@ -279,6 +280,16 @@ class TrainConfig:
     """
 
     dataset: Annotated[str, Field(description="dataset written by `vote-ctrl collect`")] = ""
+    action_space: Annotated[
+        TrainSpace,
+        Field(
+            description=(
+                "what the policy learns to answer in: recorded (the dataset's space) | "
+                "joint_relative (offsets from the joints at the observation) | joint_velocity "
+                "(rad/s over each step), both made from absolute joint recordings"
+            )
+        ),
+    ] = "recorded"
     out_dir: Annotated[
         str, Field(description="training directory (checkpoints in DIR/best and DIR/last)")
     ] = ""

@@ -99,6 +99,7 @@ from vote_ctrl.policy.vote.data import (
     Demonstration,
     NormStats,
     aux_targets,
+    chunk_stats,
     dataset_stats,
     split_episodes,
 )
@@ -401,6 +402,26 @@ class _Data:
     def aux_dim(self) -> int:
         return 0 if self.aux_norm is None else int(self.aux_norm[0].shape[0])
 
+    @property
+    def action_hz(self) -> float:
+        """Action steps per second of the recordings (a velocity target's time base)."""
+        return float(self.demos.meta.control_hz or 5.0)
+
+    def info(self, cfg: TrainConfig) -> dict[str, Any]:
+        """The dataset's info as the checkpoint answers: a converted space replaces the
+        recorded one (which is kept as ``trained_from``)."""
+        info = dict(self.demos.meta.info)
+        if cfg.action_space != "recorded":
+            info["trained_from"] = info.get("action_space", "ee_delta")
+            info["action_space"] = cfg.action_space
+        return info
+
+    def stats(self, cfg: TrainConfig) -> NormStats:
+        """Normalization statistics of the targets the run trains on."""
+        if cfg.action_space == "recorded":
+            return dataset_stats(self.episodes)
+        return chunk_stats(self.episodes, cfg.model.chunk_size, cfg.action_space, self.action_hz)
+
     def chunks(
         self, which: list[int], tokenizer: Tokenizer, stats: NormStats, chunk: int, cfg: TrainConfig
     ) -> ChunkDataset:
@@ -413,6 +434,8 @@ class _Data:
             aux_key=self.aux_key,
             aux_norm=self.aux_norm,
             wrist=cfg.model.wrist_patch_size > 0,
+            space=cfg.action_space,
+            action_hz=self.action_hz,
         )
 
 
@@ -430,6 +453,19 @@ def _load_data(cfg: TrainConfig) -> _Data:
             f"{demos.meta.image_size} (record with `vote-ctrl collect --wrist`); "
             f"the dataset has {demos.meta.wrist_image_size or 'none'}"
         )
+    if cfg.action_space != "recorded":
+        recorded = demos.meta.info.get("action_space", "ee_delta")
+        if recorded != "joint_position":
+            raise TrainError(
+                f"--action-space {cfg.action_space} is made from absolute joint targets: "
+                f"{cfg.dataset} records {recorded!r} (collect with --set "
+                "policy.action_space='\"joint_position\"')"
+            )
+        if cfg.model.head == "ar" or cfg.model.max_delay:
+            raise TrainError(
+                f"--action-space {cfg.action_space} needs a VOTE head without --max-delay "
+                "(the committed prefix is given as absolute targets)"
+            )
     train_eps, val_eps = split_episodes(len(demos), cfg.val_fraction, cfg.seed)
     episodes = demos.episodes()
     aux_key: str | None = None
@@ -529,7 +565,7 @@ def _start(cfg: TrainConfig, data: _Data, last_dir: Path, resume: bool, dist: Di
         model, mcfg, tokenizer, stats = _init_from(cfg, data, proprio_dim)
     else:
         tokenizer = Tokenizer.from_texts(data.demos.instructions, max_len=cfg.model.max_text_len)
-        stats = dataset_stats(data.episodes)
+        stats = data.stats(cfg)
         mcfg = cfg.model_config(
             tokenizer, data.image_side, proprio_dim, data.aux_dim, data.demos.meta.action_dim
         )
@@ -579,7 +615,7 @@ def _provenance(
         "train_episodes": data.train_eps,
         "val_episodes": data.val_eps,
         "train_samples": train_samples,
-        "dataset_info": data.demos.meta.info,
+        "dataset_info": data.info(cfg),
         "aux": None
         if aux is None
         else {
