@@ -4,9 +4,9 @@
 the pick succeeds, a signal is handled), not its deadlines. Here the emulator, the driver, the
 policy worker and the test share two vCPUs of a shared VM; the project's CI has seen an 85 ms
 feedback gap (limit 50 ms) and a Damiao command timeout (100 ms) fire at the first tick from
-that alone. The bounds are tested where they are the point: the feedback watchdog in
-tests/control/test_watchdogs.py, the motors' command timeout in
-tests/emulate/test_damiao_emulator.py, faulted and frozen motors in
+that alone, and with five more busy processes a command gap over 1 s. The bounds are tested
+where they are the point: the feedback watchdog in tests/control/test_watchdogs.py, the
+motors' command timeout in tests/emulate/test_damiao_emulator.py, faulted and frozen motors in
 tests/emulate/test_fault_estop.py and tests/emulate/test_piper_emulator.py; the defaults stay
 what a real arm gets.
 """
@@ -19,9 +19,9 @@ from vote_ctrl.emulate.process import EmulatorProcess, emulate_argv
 
 TIMING_SLACK: tuple[str, ...] = (
     "--set",
-    "watchdog.feedback_timeout_s=0.5",
+    "watchdog.feedback_timeout_s=2.0",
     "--set",
-    "can.motor_timeout_s=1.0",
+    "can.motor_timeout_s=3.0",
 )
 
 

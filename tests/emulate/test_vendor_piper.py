@@ -17,6 +17,7 @@ import pytest
 
 from vote_ctrl.drivers.can.settings import CanConfig
 from vote_ctrl.emulate.emulator import Emulator
+from vote_ctrl.emulate.piper import JOINT_LIMITS_DEG
 from vote_ctrl.robot import load_robot
 
 piper_sdk = pytest.importorskip("piper_sdk")
@@ -63,7 +64,12 @@ def test_the_vendor_sdk_enables_moves_and_reads_back(sdk_and_emulator) -> None: 
     assert wait_for(lambda: piper.GetArmStatus().time_stamp > 0)  # feedback flows
     assert not any(piper.GetArmEnableStatus())
     assert wait_for(lambda: piper.EnablePiper(), timeout_s=3.0)  # 0x471 until bit 6 is set
-    start = joints_rad(piper)
+    # the other joints hold where they are, inside the firmware's limits: a disabled arm rests
+    # on its stops and sags past them by a hair, and the firmware refuses a target past a limit
+    start = [
+        min(max(q, math.radians(lo + 0.5)), math.radians(hi - 0.5))
+        for q, (lo, hi) in zip(joints_rad(piper), JOINT_LIMITS_DEG, strict=True)
+    ]
     target = list(start)
     target[0] = start[0] + 0.3  # J1 (base yaw) by 0.3 rad
     target_mdeg = [round(math.degrees(q) * 1000) for q in target]
