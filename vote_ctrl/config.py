@@ -283,6 +283,22 @@ def _cross_check(config: Config, origin: Mapping[str, str]) -> None:
             f"CPUs {sorted(both)} are also in realtime.control_cpus: the worker and "
             "the control thread must not share a CPU",
         )
+    r = config.remote
+    if r.action_scale and len(r.action_scale) != len(r.action_dims) - 1:
+        key = "remote.action_scale"
+        raise ConfigError(
+            origin.get(key, origin.get("remote.action_dims", DEFAULTS)),
+            key,
+            f"expected {len(r.action_dims) - 1} factors (one per remote.action_dims entry but "
+            f"the gripper's) or none, got {len(r.action_scale)}",
+        )
+    if r.frame == "tool" and len(r.action_dims) != 7:
+        key = "remote.frame"
+        raise ConfigError(
+            origin.get(key, DEFAULTS),
+            key,
+            f"'tool' is for end-effector deltas (7 action_dims), got {len(r.action_dims)}",
+        )
     dims = config.ensemble.dims
     if max(dims) >= config.chunks.action_dim:
         key = "ensemble.dims"

@@ -368,3 +368,76 @@ def test_eval_compares_ensembles_on_a_remote_policy(tmp_path: Path, openpi_serve
     assert row["policy"] == url + "/"
     assert row["episodes"] == {"none": 2, "vote": 2}
     assert row["success"] == {"none": 1.0, "vote": 1.0}  # seeds 0 and 1, as the local policy
+
+
+DROID_SERVER = textwrap.dedent(
+    """
+    import sys
+    import numpy as np
+    from openpi_server.websocket_policy_server import WebsocketPolicyServer
+
+    class Turn:
+        '''DROID's interface: turn joint 1 at 0.02 of full speed, the gripper open (0).'''
+        def infer(self, obs):
+            assert obs["observation/exterior_image_1_left"].shape == (224, 224, 3)
+            assert obs["observation/wrist_image_left"].shape == (224, 224, 3)
+            assert obs["observation/joint_position"].shape == (7,)
+            g = obs["observation/gripper_position"]
+            assert g.shape == (1,) and 0.0 <= g[0] <= 1.0, g
+            chunk = np.zeros((10, 8), np.float32)
+            chunk[:, 0] = 0.02
+            return {"actions": chunk}
+
+    print("droid-server up", flush=True)
+    WebsocketPolicyServer(Turn(), host="127.0.0.1", port=int(sys.argv[1]),
+                          metadata={}).serve_forever()
+    """
+)
+
+
+def test_the_droid_preset_runs_a_joint_velocity_server_on_the_openarm(tmp_path: Path) -> None:
+    """``--preset openpi-droid`` against the PyPI openpi-server with DROID's observation keys
+    (the gripper position on its own): its joint velocities, scaled from [-1, 1] to rad/s and
+    integrated over 15 Hz steps, turn joint 1 by 0.2 rad x 0.02 per step."""
+    port = free_port()
+    script = tmp_path / "droid.py"
+    script.write_text(DROID_SERVER)
+    with process(str(script), str(port), ready="droid-server up", cwd=tmp_path):
+        deadline = time.monotonic() + 20
+        while True:  # its port opens after the print
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+                break
+            except OSError:
+                assert time.monotonic() < deadline
+                time.sleep(0.1)
+        res = run_cli(
+            "sim",
+            "--robot",
+            "openarm",
+            "--preset",
+            "openpi-droid",
+            "--policy",
+            f"ws://127.0.0.1:{port}",
+            "--episodes",
+            "1",
+            "--ensemble",
+            "none",
+            "--quiet",
+            "--json",
+            cwd=tmp_path,
+        )
+    assert res.returncode == 0, res.stderr
+    run_dir = tmp_path / json.loads(res.stdout.strip().splitlines()[-1])["run_dir"]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    ep = summary["per_episode"][0]
+    assert summary["policy_errors"] == 0 and ep["invalid_chunks"] == 0 and ep["chunks"] > 5
+    ticks = np.load(run_dir / "episode_000" / "ticks.npz")
+    assert ticks["loop_action"].shape[1] == 8  # 7 joints + gripper, absolute once executed
+    # each chunk integrates from the joints measured at its observation (DROID's way), so a
+    # step's increment varies with how far the arm lags; over the run joint 1 turns at the rate
+    q = ticks["arm_q_target_rad"][:, 0]
+    slope = np.polyfit(np.arange(len(q)), q, 1)[0]
+    assert slope == pytest.approx(0.2 * 0.02, rel=0.15), slope
+    assert np.all(np.diff(q) > 0)
+    np.testing.assert_array_equal(ticks["arm_gripper_open"], 1.0)  # DROID's 0: open

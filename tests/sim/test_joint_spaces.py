@@ -120,12 +120,16 @@ def test_hostile_joint_chunks_are_refused_and_the_arm_holds_inside_its_limits() 
 def test_a_joint_space_with_a_policy_that_answers_in_deltas_is_refused_or_overridden(
     tmp_path: Path,
 ) -> None:
-    """A server answers in deltas here: refused before anything runs. A checkpoint says its
+    """A server whose action map gives too few numbers for the space is refused before
+    anything runs (the OpenArm's joints need 8, the default map gives 7). A checkpoint says its
     own space, which wins with a warning (as its chunk size and camera do)."""
     asked = ["--set", 'policy.action_space="joint_position"']
-    res = run_cli("sim", "--robot", "widowx", "--policy", "ws://127.0.0.1:9", *asked, cwd=tmp_path)
+    res = run_cli("sim", "--robot", "openarm", "--policy", "ws://127.0.0.1:9", *asked, cwd=tmp_path)
     assert res.returncode == 2 and "Traceback" not in res.stderr
-    assert "it answers in end-effector deltas" in res.stderr.splitlines()[-1]
+    assert res.stderr.splitlines()[-1].endswith(
+        "policy.action_space = 'joint_position' on openarm takes 8 numbers per action; "
+        "remote.action_dims maps 7 (set one server dim per number, the gripper last)"
+    )
     assert not (tmp_path / "runs").exists()  # refused before a run directory was made
     res = run_cli(
         "sim", "--robot", "widowx", "--episodes", "1", "--quiet", "--json", *asked, cwd=tmp_path

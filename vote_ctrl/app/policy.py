@@ -14,9 +14,11 @@ from pathlib import Path
 from typing import Any
 
 from vote_ctrl.config import DEFAULT_TASK, DEFAULTS, Config, ResolvedConfig
+from vote_ctrl.control.action_space import ActionSpace
 from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.policy.remote.client import RemoteError, is_remote, parse_endpoint
 from vote_ctrl.resources import robot_dir
+from vote_ctrl.robot.model import Robot
 from vote_ctrl.runtime.host import HostSpec
 from vote_ctrl.runtime.inference import Inference, PolicyStartError, start_inference
 
@@ -114,25 +116,38 @@ def with_checkpoint_space(resolved: ResolvedConfig, policy: str) -> ResolvedConf
     return in_effect(resolved, values, f"the checkpoint {Path(policy).name}")
 
 
-def check_action_space(config: Config, policy: str, checkpoint_space: str | None = None) -> None:
-    """An action space other than ``ee_delta`` needs a policy that answers in it. The
-    scripted expert does (through its joint-space and pose wrappers), and so does a checkpoint
-    trained in it; the shipped checkpoints, replay files and servers answer in end-effector
-    deltas here, so with them another space is refused in one line before anything moves."""
+def check_action_space(
+    config: Config,
+    policy: str,
+    checkpoint_space: str | None = None,
+    robot: Robot | None = None,
+) -> None:
+    """A policy must answer in ``[policy] action_space``, checked in one line before anything
+    moves. The scripted expert does in every space (through its joint-space and pose
+    wrappers), a checkpoint in the space it was trained in; a server answers in whatever its
+    ``[remote]`` action map makes of its actions, which must give as many numbers as the
+    space needs on ``robot`` (``remote.action_dims``); replay files hold end-effector
+    deltas."""
     space = config.policy.action_space
+    if is_remote(policy):
+        if robot is None:
+            return
+        need = ActionSpace.from_config(config.policy, robot).dim(robot.n_joints)
+        dims = len(config.remote.action_dims)
+        if dims != need:
+            raise VoteCtrlError(
+                f"policy.action_space = {space!r} on {robot.name} takes {need} numbers per "
+                f"action; remote.action_dims maps {dims} (set one server dim per number, the "
+                "gripper last)"
+            )
+        return
     if space == "ee_delta" or policy == "scripted" or space == checkpoint_space:
         return
-    what = (
-        "a server"
-        if is_remote(policy)
-        else "a replay"
-        if policy.startswith("replay:")
-        else ("a checkpoint")
-    )
+    what = "a replay" if policy.startswith("replay:") else "a checkpoint"
     raise VoteCtrlError(
-        f"policy.action_space = {space!r} with {what} ({policy}): it answers in end-effector "
-        "deltas (ee_delta); the other spaces run the scripted expert or a checkpoint trained "
-        "in them"
+        f"policy.action_space = {space!r} with {what} ({policy}): it answers in "
+        f"{checkpoint_space or 'ee_delta'}; the other spaces run the scripted expert, a "
+        "checkpoint trained in them or a server mapped onto them"
     )
 
 

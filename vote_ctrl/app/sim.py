@@ -148,7 +148,7 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
             f"the checkpoint {Path(policy_name).name}",
         )
         config = resolved.config
-    check_action_space(config, policy_name, ckpt_space)
+    check_action_space(config, policy_name, ckpt_space, robot)
     check_latency(resolved, chunk)
     space = ActionSpace.from_config(config.policy, robot)
     try:

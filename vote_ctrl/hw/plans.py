@@ -205,7 +205,7 @@ def plan_for(cfg: Config, robot: Robot, scene_port: int) -> RunPlan:
         check_action_space(cfg, cfg.policy.name)
         return replay_plan(cfg, replay)
     policy = resolve_policy(cfg)
-    check_action_space(cfg, policy, checkpoint_space(policy))
+    check_action_space(cfg, policy, checkpoint_space(policy), robot)
     main = parse_source(cfg.hw.policy_camera, "hw.policy_camera", "hw")
     wrist = parse_source(cfg.hw.wrist_camera, "hw.wrist_camera", "hw")
     if policy == "scripted" or main.kind.renders:  # the expert reads an emulator's scene

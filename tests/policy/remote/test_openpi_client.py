@@ -402,6 +402,54 @@ def test_the_action_map_reorders_scales_and_converts_the_gripper() -> None:
     np.testing.assert_allclose(skip, np.ones((1, 7)))
 
 
+def test_the_action_map_takes_one_arm_of_a_wider_joint_answer() -> None:
+    """A joint-space server with more dims than the robot (a second arm, ALOHA's 14): the
+    map picks the robot's joints and gripper, scales the joints, converts the gripper."""
+    server = np.arange(14.0)[None].repeat(3, axis=0) / 20.0
+    remote = RemoteConfig(
+        action_dims=[7, 8, 9, 10, 11, 12, 13], action_scale=[2.0] * 6, gripper="inverted"
+    )
+    out = ActionMap.from_config(remote, 3)(server)
+    np.testing.assert_allclose(out[:, :6], np.tile(np.arange(7, 13) / 10.0, (3, 1)))
+    np.testing.assert_allclose(out[:, 6], 1.0 - 13 / 20.0)
+    ones = ActionMap.from_config(RemoteConfig(action_dims=[0, 1, 2], action_scale=[]), 1)
+    np.testing.assert_allclose(ones(np.array([[0.1, 0.2, 1.0]])), [[0.1, 0.2, 1.0]])
+
+
+def test_droid_sends_the_gripper_on_its_own_in_the_servers_convention(peer: Any) -> None:
+    p = peer(answering(lambda req: (p.received.append(req), {"actions": np.zeros((10, 8))})[1]))
+    cfg = fast(
+        state_key="observation/joint_position",
+        gripper_state_key="observation/gripper_position",
+        gripper="inverted",
+        action_dims=[0, 1, 2, 3, 4, 5, 6, 7],
+        action_scale=[3.0] * 7,
+    )
+    pol = connect_remote(p.url, cfg)
+    o = obs()
+    o = Observation(o.step, o.t_obs_s, o.instruction, o.images, np.append(np.zeros(7), 0.25))
+    assert pol.predict(o).shape == (8, 8)  # the metadata's chunk of 8, 8 numbers each
+    req = p.received[0]
+    assert req["observation/joint_position"].shape == (7,)
+    np.testing.assert_allclose(req["observation/gripper_position"], [0.75])  # 1 - open 0.25
+
+
+def test_an_action_map_that_does_not_fit_is_a_config_error() -> None:
+    from vote_ctrl.config import load_config
+    from vote_ctrl.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"remote\.action_scale: expected 7 factors"):
+        load_config(overrides=["remote.action_dims=[0,1,2,3,4,5,6,7]"])
+    with pytest.raises(ConfigError, match=r"remote\.frame: 'tool' is for end-effector deltas"):
+        load_config(
+            overrides=[
+                "remote.action_dims=[0,1,2]",
+                "remote.action_scale=[]",
+                'remote.frame="tool"',
+            ]
+        )
+
+
 def test_tool_frame_deltas_are_rotated_into_the_base_frame() -> None:
     yaw90 = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
     m = ActionMap(chunk_size=1, tool_frame=True)

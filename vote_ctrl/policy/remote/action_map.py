@@ -1,10 +1,12 @@
 """A server's actions onto the robot's (``[remote]`` ``action_*``, ``gripper``, ``frame``).
 
-The robot's convention is Bridge's: ``[dx, dy, dz, droll, dpitch, dyaw, gripper]``, metres
-and radians in the robot's base frame, gripper absolute with 1 = open. A server may use other
-units, another dimension order, another gripper convention or deltas in the tool frame; the
-map says which, and turns each answer into ``[N, 7]`` float64 for the planner, which then
-validates it like any chunk (shape, finite, in range). What the map itself cannot read (not a
+The robot's actions are in ``[policy] action_space``: Bridge's ``[dx, dy, dz, droll, dpitch,
+dyaw, gripper]`` by default (metres and radians in the robot's base frame), or joints
+``[q_1 .. q_n, gripper]``; the gripper last, absolute with 1 = open. A server may use other
+units, another dimension order (or more dims: another arm, a second arm), another gripper
+convention or deltas in the tool frame; the map says which, and turns each answer into
+``[N, len(action_dims)]`` float64 for the planner, which then validates it like any chunk
+(shape, finite, in range). What the map itself cannot read (not a
 2-D real array, fewer dims than it names, fewer actions than it needs) is a
 :class:`~vote_ctrl.chunks.ChunkRejected` with reason ``shape`` or ``not_array``.
 """
@@ -29,8 +31,8 @@ class ActionMap:
     Attributes:
         chunk_size: actions taken from each answer (after ``skip``).
         skip: leading actions dropped (a server whose chunk starts before the observation).
-        dims: server dim of each of the 7 robot dims.
-        scale: factor of each delta dim (server units -> m, rad).
+        dims: server dim of each robot dim (the gripper's last).
+        scale: factor of each robot dim but the gripper (server units -> m, rad, rad/s).
         gripper: the server's gripper convention (``[remote] gripper``).
         tool_frame: the server's deltas are in the tool frame (rotated into the base frame
             with the tool's orientation at the observation).
@@ -48,17 +50,26 @@ class ActionMap:
 
     @classmethod
     def from_config(cls, remote: RemoteConfig, chunk_size: int) -> ActionMap:
+        n = len(remote.action_dims) - 1
+        scale = tuple(remote.action_scale) or (1.0,) * n
+        if len(scale) != n:
+            raise ValueError(
+                f"remote.action_scale has {len(scale)} factors, expected {n} (one per "
+                "remote.action_dims entry but the gripper's) or none"
+            )
+        if remote.frame == "tool" and len(remote.action_dims) != ACTION_DIM:
+            raise ValueError("remote.frame = 'tool' is for end-effector deltas (7 action_dims)")
         return cls(
             chunk_size=chunk_size,
             skip=remote.action_skip,
             dims=tuple(remote.action_dims),
-            scale=tuple(remote.action_scale),
+            scale=scale,
             gripper=remote.gripper,
             tool_frame=remote.frame == "tool",
         )
 
     def __call__(self, actions: object, tool_rotation: FloatArray | None = None) -> FloatArray:
-        """``[chunk_size, 7]`` Bridge actions from the server's ``actions`` (``[N, D]``, or
+        """``[chunk_size, len(dims)]`` robot actions from the server's ``actions`` (``[N, D]``, or
         ``[D]`` for a server that answers one action). ``tool_rotation``: the tool's 3x3
         orientation in the base frame at the observation (needed when ``tool_frame``)."""
         if not isinstance(actions, np.ndarray) or actions.dtype.kind not in "biuf":
@@ -91,9 +102,23 @@ class ActionMap:
                 raise ValueError("remote.frame = 'tool' needs the tool's orientation")
             out[:, 0:3] = out[:, 0:3] @ tool_rotation.T
             out[:, 3:6] = out[:, 3:6] @ tool_rotation.T  # small rotations: as rotation vectors
-        g = out[:, 6]
-        if self.gripper == "inverted":
-            out[:, 6] = 1.0 - g
-        elif self.gripper == "signed":
-            out[:, 6] = (1.0 - g) / 2.0
+        out[:, -1] = to_open_fraction(self.gripper, out[:, -1])
         return out
+
+
+def to_open_fraction(convention: GripperConvention, g: FloatArray) -> FloatArray:
+    """A server's gripper numbers as the robot's (1 = open)."""
+    if convention == "inverted":
+        return 1.0 - g
+    if convention == "signed":
+        return (1.0 - g) / 2.0
+    return g
+
+
+def from_open_fraction(convention: GripperConvention, f: FloatArray) -> FloatArray:
+    """The inverse of :func:`to_open_fraction` (what a server is sent as the gripper state)."""
+    if convention == "inverted":
+        return 1.0 - f
+    if convention == "signed":
+        return 1.0 - 2.0 * f
+    return f

@@ -6,7 +6,9 @@ strictly in turn: the client sends an observation map, the server answers an act
 error (openpi servers send their traceback that way, then close with 1011).
 
 Observation keys are ``[remote]``'s (LIBERO's names by default): ``image_key`` and
-``wrist_image_key`` (uint8 ``[H, W, 3]``), ``state_key`` (float32 vector), ``prompt_key``.
+``wrist_image_key`` (uint8 ``[H, W, 3]``), ``state_key`` (float32 vector: the joints, rad,
+and the gripper opening; with ``gripper_state_key`` the joints alone and the gripper under that
+key, ``[1]``, in the server's gripper convention), ``prompt_key``.
 
 Because the exchange is strictly alternating, a request that misses its deadline leaves the
 connection unusable (its answer could arrive as the answer to the next one): the connection is
@@ -24,6 +26,7 @@ import numpy as np
 import websockets.exceptions
 import websockets.sync.client
 
+from vote_ctrl.policy.remote.action_map import from_open_fraction
 from vote_ctrl.policy.remote.client import (
     Answer,
     Endpoint,
@@ -131,7 +134,12 @@ class OpenpiTransport:
         payload: dict[str, Any] = {r.image_key: obs.image, r.prompt_key: obs.instruction}
         if obs.wrist is not None and r.wrist_image_key:
             payload[r.wrist_image_key] = obs.wrist
-        if r.state_key:
+        if r.gripper_state_key:  # DROID's form: the joints, and the gripper on its own
+            g = from_open_fraction(r.gripper, obs.state[-1:])
+            payload[r.gripper_state_key] = g.astype(np.float32)
+            if r.state_key:
+                payload[r.state_key] = obs.state[:-1].astype(np.float32)
+        elif r.state_key:
             payload[r.state_key] = obs.state.astype(np.float32)
         if obs.committed is not None and self.committed_key:
             payload[self.committed_key] = obs.committed.astype(np.float32)

@@ -74,19 +74,35 @@ class RemoteConfig:
     action_dims: Annotated[
         list[Annotated[int, Field(ge=0, le=63)]],
         Field(
-            min_length=7,
-            max_length=7,
-            description="which server dim gives dx, dy, dz, droll, dpitch, dyaw, gripper",
+            min_length=2,
+            max_length=64,
+            description=(
+                "which server dim gives each number of an action in policy.action_space, the "
+                "gripper last (ee_delta: dx, dy, dz, droll, dpitch, dyaw, gripper; a joint "
+                "space: q_1 .. q_n, gripper)"
+            ),
         ),
     ] = dataclasses.field(default_factory=lambda: [0, 1, 2, 3, 4, 5, 6])
     action_scale: Annotated[
         list[Annotated[float, Field(allow_inf_nan=False)]],
         Field(
-            min_length=6,
-            max_length=6,
-            description="factor per delta dim (server units -> m and rad)",
+            max_length=63,
+            description=(
+                "factor on each number but the gripper (server units -> m, rad, rad/s; one per "
+                "action_dims entry but the last; empty: 1)"
+            ),
         ),
     ] = dataclasses.field(default_factory=lambda: [1.0, 1.0, 1.0, 1.0, 1.0, 1.0])
+    gripper_state_key: Annotated[
+        str,
+        Field(
+            description=(
+                "openpi: send the gripper under this key, in the server's gripper convention, "
+                "and the joints alone under state_key (DROID's observation/gripper_position; "
+                "empty: the gripper opening ends the state vector)"
+            )
+        ),
+    ] = ""
     gripper: Annotated[
         GripperConvention,
         Field(
