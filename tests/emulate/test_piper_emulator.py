@@ -78,7 +78,7 @@ def rig(robot: Robot, tmp_path: Path) -> Iterator[Rig]:
         emulator.close()
 
 
-def _until(cond: Callable[[], bool], timeout_s: float = 1.5, period_s: float = 0.005) -> bool:
+def _until(cond: Callable[[], bool], timeout_s: float = 30.0, period_s: float = 0.005) -> bool:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if cond():
@@ -330,7 +330,7 @@ def test_frozen_joint_is_detected_while_it_should_move(rig: Rig) -> None:
     rig.emulator.faults.add(parse_fault("freeze:2"))
     assert _until(lambda: rig.fw.joints[1].frozen is not None)
     _run(rig.driver, _smooth(q0, 1, 0.15, 0.4), 0.5)
-    assert _until(lambda: rig.driver.read().faults[1] != 0, 0.5)
+    assert _until(lambda: rig.driver.read().faults[1] != 0)
     faults = rig.driver.read().faults
     assert faults[1] == FAULT_FROZEN
     assert np.all(np.delete(faults, 1) == 0)

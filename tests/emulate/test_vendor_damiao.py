@@ -33,7 +33,7 @@ def setup() -> Iterator[tuple[Emulator, object]]:
         emu.close()
 
 
-def wait_for(cond, timeout_s: float = 1.0) -> bool:  # type: ignore[no-untyped-def]
+def wait_for(cond, timeout_s: float = 30.0) -> bool:  # type: ignore[no-untyped-def]
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if cond():

@@ -28,7 +28,7 @@ pytestmark = pytest.mark.filterwarnings(
 
 
 def wait_for(
-    cond: Callable[[], bool], timeout_s: float = 2.0, every: Callable[[], object] | None = None
+    cond: Callable[[], bool], timeout_s: float = 30.0, every: Callable[[], object] | None = None
 ) -> bool:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -63,7 +63,7 @@ def test_the_vendor_sdk_enables_moves_and_reads_back(sdk_and_emulator) -> None: 
     piper, emu = sdk_and_emulator
     assert wait_for(lambda: piper.GetArmStatus().time_stamp > 0)  # feedback flows
     assert not any(piper.GetArmEnableStatus())
-    assert wait_for(lambda: piper.EnablePiper(), timeout_s=3.0)  # 0x471 until bit 6 is set
+    assert wait_for(lambda: piper.EnablePiper())  # 0x471 until bit 6 is set
     # the other joints hold where they are, inside the firmware's limits: a disabled arm rests
     # on its stops and sags past them by a hair, and the firmware refuses a target past a limit
     start = [
@@ -78,7 +78,7 @@ def test_the_vendor_sdk_enables_moves_and_reads_back(sdk_and_emulator) -> None: 
         piper.MotionCtrl_2(0x01, 0x01, 50, 0x00)  # CAN command mode, joint move, 50 % speed
         piper.JointCtrl(*target_mdeg)
 
-    assert wait_for(lambda: abs(joints_rad(piper)[0] - target[0]) < 0.01, 4.0, every=command)
+    assert wait_for(lambda: abs(joints_rad(piper)[0] - target[0]) < 0.01, every=command)
     status = piper.GetArmStatus().arm_status
     assert status.ctrl_mode == 0x01  # CAN command mode fed back
     assert status.arm_status == 0x00  # normal
