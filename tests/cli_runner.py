@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import contextlib
 import io
+import json
 import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from vote_ctrl.cli import main
 
@@ -49,3 +51,27 @@ def run_cli(*args: str, cwd: Path | None = None) -> CliResult:
         if torch is not None and threads is not None:
             torch.set_num_threads(threads)
     return CliResult(code, out.getvalue(), err.getvalue())
+
+
+def scripted_sim(cwd: Path, robot: str, episodes: int, *extra: str) -> dict[str, Any]:
+    """``vote-ctrl sim --policy scripted`` on a thread-mode planner: the run's summary.json,
+    with ``dir`` the run directory (a failed run fails the calling test)."""
+    res = run_cli(
+        "sim",
+        "--robot",
+        robot,
+        "--policy",
+        "scripted",
+        "--episodes",
+        str(episodes),
+        "--quiet",
+        "--json",
+        "--set",
+        "planner.mode=thread",
+        *extra,
+        cwd=cwd,
+    )
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout.splitlines()[-1])
+    summary: dict[str, Any] = json.loads((cwd / out["run_dir"] / "summary.json").read_text())
+    return summary | {"dir": cwd / out["run_dir"]}

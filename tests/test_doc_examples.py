@@ -12,7 +12,7 @@ SCRIPT = Path(__file__).resolve().parent.parent / "scripts" / "check_doc_example
 
 
 def _page(tmp_path: Path, text: str) -> Path:
-    page = tmp_path / "page.md"
+    page = tmp_path / "examples.txt"  # the script reads any text file it is given
     page.write_text(text)
     return page
 

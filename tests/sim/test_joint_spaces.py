@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cli_runner import run_cli
+from cli_runner import run_cli, scripted_sim
 
 from vote_ctrl.config import load_config
 from vote_ctrl.robot import load_robot
@@ -26,28 +26,9 @@ pytestmark = pytest.mark.slow
 
 
 def sim(tmp_path: Path, robot: str, space: str, episodes: int, *extra: str) -> dict:  # type: ignore[type-arg]
-    res = run_cli(
-        "sim",
-        "--robot",
-        robot,
-        "--policy",
-        "scripted",
-        "--episodes",
-        str(episodes),
-        "--quiet",
-        "--json",
-        "--set",
-        "planner.mode=thread",
-        "--set",
-        f'policy.action_space="{space}"',
-        *extra,
-        cwd=tmp_path,
+    return scripted_sim(
+        tmp_path, robot, episodes, "--set", f'policy.action_space="{space}"', *extra
     )
-    assert res.returncode == 0, res.stderr
-    out = json.loads(res.stdout.splitlines()[-1])
-    return json.loads((tmp_path / out["run_dir"] / "summary.json").read_text()) | {
-        "dir": tmp_path / out["run_dir"]
-    }
 
 
 @pytest.mark.parametrize("space", ["joint_position", "joint_relative", "joint_velocity"])

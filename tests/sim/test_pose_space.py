@@ -4,12 +4,11 @@ a pose whose rotation is none is refused and counted and the arm holds."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 import pytest
-from cli_runner import run_cli
+from cli_runner import scripted_sim
 
 from vote_ctrl.config import load_config
 from vote_ctrl.control.action_space import ActionSpace
@@ -27,28 +26,7 @@ pytestmark = pytest.mark.slow
 
 
 def sim(tmp_path: Path, robot: str, episodes: int, *extra: str) -> dict:  # type: ignore[type-arg]
-    res = run_cli(
-        "sim",
-        "--robot",
-        robot,
-        "--policy",
-        "scripted",
-        "--episodes",
-        str(episodes),
-        "--quiet",
-        "--json",
-        "--set",
-        "planner.mode=thread",
-        "--set",
-        'policy.action_space="ee_pose"',
-        *extra,
-        cwd=tmp_path,
-    )
-    assert res.returncode == 0, res.stderr
-    out = json.loads(res.stdout.splitlines()[-1])
-    return json.loads((tmp_path / out["run_dir"] / "summary.json").read_text()) | {
-        "dir": tmp_path / out["run_dir"]
-    }
+    return scripted_sim(tmp_path, robot, episodes, "--set", 'policy.action_space="ee_pose"', *extra)
 
 
 @pytest.mark.parametrize("rotation", ["rpy", "axis_angle", "quat", "rot6d"])
