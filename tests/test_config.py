@@ -208,6 +208,7 @@ def test_each_section_is_declared_beside_its_component() -> None:
         "policy": "vote_ctrl.policy.settings",
         "sim": "vote_ctrl.sim.settings",
         "can": "vote_ctrl.drivers.can.settings",
+        "dynamixel": "vote_ctrl.drivers.dynamixel.settings",
         "hw": "vote_ctrl.hw.settings",
         "remote": "vote_ctrl.policy.remote.settings",
         "scene": "vote_ctrl.sim.settings",

@@ -42,6 +42,7 @@ from vote_ctrl.control.settings import (
     WatchdogConfig,
 )
 from vote_ctrl.drivers.can.settings import CanConfig
+from vote_ctrl.drivers.dynamixel.settings import DynamixelConfig
 from vote_ctrl.ensemble import EnsembleConfig
 from vote_ctrl.errors import ConfigError
 from vote_ctrl.hw.settings import HwSection
@@ -113,6 +114,7 @@ class Config:
     policy: PolicySection = field(default_factory=PolicySection)
     sim: SimSection = field(default_factory=SimSection)
     can: CanConfig = field(default_factory=CanConfig)
+    dynamixel: DynamixelConfig = field(default_factory=DynamixelConfig)
     hw: HwSection = field(default_factory=HwSection)
     remote: RemoteConfig = field(default_factory=RemoteConfig)
     scene: SceneVariationConfig = field(default_factory=SceneVariationConfig)

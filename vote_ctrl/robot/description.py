@@ -25,6 +25,7 @@ from pydantic import AfterValidator, Field
 
 from vote_ctrl.robot.errors import RobotDescriptionError
 from vote_ctrl.robot.motors import MotorsSpec, MotorsTable, parse_motors
+from vote_ctrl.robot.servos import ServosSpec, ServosTable, parse_servos
 from vote_ctrl.schema import (
     Fraction,
     Names,
@@ -189,6 +190,9 @@ class RobotDescription:
     motors: MotorsSpec | None = None
     """The ``[robot.motors]`` table (bus protocol, motor per joint); None for robots with no
     bus driver."""
+    servos: ServosSpec | None = None
+    """The ``[robot.servos]`` table (DYNAMIXEL bus, servo per joint); None for robots without
+    one."""
     placement: RobotPlacement | None = None
     """The optional ``[robot.placement]`` table: the robot's placement rectangle for the
     simulated tasks; None keeps each task's own."""
@@ -274,6 +278,7 @@ class _RobotTable(Schema):
     workspace: _WorkspaceTable
     action: _ActionTable
     motors: MotorsTable | None = None
+    servos: ServosTable | None = None
     placement: _PlacementTable | None = None
 
 
@@ -451,5 +456,6 @@ def load_description(path: str | Path) -> RobotDescription:
         workspace=_workspace(t.workspace, err),
         action=_action(t.action),
         motors=parse_motors(t.motors, joints.names, err) if t.motors is not None else None,
+        servos=parse_servos(t.servos, joints.names, err) if t.servos is not None else None,
         placement=_placement(t.placement, err) if t.placement is not None else None,
     )
