@@ -84,8 +84,8 @@ def test_a_bad_interface_or_channel_is_exit_2(tmp_path: Path) -> None:
     res = run_cli("hw", "--robot", "openarm", "--can", "nocan9", "--check", cwd=tmp_path)
     assert res.returncode == 2
     assert "cannot open CAN interface 'socketcan' channel 'nocan9'" in res.stderr
-    res = run_cli("hw", "--robot", "widowx", "--check", cwd=tmp_path)
-    assert res.returncode == 2 and "no [robot.motors] table" in res.stderr
+    res = run_cli("hw", "--robot", "widowx", "--check", cwd=tmp_path)  # a DYNAMIXEL arm
+    assert res.returncode == 2 and "no DYNAMIXEL port: give --port" in res.stderr
 
 
 def test_emulate_refuses_a_bad_fault(tmp_path: Path) -> None:

@@ -11,6 +11,16 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from vote_ctrl.errors import VoteCtrlError
+
+FIRST_COMMAND_TOL_RAD = 0.05
+"""The first command after enable must lie this close to the measured pose, rad."""
+
+
+class DriverError(VoteCtrlError):
+    """A hardware driver cannot go on: a motor does not answer, refuses to enable, a wrong
+    state."""
+
 
 @dataclass(frozen=True)
 class JointState:
@@ -58,3 +68,27 @@ class Driver(Protocol):
     def estop(self) -> None: ...
 
     def close(self) -> None: ...
+
+
+@runtime_checkable
+class HardwareDriver(Driver, Protocol):
+    """A driver of a real arm's bus (CAN or DYNAMIXEL): what ``vote-ctrl hw`` reports of it.
+
+    ``bus_kind`` names the summary's bus section (``can``, ``dynamixel``); ``bus_load`` is the
+    fraction of the bus the servo rate takes; ``check_rows`` describes every motor as
+    ``connect`` read it (``hw --check``); ``state`` is the latest feedback after ``close``.
+    """
+
+    bus_kind: str
+    bus_load: float
+
+    @property
+    def label(self) -> str: ...
+
+    def state(self) -> JointState: ...
+
+    def stats(self) -> dict[str, object]: ...
+
+    def fault_messages(self) -> list[str]: ...
+
+    def check_rows(self) -> list[dict[str, object]]: ...

@@ -1,14 +1,16 @@
-"""``vote-ctrl hw``: the same runtime as ``sim``, with a CAN driver in MuJoCo's place.
+"""``vote-ctrl hw``: the same runtime as ``sim``, with a hardware driver in MuJoCo's place (the
+robot's CAN driver, or the WidowX's DYNAMIXEL driver: :mod:`vote_ctrl.drivers.factory`).
 
-- ``--check`` (bring-up): connect, print each joint's position, temperature and error state,
-  exit without enabling anything.
+- ``--check`` (bring-up): connect, print each motor's position, temperature and error state,
+  exit without enabling (or writing) anything.
 - otherwise: a confirmation prompt (unless ``--yes``), connect, enable, a slow move from the
   measured pose to home (:mod:`vote_ctrl.hw.homing`), then the policy through
   :class:`~vote_ctrl.runtime.runner.Runner` on the wall clock. The run directory holds the
-  bus traffic (``bus.log``, candump format) and, as ``sim`` records an episode,
-  ``episode_000/`` written by the same code as ``sim``'s (:mod:`vote_ctrl.record`: ticks,
-  servo, chunks.csv with every policy request, faults and the same summary row), so ``vote-ctrl
-  report`` plots it; the run summary is that row plus the bus counters.
+  bus traffic (``bus.log``: candump format on CAN, one packet a line on DYNAMIXEL) and, as
+  ``sim`` records an episode, ``episode_000/`` written by the same code as ``sim``'s
+  (:mod:`vote_ctrl.record`: ticks, servo, chunks.csv with every policy request, faults and the
+  same summary row), so ``vote-ctrl report`` plots it; the run summary is that row plus the bus
+  counters.
 
 What the policy sees is the run's plan (:mod:`vote_ctrl.hw.plans`): an emulator's scene
 (``scripted``, a checkpoint or a server with ``hw.policy_camera = "emulator"``), OpenCV
@@ -34,8 +36,9 @@ from vote_ctrl.app.policy import (
 )
 from vote_ctrl.app.summary import stop_words
 from vote_ctrl.config import Config, ResolvedConfig
-from vote_ctrl.drivers.can.base import CanDriver
-from vote_ctrl.drivers.can.factory import make_driver as make_can_driver
+from vote_ctrl.drivers.base import HardwareDriver
+from vote_ctrl.drivers.factory import make_driver as make_bus_driver
+from vote_ctrl.drivers.factory import uses_dynamixel, with_bus_rate
 from vote_ctrl.emulate.scene_link import DEFAULT_PORT
 from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.hw.plans import RunPlan, plan_for
@@ -62,9 +65,9 @@ class HwOptions:
     scene_port: int = DEFAULT_PORT
 
 
-def make_driver(robot: Robot, config: Config, clock: Clock, record_path: Path | None) -> CanDriver:
-    """The robot's CAN driver, its warnings on stderr."""
-    return make_can_driver(robot, config, clock, record_path, log=_warn)
+def make_driver(robot: Robot, config: Config, clock: Clock, run_dir: Path | None) -> HardwareDriver:
+    """The robot's hardware driver, its warnings on stderr."""
+    return make_bus_driver(robot, config, clock, run_dir, log=_warn)
 
 
 def _warn(msg: str) -> None:
@@ -72,50 +75,29 @@ def _warn(msg: str) -> None:
 
 
 def check_command(resolved: ResolvedConfig, opts: HwOptions) -> int:
-    """Bring-up: read every joint, print it, enable nothing."""
-    cfg = resolved.config
-    robot = load_robot(cfg.run.robot)
+    """Bring-up: read every motor, print it, enable (and write) nothing."""
+    robot = load_robot(resolved.config.run.robot)
+    cfg = with_bus_rate(robot, resolved.config)
     driver = make_driver(robot, cfg, build_clock(_wall(cfg)), None)
     try:
-        state = driver.connect()
-        rows: list[dict[str, Any]] = []
-        for j, name in enumerate(robot.joint_names):
-            m = driver.motors.joints[j]
-            fb = driver.feedback[m.motor_id]
-            rows.append(
-                {
-                    "joint": name,
-                    "motor_id": m.motor_id,
-                    "position_rad": round(float(state.q[j]), 5),
-                    "temperature_c": [round(t, 1) for t in fb.temp_c],
-                    "status": fb.status,
-                    "error": driver.describe_fault(fb) if fb.fault else None,
-                }
-            )
-        if driver.motors.gripper is not None:
-            g = driver.motors.gripper.motor
-            fb = driver.feedback[g.motor_id]
-            rows.append(
-                {
-                    "joint": "gripper",
-                    "motor_id": g.motor_id,
-                    "position_rad": None,
-                    "opening": round(float(state.gripper), 4),
-                    "temperature_c": [round(t, 1) for t in fb.temp_c],
-                    "status": fb.status,
-                    "error": driver.describe_fault(fb) if fb.fault else None,
-                }
-            )
+        driver.connect()
+        rows = driver.check_rows()
     finally:
         driver.close()
     if opts.json:
-        print(json.dumps({"robot": robot.name, "bus": driver.bus.label, "joints": rows}))
+        print(json.dumps({"robot": robot.name, "bus": driver.label, "joints": rows}))
         return 0
+    if driver.bus_kind == "dynamixel":
+        _print_servos(robot, driver.label, rows)
+    else:
+        _print_motors(robot, driver.label, rows)
+    return 0
+
+
+def _print_motors(robot: Robot, label: str, rows: list[dict[str, Any]]) -> None:
     joints = [r for r in rows if r["joint"] != "gripper"]
     grip = " and the gripper" if len(rows) > len(joints) else ""
-    print(
-        f"{robot.name} on {driver.bus.label}: {len(joints)} joints{grip} answered; nothing enabled"
-    )
+    print(f"{robot.name} on {label}: {len(joints)} joints{grip} answered; nothing enabled")
     print(f"{'joint':<12} {'motor':>5} {'position':>14} {'temp C':>12}  state")
     for r in rows:
         temps = "/".join(f"{t:g}" for t in r["temperature_c"])
@@ -126,7 +108,20 @@ def check_command(resolved: ResolvedConfig, opts: HwOptions) -> int:
         print(
             f"{r['joint']:<12} 0x{r['motor_id']:02X}  {where:>14} {temps:>12}  {r['error'] or 'ok'}"
         )
-    return 0
+
+
+def _print_servos(robot: Robot, label: str, rows: list[dict[str, Any]]) -> None:
+    print(f"{robot.name} on {label}: {len(rows)} servos answered; nothing written")
+    print(
+        f"{'joint':<22} {'id':>3} {'model':<11} {'fw':>3} {'position':>11} {'temp C':>6} "
+        f"{'volt':>5}  torque  state"
+    )
+    for r in rows:
+        print(
+            f"{r['joint']:<22} {r['id']:>3} {r['model']:<11} {r['firmware']:>3} "
+            f"{r['position_rad']:>7.4f} rad {r['temperature_c']:>6} {r['voltage_v']:>5}  "
+            f"{'on' if r['torque'] else 'off':<6}  {r['error'] or 'ok'}"
+        )
 
 
 def _wall(cfg: Config) -> Config:
@@ -138,22 +133,28 @@ def _confirm(robot: Robot, cfg: Config, opts: HwOptions) -> None:
         return
     if not sys.stdin.isatty():
         raise VoteCtrlError("hw moves the arm: confirm at a terminal, or pass --yes")
+    bus = (
+        cfg.dynamixel.port
+        if uses_dynamixel(robot, cfg)
+        else f"{cfg.can.interface}:{cfg.can.channel}"
+    )
     answer = input(
-        f"About to energize the {robot.name} on {cfg.can.interface}:{cfg.can.channel} and move "
-        "it to home, then run the policy. Is the workspace clear? [y/N] "
+        f"About to energize the {robot.name} on {bus} and move it to home, then run the "
+        "policy. Is the workspace clear? [y/N] "
     )
     if answer.strip().lower() not in ("y", "yes"):
         raise VoteCtrlError("not confirmed: nothing was enabled")
 
 
 def hw_command(resolved: ResolvedConfig, opts: HwOptions) -> int:
-    """Run the policy on the CAN arm (see the module docstring)."""
+    """Run the policy on the arm (see the module docstring)."""
     if replay_path(resolved.config.policy.name) is None:
         policy = resolve_policy(resolved.config)
         warn_policy(resolved, policy)
         resolved = with_checkpoint_space(resolved, policy)
-    cfg = _wall(resolved.config)
-    robot = load_robot(cfg.run.robot)
+    robot = load_robot(resolved.config.run.robot)
+    cfg = with_bus_rate(robot, _wall(resolved.config))
+    resolved = dataclasses.replace(resolved, config=cfg)
     plan = plan_for(cfg, robot, opts.scene_port)
     try:
         return _run(resolved, cfg, robot, plan, opts)
@@ -173,11 +174,11 @@ def _run(
     with log.failed_on_error():
         out = sys.stderr if opts.json else sys.stdout
         clock = build_clock(cfg)
-        driver = make_driver(robot, cfg, clock, log.path / "bus.log" if cfg.can.record else None)
+        driver = make_driver(robot, cfg, clock, log.path)
         from vote_ctrl.runtime.inference import start_inference
 
         print(
-            f"vote-ctrl hw: {robot.name} on {driver.bus.label}, policy {cfg.policy.name}, "
+            f"vote-ctrl hw: {robot.name} on {driver.label}, policy {cfg.policy.name}, "
             f"{plan.describe}, {cfg.control.servo_hz:g} Hz servo, bus load "
             f"{100 * driver.bus_load:.0f} %",
             file=out,
@@ -248,7 +249,7 @@ def _run(
                 "stopped_by": (loop.stopped_by if loop else None) or stop.reason or "completed",
                 "interrupted": bool(loop.interrupted) if loop else stop.requested,
                 "rested": bool(result.rested),
-                "can": driver.stats(),
+                driver.bus_kind: driver.stats(),
                 "wall_s": round(time.perf_counter() - t0, 2),
                 "run_dir": str(log.path),
             }
@@ -272,7 +273,7 @@ def _run(
                     row,
                     cfg,
                 )
-            if cfg.can.record:
+            if (log.path / "bus.log").exists():
                 summary["bus_log"] = str(log.path / "bus.log")
             log.write_json("summary", summary)
         verdict = {True: "success", False: "no success", None: "done"}[summary["success"]]

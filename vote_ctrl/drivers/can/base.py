@@ -30,11 +30,10 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from vote_ctrl.drivers.base import JointState
+from vote_ctrl.drivers.base import FIRST_COMMAND_TOL_RAD, DriverError, JointState
 from vote_ctrl.drivers.can.airtime import bus_load, max_rate_hz
 from vote_ctrl.drivers.can.bus import CanBus
 from vote_ctrl.drivers.can.settings import CanConfig
-from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.robot.model import Robot
 from vote_ctrl.robot.motors import MotorSpec, MotorsSpec
 from vote_ctrl.timing.clock import Clock
@@ -45,12 +44,6 @@ FAULT_BUS_OFF = 0x100
 """Fault code of every joint when the bus went off."""
 FAULT_DISABLED = 0x200
 """Fault code of a joint whose motor reports itself disabled while it should be enabled."""
-FIRST_COMMAND_TOL_RAD = 0.05
-"""The first command after enable must lie this close to the measured pose, rad."""
-
-
-class DriverError(VoteCtrlError):
-    """A CAN driver cannot go on: a motor does not answer, refuses to enable, a wrong state."""
 
 
 @dataclass
@@ -146,6 +139,47 @@ class CanDriver:
         self.unknown_frames = 0
         self._setup()
         self.bus = CanBus(cfg, self._on_frame, record_path=record_path, name="driver")
+
+    bus_kind = "can"
+
+    @property
+    def label(self) -> str:
+        """The bus, for messages (interface:channel)."""
+        return self.bus.label
+
+    def check_rows(self) -> list[dict[str, object]]:
+        """One row per motor as ``connect`` read it (``hw --check``): position (the gripper:
+        its opening), temperatures, status and error."""
+        state = self.state()
+        rows: list[dict[str, object]] = []
+        for j, name in enumerate(self.robot.joint_names):
+            m = self.motors.joints[j]
+            fb = self.feedback[m.motor_id]
+            rows.append(
+                {
+                    "joint": name,
+                    "motor_id": m.motor_id,
+                    "position_rad": round(float(state.q[j]), 5),
+                    "temperature_c": [round(t, 1) for t in fb.temp_c],
+                    "status": fb.status,
+                    "error": self.describe_fault(fb) if fb.fault else None,
+                }
+            )
+        if self.motors.gripper is not None:
+            g = self.motors.gripper.motor
+            fb = self.feedback[g.motor_id]
+            rows.append(
+                {
+                    "joint": "gripper",
+                    "motor_id": g.motor_id,
+                    "position_rad": None,
+                    "opening": round(float(state.gripper), 4),
+                    "temperature_c": [round(t, 1) for t in fb.temp_c],
+                    "status": fb.status,
+                    "error": self.describe_fault(fb) if fb.fault else None,
+                }
+            )
+        return rows
 
     def _setup(self) -> None:
         """The subclass's own state, made before the bus opens (frames may arrive at once)."""
