@@ -13,6 +13,7 @@ what a real arm gets.
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 from vote_ctrl.emulate.process import EmulatorProcess, emulate_argv
@@ -48,4 +49,42 @@ def emulator(
         faults=faults,
         json=json,
     )
+    return EmulatorProcess(cmd, cwd=cwd)
+
+
+DXL_SLACK: tuple[str, ...] = (
+    "--set",
+    "watchdog.feedback_timeout_s=2.0",
+    "--set",
+    "dynamixel.read_margin_s=0.05",
+    "--set",
+    "dynamixel.missed_replies=10",
+    "--set",
+    "dynamixel.bus_watchdog_ms=2000",
+)
+"""``vote-ctrl hw`` overrides for tests of the DYNAMIXEL path (not its deadlines): a loaded
+machine delays the emulator's replies and the driver's ticks beyond what a real bus allows."""
+
+
+def dxl_emulator(
+    link: Path,
+    cwd: Path | None = None,
+    *,
+    task: str | None = None,
+    seed: int | None = None,
+    scene_port: int | str | None = None,
+    faults: tuple[str, ...] = (),
+    duration_s: float = 120.0,
+) -> EmulatorProcess:
+    """``vote-ctrl emulate --robot widowx --port LINK``, not yet started (a context manager)."""
+    cmd = [sys.executable, "-m", "vote_ctrl.cli", "emulate", "--robot", "widowx"]
+    cmd += ["--port", str(link), "--seconds", f"{duration_s:g}"]
+    if task is not None:
+        cmd += ["--task", task]
+    if seed is not None:
+        cmd += ["--seed", str(seed)]
+    if scene_port is not None:
+        cmd += ["--scene-port", str(scene_port)]
+    for f in faults:
+        cmd += ["--fault", f]
     return EmulatorProcess(cmd, cwd=cwd)

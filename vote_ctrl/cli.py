@@ -166,6 +166,13 @@ def _cmd_bench_can(args: argparse.Namespace) -> int:
     return _print_bench(res, format_table, as_json=args.json)
 
 
+def _cmd_bench_dxl(args: argparse.Namespace) -> int:
+    from vote_ctrl.bench.dxl import format_table, run_dxl_bench
+
+    res = run_dxl_bench(args.seconds, _resolve(args).config)
+    return _print_bench(res, format_table, as_json=args.json)
+
+
 def _rates(text: str) -> list[float]:
     try:
         rates = [float(x) for x in text.split(",") if x.strip()]
@@ -246,6 +253,8 @@ def _can_flags(args: argparse.Namespace) -> list[Flag]:
         extra.append(Flag("can.channel", args.can, f"--can {args.can}"))
     if getattr(args, "interface", None):
         extra.append(Flag("can.interface", args.interface, f"--interface {args.interface}"))
+    if getattr(args, "port", None):
+        extra.append(Flag("dynamixel.port", args.port, f"--port {args.port}"))
     return extra
 
 
@@ -258,7 +267,7 @@ def _cmd_hw(args: argparse.Namespace) -> int:
     args.overrides = [*_shift_overrides(args), *args.overrides]
     resolved = _resolve(args)
     if not resolved.config.run.robot:
-        raise VoteCtrlError("hw needs --robot (piper or openarm)")
+        raise VoteCtrlError("hw needs --robot (piper, openarm or widowx)")
     opts = HwOptions(check=args.check, yes=args.yes, json=args.json, scene_port=args.scene_port)
     return check_command(resolved, opts) if args.check else hw_command(resolved, opts)
 
@@ -282,9 +291,14 @@ def _can_parsers(sub: Any) -> None:
     from vote_ctrl.emulate.scene_link import DEFAULT_PORT
 
     interfaces = typing.get_args(CanInterface)
-    hw = sub.add_parser("hw", help="run the stack on a CAN-bus arm (PiPER, OpenArm)")
+    hw = sub.add_parser(
+        "hw", help="run the stack on a real arm: CAN (PiPER, OpenArm) or DYNAMIXEL (WidowX)"
+    )
     _add_config_args(hw)
     hw.add_argument("--can", metavar="CHANNEL", help="bus channel, e.g. can0 (can.channel)")
+    hw.add_argument(
+        "--port", metavar="PATH", help="DYNAMIXEL serial port, e.g. /dev/ttyUSB0 (dynamixel.port)"
+    )
     hw.add_argument("--interface", choices=interfaces, help="python-can interface (can.interface)")
     hw.add_argument(
         "--policy",
@@ -308,10 +322,17 @@ def _can_parsers(sub: Any) -> None:
     )
     _json_flag(hw)
     hw.set_defaults(handler=_cmd_hw)
-    em = sub.add_parser("emulate", help="an arm's firmware on a CAN bus (MuJoCo physics)")
+    em = sub.add_parser(
+        "emulate", help="an arm's firmware on a CAN bus or a DYNAMIXEL pty (MuJoCo physics)"
+    )
     _add_config_args(em)
     em.add_argument("--interface", choices=interfaces, help="python-can interface (can.interface)")
     em.add_argument("--can", metavar="CHANNEL", help="bus channel, e.g. can0 (can.channel)")
+    em.add_argument(
+        "--port",
+        metavar="PATH",
+        help="DYNAMIXEL arms: a link to the emulator's pty is made here (dynamixel.port)",
+    )
     em.add_argument("--seed", type=int, help="seed of the task's object placement (run.seed)")
     em.add_argument(
         "--fault",
@@ -319,7 +340,8 @@ def _can_parsers(sub: Any) -> None:
         default=[],
         metavar="KIND[:ARG][@T]",
         help="inject a fault (repeatable): drop:P delay:S silent:ID busoff@T overtemp:ID@T "
-        "overcurrent:ID@T freeze:ID@T garbage:RATE stuck:ID@T",
+        "overcurrent:ID@T freeze:ID@T garbage:RATE stuck:ID@T; DYNAMIXEL servos also "
+        "overload:ID@T voltage:ID@T watchdog:ID@T",
     )
     em.add_argument(
         "--scene-port", type=_port, default=DEFAULT_PORT, help="loopback port of the scene service"
@@ -626,6 +648,14 @@ def _bench_parsers(sub: Any) -> None:
     bcan.add_argument("--seconds", type=_positive(float), default=3.0, help="seconds per rate (3)")
     _json_flag(bcan)
     bcan.set_defaults(handler=_cmd_bench_can, preset=None, config_file=None, overrides=[])
+    bdxl = bench_sub.add_parser(
+        "dxl",
+        help="DYNAMIXEL driver vs the emulated WidowX bus in another process: the highest "
+        "sustained tick rate against the wire limit at 1 and 4 Mbit/s",
+    )
+    bdxl.add_argument("--seconds", type=_positive(float), default=3.0, help="seconds per row (3)")
+    _json_flag(bdxl)
+    bdxl.set_defaults(handler=_cmd_bench_dxl, preset=None, config_file=None, overrides=[])
     pipe = bench_sub.add_parser(
         "pipeline", help="per-stage cost: EE, IK (mink, Pinocchio), Ruckig, filter (OSQP, daqp)"
     )

@@ -75,18 +75,20 @@ def test_connect_reads_and_writes_nothing(emu: DxlEmulator, tmp_path: Path) -> N
 
 
 def test_the_drive_modes_make_joint_frame_positions(emu: DxlEmulator) -> None:
-    """The wrist angle servo is mounted reversed: only after enable (Drive Mode written) does
-    it read the joint's angle; every joint then reads what the physics holds."""
+    """The wrist angle servo is mounted reversed: until its Drive Mode says so it reports the
+    mirrored angle (the driver mirrors it back at connect); after enable it reports the joint's
+    angle itself, and every joint reads what the physics holds."""
     drv = driver(emu.port)
     try:
         before = drv.connect().q
         q_true = emu.physics.joints()[0]
-        assert abs(before[4] + q_true[4]) < 0.02  # reversed before bring-up
+        assert np.allclose(before, q_true, atol=0.02)
+        raw = t.tick_to_rad(emu.servo(7).read("present_position"))
+        assert abs(raw + q_true[4]) < 0.02  # the servo itself reads the mirror
         drv.enable()
         drv.hold()
-        assert wait_for(lambda: drv.ticks > 3)
-        after = drv.read().q
-        assert np.allclose(after, emu.physics.joints()[0], atol=0.02)
+        assert wait_for(lambda: np.allclose(drv.read().q, emu.physics.joints()[0], atol=0.02))
+        assert abs(t.tick_to_rad(emu.servo(7).read("present_position")) - q_true[4]) < 0.05
         assert emu.servo(7).read("drive_mode") & t.DRIVE_REVERSE
         assert emu.servo(3).read("secondary_id") == 2 and emu.servo(5).read("secondary_id") == 4
         assert emu.servo(9).read("operating_mode") == t.MODE_PWM
@@ -98,8 +100,9 @@ def test_the_drive_modes_make_joint_frame_positions(emu: DxlEmulator) -> None:
 def test_commands_move_the_arm_and_the_gripper(emu: DxlEmulator) -> None:
     drv = driver(emu.port)
     try:
-        q0 = drv.connect().q
+        drv.connect()
         drv.enable()
+        q0 = drv.read().q
         target = q0.copy()
         target[0] += 0.3
         target[1] += 0.2

@@ -7,8 +7,11 @@
 | ``silent:ID`` | motor ID (hex or decimal; PiPER joint 1..6) never answers and ignores frames |
 | ``busoff@T`` | from T the emulator leaves the bus (a bus-off error frame, then silence) |
 | ``overtemp:ID@T`` / ``overcurrent:ID@T`` | motor ID reports that error from T and stops driving |
+| ``overload:ID@T`` | DYNAMIXEL servo ID: an overload error from T (= ``overcurrent``) |
+| ``voltage:ID@T`` | DYNAMIXEL servo ID: input voltage out of its limits from T |
+| ``watchdog:ID@T`` | DYNAMIXEL servo ID: its Bus Watchdog trips at T (as if the host fell silent) |
 | ``freeze:ID@T`` | motor ID's feedback stops changing from T (a stuck encoder) |
-| ``garbage:R`` | R random frames per second on the bus (random ids and lengths) |
+| ``garbage:R`` | R random frames per second on the bus (random ids and lengths; DYNAMIXEL: bytes) |
 | ``stuck:ID@T`` | joint of motor ID stops moving from T (a collision) |
 
 T is seconds since the emulator started (default 0). Units: s, probability in [0, 1].
@@ -23,7 +26,18 @@ from typing import Literal
 from vote_ctrl.errors import VoteCtrlError
 
 FaultKind = Literal[
-    "drop", "delay", "silent", "busoff", "overtemp", "overcurrent", "freeze", "garbage", "stuck"
+    "drop",
+    "delay",
+    "silent",
+    "busoff",
+    "overtemp",
+    "overcurrent",
+    "freeze",
+    "garbage",
+    "stuck",
+    "overload",
+    "voltage",
+    "watchdog",
 ]
 KINDS: tuple[FaultKind, ...] = (
     "drop",
@@ -35,8 +49,20 @@ KINDS: tuple[FaultKind, ...] = (
     "freeze",
     "garbage",
     "stuck",
+    "overload",
+    "voltage",
+    "watchdog",
 )
-_NEEDS_MOTOR = {"silent", "overtemp", "overcurrent", "freeze", "stuck"}
+_NEEDS_MOTOR = {
+    "silent",
+    "overtemp",
+    "overcurrent",
+    "freeze",
+    "stuck",
+    "overload",
+    "voltage",
+    "watchdog",
+}
 _NEEDS_VALUE = {"drop", "delay", "garbage"}
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -28,6 +29,8 @@ READY_MARK = "Ctrl-C stops"
 """The end of ``vote-ctrl emulate``'s ready banner (``vote_ctrl.emulate.app`` prints it)."""
 READY_TIMEOUT_S = 120.0
 """Longest wait for the banner, s: the child imports MuJoCo and Pinocchio first."""
+_PORT_RE = re.compile(r" on (/\S+?)(?: \(link (.+?)\))?; ")
+"""A DYNAMIXEL emulator's banner: `` on /dev/pts/N (link PATH); ``."""
 
 
 class EmulatorStartError(VoteCtrlError):
@@ -36,9 +39,11 @@ class EmulatorStartError(VoteCtrlError):
 
 def emulate_argv(
     robot: str,
-    interface: str,
-    channel: str,
+    interface: str = "",
+    channel: str = "",
     *,
+    port: str | Path | None = None,
+    baud: int | None = None,
     bus: CanConfig | None = None,
     duration_s: float | None = None,
     task: str | None = None,
@@ -46,13 +51,22 @@ def emulate_argv(
     faults: Sequence[str] = (),
     json: bool = False,
 ) -> list[str]:
-    """The ``vote-ctrl emulate`` command line for ``robot`` on ``interface``/``channel``.
+    """The ``vote-ctrl emulate`` command line for ``robot`` on ``interface``/``channel`` (a
+    CAN arm) or with a link to its pty at ``port`` (a DYNAMIXEL arm; ``baud``: the bus's
+    rate, None the robot's).
 
     ``bus``: a driver's ``[can]`` whose bit rates and FD setting the emulator's wire timeline
     must model too (None: the robot's own, as ``vote-ctrl hw`` uses them).
     """
     cmd = [sys.executable, "-m", "vote_ctrl.cli", "emulate", "--robot", robot]
-    cmd += ["--interface", interface, "--can", channel]
+    if interface:
+        cmd += ["--interface", interface]
+    if channel:
+        cmd += ["--can", channel]
+    if port is not None:
+        cmd += ["--port", str(port)]
+    if baud is not None:
+        cmd += ["--set", f"dynamixel.baud={baud}"]
     if bus is not None:
         cmd += ["--set", f"can.fd={str(bus.fd).lower()}", "--set", f"can.bitrate={bus.bitrate}"]
         cmd += ["--set", f"can.data_bitrate={bus.data_bitrate}"]
@@ -67,6 +81,37 @@ def emulate_argv(
     if json:
         cmd.append("--json")
     return cmd
+
+
+def dxl_emulate_argv(
+    robot: str,
+    port: str | Path,
+    *,
+    baud: int | None = None,
+    duration_s: float | None = None,
+    task: str | None = None,
+    scene_port: int | None = None,
+    faults: Sequence[str] = (),
+    json: bool = False,
+) -> list[str]:
+    """The ``vote-ctrl emulate`` command line of a DYNAMIXEL arm with a link to its pty at
+    ``port`` (see :func:`emulate_argv`)."""
+    return emulate_argv(
+        robot,
+        port=port,
+        baud=baud,
+        duration_s=duration_s,
+        task=task,
+        scene_port=scene_port,
+        faults=faults,
+        json=json,
+    )
+
+
+def banner_port(line: str) -> tuple[str, str | None] | None:
+    """(pty, link or None) from a DYNAMIXEL emulator's ready banner; None if it names none."""
+    m = _PORT_RE.search(line)
+    return (m.group(1), m.group(2)) if m else None
 
 
 class EmulatorProcess:
@@ -87,6 +132,11 @@ class EmulatorProcess:
         self.ready_timeout_s = ready_timeout_s
         self.returncode: int | None = None
         self.stdout = ""
+        self.port: str | None = None
+        """A DYNAMIXEL emulator's port from its banner: the link when it made one, else its
+        pty (None: a CAN emulator, or not ready yet)."""
+        self.pty: str | None = None
+        """A DYNAMIXEL emulator's pty slave (/dev/pts/N) from its banner."""
         self._lines: deque[str] = deque(maxlen=200)
         self._ready = threading.Event()
         self._banner = False
@@ -138,6 +188,10 @@ class EmulatorProcess:
         for line in self._proc.stderr:
             self._lines.append(line)
             if READY_MARK in line:
+                found = banner_port(line)
+                if found is not None:
+                    self.pty, link = found
+                    self.port = link or self.pty
                 self._banner = True
                 self._ready.set()
         self._ready.set()  # EOF: the child is gone

@@ -280,7 +280,6 @@ def _run(
         print(
             f"{verdict}; {stop_words(summary['stopped_by'])}; "
             f"{summary['servo_ticks']} servo ticks; "
-            f"{summary['servo_ticks']} servo ticks; "
             f"faults: {len(summary['faults'])}; record {log.path}",
             file=out,
         )

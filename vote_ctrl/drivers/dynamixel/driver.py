@@ -4,7 +4,9 @@ protocol.
 Life cycle (what goes on the bus):
 
 - ``connect()`` reads and writes nothing: it pings every servo of ``[robot.servos]`` (a missing
-  servo or a wrong model number is refused, naming it) and reads each one's control table.
+  servo or a wrong model number is refused, naming it) and reads each one's control table; a
+  servo whose Drive Mode does not yet reverse it as its mounting needs is read mirrored, so
+  the joints come out in the joint frame before bring-up too.
 - ``enable()``: torque off everywhere, then the settings (only those that differ): Return Delay
   Time, Drive Mode (the reverse bit of a reversed servo, the time-profile bit), Operating Mode
   (position; PWM for the gripper), Secondary ID of the shadows, Shutdown (input voltage
@@ -106,6 +108,9 @@ class ServoFeedback:
     fault: int = 0
     replies: int = 0
     table: dict[str, int] = field(default_factory=dict)
+    sign: int = 1
+    """-1 while the servo's Drive Mode reverse bit is not yet what its mounting needs (before
+    ``enable`` writes it): its positions and velocities are mirrored into the joint frame."""
 
 
 def check_rate(shape: TickShape, servo_hz: float, baud: int, max_load: float, what: str) -> float:
@@ -290,6 +295,7 @@ class DynamixelDriver:
                 fb.velocity = table["present_velocity"]
                 fb.current = table["present_current"]
                 fb.hardware_error = table["hardware_error_status"]
+                fb.sign = 1 if bool(table["drive_mode"] & t.DRIVE_REVERSE) == s.reverse else -1
                 fb.t_s = self.clock.now()
         if self.cfg.fast_sync_read == "auto":
             self.fast = min(fws) >= 45
@@ -343,10 +349,15 @@ class DynamixelDriver:
                 if self._read(s, "torque_enable") != 1:
                     raise DriverError(f"{self._name(s)} did not take torque on")
             with self._lock:
+                for fb in self.feedback.values():
+                    fb.sign = 1
                 self._layout = (t.INDIRECT_DATA, TICK_LENGTH)
                 self._goal = goal
                 self._first_command = True
                 self.mode = "enabled"
+        # the feedback from before the Drive Modes were written is in the old frame: one tick
+        # now, so read(), hold() and the first command see the joints as they are
+        self.tick()
 
     def _configure(self, s: ServoSpec) -> None:
         drive = (t.DRIVE_REVERSE if s.reverse else 0) | (
@@ -504,8 +515,8 @@ class DynamixelDriver:
             for s in self.arm:
                 fb = self.feedback[s.dxl_id]
                 j = s.joint_index
-                q[j] = t.tick_to_rad(fb.position)
-                qd[j] = fb.velocity * t.VELOCITY_UNIT_RAD_S
+                q[j] = fb.sign * t.tick_to_rad(fb.position)
+                qd[j] = fb.sign * fb.velocity * t.VELOCITY_UNIT_RAD_S
                 tau[j] = self._torque_nm(s, fb.current)
                 faults[j] = fb.fault
                 stamps.append(fb.t_s)
@@ -572,11 +583,17 @@ class DynamixelDriver:
         self._kick.set()
 
     def set_gripper(self, open_fraction: float) -> None:
-        """Gripper target: open fraction in [0, 1] (1 = open) -> finger position (m)."""
+        """Gripper target: open fraction in [0, 1] (1 = open) -> finger position (m), from the
+        linkage's closed end to the robot's open finger."""
         if not math.isfinite(open_fraction):
             raise ValueError("gripper target must be finite")
+        g = self.robot.gripper
+        f = min(max(open_fraction, 0.0), 1.0)
+        # closed means the linkage's end: the loop squeezes whatever the jaw holds (a target at
+        # the contact would hold it with no force)
+        lo = self.spec.gripper.finger_m(-math.pi / 2)
         with self._lock:
-            self._finger_target_m = self.robot.gripper.finger_target_m(open_fraction)
+            self._finger_target_m = lo + f * (g.open_m - lo)
 
     def hold(self) -> None:
         """Keep the measured pose (the bus thread keeps writing it)."""
