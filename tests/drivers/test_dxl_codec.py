@@ -102,7 +102,7 @@ def test_write_matches_the_sdk(dxl_id: int, address: int, data: bytes) -> None:
     port = RecordingPort()
     PH.writeTxOnly(port, dxl_id, address, len(data), list(data))
     assert [sdk_stuffed(w) for w in port.written] == [p.write(dxl_id, address, data)]
-    (packet,) = p.parse(port.written[0], "instruction")
+    (packet,) = p.parse(p.write(dxl_id, address, data), "instruction")
     assert (packet.dxl_id, packet.inst, packet.params) == (
         dxl_id,
         p.Inst.WRITE,

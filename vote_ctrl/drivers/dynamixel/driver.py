@@ -50,7 +50,7 @@ from vote_ctrl.drivers.dynamixel import protocol as p
 from vote_ctrl.drivers.dynamixel import table as t
 from vote_ctrl.drivers.dynamixel.port import DxlPort, latency_timer_ms
 from vote_ctrl.drivers.dynamixel.settings import DynamixelConfig
-from vote_ctrl.drivers.dynamixel.wire import TickShape, sync_read_bytes
+from vote_ctrl.drivers.dynamixel.wire import BITS_PER_BYTE, TickShape, sync_read_bytes
 from vote_ctrl.robot.model import Robot
 from vote_ctrl.robot.servos import ServoSpec, ServosSpec
 from vote_ctrl.timing.clock import Clock
@@ -319,6 +319,7 @@ class DynamixelDriver:
             for s in self.spec.servos:
                 self._write(s, "torque_enable", 0)
                 self.feedback[s.dxl_id].table["torque_enable"] = 0
+                self._write(s, "bus_watchdog", 0)  # a trip left from before refuses goals
             for s in self.spec.servos:
                 self._configure(s)
             for s in self.spec.servos:
@@ -333,7 +334,11 @@ class DynamixelDriver:
                     )
             goal = {}
             for s in self.arm:
-                goal[s.dxl_id] = self._read(s, "present_position")
+                # an unpowered arm may rest a tick past a limit: the servo refuses such a goal
+                tab = self.feedback[s.dxl_id].table
+                lo, hi = tab.get("min_position_limit", 0), tab.get("max_position_limit", 4095)
+                present = self._read(s, "present_position")
+                goal[s.dxl_id] = min(max(present, lo), hi)
                 self._write(s, "goal_position", goal[s.dxl_id])
             if self.gripper_servo is not None:
                 self._write(self.gripper_servo, "goal_pwm", 0)
@@ -341,9 +346,8 @@ class DynamixelDriver:
                 self._write(s, "torque_enable", 1)
             self._torque = True
             wd = self.cfg.bus_watchdog_ms // 20
-            for s in self.spec.servos:
-                self._write(s, "bus_watchdog", 0)  # clears a trip left from before
-                if wd:
+            if wd:
+                for s in self.spec.servos:
                     self._write(s, "bus_watchdog", wd)
             for s in self.spec.servos:
                 if self._read(s, "torque_enable") != 1:
@@ -426,9 +430,10 @@ class DynamixelDriver:
             torque_off = self.mode == "estopped" and time.monotonic() >= self._estop_until
             pwm = self._gripper_pwm() if self._torque else None
             address, length = self._layout
+        packets = []
         with self._io:
             if torque_off and self._torque:
-                self.port.send(
+                packets.append(
                     p.sync_write(t.addr("torque_enable"), 1, dict.fromkeys(self.ids, b"\0"))
                 )
                 with self._lock:
@@ -437,14 +442,21 @@ class DynamixelDriver:
                 goal = pwm = None
             if goal:
                 goals = {i: p.u32(v) for i, v in goal.items()}
-                self.port.send(p.sync_write(t.addr("goal_position"), 4, goals))
+                packets.append(p.sync_write(t.addr("goal_position"), 4, goals))
             if pwm is not None and self.gripper_servo is not None:
                 pwm_data = {self.gripper_servo.dxl_id: pwm.to_bytes(2, "little", signed=True)}
-                self.port.send(p.sync_write(t.addr("goal_pwm"), 2, pwm_data))
-            self.port.send(p.sync_read(address, length, self.ids, fast=self.fast))
-            shape = TickShape((), len(self.ids), length, self.fast, float(self.cfg.return_delay_us))
+                packets.append(p.sync_write(t.addr("goal_pwm"), 2, pwm_data))
+            packets.append(p.sync_read(address, length, self.ids, fast=self.fast))
+            self.port.send(*packets)
             _, reply_bytes = sync_read_bytes(len(self.ids), length, fast=self.fast)
-            timeout = shape.cycle_s(self.baud) + self.cfg.read_margin_s
+            # the replies come after every byte sent and every servo's Return Delay Time
+            wire_bytes = sum(len(pk) for pk in packets) + reply_bytes
+            delays = 1 if self.fast else len(self.ids)
+            timeout = (
+                wire_bytes * BITS_PER_BYTE / self.baud
+                + delays * self.cfg.return_delay_us * 1e-6
+                + self.cfg.read_margin_s
+            )
             if self.fast:
                 got = self.port.receive([p.BROADCAST_ID], timeout, reply_bytes=reply_bytes)
                 entries: dict[int, tuple[int, bytes]] = {}

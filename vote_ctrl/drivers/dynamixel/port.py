@@ -8,6 +8,8 @@ that came; bytes that are no packet (noise, a cut packet, a bad CRC) are skipped
 
 from __future__ import annotations
 
+import os
+import select
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -50,6 +52,7 @@ class DxlPort:
             self.serial = serial.Serial(path, baud, bytesize=8, parity="N", stopbits=1, timeout=0)
         except (serial.SerialException, OSError, ValueError) as exc:
             raise DriverError(f"cannot open the DYNAMIXEL port {path}: {exc}") from None
+        self._fd = self.serial.fileno()
         self.log = BusLog(record_path) if record_path is not None else None
         self.reader = PacketReader("status")
         self.stats = PortStats()
@@ -58,23 +61,36 @@ class DxlPort:
     def label(self) -> str:
         return f"{self.path} at {self.baud / 1e6:g} Mbit/s"
 
-    def send(self, packet: bytes) -> None:
-        """Write one instruction packet (the input is flushed first)."""
+    def send(self, *packets: bytes) -> None:
+        """Write instruction packets back to back in one write (the input is flushed first):
+        a servo tick's writes and its read request cost one system call."""
         ser = self.serial
-        if ser.in_waiting:
-            stale = ser.read(ser.in_waiting)
+        stale = self._drain()
+        if stale:
             self.stats.junk_bytes += len(stale)
             if self.log is not None:
                 self.log.write("rx", stale)
         self.reader.clear()
+        data = b"".join(packets)
         try:
-            ser.write(packet)
+            ser.write(data)
         except (serial.SerialException, OSError) as exc:
             raise DriverError(f"writing to {self.path} failed: {exc}") from None
-        self.stats.tx_packets += 1
-        self.stats.tx_bytes += len(packet)
+        self.stats.tx_packets += len(packets)
+        self.stats.tx_bytes += len(data)
         if self.log is not None:
-            self.log.write("tx", packet)
+            for packet in packets:
+                self.log.write("tx", packet)
+
+    def _drain(self) -> bytes:
+        """What the input holds now (nothing waits)."""
+        out = b""
+        while select.select([self._fd], [], [], 0)[0]:
+            chunk = os.read(self._fd, 4096)
+            if not chunk:
+                break
+            out += chunk
+        return out
 
     def receive(
         self, ids: Sequence[int], timeout_s: float, *, reply_bytes: int = 0
@@ -84,7 +100,6 @@ class DxlPort:
         the read return the moment they are in)."""
         want = set(ids)
         got: dict[int, Packet] = {}
-        ser = self.serial
         deadline = time.monotonic() + timeout_s
         expected = max(reply_bytes, 11 * len(want))
         received = 0
@@ -94,10 +109,13 @@ class DxlPort:
             if left <= 0:
                 self.stats.timeouts += 1
                 break
-            ser.timeout = left
+            # select + os.read: pyserial's timeout setter reconfigures the port (termios) on
+            # every change, a cost per read the servo tick cannot afford
             try:
-                chunk = ser.read(max(1, expected - received))
-            except (serial.SerialException, OSError) as exc:
+                if not select.select([self._fd], [], [], left)[0]:
+                    continue
+                chunk = os.read(self._fd, max(1, expected - received))
+            except OSError as exc:
                 raise DriverError(f"reading from {self.path} failed: {exc}") from None
             if not chunk:
                 continue

@@ -84,6 +84,8 @@ def crc16(data: bytes | bytearray | memoryview, crc: int = 0) -> int:
 def stuff(body: bytes) -> bytes:
     """``body`` (header..params, no CRC) with a 0xFD added after every ``FF FF FD`` that starts
     at or after the instruction byte (index 7); the LEN field is not updated here."""
+    if b"\xff\xff\xfd" not in body[5:]:
+        return body  # nothing to stuff (the common case)
     out = bytearray(body[:7])
     for i in range(7, len(body)):
         out.append(body[i])
@@ -94,6 +96,8 @@ def stuff(body: bytes) -> bytes:
 
 def unstuff(body: bytes) -> bytes:
     """The inverse of :func:`stuff` on header..params (no CRC)."""
+    if b"\xff\xff\xfd\xfd" not in body[5:]:
+        return body
     out = bytearray(body[:7])
     n = len(body)
     for i in range(7, n):
