@@ -15,6 +15,7 @@ nav:
   - Action spaces: action-spaces.md
   - Scenes and training: scenes.md
   - "Hardware: CAN arms": hardware.md
+  - "Hardware: WidowX (DYNAMIXEL)": servo-bus.md
   - Remote policies: remote.md
   - Measurements:
       - measurements/index.md
@@ -24,6 +25,7 @@ nav:
       - The shipped policies: measurements/policies.md
       - Decoding speed: measurements/decoding.md
       - CAN bus: measurements/can.md
+      - DYNAMIXEL bus: measurements/dxl.md
       - Remote policies: measurements/remote.md
       - Memory over long runs: measurements/memory.md
   - Reference:

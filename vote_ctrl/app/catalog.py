@@ -42,7 +42,14 @@ def robots() -> list[tuple[str, str]]:
     out = []
     for d in sorted(p for p in data_dir("robots").iterdir() if (p / "robot.toml").is_file()):
         r = load_robot(d.name)
-        bus = " (CAN)" if r.description.motors is not None else ""
+        desc = r.description
+        bus = (
+            " (CAN)"
+            if desc.motors is not None
+            else " (DYNAMIXEL)"
+            if desc.servos is not None
+            else ""
+        )
         out.append(
             (d.name, f"{r.n_joints} joints + gripper{bus}: {_first_sentence(d / 'robot.toml')}")
         )

@@ -195,7 +195,7 @@ class DynamixelDriver:
         if timer is not None and timer > 1:
             self.log(
                 f"{cfg.port}: the USB adapter's latency timer is {timer} ms: every reply waits "
-                "for it (set it to 1: docs/hardware.md, 'WidowX on its DYNAMIXEL bus')"
+                "for it (set it to 1: docs/servo-bus.md, 'On a real arm')"
             )
 
     # -- wire ---------------------------------------------------------------------------------
@@ -668,7 +668,9 @@ class DynamixelDriver:
         return out
 
     def check_rows(self) -> list[dict[str, object]]:
-        """One row per servo as ``connect`` read it (``hw --check``)."""
+        """One row per servo as ``connect`` read it (``hw --check``): positions in the joint
+        frame (a servo not yet reversed by its Drive Mode mirrored back; the gripper's is its
+        horn angle)."""
         rows: list[dict[str, object]] = []
         with self._lock:
             for s in self.spec.servos:
@@ -681,7 +683,7 @@ class DynamixelDriver:
                         "id": s.dxl_id,
                         "model": s.model.name,
                         "firmware": self.firmware.get(s.dxl_id),
-                        "position_rad": round(t.tick_to_rad(fb.position), 4),
+                        "position_rad": round(fb.sign * t.tick_to_rad(fb.position), 4),
                         "temperature_c": tab.get("present_temperature"),
                         "voltage_v": round(0.1 * tab.get("present_input_voltage", 0), 1),
                         "torque": bool(tab.get("torque_enable")),

@@ -187,11 +187,13 @@ def fast_sync_status(replies: Sequence[tuple[int, int, bytes]]) -> bytes:
     total = 8 + sum(len(d) + 4 for _, _, d in replies)
     out = bytearray(HEADER + bytes((BROADCAST_ID,)) + (total - 7).to_bytes(2, "little"))
     out.append(STATUS)
+    crc = crc16(out)  # running: each entry's CRC continues it over the bytes since
     for dxl_id, error, data in replies:
-        out.append(error)
-        out.append(dxl_id)
-        out += data
-        out += crc16(out).to_bytes(2, "little")
+        entry = bytes((error, dxl_id)) + data
+        crc = crc16(entry, crc)
+        tail = crc.to_bytes(2, "little")
+        out += entry + tail
+        crc = crc16(tail, crc)
     return bytes(out)
 
 

@@ -17,7 +17,7 @@ class DynamixelConfig:
 
     The baud rate is the servos' own (their Baud Rate register); the adapter is opened at it.
     On an FTDI adapter (the U2D2) the kernel's latency timer (16 ms by default) batches every
-    reply: set it to 1 ms (docs/hardware.md, 'WidowX on its DYNAMIXEL bus').
+    reply: set it to 1 ms (docs/servo-bus.md, 'On a real arm').
     """
 
     port: Annotated[
