@@ -80,22 +80,9 @@ def _ours(
         faulted = any(fb.fault for fb in drv.feedback.values())
     finally:
         drv.close()
-    wire = shape.max_rate_hz(baud)
-    rate = len(times) / elapsed
-    return {
-        "baud": baud,
-        "read": "fast_sync_read" if fast else "sync_read",
-        "backend": "vote-ctrl codec + pyserial",
-        "tick_bytes": shape.n_bytes,
-        "wire_limit_hz": round(wire, 1),
-        "sustained_hz": None if faulted else round(rate, 1),
-        "achieved_hz": round(rate, 1),
-        "of_wire": round(rate / wire, 3),
-        "ticks": len(times),
-        "missed": missed,
-        "tick_us": _us(np.array(times)),
-        "cpu_us_per_tick": round(1e6 * cpu / max(len(times), 1), 1),
-    }
+    return _row(
+        baud, fast, "vote-ctrl codec + pyserial", shape, times, elapsed, cpu, missed, faulted
+    )
 
 
 def _sdk(robot: Robot, port: str, baud: int, fast: bool, seconds: float) -> dict[str, Any] | None:
@@ -124,7 +111,7 @@ def _sdk(robot: Robot, port: str, baud: int, fast: bool, seconds: float) -> dict
         for i in ids:
             read.addParam(i)
         times = []
-        missed = 0
+        missed = run = longest = 0  # failed ticks; the longest run of them (2: a fault)
         t0, cpu0 = time.perf_counter(), time.process_time()
         t_end = t0 + seconds
         while (now := time.perf_counter()) < t_end:
@@ -132,22 +119,40 @@ def _sdk(robot: Robot, port: str, baud: int, fast: bool, seconds: float) -> dict
             pwm.txPacket()
             comm = read.fastSyncRead() if fast else read.txRxPacket()
             times.append(time.perf_counter() - now)
-            missed += comm != sdk.COMM_SUCCESS
+            failed = comm != sdk.COMM_SUCCESS
+            missed += failed
+            run = run + 1 if failed else 0
+            longest = max(longest, run)
         elapsed, cpu = time.perf_counter() - t0, time.process_time() - cpu0
         for s in spec.servos:
             ph.write1ByteTxRx(ph_port, s.dxl_id, t.addr("torque_enable"), 0)
     finally:
         ph_port.closePort()
     shape = TickShape(((len(spec.arm), 4), (1, 2)), len(ids), TICK_LENGTH, fast)
+    return _row(baud, fast, "dynamixel-sdk", shape, times, elapsed, cpu, missed, longest >= 2)
+
+
+def _row(
+    baud: int,
+    fast: bool,
+    backend: str,
+    shape: TickShape,
+    times: list[float],
+    elapsed: float,
+    cpu: float,
+    missed: int,
+    faulted: bool,
+) -> dict[str, Any]:
+    """One row of the module docstring."""
     wire = shape.max_rate_hz(baud)
     rate = len(times) / elapsed
     return {
         "baud": baud,
         "read": "fast_sync_read" if fast else "sync_read",
-        "backend": "dynamixel-sdk",
+        "backend": backend,
         "tick_bytes": shape.n_bytes,
         "wire_limit_hz": round(wire, 1),
-        "sustained_hz": round(rate, 1) if missed == 0 else None,
+        "sustained_hz": None if faulted else round(rate, 1),
         "achieved_hz": round(rate, 1),
         "of_wire": round(rate / wire, 3),
         "ticks": len(times),

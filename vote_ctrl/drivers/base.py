@@ -22,6 +22,20 @@ class DriverError(VoteCtrlError):
     state."""
 
 
+def command_arrays(q: object, qd: object, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``q``, ``qd`` as float64 arrays of shape (n,); ValueError unless both are finite and of
+    that shape (a command a driver refuses never reaches the bus)."""
+    q_arr = np.asarray(q, dtype=np.float64)
+    qd_arr = np.asarray(qd, dtype=np.float64)
+    if (
+        q_arr.shape != (n,)
+        or qd_arr.shape != (n,)
+        or not (np.isfinite(q_arr).all() and np.isfinite(qd_arr).all())
+    ):
+        raise ValueError(f"command needs finite q, qd of shape ({n},)")
+    return q_arr, qd_arr
+
+
 @dataclass(frozen=True)
 class JointState:
     """Measured state of the arm at clock time ``t_s``.

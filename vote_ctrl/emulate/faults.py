@@ -20,6 +20,7 @@ T is seconds since the emulator started (default 0). Units: s, probability in [0
 from __future__ import annotations
 
 import math
+import typing
 from dataclasses import dataclass
 from typing import Literal
 
@@ -39,20 +40,7 @@ FaultKind = Literal[
     "voltage",
     "watchdog",
 ]
-KINDS: tuple[FaultKind, ...] = (
-    "drop",
-    "delay",
-    "silent",
-    "busoff",
-    "overtemp",
-    "overcurrent",
-    "freeze",
-    "garbage",
-    "stuck",
-    "overload",
-    "voltage",
-    "watchdog",
-)
+KINDS: tuple[FaultKind, ...] = typing.get_args(FaultKind)
 _NEEDS_MOTOR = {
     "silent",
     "overtemp",

@@ -30,7 +30,12 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from vote_ctrl.drivers.base import FIRST_COMMAND_TOL_RAD, DriverError, JointState
+from vote_ctrl.drivers.base import (
+    FIRST_COMMAND_TOL_RAD,
+    DriverError,
+    JointState,
+    command_arrays,
+)
 from vote_ctrl.drivers.can.airtime import bus_load, max_rate_hz
 from vote_ctrl.drivers.can.bus import CanBus
 from vote_ctrl.drivers.can.settings import CanConfig
@@ -271,14 +276,7 @@ class CanDriver:
         """``q``, ``qd`` as float64 (n,); ValueError unless both are finite and of that shape.
         A command the driver refuses never reaches the bus."""
         self._require("command", "enabled")
-        q_arr = np.asarray(q, dtype=np.float64)
-        qd_arr = np.asarray(qd, dtype=np.float64)
-        if (
-            q_arr.shape != (self.n,)
-            or qd_arr.shape != (self.n,)
-            or not (np.isfinite(q_arr).all() and np.isfinite(qd_arr).all())
-        ):
-            raise ValueError(f"command needs finite q, qd of shape ({self.n},)")
+        q_arr, qd_arr = command_arrays(q, qd, self.n)
         self.check_first_command(q_arr)
         return q_arr, qd_arr
 

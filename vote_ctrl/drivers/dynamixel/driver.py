@@ -45,7 +45,12 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from vote_ctrl.drivers.base import FIRST_COMMAND_TOL_RAD, DriverError, JointState
+from vote_ctrl.drivers.base import (
+    FIRST_COMMAND_TOL_RAD,
+    DriverError,
+    JointState,
+    command_arrays,
+)
 from vote_ctrl.drivers.dynamixel import protocol as p
 from vote_ctrl.drivers.dynamixel import table as t
 from vote_ctrl.drivers.dynamixel.port import DxlPort, latency_timer_ms
@@ -569,14 +574,7 @@ class DynamixelDriver:
         (position servos)."""
         if self.mode != "enabled":
             raise DriverError(f"command() in state {self.mode!r} (allowed: enabled)")
-        q_arr = np.asarray(q, dtype=np.float64)
-        qd_arr = np.asarray(qd, dtype=np.float64)
-        if (
-            q_arr.shape != (self.n,)
-            or qd_arr.shape != (self.n,)
-            or not (np.isfinite(q_arr).all() and np.isfinite(qd_arr).all())
-        ):
-            raise ValueError(f"command needs finite q, qd of shape ({self.n},)")
+        q_arr, _ = command_arrays(q, qd, self.n)
         if self._first_command:
             self._first_command = False
             err = np.abs(q_arr - self.state().q)
