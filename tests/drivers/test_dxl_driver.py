@@ -231,6 +231,11 @@ def test_a_rate_beyond_the_wire_is_refused_naming_the_ceiling(emu: DxlEmulator) 
         DynamixelDriver(ROBOT, cfg, 1000.0, WallClock())
 
 
+def test_a_baud_rate_no_servo_runs_at_is_refused(emu: DxlEmulator) -> None:
+    with pytest.raises(DriverError, match=r"dynamixel.baud 250000: the servos run at one of"):
+        driver(emu.port, baud=250_000)
+
+
 def test_a_port_that_does_not_exist_is_one_line(tmp_path: Path) -> None:
     with pytest.raises(DriverError, match="cannot open the DYNAMIXEL port"):
         driver(str(tmp_path / "ttyUSB9"))

@@ -172,6 +172,9 @@ class DynamixelDriver:
         self.clock = clock
         self.log = log or (lambda msg: warnings.warn(msg, stacklevel=3))
         self.baud = cfg.baud or servos.baud
+        if self.baud not in t.BAUD_CODES:
+            rates = ", ".join(f"{b:g}" for b in t.BAUD_CODES)
+            raise DriverError(f"dynamixel.baud {self.baud}: the servos run at one of {rates} bit/s")
         self.n = robot.n_joints
         self.ids = [s.dxl_id for s in servos.servos]
         self.arm = servos.arm
