@@ -422,6 +422,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         quiet=args.quiet,
         latencies=parse_latencies(args.latency_ms) if args.latency_ms is not None else None,
         executions=parse_executions(args.execution) if args.execution is not None else None,
+        workers=args.workers,
     )
     return eval_command(_resolve(args), opts)
 
@@ -804,6 +805,14 @@ def _eval_parser(sub: Any) -> None:
         "--out",
         metavar="DIR",
         help="where to save table.md/table.json (default: the run directory)",
+    )
+    ev.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        metavar="N",
+        help="worker processes, each running whole episodes (1: all in this one); the table "
+        "and the records are those of --workers 1, merged in seed order",
     )
     ev.set_defaults(handler=_cmd_eval, task=DEFAULT_TASK)
 

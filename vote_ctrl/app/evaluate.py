@@ -8,22 +8,29 @@ A sweep (``--latency-ms`` with several values, ``--execution sync,async``; see
 :mod:`vote_ctrl.app.sweep`) runs every ensemble in every (latency, execution) cell on the same
 seeds; the table's rows are then ``policy @ latency execution``, and the sweep's Markdown table
 and PNG plot show success (Wilson 95 %) and steps to success against latency.
+
+Every series is planned first (:class:`_Planned`); ``--workers 1`` runs them in this process,
+``--workers N`` runs their episodes as jobs on N processes (:mod:`vote_ctrl.app.eval_workers`)
+and records what comes back exactly as the sequential run does, series by series in order.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from vote_ctrl.app.eval_workers import EvalPlan, EvalSeries, run_parallel
 from vote_ctrl.app.policy import policy_inference
-from vote_ctrl.app.sim import run_episodes, setup
-from vote_ctrl.app.summary import summarize
+from vote_ctrl.app.sim import SimSetup, run_episodes, setup
+from vote_ctrl.app.summary import Series, summarize
 from vote_ctrl.app.sweep import (
     SWEEP_PLOT,
     SWEEP_TABLE,
@@ -159,6 +166,9 @@ class EvalOptions:
     """Latency cells (None: the configuration's latency, one cell)."""
     executions: list[str] | None = None
     """Execution cells (None: the configuration's ``execution.mode``)."""
+    workers: int = 1
+    """Worker processes running the episodes (1: all in this process; see
+    :mod:`vote_ctrl.app.eval_workers`)."""
 
 
 def _latency_label(config: Config) -> str:
@@ -177,6 +187,55 @@ def _latency_ms(config: Config) -> float:
     ) * 1e3
 
 
+@dataclass
+class _Planned:
+    """One series of the eval as planned: its row, labels and the configuration it runs."""
+
+    policy: int
+    label: str
+    row: dict[str, Any]
+    ens: str
+    ccfg: Config
+    """The cell's configuration (latency, execution); ``config`` adds the ensemble."""
+    config: Config
+    sub: Path
+
+
+def _run_sequential(
+    planned: list[_Planned],
+    setups: list[SimSetup],
+    seeds: list[int],
+    *,
+    stop: StopRequest,
+    quiet: bool,
+    finish: Callable[[int, Series], None],
+) -> None:
+    """Every series in this process, one policy's inference at a time."""
+    for _, group in itertools.groupby(enumerate(planned), key=lambda kp: kp[1].policy):
+        if stop.requested:
+            break
+        items = list(group)
+        s = setups[items[0][1].policy]
+        with policy_inference(s.config, s.host) as inference:
+            for k, p in items:
+                if stop.requested:
+                    break
+                s.config = p.config
+                p.sub.mkdir(parents=True, exist_ok=True)
+                series = run_episodes(
+                    s,
+                    seeds,
+                    inference,
+                    run_dir=p.sub,
+                    # the failures are kept (and an interrupted one)
+                    keep=lambda ep: not ep.success,
+                    stop=stop,
+                    label=f"{p.row['policy']} {p.ens}",
+                    quiet=quiet,
+                )
+                finish(k, series)
+
+
 def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
     ensembles = list(args.ensembles)
     settings = {e: _ensemble_settings(e) for e in ensembles}
@@ -186,6 +245,8 @@ def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
             f"--ensembles: unknown {bad}; choose from {', '.join(ENSEMBLES)} "
             "(vote:paper / vote:upstream pick the tie rule)"
         )
+    if args.workers < 1:
+        raise VoteCtrlError(f"--workers {args.workers}: expected 1 or more worker processes")
     noise = parse_noise(args.noise)
     if args.out is not None:
         check_output_dir(args.out, "eval --out", may_exist=True)
@@ -199,7 +260,6 @@ def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
     with log.failed_on_error():
         seeds = [base.run.seed + i for i in range(args.episodes)]
         out = sys.stderr if args.json else sys.stdout
-        rows: list[dict[str, Any]] = []
         t0 = time.perf_counter()
         task_name = ""
         stop = StopRequest()
@@ -208,12 +268,50 @@ def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
         cells = [(lat, exe) for lat in lats for exe in exes]
         sweep = len(cells) > 1
         sweep_cells: list[dict[str, Any]] = []
+        all_rows: list[dict[str, Any]] = []
+        planned: list[_Planned] = []
+        setups: list[SimSetup] = []
+        sources: list[ResolvedConfig] = []
+
+        def finish(k: int, series: Series) -> None:
+            """Record series ``k`` (its summary.json, its cell of the row and of the sweep)."""
+            p = planned[k]
+            ens, row = p.ens, p.row
+            sm = summarize(series)
+            RunLog(p.sub).write_json("summary", sm | {"per_episode": series.rows})
+            row["success"][ens] = sm["success_rate"]
+            row["episodes"][ens] = sm["episodes"]
+            row["steps_to_success"][ens] = sm["steps_to_success_mean"]
+            row["stale_dropped"][ens] = sm["stale_dropped"]
+            row["safety_interventions"][ens] = sm["safety_interventions"]
+            k_ok = round(sm["success_rate"] * sm["episodes"])
+            sweep_cells.append(
+                {
+                    "policy": p.label,
+                    "latency": _latency_label(p.ccfg),
+                    "latency_ms": _latency_ms(p.ccfg),
+                    "execution": p.ccfg.execution.mode,
+                    "ensemble": ens,
+                    "episodes": sm["episodes"],
+                    "successes": k_ok,
+                    "success_rate": sm["success_rate"],
+                    "wilson95": list(wilson_interval(k_ok, sm["episodes"])),
+                    "steps_to_success_mean": sm["steps_to_success_mean"],
+                    "dir": p.sub.name,
+                }
+            )
+            print(
+                f"{row['policy']:>24} {ens:>9}: success "
+                f"{sm['success_rate'] * 100:5.1f}% of {sm['episodes']}",
+                file=out,
+            )
+
         with stop_signals(stop):
-            for policy in policies:
-                if stop.requested:
-                    break
+            for pi, policy in enumerate(policies):
                 cfg = _with(base, policy={"name": policy})
-                s = setup(dataclasses.replace(resolved, config=cfg))
+                sources.append(dataclasses.replace(resolved, config=cfg))
+                s = setup(sources[-1])
+                setups.append(s)
                 if len(policies) == 1 and s.resolved is not None:
                     # what ran: a checkpoint's own chunk size, image size and camera
                     log.write_config(s.resolved)
@@ -225,75 +323,44 @@ def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
                     if is_remote(s.policy_name)
                     else Path(s.policy_name).name
                 )
-                with policy_inference(s.config, s.host) as inference:
-                    for lat, exe in cells:
-                        if stop.requested:
-                            break
-                        ccfg = _with(
-                            cfg,
-                            latency=lat.keys if lat is not None else {},
-                            execution={"mode": exe} if exe is not None else {},
-                        )
-                        cell = f"{_latency_label(ccfg)} {ccfg.execution.mode}"
-                        row_label = f"{label} @ {cell}" if sweep else label
-                        row: dict[str, Any] = {
-                            "policy": row_label,
-                            "path": s.policy_name,
-                            "success": {},
-                            "steps_to_success": {},
-                            "stale_dropped": {},
-                            "safety_interventions": {},
-                            "episodes": {},
-                        }
-                        for ens in ensembles:
-                            if stop.requested:
-                                break
-                            s.config = _with(ccfg, ensemble=settings[ens] or {})
-                            name = f"{label.replace(' ', '_')}-{ens.replace(':', '_')}"
-                            if sweep:
-                                name += "-" + cell.replace(" ", "_").replace(",", "")
-                            sub = log.path / name
-                            sub.mkdir(parents=True, exist_ok=True)
-                            series = run_episodes(
-                                s,
-                                seeds,
-                                inference,
-                                run_dir=sub,
-                                # the failures are kept (and an interrupted one)
-                                keep=lambda ep: not ep.success,
-                                stop=stop,
-                                label=f"{row_label} {ens}",
-                                quiet=args.quiet,
-                            )
-                            sm = summarize(series)
-                            RunLog(sub).write_json("summary", sm | {"per_episode": series.rows})
-                            row["success"][ens] = sm["success_rate"]
-                            row["episodes"][ens] = sm["episodes"]
-                            row["steps_to_success"][ens] = sm["steps_to_success_mean"]
-                            row["stale_dropped"][ens] = sm["stale_dropped"]
-                            row["safety_interventions"][ens] = sm["safety_interventions"]
-                            k = round(sm["success_rate"] * sm["episodes"])
-                            sweep_cells.append(
-                                {
-                                    "policy": label,
-                                    "latency": _latency_label(ccfg),
-                                    "latency_ms": _latency_ms(ccfg),
-                                    "execution": ccfg.execution.mode,
-                                    "ensemble": ens,
-                                    "episodes": sm["episodes"],
-                                    "successes": k,
-                                    "success_rate": sm["success_rate"],
-                                    "wilson95": list(wilson_interval(k, sm["episodes"])),
-                                    "steps_to_success_mean": sm["steps_to_success_mean"],
-                                    "dir": sub.name,
-                                }
-                            )
-                            print(
-                                f"{row_label:>24} {ens:>9}: success "
-                                f"{sm['success_rate'] * 100:5.1f}% of {sm['episodes']}",
-                                file=out,
-                            )
-                        rows.append(row)
+                for lat, exe in cells:
+                    ccfg = _with(
+                        cfg,
+                        latency=lat.keys if lat is not None else {},
+                        execution={"mode": exe} if exe is not None else {},
+                    )
+                    cell = f"{_latency_label(ccfg)} {ccfg.execution.mode}"
+                    row: dict[str, Any] = {
+                        "policy": f"{label} @ {cell}" if sweep else label,
+                        "path": s.policy_name,
+                        "success": {},
+                        "steps_to_success": {},
+                        "stale_dropped": {},
+                        "safety_interventions": {},
+                        "episodes": {},
+                    }
+                    all_rows.append(row)
+                    for ens in ensembles:
+                        name = f"{label.replace(' ', '_')}-{ens.replace(':', '_')}"
+                        if sweep:
+                            name += "-" + cell.replace(" ", "_").replace(",", "")
+                        config = _with(ccfg, ensemble=settings[ens] or {})
+                        planned.append(_Planned(pi, label, row, ens, ccfg, config, log.path / name))
+            if args.workers == 1:
+                _run_sequential(planned, setups, seeds, stop=stop, quiet=args.quiet, finish=finish)
+            elif not stop.requested:
+                plan = EvalPlan(
+                    sources, [EvalSeries(p.policy, p.config, p.sub) for p in planned], seeds
+                )
+                run_parallel(
+                    plan,
+                    workers=args.workers,
+                    stop=stop,
+                    on_series=finish,
+                    label=f"eval, {args.workers} workers",
+                    quiet=args.quiet,
+                )
+        rows = [r for r in all_rows if r["success"]]  # the (policy, cell) rows that ran
         table = {
             "task": task_name,
             "ensembles": ensembles,
