@@ -14,6 +14,8 @@ nav:
   - Execution under latency: execution.md
   - Action spaces: action-spaces.md
   - Scenes and training: scenes.md
+  - "Datasets: LeRobot v3.0": datasets.md
+  - "Scaling evaluation": scaling.md
   - "Hardware: CAN arms": hardware.md
   - "Hardware: WidowX (DYNAMIXEL)": servo-bus.md
   - Remote policies: remote.md

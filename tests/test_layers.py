@@ -31,6 +31,7 @@ LAYERS: dict[str, int] = {
     "progress": 0,
     "paths": 0,
     "robot": 1,
+    "datasets": 1,  # other stacks' dataset formats (numpy and pyarrow only)
     "control": 2,
     "policy": 2,
     "drivers": 2,
@@ -218,14 +219,19 @@ COMMAND_MODULES = {
     "vote_ctrl.app.sim",
     "vote_ctrl.app.evaluate",
     "vote_ctrl.app.collect",
+    "vote_ctrl.app.export",
     "vote_ctrl.hw.app",
     "vote_ctrl.serve.app",
     "vote_ctrl.emulate.app",
 }
-# bench loop times the sim command's own episodes (setup and series): allowed by name
+# bench loop times the sim command's own episodes (setup and series), and eval's own modules
+# (its workers, its sweep files) run sim's episodes and eval's cells: allowed by name
 COMMAND_USES = {
     ("vote_ctrl.bench.loop", "vote_ctrl.app.sim"),
     ("vote_ctrl.app.evaluate", "vote_ctrl.app.sim"),
+    ("vote_ctrl.app.eval_workers", "vote_ctrl.app.sim"),
+    ("vote_ctrl.app.eval_sweep", "vote_ctrl.app.evaluate"),
+    ("vote_ctrl.app.sweep_file", "vote_ctrl.app.evaluate"),
 }
 
 

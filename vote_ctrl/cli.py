@@ -406,15 +406,68 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     return sim_command(_resolve(args), opts)
 
 
+_EVAL_DEFAULT_ENSEMBLES = "none,temporal,adaptive,average,vote"
+# The eval flags a sweep file replaces (its axes and its task), as typed.
+_SWEEP_AXES = {
+    "policy": "--policy",
+    "ensembles": "--ensembles",
+    "latency_ms": "--latency-ms",
+    "execution": "--execution",
+    "shift": "--shift",
+    "episodes": "--episodes",
+    "seed": "--seed",
+    "robot": "--robot",
+    "task": "--task",
+}
+
+
+def _cmd_eval_sweep(args: argparse.Namespace) -> int:
+    """``eval --sweep FILE``: every cell of the file (:mod:`vote_ctrl.app.eval_sweep`)."""
+    from vote_ctrl.app.eval_sweep import SweepOptions, sweep_command
+    from vote_ctrl.app.sweep_file import load_sweep
+
+    given = [flag for attr, flag in _SWEEP_AXES.items() if getattr(args, attr, None)]
+    if given:
+        raise VoteCtrlError(
+            f"{given[0]}: not with --sweep (the sweep file {args.sweep} names the axes, the "
+            "seeds, the robot and the task)"
+        )
+    sweep = load_sweep(Path(args.sweep))
+    args.robot, args.task = sweep.file.robot, sweep.file.task or DEFAULT_TASK
+    user = list(args.overrides)
+
+    def resolve(shift: list[str]) -> ResolvedConfig:
+        from vote_ctrl.sim.variation import shift_overrides
+
+        args.flags = _sim_flags(args)
+        args.overrides = [*shift_overrides(shift), *user]
+        return _resolve(args)
+
+    opts = SweepOptions(
+        out=Path(args.out) if args.out else None,
+        noise=args.noise,
+        workers=args.workers,
+        cluster=args.cluster,
+        quiet=args.quiet,
+        json=args.json,
+    )
+    return sweep_command(sweep, resolve, opts)
+
+
 def _cmd_eval(args: argparse.Namespace) -> int:
     from vote_ctrl.app.evaluate import EvalOptions, eval_command
 
+    if args.sweep is not None:
+        return _cmd_eval_sweep(args)
+    args.task = args.task or DEFAULT_TASK
+    args.episodes = 20 if args.episodes is None else args.episodes
     args.flags = _sim_flags(args)
     args.overrides = [*_shift_overrides(args), *args.overrides]
     from vote_ctrl.app.sweep import parse_executions, parse_latencies
 
+    ensembles = args.ensembles if args.ensembles is not None else _EVAL_DEFAULT_ENSEMBLES
     opts = EvalOptions(
-        ensembles=[e.strip() for e in args.ensembles.split(",") if e.strip()],
+        ensembles=[e.strip() for e in ensembles.split(",") if e.strip()],
         episodes=args.episodes,
         noise=args.noise,
         out=Path(args.out) if args.out else None,
@@ -423,6 +476,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         latencies=parse_latencies(args.latency_ms) if args.latency_ms is not None else None,
         executions=parse_executions(args.execution) if args.execution is not None else None,
         workers=args.workers,
+        cluster=args.cluster,
     )
     return eval_command(_resolve(args), opts)
 
@@ -788,14 +842,13 @@ def _sim_parser(sub: Any) -> None:
 def _eval_parser(sub: Any) -> None:
     ev = sub.add_parser("eval", help="compare ensembles on the same seeds (success table)")
     _episode_args(ev, policy_help="as for sim; several, comma-separated, make several rows")
-    default = "none,temporal,adaptive,average,vote"
+    default = _EVAL_DEFAULT_ENSEMBLES
     ev.add_argument(
         "--ensembles",
-        default=default,
         help=f"comma-separated, from {', '.join(ENSEMBLES)} ({default}); "
         "vote:paper / vote:upstream pick the tie rule, :6d / :7d the dims",
     )
-    ev.add_argument("--episodes", type=int, default=20, help="episodes per ensemble (20)")
+    ev.add_argument("--episodes", type=int, help="episodes per ensemble (20)")
     ev.add_argument(
         "--noise",
         metavar="MODEL",
@@ -814,7 +867,20 @@ def _eval_parser(sub: Any) -> None:
         help="worker processes, each running whole episodes (1: all in this one); the table "
         "and the records are those of --workers 1, merged in seed order",
     )
-    ev.set_defaults(handler=_cmd_eval, task=DEFAULT_TASK)
+    ev.add_argument(
+        "--cluster",
+        metavar="auto|ray://HOST:PORT",
+        help="run the episodes as Ray tasks: auto (a local cluster, or RAY_ADDRESS) or a "
+        'cluster\'s address (pip install "vote-ctrl[ray]")',
+    )
+    ev.add_argument(
+        "--sweep",
+        metavar="FILE",
+        help="a sweep file (TOML: policies, ensembles, executions, latencies_ms, shifts, "
+        "episodes/seed or seeds, robot, task, noise): every cell into --out DIR/<cell>; a "
+        "re-run skips the finished cells",
+    )
+    ev.set_defaults(handler=_cmd_eval)  # the task: --task, the sweep file's or the default
 
 
 def _collect_parser(sub: Any) -> None:
@@ -857,7 +923,12 @@ def _collect_parser(sub: Any) -> None:
 
 def _train_parser(sub: Any) -> None:
     tr = sub.add_parser("train", help="train a VOTE policy on recorded demonstrations")
-    tr.add_argument("--data", metavar="DIR", help="dataset written by `vote-ctrl collect`")
+    tr.add_argument(
+        "--data",
+        metavar="DIR",
+        help="dataset written by `vote-ctrl collect`, or lerobot:DIR for a LeRobotDataset v3.0 "
+        "(features observation.images.image, observation.state, action)",
+    )
     tr.add_argument(
         "--out",
         metavar="DIR",
@@ -872,6 +943,23 @@ def _train_parser(sub: Any) -> None:
         help="start afresh in an existing training directory (its best/, last/ and log go)",
     )
     tr.set_defaults(handler=_cmd_train)
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from vote_ctrl.app.export import export_command
+
+    return export_command(Path(args.src), Path(args.out), fmt=args.format, overwrite=args.overwrite)
+
+
+def _export_parser(sub: Any) -> None:
+    ex = sub.add_parser("export", help="write a collected dataset in another stack's format")
+    ex.add_argument("src", metavar="SRC", help="dataset written by `vote-ctrl collect`")
+    ex.add_argument(
+        "--format", choices=("lerobot",), default="lerobot", help="LeRobotDataset v3.0 (lerobot)"
+    )
+    ex.add_argument("--out", metavar="DIR", required=True, help="the exported dataset's folder")
+    ex.add_argument("--overwrite", action="store_true", help="replace an existing --out folder")
+    ex.set_defaults(handler=_cmd_export)
 
 
 def _cmd_list(args: argparse.Namespace) -> int:
@@ -970,6 +1058,7 @@ def build_parser() -> argparse.ArgumentParser:
     rep.set_defaults(handler=_cmd_report)
     _collect_parser(sub)
     _train_parser(sub)
+    _export_parser(sub)
     _can_parsers(sub)
     _serve_parser(sub)
     ls = sub.add_parser(

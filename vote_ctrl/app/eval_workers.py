@@ -97,9 +97,11 @@ def _one_cpu(index: int) -> None:
 
 
 @contextlib.contextmanager
-def _policy(plan: EvalPlan, policy: int, report: Any, index: int) -> Iterator[tuple[Any, Any]]:
+def policy_setup(
+    plan: EvalPlan, policy: int, note: Callable[[str], None]
+) -> Iterator[tuple[Any, Any]]:
     """The setup and the started inference of ``policy`` in this process. The setup's
-    warnings are the parent's (it printed them); the inference's are sent to it."""
+    warnings are the parent's (it printed them); the inference's go to ``note``."""
     from vote_ctrl.app.policy import policy_inference
     from vote_ctrl.app.sim import setup
 
@@ -110,13 +112,50 @@ def _policy(plan: EvalPlan, policy: int, report: Any, index: int) -> Iterator[tu
         with contextlib.redirect_stderr(said):
             inference = held.enter_context(policy_inference(s.config, s.host))
         if said.getvalue():
-            report.put(("note", index, said.getvalue()))
+            note(said.getvalue())
         yield s, inference
 
 
-def _work(plan: EvalPlan, counter: Any, report: Any, index: int, stop: StopRequest) -> None:
+@dataclass(frozen=True)
+class EpisodeResult:
+    """What one job reports: its summary row, chunk latencies (s), whether the arm was
+    brought to rest, and why it was interrupted ("" when it was not)."""
+
+    job: int
+    row: dict[str, Any]
+    latencies_s: np.ndarray
+    rested: bool
+    interrupted: str
+
+
+def run_job(
+    plan: EvalPlan,
+    job: int,
+    s: Any,
+    inference: Any,
+    *,
+    stop: StopRequest | None = None,
+    run_dir: Path | None = None,
+) -> EpisodeResult:
+    """Episode ``job`` of ``plan`` on the setup ``s`` (of its series' policy) and its
+    ``inference``, as :func:`~vote_ctrl.app.sim.run_episodes` runs it; written when it failed
+    as ``episode_NNN`` under ``run_dir`` (default: its series' run directory)."""
     from vote_ctrl.record import chunk_latencies_s
     from vote_ctrl.sim.session import run_episode
+
+    series = plan.series[job // len(plan.seeds)]
+    i = job % len(plan.seeds)
+    ep = run_episode(series.config, s.robot, s.scene, s.task, inference, plan.seeds[i], stop=stop)
+    if not ep.success:  # the failures are kept (and an interrupted one)
+        ep.write(run_dir or series.run_dir, i, series.config)
+    how = "brought to rest" if ep.rested else "e-stopped"
+    note = f"{ep.run.loop.stopped_by}: the arm was {how}" if ep.run.loop.interrupted else ""
+    return EpisodeResult(job, ep.summary(), chunk_latencies_s(ep.run.chunks), ep.rested, note)
+
+
+def _work(plan: EvalPlan, counter: Any, report: Any, index: int, stop: StopRequest) -> None:
+    def note(text: str) -> None:
+        report.put(("note", index, text))
 
     with contextlib.ExitStack() as held:
         current = -1
@@ -126,37 +165,17 @@ def _work(plan: EvalPlan, counter: Any, report: Any, index: int, stop: StopReque
             if j is None:
                 break
             series = plan.series[j // len(plan.seeds)]
-            i = j % len(plan.seeds)
             if series.policy != current:
                 held.close()
-                s, inference = held.enter_context(_policy(plan, series.policy, report, index))
+                s, inference = held.enter_context(policy_setup(plan, series.policy, note))
                 current = series.policy
                 if stop.requested:  # a signal while the policy started: the job is not run
                     break
             assert s is not None and inference is not None
-            ep = run_episode(
-                series.config, s.robot, s.scene, s.task, inference, plan.seeds[i], stop=stop
-            )
-            if not ep.success:  # the failures are kept (and an interrupted one)
-                ep.write(series.run_dir, i, series.config)
-            interrupted = ep.run.loop.interrupted
-            report.put(
-                (
-                    "episode",
-                    index,
-                    j,
-                    ep.summary(),
-                    chunk_latencies_s(ep.run.chunks),
-                    ep.rested,
-                    f"{ep.run.loop.stopped_by}: the arm was "
-                    f"{'brought to rest' if ep.rested else 'e-stopped'}"
-                    if interrupted
-                    else "",
-                )
-            )
-            if interrupted:
+            r = run_job(plan, j, s, inference, stop=stop)
+            report.put(("episode", index, j, r.row, r.latencies_s, r.rested, r.interrupted))
+            if r.interrupted:
                 break
-            del ep
 
 
 def _worker(plan: EvalPlan, counter: Any, report: Any, index: int) -> None:
@@ -184,14 +203,16 @@ def _worker(plan: EvalPlan, counter: Any, report: Any, index: int) -> None:
 # -- the parent --------------------------------------------------------------------------------
 
 
-class _Gather:
-    """The rows reported so far, handed on per series in series order."""
+class Gather:
+    """The rows reported so far, handed on per series in series order: ``on_series(k,
+    series)``, or ``on_series(k, series, failed)`` when jobs of it failed (``failed``: their
+    ``{"seed", "error"}``)."""
 
-    def __init__(self, plan: EvalPlan, on_series: Callable[[int, Series], None]) -> None:
+    def __init__(self, plan: EvalPlan, on_series: Callable[..., None]) -> None:
         self.plan = plan
         self.on_series = on_series
         n = len(plan.seeds)
-        self.rows: list[list[tuple[dict[str, Any], np.ndarray, bool] | None]] = [
+        self.rows: list[list[tuple[dict[str, Any], np.ndarray, bool] | str | None]] = [
             [None] * n for _ in plan.series
         ]
         self.next = 0
@@ -203,6 +224,16 @@ class _Gather:
         self.rows[job // n][job % n] = (row, latencies_s, rested)
         self.done += 1
         self.successes += bool(row["success"]) and not row["interrupted"]
+        self._flush_ready()
+
+    def add_failed(self, job: int, error: str) -> None:
+        """Job ``job`` failed (after its retry): recorded, not counted."""
+        n = len(self.plan.seeds)
+        self.rows[job // n][job % n] = error
+        self.done += 1
+        self._flush_ready()
+
+    def _flush_ready(self) -> None:
         while self.next < len(self.plan.series) and all(
             r is not None for r in self.rows[self.next]
         ):
@@ -210,14 +241,22 @@ class _Gather:
 
     def flush_next(self) -> None:
         """Hand on the next series (what of it ran; nothing when none of it did)."""
-        got = [r for r in self.rows[self.next] if r is not None]
-        if got:
+        got = [r for r in self.rows[self.next] if r is not None and not isinstance(r, str)]
+        failed = [
+            {"seed": self.plan.seeds[i], "error": r}
+            for i, r in enumerate(self.rows[self.next])
+            if isinstance(r, str)
+        ]
+        if got or failed:
             series = Series()
             for row, lat, rested in got:
                 series.rows.append(row)
                 series.latencies_s.append(lat)
                 series.rested = rested
-            self.on_series(self.next, series)
+            if failed:
+                self.on_series(self.next, series, failed)
+            else:
+                self.on_series(self.next, series)
         self.next += 1
 
     def flush_rest(self) -> None:
@@ -267,7 +306,7 @@ def run_parallel(
             p.start()
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, mask)
-    gather = _Gather(plan, on_series)
+    gather = Gather(plan, on_series)
     bar = TextProgressBar(plan.jobs, label=label, stream=sys.stderr, line_interval_s=0.0)
     notes: set[str] = set()
     errors: list[tuple[bool, str]] = []
@@ -333,4 +372,4 @@ def _second(stop: StopRequest) -> int | None:
     return int(signal.Signals[stop.second]) if stop.second else None
 
 
-__all__ = ["EvalPlan", "EvalSeries", "run_parallel"]
+__all__ = ["EpisodeResult", "EvalPlan", "EvalSeries", "policy_setup", "run_job", "run_parallel"]

@@ -142,7 +142,14 @@ def markdown_table(table: dict[str, Any]) -> str:
         f"{table['seeds'][0]}..{table['seeds'][-1]}, the same for every cell); task "
         f"{table['task']}, noise {table['noise']}, latency {table['latency']}."
     )
-    if partial or table.get("stopped_by", "completed") != "completed":
+    failed = table.get("failed_jobs") or []
+    if failed:
+        lines.append(
+            f"{len(failed)} episode job(s) failed twice (retried once) and are not counted: "
+            + "; ".join(_failed_line(f) for f in failed)
+            + "."
+        )
+    if table.get("stopped_by", "completed") != "completed" or (partial and not failed):
         lines.append(
             f"Stopped by {table.get('stopped_by')}: '-' cells did not run; a cell "
             "marked (n ep.) ran n episodes to their end (the interrupted one is not "
@@ -169,6 +176,15 @@ class EvalOptions:
     workers: int = 1
     """Worker processes running the episodes (1: all in this process; see
     :mod:`vote_ctrl.app.eval_workers`)."""
+    cluster: str | None = None
+    """``auto`` or ``ray://HOST:PORT``: the episodes as Ray tasks (see
+    :mod:`vote_ctrl.app.eval_ray`)."""
+    seeds: list[int] | None = None
+    """The episodes' seeds (None: ``episodes`` seeds from ``run.seed`` on)."""
+    run_dir: Path | None = None
+    """Write the run here (a sweep's cell) instead of a new directory under ``run.runs_dir``."""
+    show_table: bool = True
+    """Print the table at the end (a sweep prints its own)."""
 
 
 def _latency_label(config: Config) -> str:
@@ -247,6 +263,10 @@ def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
         )
     if args.workers < 1:
         raise VoteCtrlError(f"--workers {args.workers}: expected 1 or more worker processes")
+    if args.cluster is not None:
+        from vote_ctrl.app.eval_ray import check_cluster
+
+        check_cluster(args.cluster, args.workers)
     noise = parse_noise(args.noise)
     if args.out is not None:
         check_output_dir(args.out, "eval --out", may_exist=True)
@@ -255,10 +275,14 @@ def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
         base = _with(resolved.config, sim=noise) if noise else resolved.config
     except SchemaError as exc:
         raise VoteCtrlError(f"--noise {args.noise}: {exc.problem} ({exc.key})") from None
-    log = RunLog.create(base.run.runs_dir, "eval")
+    log = RunLog(args.run_dir) if args.run_dir else RunLog.create(base.run.runs_dir, "eval")
     log.write_config(dataclasses.replace(resolved, config=base))
     with log.failed_on_error():
-        seeds = [base.run.seed + i for i in range(args.episodes)]
+        seeds = (
+            list(args.seeds)
+            if args.seeds is not None
+            else [base.run.seed + i for i in range(args.episodes)]
+        )
         out = sys.stderr if args.json else sys.stdout
         t0 = time.perf_counter()
         task_name = ""
@@ -272,13 +296,17 @@ def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
         planned: list[_Planned] = []
         setups: list[SimSetup] = []
         sources: list[ResolvedConfig] = []
+        failed_jobs: list[dict[str, Any]] = []
 
-        def finish(k: int, series: Series) -> None:
-            """Record series ``k`` (its summary.json, its cell of the row and of the sweep)."""
+        def finish(k: int, series: Series, failed: list[dict[str, Any]] | None = None) -> None:
+            """Record series ``k`` (its summary.json, its cell of the row and of the sweep);
+            ``failed``: its jobs that failed twice (a Ray run), recorded, not counted."""
             p = planned[k]
             ens, row = p.ens, p.row
             sm = summarize(series)
-            RunLog(p.sub).write_json("summary", sm | {"per_episode": series.rows})
+            extra = {"failed_jobs": failed} if failed else {}
+            failed_jobs.extend({"series": p.sub.name} | f for f in failed or [])
+            RunLog(p.sub).write_json("summary", sm | extra | {"per_episode": series.rows})
             row["success"][ens] = sm["success_rate"]
             row["episodes"][ens] = sm["episodes"]
             row["steps_to_success"][ens] = sm["steps_to_success_mean"]
@@ -346,12 +374,24 @@ def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
                             name += "-" + cell.replace(" ", "_").replace(",", "")
                         config = _with(ccfg, ensemble=settings[ens] or {})
                         planned.append(_Planned(pi, label, row, ens, ccfg, config, log.path / name))
-            if args.workers == 1:
+            plan = EvalPlan(
+                sources, [EvalSeries(p.policy, p.config, p.sub) for p in planned], seeds
+            )
+            if args.cluster is not None:
+                from vote_ctrl.app.eval_ray import run_ray
+
+                if not stop.requested:
+                    run_ray(
+                        plan,
+                        address=args.cluster,
+                        stop=stop,
+                        on_series=finish,
+                        label="eval, ray",
+                        quiet=args.quiet,
+                    )
+            elif args.workers == 1:
                 _run_sequential(planned, setups, seeds, stop=stop, quiet=args.quiet, finish=finish)
             elif not stop.requested:
-                plan = EvalPlan(
-                    sources, [EvalSeries(p.policy, p.config, p.sub) for p in planned], seeds
-                )
                 run_parallel(
                     plan,
                     workers=args.workers,
@@ -377,6 +417,7 @@ def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
             "rows": rows,
             "cells": sweep_cells,
             "stopped_by": stop.reason or "completed",
+            "failed_jobs": failed_jobs,
             "wall_s": round(time.perf_counter() - t0, 1),
             "run_dir": str(log.path),
         }
@@ -394,8 +435,19 @@ def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
                 (d / SWEEP_TABLE).write_text(smd + "\n")
                 sweep_plot(sweep_cells, d / SWEEP_PLOT, f"{task_name}: {len(seeds)} seeds per cell")
             md = smd
-        print(md, file=out)
-        print(f"saved {dest / 'table.md'} and table.json; run: {log.path}", file=out)
+        if args.show_table:
+            print(md, file=out)
+            print(f"saved {dest / 'table.md'} and table.json; run: {log.path}", file=out)
+        if failed_jobs:
+            print(
+                f"{len(failed_jobs)} episode job(s) failed twice (retried once), recorded in "
+                f"{dest / 'table.json'}: " + "; ".join(_failed_line(f) for f in failed_jobs),
+                file=sys.stderr,
+            )
         if args.json:
             print(json.dumps(table))
-        return stop.exit_code or 0
+        return stop.exit_code or (1 if failed_jobs else 0)
+
+
+def _failed_line(job: dict[str, Any]) -> str:
+    return f"{job['series']} seed {job['seed']}: {job['error']}"

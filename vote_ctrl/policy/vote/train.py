@@ -117,6 +117,7 @@ from vote_ctrl.policy.vote.distributed import (
     set_rng_state,
     shard,
 )
+from vote_ctrl.policy.vote.lerobot_data import dataset_location, open_demos
 from vote_ctrl.policy.vote.model import VoteModel, build_model, encode_commit
 from vote_ctrl.policy.vote.settings import (
     DATA_FIELDS,
@@ -441,7 +442,7 @@ class _Data:
 
 def _load_data(cfg: TrainConfig) -> _Data:
     """Open and check the dataset for ``cfg`` (TrainError naming what does not fit)."""
-    demos = DemoDataset(cfg.dataset)
+    demos = open_demos(cfg.dataset)  # lerobot:DIR too
     if len(demos) == 0:
         raise TrainError(f"{cfg.dataset}: dataset has no episodes")
     h, w = demos.meta.image_size
@@ -610,7 +611,7 @@ def _provenance(
     return {
         "command": command if command is not None else shlex.join(sys.argv),
         "args": asdict(dataclasses.replace(cfg, model=mcfg)),
-        "dataset": str(Path(cfg.dataset).resolve()),
+        "dataset": dataset_location(cfg.dataset),
         "dataset_episodes": len(data.demos),
         "train_episodes": data.train_eps,
         "val_episodes": data.val_eps,
