@@ -7,8 +7,9 @@ table, the series' summary and failed episodes), sequentially, on ``--workers`` 
 noise and a hash of its resolved configuration); the eval writes ``table.json`` last. A cell
 is done when both are there, ``cell.json`` is what it would be now and the table says it
 completed with no failed job: a re-run skips it (one line), and runs again every other cell
-(an interrupted or removed one from its start). The end: ``OUT/table.md`` (one row per cell),
-``OUT/sweep.md`` (:func:`~vote_ctrl.app.sweep.sweep_markdown`) and ``OUT/table.json``.
+(an interrupted or removed one from its start). The end, in ``OUT/``: one row per cell (Markdown),
+the latency grid (:func:`~vote_ctrl.app.sweep.sweep_markdown`, named by
+:data:`~vote_ctrl.app.sweep.SWEEP_TABLE`) and ``table.json``.
 """
 
 from __future__ import annotations

@@ -15,14 +15,20 @@ import time
 from pathlib import Path
 from typing import IO
 
+FLUSH_LINES = 200
+"""Lines written between flushes of the bus log."""
+
 
 class BusLog:
-    """Appends packets to ``path`` (line-buffered; flushed at close)."""
+    """Appends packets to ``path``. Written from the bus thread every servo tick, so lines are
+    buffered and flushed every :data:`FLUSH_LINES` lines (a quarter second at 200 Hz) and at
+    close, not one system call per packet."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self._file: IO[str] | None = path.open("w", buffering=1)
+        self._file: IO[str] | None = path.open("w")
         self._lock = threading.Lock()
+        self._pending = 0
 
     def write(self, direction: str, data: bytes) -> None:
         if not data:
@@ -31,6 +37,10 @@ class BusLog:
         with self._lock:
             if self._file is not None:
                 self._file.write(line)
+                self._pending += 1
+                if self._pending >= FLUSH_LINES:
+                    self._file.flush()
+                    self._pending = 0
 
     def close(self) -> None:
         with self._lock:
