@@ -100,3 +100,25 @@ def test_a_bad_sweep_flag_is_one_line_exit_2(tmp_path: Path) -> None:
     assert "Traceback" not in p.stderr
     p = run_cli("sim", "--robot", "widowx", "--execution", "sync,async", cwd=tmp_path)
     assert p.returncode == 2 and "sim runs one mode" in p.stderr
+
+
+def test_the_plot_takes_every_rate_its_intervals_round_around(tmp_path: Path) -> None:
+    """Every k of n, 0 and n included, plots (Wilson's bound for k = n can round a hair below
+    the rate, 0.9999999999999999 for 1.0, which matplotlib refuses as a negative error bar)."""
+    from vote_ctrl.app.sweep import sweep_plot
+
+    n = 50
+    cells = [
+        {
+            "policy": "p",
+            "execution": "auto",
+            "ensemble": "none",
+            "latency_ms": float(k),
+            "success_rate": k / n,
+            "wilson95": list(wilson_interval(k, n)),
+            "steps_to_success_mean": 30.0 if k else None,
+        }
+        for k in range(n + 1)
+    ]
+    sweep_plot(cells, tmp_path / SWEEP_PLOT, "all rates")
+    assert (tmp_path / SWEEP_PLOT).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

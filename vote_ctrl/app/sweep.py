@@ -145,8 +145,9 @@ def sweep_plot(cells: list[dict[str, Any]], path: Path, title: str) -> None:
         pts = sorted(pts, key=lambda c: c["latency_ms"])
         x = [c["latency_ms"] for c in pts]
         y = [100.0 * c["success_rate"] for c in pts]
-        lo = [100.0 * (c["success_rate"] - c["wilson95"][0]) for c in pts]
-        hi = [100.0 * (c["wilson95"][1] - c["success_rate"]) for c in pts]
+        # rounding can put a bound a hair past the rate (1.0 vs 0.9999999999999999)
+        lo = [max(0.0, 100.0 * (c["success_rate"] - c["wilson95"][0])) for c in pts]
+        hi = [max(0.0, 100.0 * (c["wilson95"][1] - c["success_rate"])) for c in pts]
         label = f"{exe} {ens}" if single_policy else f"{pol} {exe} {ens}"
         style = "--" if exe == "sync" else "-"
         ax_s.errorbar(x, y, yerr=[lo, hi], fmt="o" + style, capsize=3, label=label)
