@@ -11,7 +11,7 @@ import dataclasses
 import sys
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from vote_ctrl.config import DEFAULT_TASK, DEFAULTS, Config, ResolvedConfig
 from vote_ctrl.control.action_space import ActionSpace
@@ -21,6 +21,9 @@ from vote_ctrl.resources import robot_dir
 from vote_ctrl.robot.model import Robot
 from vote_ctrl.runtime.host import HostSpec
 from vote_ctrl.runtime.inference import Inference, PolicyStartError, start_inference
+
+if TYPE_CHECKING:
+    from vote_ctrl.policy.vote.meta import PolicyInfo
 
 
 class PolicyChoiceError(VoteCtrlError):
@@ -104,16 +107,38 @@ def checkpoint_space(policy: str) -> str | None:
 
 def with_checkpoint_space(resolved: ResolvedConfig, policy: str) -> ResolvedConfig:
     """``resolved`` with a checkpoint's own action space in effect (warned when another was
-    asked), as its chunk size and camera are."""
+    asked), as its chunk size and camera are, and its execution defaults
+    (:func:`with_checkpoint_execution`)."""
     space = checkpoint_space(policy)
     if space is None:
         return resolved
+    from vote_ctrl.policy.vote.meta import read_policy_info
+
+    info = read_policy_info(policy)
     values: dict[str, Any] = {"policy.action_space": space}
     if space == "ee_pose":
-        from vote_ctrl.policy.vote.meta import read_policy_info
+        values["policy.rotation"] = info.rotation
+    resolved = in_effect(resolved, values, f"the checkpoint {Path(policy).name}")
+    return with_checkpoint_execution(resolved, info)
 
-        values["policy.rotation"] = read_policy_info(policy).rotation
-    return in_effect(resolved, values, f"the checkpoint {Path(policy).name}")
+
+def with_checkpoint_execution(resolved: ResolvedConfig, info: PolicyInfo) -> ResolvedConfig:
+    """A future-state checkpoint (``state_ahead`` d) is sent the rolled-forward state and the
+    committed actions, and ``auto`` runs it asynchronously up to d steps of delay; keys the
+    user set stay as set (without the roll-forward it runs as an unconditioned policy)."""
+    if not info.state_ahead:
+        return resolved
+    fraction = info.state_ahead / info.chunk_size
+    values: dict[str, Any] = {
+        "execution.roll_forward": True,
+        "execution.send_committed": True,
+        "execution.auto_async_max_fraction": max(
+            fraction, resolved.config.execution.auto_async_max_fraction
+        ),
+    }
+    values = {k: v for k, v in values.items() if given(resolved, k) is None}
+    why = f"the checkpoint {info.path.name} (state ahead up to {info.state_ahead} steps)"
+    return in_effect(resolved, values, why)
 
 
 def check_action_space(

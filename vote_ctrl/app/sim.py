@@ -23,6 +23,7 @@ from vote_ctrl.app.policy import (
     policy_inference,
     resolve_policy,
     warn_policy,
+    with_checkpoint_execution,
 )
 from vote_ctrl.app.summary import UNITS, Series, episode_table, summarize, summary_text
 from vote_ctrl.config import DEFAULT_TASK, Config, ResolvedConfig
@@ -147,6 +148,7 @@ def setup(resolved: ResolvedConfig) -> SimSetup:
             },
             f"the checkpoint {Path(policy_name).name}",
         )
+        resolved = with_checkpoint_execution(resolved, info)
         config = resolved.config
     check_action_space(config, policy_name, ckpt_space, robot)
     check_latency(resolved, chunk)

@@ -628,7 +628,8 @@ class Batch:
     actions float32 ``[B, N, D]`` normalized; action_mask bool ``[B, N]``; aux float32
     ``[B, D]`` standardized auxiliary targets (None unless the dataset was built with them);
     delay int64 ``[B]`` committed-prefix lengths (None: no conditioning; their steps are already
-    out of ``action_mask``).
+    out of ``action_mask``) or, for a future-state batch, how many steps ahead each row's
+    proprio joints and targets are.
     """
 
     images: torch.Tensor
@@ -656,6 +657,9 @@ class ChunkDataset(torch.utils.data.Dataset):
 
     ``wrist=True`` stacks each step's camera and wrist images: images ``[2, H, W, 3]``.
     ``space`` / ``action_hz``: the targets' space (:func:`chunk_targets`).
+    ``ahead=True`` (future-state conditioning): :meth:`batch`'s ``delays`` shift each sample's
+    proprio joints and its target chunk that many steps forward in its episode (the image,
+    the gripper opening and the auxiliary targets stay the sample's own).
     """
 
     def __init__(
@@ -671,12 +675,15 @@ class ChunkDataset(torch.utils.data.Dataset):
         wrist: bool = False,
         space: str = "recorded",
         action_hz: float = 5.0,
+        ahead: bool = False,
     ) -> None:
         if pad not in ("mask", "repeat"):
             raise ValueError(f"pad must be 'mask' or 'repeat', got {pad!r}")
         if not episodes:
             raise ValueError("ChunkDataset needs at least one episode")
         self.chunk_size = chunk_size
+        self.ahead = ahead
+        last: list[np.ndarray] = []  # per sample: the index of its episode's last step
         images: list[np.ndarray] = []
         proprio: list[np.ndarray] = []
         actions: list[np.ndarray] = []
@@ -703,12 +710,14 @@ class ChunkDataset(torch.utils.data.Dataset):
                 cache[ep.instruction] = len(prompts)
                 prompts.append(torch.tensor(tokenizer.encode_prompt(ep.instruction)))
             prompt_of.append(np.full(t, cache[ep.instruction]))
+            last.append(np.full(t, sum(len(a) for a in actions) - 1, dtype=np.int64))
         self.images = torch.from_numpy(np.concatenate(images))
         self.proprio = torch.from_numpy(np.concatenate(proprio)).float()
         self.actions = torch.from_numpy(np.concatenate(actions)).float()
         self.action_mask = torch.from_numpy(np.concatenate(masks))
         self.prompts = prompts
         self.prompt_of = np.concatenate(prompt_of)
+        self.last = np.concatenate(last)
         self.aux: torch.Tensor | None = None
         if aux_key is not None:
             if aux_norm is None:
@@ -733,21 +742,32 @@ class ChunkDataset(torch.utils.data.Dataset):
         """Collate the samples ``indices`` (faster than collating ``__getitem__`` items).
 
         ``delays [B]`` (committed-prefix training): sample b's first ``delays[b]`` actions are
-        the given prefix, so they leave its ``action_mask``.
+        the given prefix, so they leave its ``action_mask``. With ``ahead`` they are the steps
+        the proprio joints and targets are taken ahead, cut at the episode's last step (the
+        batch's ``delay`` says what was used).
         """
         idx = torch.as_tensor(np.asarray(indices, dtype=np.int64))
         prompts = [self.prompts[j] for j in self.prompt_of[idx.numpy()]]
+        src = idx  # where proprio joints and targets come from
         mask = self.action_mask[idx]
         delay = None
+        proprio = self.proprio[idx]
         if delays is not None:
             delay = torch.as_tensor(np.asarray(delays, dtype=np.int64))
             if delay.shape != idx.shape:
                 raise ValueError(f"delays {tuple(delay.shape)} for {len(idx)} samples")
-            mask = mask & (torch.arange(mask.shape[1])[None, :] >= delay[:, None])
+            if self.ahead:
+                delay = torch.minimum(delay, torch.as_tensor(self.last[idx.numpy()]) - idx)
+                src = idx + delay
+                mask = self.action_mask[src]
+                proprio = proprio.clone()
+                proprio[:, :-1] = self.proprio[src, :-1]  # joints ahead, the gripper measured
+            else:
+                mask = mask & (torch.arange(mask.shape[1])[None, :] >= delay[:, None])
         return Batch(
             images=self.images[idx],
-            proprio=self.proprio[idx],
-            actions=self.actions[idx],
+            proprio=proprio,
+            actions=self.actions[src],
             action_mask=mask,
             aux=None if self.aux is None else self.aux[idx],
             delay=delay,

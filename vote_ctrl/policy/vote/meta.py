@@ -135,6 +135,7 @@ class PolicyInfo:
         camera: the scene camera the training data was recorded from (None: unknown).
         proprio_dim: length of the proprio vector the model reads (0: none).
         max_delay: committed actions the model is conditioned on (0: not conditioned).
+        state_ahead: steps ahead its proprio may be rolled forward (0: not conditioned).
     """
 
     path: Path
@@ -144,6 +145,7 @@ class PolicyInfo:
     camera: str | None
     proprio_dim: int
     max_delay: int = 0
+    state_ahead: int = 0
     action_space: str = "ee_delta"
     """What its actions mean (its dataset's ``action_space``; Bridge deltas when unsaid)."""
     rotation: str = "rpy"
@@ -162,6 +164,7 @@ def read_policy_info(path: str | os.PathLike[str]) -> PolicyInfo:
         wrist = int(model.get("wrist_patch_size", 0))
         proprio = int(model.get("proprio_dim", 0))
         max_delay = int(model.get("max_delay", 0))
+        state_ahead = int(model.get("state_ahead", 0))
         info = (d.get("training") or {}).get("dataset_info") or {}
         camera = info.get("camera")
         space = str(info.get("action_space") or "ee_delta")
@@ -182,6 +185,7 @@ def read_policy_info(path: str | os.PathLike[str]) -> PolicyInfo:
         str(camera) if camera is not None else None,
         proprio,
         max_delay,
+        state_ahead,
         space,
         rotation,
     )

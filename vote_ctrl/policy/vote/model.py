@@ -38,6 +38,12 @@ are an input. :func:`encode_commit` packs them (normalized, zero past ``d``, pad
 token, so a model fine-tuned from an unconditioned checkpoint starts out equal to it. Training
 draws ``d`` per sample and takes the L1 on actions ``d..N-1`` only.
 
+Future-state conditioning (``state_ahead > 0``, after VLASH): the proprio is the state ``d``
+steps ahead, where the chunk will start acting once the committed actions ran, and the chunk's
+actions are for those steps on; only ``d`` one-hot goes through the (zero-initialized) layer.
+The image stays the one observed: the model learns where the arm will be from the state and
+what the scene is from the picture.
+
 The proprio token is our addition (the paper's VLAs see image + instruction only): in a
 low-resolution simulator the joint angles tell the policy what a 64x64 image barely shows. Set
 ``proprio_dim = 0`` for the paper's inputs.
@@ -83,6 +89,25 @@ def encode_commit(prefix: torch.Tensor, delay: torch.Tensor, max_delay: int) -> 
         vals[:, :n] = prefix[:, :n].float() * keep[..., None]
     onehot = F.one_hot(d, max_delay + 1).float()
     return torch.cat([vals.reshape(b, -1), onehot], dim=1)
+
+
+def encode_ahead(delay: torch.Tensor, state_ahead: int) -> torch.Tensor:
+    """The future-state input ``[B, state_ahead + 1]``: ``delay [B]`` (steps, clamped to
+    ``0..state_ahead``) one-hot."""
+    return F.one_hot(delay.long().clamp(0, state_ahead), state_ahead + 1).float()
+
+
+def encode_condition(
+    cfg: ModelConfig, actions: torch.Tensor, delay: torch.Tensor
+) -> torch.Tensor | None:
+    """The conditioning input of a model built with ``cfg`` (None: not conditioned):
+    :func:`encode_commit` of the prefix ``actions [B, n, D]`` (normalized) or
+    :func:`encode_ahead`; ``delay [B]`` steps."""
+    if cfg.state_ahead:
+        return encode_ahead(delay, cfg.state_ahead)
+    if cfg.max_delay:
+        return encode_commit(actions, delay, cfg.max_delay)
+    return None
 
 
 @dataclass(frozen=True)
@@ -137,7 +162,7 @@ class VoteModel(nn.Module):
         )
         self.proprio_proj = nn.Linear(cfg.proprio_dim, h) if cfg.proprio_dim > 0 else None
         self.commit_proj: nn.Linear | None = None
-        if cfg.max_delay > 0:
+        if cfg.conditioned_delay > 0:
             self.commit_proj = nn.Linear(cfg.commit_width, h)
             nn.init.zeros_(self.commit_proj.weight)
             nn.init.zeros_(self.commit_proj.bias)
@@ -206,11 +231,10 @@ class VoteModel(nn.Module):
             if self.commit_proj is not None:
                 if commit is None:
                     zero = torch.zeros(proprio.shape[0], dtype=torch.long, device=proprio.device)
-                    commit = encode_commit(
-                        proprio.new_zeros(proprio.shape[0], 0, self.cfg.action_dim),
-                        zero,
-                        self.cfg.max_delay,
+                    commit = encode_condition(
+                        self.cfg, proprio.new_zeros(proprio.shape[0], 0, self.cfg.action_dim), zero
                     )
+                    assert commit is not None
                 tok = tok + self.commit_proj(commit.to(tok.dtype))
             parts.append(tok[:, None])
         parts.append(self.tok_emb(prompt_ids))
@@ -327,8 +351,9 @@ class VoteModel(nn.Module):
         instruction words and ``<ACT>`` (each predicted from the position before it).
         ``aux_target [B, aux_dim]`` (standardized) trains the auxiliary probe on the ``<ACT>``
         hidden state; it needs a model built with ``aux_dim``. ``delay [B]`` (a conditioned
-        model): how many leading target actions are given as the committed prefix; the caller
-        leaves them out of ``action_mask`` (the L1 is on the rest).
+        model): how many leading target actions are given as the committed prefix (the caller
+        leaves them out of ``action_mask``: the L1 is on the rest), or (``state_ahead``) how
+        many steps ahead the proprio and targets are (the caller shifted them).
         """
         cfg = self.cfg
         b, length = prompt_ids.shape
@@ -360,8 +385,8 @@ class VoteModel(nn.Module):
         else:
             assert self.head is not None
             commit = None
-            if cfg.max_delay and delay is not None:
-                commit = encode_commit(actions, delay, cfg.max_delay)
+            if delay is not None:
+                commit = encode_condition(cfg, actions, delay)
             x = self.embed(images, proprio, prompt_ids, commit)
             kp_token = x[:, cfg.num_main_tokens - 1] if cfg.keypoints else None
             hs = self.decoder(x)[:, p0:]

@@ -16,6 +16,12 @@ already committed for the steps its inference overlaps (up to ``max_delay`` of t
 normalized and given to the model; none committed = delay 0). Its actions ``0..d-1`` are then
 the committed ones, returned as given.
 
+A future-state checkpoint (``state_ahead > 0``) reads the committed actions' count ``d`` when
+the observation's proprio was rolled forward through them (``obs.rolled_forward``): it is
+told ``d`` and its prediction starts at step ``obs.step + d``, so the chunk returned is the
+committed actions followed by the first ``N - d`` predicted ones. With a measured proprio it
+runs as an unconditioned model (``d = 0``).
+
 VOTE checkpoints: one forward pass per call, ``chunk_size`` = N (8 or 16). Autoregressive
 checkpoints: ``chunk_size`` = 1, each call decodes 7 tokens with 7 forward passes.
 
@@ -43,7 +49,7 @@ from vote_ctrl.policy.vote.data import (
     normalize_proprio,
     unnormalize_actions,
 )
-from vote_ctrl.policy.vote.model import VoteModel, encode_commit
+from vote_ctrl.policy.vote.model import VoteModel, encode_ahead, encode_commit
 from vote_ctrl.policy.vote.tokenizer import Tokenizer
 
 
@@ -98,6 +104,7 @@ class VotePolicy:
         self.wrist_size = self.image_size if cfg.num_views == 2 else None
         self.proprio_dim = cfg.proprio_dim
         self.max_delay = cfg.max_delay
+        self.state_ahead = cfg.state_ahead
         self.action_dim = cfg.action_dim
         self.head = cfg.head
         self._prompt_text: str | None = None
@@ -153,7 +160,14 @@ class VotePolicy:
                 f"committed actions must be finite [n, {d}] (as the policy's actions), got "
                 f"{c.shape}"
             )
-        return c[: self.max_delay]
+        return c[: self.max_delay or self.state_ahead]
+
+    def _ahead(self, obs: Observation) -> np.ndarray:
+        """The committed actions a future-state model starts after ``[d, D]`` (none unless the
+        proprio was rolled forward through them)."""
+        if not obs.rolled_forward:
+            return np.zeros((0, self.action_dim))
+        return self._committed(obs)
 
     def predict_normalized(self, obs: Observation) -> torch.Tensor:
         """The model's raw output for ``obs``: ``[chunk_size, D]`` float32, normalized."""
@@ -164,6 +178,8 @@ class VotePolicy:
             prefix = self._committed(obs)
             norm = torch.from_numpy(normalize_actions(prefix, self.stats)).float()[None]
             commit = encode_commit(norm, torch.tensor([prefix.shape[0]]), self.max_delay)
+        elif self.state_ahead:
+            commit = encode_ahead(torch.tensor([self._ahead(obs).shape[0]]), self.state_ahead)
         with torch.inference_mode():
             if self.model.cfg.is_ar:
                 return self.model.generate_actions(image, proprio, ids)[0]
@@ -189,4 +205,9 @@ class VotePolicy:
         if self.max_delay:
             prefix = self._committed(obs)
             actions[: prefix.shape[0]] = prefix  # what will execute for those steps
+        elif self.state_ahead:
+            prefix = self._ahead(obs)
+            d = prefix.shape[0]
+            if d:  # predicted from step obs.step + d on: behind what executes until then
+                actions = np.concatenate([prefix, actions[: actions.shape[0] - d]])
         return actions

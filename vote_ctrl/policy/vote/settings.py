@@ -68,6 +68,11 @@ class ModelConfig:
             committed for the steps its inference overlaps, and predicts the rest consistently
             with them. The prefix (normalized, padded to ``max_delay``) and ``d`` one-hot go
             through a linear layer added to the proprio token. 0 = no conditioning.
+        state_ahead: future-state conditioning: the model is given the proprio rolled forward
+            ``d <= state_ahead`` steps (the state at which its chunk will start acting, after
+            the committed actions) with ``d`` one-hot, and predicts the chunk from that step
+            on; the image stays the one observed. 0 = no conditioning. Exclusive with
+            ``max_delay``.
     """
 
     vocab_size: Annotated[
@@ -142,6 +147,15 @@ class ModelConfig:
             description="committed-prefix conditioning: up to this many actions given (0 = none)",
         ),
     ] = 0
+    state_ahead: Annotated[
+        int,
+        Field(
+            ge=0,
+            le=64,
+            description="future-state conditioning: proprio up to this many steps ahead, the "
+            "chunk predicted from there (0 = none)",
+        ),
+    ] = 0
 
     def __post_init__(self) -> None:
         if self.head not in HEAD_TYPES:
@@ -196,11 +210,30 @@ class ModelConfig:
                     f"max_delay {self.max_delay} must be below chunk_size {self.chunk_size}: "
                     "some of the chunk must be left to predict"
                 )
+        if self.state_ahead:
+            if self.max_delay:
+                raise ValueError("state_ahead and max_delay are two conditionings: pick one")
+            if self.head == "ar" or self.proprio_dim == 0:
+                raise ValueError(
+                    "state_ahead (future-state conditioning) needs a VOTE head and a proprio "
+                    "token (the state it is given)"
+                )
+            if self.state_ahead >= self.chunk_size:
+                raise ValueError(
+                    f"state_ahead {self.state_ahead} must be below chunk_size {self.chunk_size}"
+                )
+
+    @property
+    def conditioned_delay(self) -> int:
+        """The largest delay the model is conditioned on, steps (0: not conditioned)."""
+        return self.max_delay or self.state_ahead
 
     @property
     def commit_width(self) -> int:
-        """Inputs of the prefix embedding: ``max_delay`` actions of ``action_dim`` numbers
-        and a one-hot ``d``."""
+        """Inputs of the conditioning embedding: ``max_delay`` actions of ``action_dim``
+        numbers and a one-hot ``d`` (prefix), or the one-hot ``d`` alone (state ahead)."""
+        if self.state_ahead:
+            return self.state_ahead + 1
         return self.max_delay * self.action_dim + self.max_delay + 1 if self.max_delay else 0
 
     @property

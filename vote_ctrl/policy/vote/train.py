@@ -118,7 +118,7 @@ from vote_ctrl.policy.vote.distributed import (
     shard,
 )
 from vote_ctrl.policy.vote.lerobot_data import dataset_location, open_demos
-from vote_ctrl.policy.vote.model import VoteModel, build_model, encode_commit
+from vote_ctrl.policy.vote.model import VoteModel, build_model, encode_condition
 from vote_ctrl.policy.vote.settings import (
     DATA_FIELDS,
     ModelConfig,
@@ -342,7 +342,7 @@ def validate(
     n = 0
     for i in range(0, len(indices), cfg.batch_size):
         part = indices[i : i + cfg.batch_size]
-        b = batch_to(ds.batch(part, val_delays(len(part), model.cfg.max_delay)), dev)
+        b = batch_to(ds.batch(part, val_delays(len(part), model.cfg.conditioned_delay)), dev)
         k = len(b)
         with _default_device(dev):
             terms = compute_losses(model, b, cfg)
@@ -355,7 +355,7 @@ def validate(
             else:
                 commit = None
                 if b.delay is not None:
-                    commit = encode_commit(b.actions, b.delay, model.cfg.max_delay)
+                    commit = encode_condition(model.cfg, b.actions, b.delay)
                 pred = model.predict_chunk(b.images, b.proprio, b.prompt_ids, b.act_index, commit)
                 m = b.action_mask[:, : model.cfg.chunk_size, None].float().expand_as(pred)
                 err = (pred - b.actions[:, : model.cfg.chunk_size]).abs() * m
@@ -437,6 +437,7 @@ class _Data:
             wrist=cfg.model.wrist_patch_size > 0,
             space=cfg.action_space,
             action_hz=self.action_hz,
+            ahead=cfg.model.state_ahead > 0,
         )
 
 
@@ -462,10 +463,10 @@ def _load_data(cfg: TrainConfig) -> _Data:
                 f"{cfg.dataset} records {recorded!r} (collect with --set "
                 "policy.action_space='\"joint_position\"')"
             )
-        if cfg.model.head == "ar" or cfg.model.max_delay:
+        if cfg.model.head == "ar" or cfg.model.conditioned_delay:
             raise TrainError(
-                f"--action-space {cfg.action_space} needs a VOTE head without --max-delay "
-                "(the committed prefix is given as absolute targets)"
+                f"--action-space {cfg.action_space} needs a VOTE head without --max-delay or "
+                "--state-ahead (the committed prefix is given as absolute targets)"
             )
     train_eps, val_eps = split_episodes(len(demos), cfg.val_fraction, cfg.seed)
     episodes = demos.episodes()
@@ -512,7 +513,8 @@ def _init_from(
     cfg: TrainConfig, data: _Data, proprio_dim: int
 ) -> tuple[VoteModel, ModelConfig, Tokenizer, NormStats]:
     """A model starting from ``cfg.init_from``'s weights, with its tokenizer and statistics
-    (the data must fit them); the architecture may differ in ``max_delay`` only."""
+    (the data must fit them); the architecture may differ in its conditioning only
+    (``max_delay``, ``state_ahead``)."""
     src = Path(cfg.init_from)
     try:
         ckpt = load_checkpoint(src)
@@ -525,7 +527,9 @@ def _init_from(
     mcfg = cfg.model_config(
         tokenizer, data.image_side, proprio_dim, data.aux_dim, data.demos.meta.action_dim
     )
-    base = dataclasses.replace(mcfg, max_delay=ckpt.config.max_delay)
+    base = dataclasses.replace(
+        mcfg, max_delay=ckpt.config.max_delay, state_ahead=ckpt.config.state_ahead
+    )
     if ckpt.config != base:
         diff = {
             k: (v, getattr(base, k))
@@ -533,7 +537,8 @@ def _init_from(
             if getattr(base, k) != v
         }
         raise TrainError(
-            f"--init-from {src}: the architecture differs from the arguments beyond max_delay "
+            f"--init-from {src}: the architecture differs from the arguments beyond "
+            "max_delay and state_ahead "
             f"(checkpoint vs now: {diff})"
         )
     model = build_model(mcfg, seed=cfg.seed)
@@ -750,7 +755,9 @@ class _Run:
         for g in opt.param_groups:
             g["lr"] = self.lr
         indices = batch_indices(self.step - 1, len(self.train_ds), cfg.batch_size, cfg.seed)
-        delays = draw_delays(self.step - 1, len(indices), self.s.model_config.max_delay, cfg.seed)
+        delays = draw_delays(
+            self.step - 1, len(indices), self.s.model_config.conditioned_delay, cfg.seed
+        )
         tok, act, aux_loss, total = self._forward_backward(indices, delays)
         if self.scaler is not None:
             self.scaler.unscale_(opt)
