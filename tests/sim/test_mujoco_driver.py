@@ -245,6 +245,31 @@ def test_command_tracks_a_joint_target(
         assert err_mm > 5.0
 
 
+# The PiPER's and the OpenArm's MJCF compensate gravity through their actuators (the firmware
+# holds the arm up); the driver must not add robot.gravity on top: done twice, it pushed the
+# PiPER's TCP ~11 mm above a low command and its scripted expert never reached the cube.
+@pytest.mark.parametrize("name", ["piper", "openarm"])
+def test_an_arm_whose_model_compensates_gravity_holds_a_low_pose(name: str) -> None:
+    arm = load_robot(name)
+    arm_scene = build_scene(arm, load_task("pick_cube"))
+    clock = SimClock()
+    driver = MujocoDriver(arm_scene, clock)
+    assert not driver.gravity_compensation
+    q0 = driver.connect().q
+    driver.enable()
+    goal = arm.tcp_pose(arm.home_q)
+    goal[:3, 3] += [0.0, 0.03, -0.05]  # 5 cm lower: the grasp height
+    ik = PinocchioIK(arm, IKConfig(max_iterations=50), tick_s=10.0)
+    result = ik.solve(goal, q_start=arm.home_q)
+    assert result.converged
+    n = arm.n_joints
+    for j in range(1, 501):  # a 1 s ramp, then 0.5 s of holding
+        clock.advance(SERVO_DT)
+        driver.command(q0 + min(j / 250, 1.0) * (result.q - q0), np.zeros(n))
+    err_mm = 1e3 * float(np.linalg.norm(tcp(arm, driver.read().q) - goal[:3, 3]))
+    assert err_mm < 2.0
+
+
 def test_tau_ff_replaces_gravity(scene: SimScene, robot: Robot) -> None:
     clock = SimClock()
     driver = MujocoDriver(scene, clock)

@@ -11,7 +11,10 @@ Actuation (the robot's MJCF position actuators, kp ~50, damping ratio ~0.95):
 
 - ``command(q, qd, tau_ff)`` sets the arm's position targets ``q`` (rad) and a joint torque
   feed-forward applied through ``qfrc_applied``: ``tau_ff`` when given, else gravity
-  compensation ``robot.gravity(q)`` (the targets alone sag ~7 mm at the TCP), plus the velocity
+  compensation ``robot.gravity(q)`` (the targets alone sag ~7 mm at the TCP) unless the MJCF
+  compensates gravity itself (``gravcomp`` on the arm's bodies, as the PiPER's and the
+  OpenArm's, whose firmware holds the arm up; adding ``robot.gravity`` there as well pushed
+  the PiPER's TCP ~1 cm above its command), plus the velocity
   feed-forward ``kv * qd`` that turns the actuators' damping ``-kv * qdot`` into damping
   toward the commanded velocity. The feed-forward is clipped to each actuator's force range.
 - ``set_gripper(f)``: finger target ``closed_m + f * (open_m - closed_m)`` (m), 1 = open.
@@ -68,7 +71,8 @@ class MujocoDriver:
         q0: initial arm joints (rad), default the robot's home pose.
         finger0_m: initial left finger position (m), default open.
         gravity_compensation: add ``robot.gravity(q)`` when ``command`` gets no ``tau_ff``
-            (and in the braked and held states).
+            (and in the braked and held states); None (default): only when no arm body of
+            the model has ``gravcomp`` (the model does not compensate gravity itself).
         velocity_feedforward: add ``kv * qd`` from ``command``'s ``qd``.
     """
 
@@ -80,13 +84,16 @@ class MujocoDriver:
         episode: Episode | None = None,
         q0: npt.ArrayLike | None = None,
         finger0_m: float | None = None,
-        gravity_compensation: bool = True,
+        gravity_compensation: bool | None = None,
         velocity_feedforward: bool = True,
     ) -> None:
         self.scene = scene
         self.robot = scene.robot
         self.model = scene.model
         self.clock = clock
+        if gravity_compensation is None:
+            arm_bodies = scene.model.dof_bodyid[scene.arm_dof_adr]
+            gravity_compensation = not bool((scene.model.body_gravcomp[arm_bodies] > 0).any())
         self.gravity_compensation = gravity_compensation
         self.velocity_feedforward = velocity_feedforward
         self.data = scene.new_data()
