@@ -16,7 +16,7 @@ from vote_ctrl.config import load_config
 from vote_ctrl.errors import VoteCtrlError
 from vote_ctrl.resources import task_file
 from vote_ctrl.robot import Robot, load_robot
-from vote_ctrl.sim.scene import build_scene
+from vote_ctrl.sim.scene import build_scene, task_for_robot
 from vote_ctrl.sim.tasks import (
     BOWL_NAME,
     Episode,
@@ -234,6 +234,13 @@ def test_impossible_layout_names_the_placement(task_copy: tuple[Path, Path]) -> 
     edit(path, "y_m = [-0.12, 0.20]", "y_m = [0.0, 0.02]")
     with pytest.raises(TaskError, match=r"task\.placement: no non-overlapping layout"):
         sample_episode(load_task(path), 0)
+
+
+def test_a_layout_that_leaves_no_room_starts_over() -> None:
+    """Seed 410424 on the OpenArm's small rectangle: the first two cubes leave no room for the
+    third in 1000 draws; the layout is drawn again instead of failing the run."""
+    task = task_for_robot(load_task("pick_cube"), load_robot("openarm"))
+    check_layout(task, sample_episode(task, 410424))
 
 
 # Episodes -------------------------------------------------------------------------------------

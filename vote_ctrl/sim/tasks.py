@@ -55,6 +55,8 @@ COLOR_FIELD = "color"
 # Sampling stream id mixed into the seed, so a run seed drives the layout stream independently
 # of the other streams (latency, lateness, policy noise) it also seeds.
 _LAYOUT_STREAM = zlib.crc32(b"vote_ctrl.sim.tasks.layout")
+_LAYOUT_RESTARTS = 20
+"""Layouts started over before a placement is declared too small."""
 
 
 class TaskError(FileError):
@@ -547,13 +549,21 @@ def sample_episode(task: TaskSpec, seed: int) -> Episode:
     xy = np.zeros((len(radii), 2))
     placed: list[int] = []
     attempts = 0
+    restarts = 0
     while len(placed) < len(radii):
         if attempts >= p.max_attempts:
-            raise task.error(
-                "task.placement",
-                f"no non-overlapping layout of {len(radii)} objects found in {p.max_attempts} "
-                f"draws (seed {seed}): widen x_m/y_m or lower min_gap_m",
-            )
+            # The objects placed so far leave no room for the next one: start the layout over
+            # (the same stream, so every seed that fits without it keeps its layout).
+            restarts += 1
+            if restarts > _LAYOUT_RESTARTS:
+                raise task.error(
+                    "task.placement",
+                    f"no non-overlapping layout of {len(radii)} objects found in "
+                    f"{_LAYOUT_RESTARTS + 1} x {p.max_attempts} draws (seed {seed}): widen "
+                    "x_m/y_m or lower min_gap_m",
+                )
+            placed.clear()
+            attempts = 0
         attempts += 1
         i = order[len(placed)]
         candidate = np.array([rng.uniform(*p.x_m), rng.uniform(*p.y_m)])
