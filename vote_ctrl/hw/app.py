@@ -152,6 +152,10 @@ def hw_command(resolved: ResolvedConfig, opts: HwOptions) -> int:
         policy = resolve_policy(resolved.config)
         warn_policy(resolved, policy)
         resolved = with_checkpoint_space(resolved, policy)
+        # The record names what runs ('default' becomes the shipped checkpoint's directory).
+        config = resolved.config
+        named = dataclasses.replace(config.policy, name=policy)
+        resolved = dataclasses.replace(resolved, config=dataclasses.replace(config, policy=named))
     robot = load_robot(resolved.config.run.robot)
     cfg = with_bus_rate(robot, _wall(resolved.config))
     resolved = dataclasses.replace(resolved, config=cfg)

@@ -531,11 +531,12 @@ def sample_episode(task: TaskSpec, seed: int) -> Episode:
 
     Every object centre is drawn uniformly in the placement rectangle with a uniform yaw;
     draws that bring two footprints (circumscribed circles) closer than ``min_gap_m`` are
-    rejected. Cubes rest on the table (centre at ``half_size_m``), the bowl stands on it.
-    The target colour and the instruction template are drawn uniformly.
+    rejected; when ``max_attempts`` draws in a row fail to place the next object, the layout
+    starts over (up to 20 times). Cubes rest on the table (centre at ``half_size_m``), the
+    bowl stands on it. The target colour and the instruction template are drawn uniformly.
 
     Raises:
-        TaskError: naming ``task.placement`` when ``max_attempts`` draws found no layout.
+        TaskError: naming ``task.placement`` when no layout was found.
     """
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
