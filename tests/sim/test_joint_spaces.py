@@ -200,6 +200,8 @@ def test_collect_train_and_run_a_policy_in_its_space(
     ckpt = train(cfg).best
     answers = recorded if train_space == "recorded" else train_space
     assert read_policy_info(ckpt).action_space == answers
+    convention = json.loads((ckpt / "config.json").read_text())["action_convention"]
+    assert convention.startswith(answers), convention  # not "bridge" for 7 joint numbers
     res = run_cli(
         "sim",
         "--robot",

@@ -95,6 +95,14 @@ def _optimizer_tensors(
     return tensors, groups
 
 
+def _convention(training: dict[str, Any]) -> str:
+    """The human-readable ``action_convention`` of a checkpoint (what reads it: people)."""
+    space = str((training.get("dataset_info") or {}).get("action_space") or "ee_delta")
+    if space == "ee_delta":
+        return "bridge [dx, dy, dz, droll, dpitch, dyaw, gripper], gripper 1=open"
+    return f"{space} (training.dataset_info.action_space), the gripper open fraction last"
+
+
 def save_checkpoint(
     path: str | os.PathLike[str],
     model: VoteModel,
@@ -133,11 +141,7 @@ def save_checkpoint(
         "image_size": [cfg.image_size, cfg.image_size],
         "proprio_dim": cfg.proprio_dim,
         "action_dim": cfg.action_dim,
-        "action_convention": (
-            "bridge [dx, dy, dz, droll, dpitch, dyaw, gripper], gripper 1=open"
-            if cfg.action_dim == 7
-            else "training.dataset_info.action_space, the gripper open fraction last"
-        ),
+        "action_convention": _convention(training or {}),
         "act_position": "the <ACT> token itself (last prompt position)",
         "tokenizer": tokenizer.to_dict(),
         "normalization": {"method": "bounds_q99", **stats.to_dict()},
