@@ -157,6 +157,8 @@ def test_default_where_no_policy_ships_warns_that_the_expert_runs(tmp_path: Path
         "sim",
         "--robot",
         "piper",
+        "--task",
+        "put_in_bowl",
         "--episodes",
         "1",
         "--quiet",
@@ -165,7 +167,7 @@ def test_default_where_no_policy_ships_warns_that_the_expert_runs(tmp_path: Path
         cwd=tmp_path,
     )
     assert res.returncode == 0, res.stderr
-    assert "no policy ships for robot piper and task pick_cube" in res.stderr
+    assert "no policy ships for robot piper and task put_in_bowl" in res.stderr
     assert "scripted expert" in res.stderr and "privileged" in res.stderr
     widowx = load_config(robot="widowx")  # a policy ships: nothing to warn about
     assert policy_warnings(widowx, resolve_policy(widowx.config)) == []

@@ -266,7 +266,7 @@ def test_nan_chunks_are_rejected_counted_and_the_arm_holds(tmp_path: Path) -> No
 def test_serve_refuses_what_it_cannot_serve_and_warns_off_loopback(tmp_path: Path) -> None:
     res = run_cli("serve", "--policy", str(tmp_path), cwd=tmp_path)
     assert res.returncode == 2 and "not a checkpoint directory" in res.stderr
-    res = run_cli("serve", "--robot", "piper", cwd=tmp_path)
+    res = run_cli("serve", "--robot", "piper", "--task", "put_in_bowl", cwd=tmp_path)
     assert res.returncode == 2 and "no policy is shipped" in res.stderr
     res = run_cli("serve", "--port", "70000", cwd=tmp_path)
     assert res.returncode == 2 and "--port" in res.stderr

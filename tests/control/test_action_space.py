@@ -81,6 +81,9 @@ def test_a_joint_chunk_is_held_to_the_joint_limits() -> None:
     with pytest.raises(ChunkRejected, match="outside") as err:
         history.add(ActionChunk(1, far, 0.0, 0.0))
     assert err.value.reason == "out_of_range"
+    near = good.copy()
+    near[1, 4] = robot.joints.upper_rad[4] + 0.1  # a learned policy's error at a limit
+    history.add(ActionChunk(1, near, 0.0, 0.0))  # kept: the joint stage clamps it
     nan = good.copy()
     nan[0, 0] = np.nan
     with pytest.raises(ChunkRejected) as err:

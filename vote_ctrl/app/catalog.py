@@ -81,8 +81,9 @@ def policies() -> list[tuple[str, str]]:
             out.append(
                 (
                     f"{robot.name}/{ckpt.name}",
-                    f"shipped VOTE policy for --robot {robot.name} --task {ckpt.name}: chunk "
-                    f"{info.chunk_size}, {views}, {info.proprio_dim} proprio values ({ckpt})",
+                    f"shipped VOTE policy for --robot {robot.name} --task {ckpt.name}: "
+                    f"{info.action_space}, chunk {info.chunk_size}, {views}, "
+                    f"{info.proprio_dim} proprio values ({ckpt})",
                 )
             )
     return out

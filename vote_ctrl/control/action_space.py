@@ -45,9 +45,11 @@ POSE_MARGIN_M = 0.1
 """How far outside the TCP workspace box a pose target may lie before its chunk is rejected
 (the stage clamps a target into the box; one far outside it is garbage)."""
 
-LIMIT_MARGIN_RAD = 0.05
+LIMIT_MARGIN_RAD = 0.25
 """How far past a joint limit an absolute target may lie before the chunk is rejected as out
-of range (a target just past a limit is clamped by the stage, one far past it is garbage)."""
+of range (a target just past a limit is clamped by the stage, one far past it is garbage). A
+learned policy's targets hover at a limit where the task works there (the PiPER's J5 at the
+grasp height) and its errors reach 0.05-0.1 rad there: 0.05 refused whole chunks of them."""
 
 
 @dataclass(frozen=True)
