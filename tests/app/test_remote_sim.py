@@ -223,9 +223,10 @@ def test_a_delayed_network_keeps_the_loop_rate_and_drops_stale_actions(tmp_path:
 
 
 class NanAfterFirst:
-    """A websocket server whose first chunk is good and every later one NaN."""
+    """A websocket server whose first chunk is good (unless ``good_first`` is False) and
+    every later one NaN."""
 
-    def __init__(self) -> None:
+    def __init__(self, good_first: bool = True) -> None:
         self.requests = 0
 
         def handle(ws: ws_server.ServerConnection) -> None:
@@ -234,7 +235,7 @@ class NanAfterFirst:
                 while True:
                     unpackb(ws.recv())
                     self.requests += 1
-                    value = 0.0 if self.requests == 1 else np.nan  # the primed chunk: good
+                    value = 0.0 if self.requests == 1 and good_first else np.nan  # primed: good
                     chunk = np.full((8, 7), value, np.float32)
                     chunk[:, 6] = 1.0
                     ws.send(packb({"actions": chunk}))
@@ -261,6 +262,43 @@ def test_nan_chunks_are_rejected_counted_and_the_arm_holds(tmp_path: Path) -> No
     q = ticks["arm_q_target_rad"]
     assert np.isfinite(q).all()
     assert np.abs(q[-1] - q[10]).max() < 1e-6  # held still once the good actions were used
+
+
+def test_a_policy_that_never_takes_the_arm_fails_the_run_in_one_line(tmp_path: Path) -> None:
+    """Every first chunk refused (here NaN; a checkpoint answering in another space reads the
+    same): sim and eval say why in one line and exit 2, the episodes recorded, nothing moved
+    (eval printed a 0 % cell and exited 0)."""
+    peer = NanAfterFirst(good_first=False)
+    url = f"ws://127.0.0.1:{peer.port}"
+    try:
+        runs = [
+            run_cli("sim", "--robot", "widowx", "--policy", url, "--episodes", "2", cwd=tmp_path),
+            run_cli(
+                "eval",
+                "--robot",
+                "widowx",
+                "--policy",
+                url,
+                "--ensembles",
+                "none",
+                "--episodes",
+                "2",
+                "--quiet",
+                cwd=tmp_path,
+            ),
+        ]
+    finally:
+        peer.server.shutdown()
+    for res in runs:
+        assert res.returncode == 2, res.stderr
+        errors = [line for line in res.stderr.splitlines() if "never took the arm" in line]
+        assert len(errors) == 1 and "nonfinite" in errors[0], res.stderr
+        assert "Traceback" not in res.stderr
+    records = list(tmp_path.glob("runs/*/**/episode_001/summary.json"))
+    assert len(records) == 2  # both commands recorded both episodes
+    for rec in records:
+        ep = json.loads(rec.read_text())
+        assert not ep["started"] and ep["servo_ticks"] == 0
 
 
 def test_serve_refuses_what_it_cannot_serve_and_warns_off_loopback(tmp_path: Path) -> None:

@@ -225,6 +225,29 @@ def test_collect_train_and_run_a_policy_in_its_space(
         assert 'rotation = "rot6d"  # from the checkpoint' in toml
     ticks = read_arrays(run / "episode_000" / "ticks.npz")
     assert ticks["loop_action"].shape[1] == dims
+    # eval runs it in its space too (its cells were built without the checkpoint's space, so
+    # the first chunk of every episode was refused and the cell read 0 %)
+    res = run_cli(
+        "eval",
+        "--robot",
+        robot_name,
+        "--policy",
+        str(ckpt),
+        "--ensembles",
+        "none",
+        "--episodes",
+        "1",
+        "--quiet",
+        "--json",
+        "--set",
+        "watchdog.on_fault=hold",
+        cwd=tmp_path,
+    )
+    assert res.returncode == 0, res.stderr
+    table = json.loads(res.stdout.splitlines()[-1])
+    (cell,) = table["cells"]
+    series = json.loads((tmp_path / table["run_dir"] / cell["dir"] / "summary.json").read_text())
+    assert series["per_episode"][0]["started"], series["per_episode"][0]["faults"]
     if train_space == "recorded":
         assert out["invalid_chunks"] == 0
     else:  # an untrained offset policy drifts: the limits refuse what passes them, nothing else

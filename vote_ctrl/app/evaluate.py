@@ -30,7 +30,7 @@ from typing import Any
 from vote_ctrl.app.eval_workers import EvalPlan, EvalSeries, run_parallel
 from vote_ctrl.app.policy import policy_inference
 from vote_ctrl.app.sim import SimSetup, run_episodes, setup
-from vote_ctrl.app.summary import Series, summarize
+from vote_ctrl.app.summary import Series, never_ready, summarize
 from vote_ctrl.app.sweep import (
     SWEEP_PLOT,
     SWEEP_TABLE,
@@ -297,6 +297,7 @@ def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
         setups: list[SimSetup] = []
         sources: list[ResolvedConfig] = []
         failed_jobs: list[dict[str, Any]] = []
+        unusable: list[str] = []  # series whose policy never took the arm
 
         def finish(k: int, series: Series, failed: list[dict[str, Any]] | None = None) -> None:
             """Record series ``k`` (its summary.json, its cell of the row and of the sweep);
@@ -312,6 +313,9 @@ def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
             row["steps_to_success"][ens] = sm["steps_to_success_mean"]
             row["stale_dropped"][ens] = sm["stale_dropped"]
             row["safety_interventions"][ens] = sm["safety_interventions"]
+            why = never_ready(series.rows)
+            if why is not None:
+                unusable.append(f"{p.label} ({ens}): {why}")
             k_ok = round(sm["success_rate"] * sm["episodes"])
             sweep_cells.append(
                 {
@@ -340,9 +344,12 @@ def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
                 sources.append(dataclasses.replace(resolved, config=cfg))
                 s = setup(sources[-1])
                 setups.append(s)
-                if len(policies) == 1 and s.resolved is not None:
-                    # what ran: a checkpoint's own chunk size, image size and camera
-                    log.write_config(s.resolved)
+                if s.resolved is not None:
+                    # what runs: a checkpoint's own chunk size, image size, camera and action
+                    # space (the cells are built from it)
+                    cfg = s.resolved.config
+                    if len(policies) == 1:
+                        log.write_config(s.resolved)
                 task_name = s.task.name
                 label = (
                     "scripted expert"
@@ -446,6 +453,13 @@ def eval_command(resolved: ResolvedConfig, args: EvalOptions) -> int:
             )
         if args.json:
             print(json.dumps(table))
+        for line in unusable:
+            print(
+                f"vote-ctrl: error: the policy never took the arm: {line} (recorded in {log.path})",
+                file=sys.stderr,
+            )
+        if unusable:
+            return stop.exit_code or 2
         return stop.exit_code or (1 if failed_jobs else 0)
 
 

@@ -25,7 +25,14 @@ from vote_ctrl.app.policy import (
     warn_policy,
     with_checkpoint_execution,
 )
-from vote_ctrl.app.summary import UNITS, Series, episode_table, summarize, summary_text
+from vote_ctrl.app.summary import (
+    UNITS,
+    Series,
+    episode_table,
+    never_ready,
+    summarize,
+    summary_text,
+)
 from vote_ctrl.config import DEFAULT_TASK, Config, ResolvedConfig
 from vote_ctrl.control.action_space import ActionSpace
 from vote_ctrl.errors import VoteCtrlError
@@ -322,6 +329,14 @@ def sim_command(resolved: ResolvedConfig, args: SimOptions) -> int:
                 print(json.dumps(summary))
             if video_error is not None:
                 print(f"vote-ctrl: error: {video_error} (the run is recorded)", file=sys.stderr)
+                return stop.exit_code or 2
+            why = never_ready(series.rows)
+            if why is not None:
+                print(
+                    f"vote-ctrl: error: the policy never took the arm: {why} (recorded in "
+                    f"{log.path})",
+                    file=sys.stderr,
+                )
                 return stop.exit_code or 2
         return stop.exit_code or 0
 

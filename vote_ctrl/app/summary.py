@@ -153,6 +153,19 @@ def summarize(series: Series) -> dict[str, Any]:
     }
 
 
+NOT_READY = "policy_not_ready"
+
+
+def never_ready(rows: list[dict[str, Any]]) -> str | None:
+    """Why the policy never took the arm, when it did not in any episode of ``rows`` (every
+    one stopped by ``fault:policy_not_ready``: its first chunk was refused or never came,
+    e.g. a checkpoint answering in another space); None when some episode ran."""
+    if not rows or any(r.get("stopped_by") != f"fault:{NOT_READY}" for r in rows):
+        return None
+    faults = [f for f in rows[0].get("faults") or [] if f.startswith(NOT_READY)]
+    return faults[0].removeprefix(f"{NOT_READY}: ") if faults else "its first chunk never came"
+
+
 def summary_text(sm: dict[str, Any]) -> str:
     if sm["latency_p50_ms"] is not None:
         lat = f"chunk latency p50 {sm['latency_p50_ms']} ms, p99 {sm['latency_p99_ms']} ms"
