@@ -191,6 +191,31 @@ def test_the_scripted_expert_picks_the_cube_through_the_can_path(
 
 
 @pytest.mark.slow
+def test_the_learned_joint_policy_picks_the_cube_through_the_can_path(tmp_path: Path) -> None:
+    """The issue's done criterion: ``vote-ctrl hw --robot piper --policy default --yes`` (the
+    shipped joint-space policy, its cameras the emulator's scene) against ``vote-ctrl emulate
+    --robot piper --task pick_cube``, each its own process on udp_multicast."""
+    channel = f"learned-piper-{uuid.uuid4().hex[:6]}"
+    port = str(47800 + os.getpid() % 97)
+    with emulator("piper", channel, tmp_path, task="pick_cube", scene_port=port):
+        hw = _hw(
+            "piper",
+            channel,
+            tmp_path,
+            "--policy",
+            "default",
+            "--camera",
+            "emulator",
+            "--scene-port",
+            port,
+        )
+    assert hw.returncode == 0, hw.stderr
+    summary = json.loads(hw.stdout.strip().splitlines()[-1])
+    assert summary["policy"].endswith("policies/pick_cube"), summary["policy"]
+    assert summary["success"] and summary["homed"] and not summary["faults"], summary
+
+
+@pytest.mark.slow
 def test_faults_by_flag_reach_a_hw_run(tmp_path: Path) -> None:
     """``emulate --fault``: a silent motor fails the bring-up check with the motor named;
     garbage on the bus is ignored and counted while the scripted pick still succeeds."""
