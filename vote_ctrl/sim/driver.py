@@ -13,8 +13,8 @@ Actuation (the robot's MJCF position actuators, kp ~50, damping ratio ~0.95):
   feed-forward applied through ``qfrc_applied``: ``tau_ff`` when given, else gravity
   compensation ``robot.gravity(q)`` (the targets alone sag ~7 mm at the TCP) unless the MJCF
   compensates gravity itself (``gravcomp`` on the arm's bodies, as the PiPER's and the
-  OpenArm's, whose firmware holds the arm up; adding ``robot.gravity`` there as well pushed
-  the PiPER's TCP ~1 cm above its command), plus the velocity
+  OpenArm's, whose firmware holds the arm up: compensating twice lifts the TCP ~1 cm above
+  its command), plus the velocity
   feed-forward ``kv * qd`` that turns the actuators' damping ``-kv * qdot`` into damping
   toward the commanded velocity. The feed-forward is clipped to each actuator's force range.
 - ``set_gripper(f)``: finger target ``closed_m + f * (open_m - closed_m)`` (m), 1 = open.
